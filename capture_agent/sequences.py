@@ -8,11 +8,12 @@ their directions; its manifest still says ``continuous`` (no light list).
 
 Sequences (``build_sequence``):
 
-- ``gradient`` on ``dome12``: full_on, gradient_x, gradient_y, gradient_z in parallel, then
-  the same in cross polarization (one polarizer switch), then the flash pair (point, parallel
-  and cross): 10 frames.
-- ``gradient`` on ``led-sphere``: the same plus the complements gradient_x_inv ... (Wilson et
-  al. 2010): 14 frames plus the flash pair.
+- ``gradient`` on ``dome12`` and ``led-sphere``: full_on, gradient_x, gradient_y, gradient_z
+  and the complements gradient_x_inv ... (Wilson et al. 2010) in parallel, then the same in
+  cross polarization (one polarizer switch), then the flash pair (point, parallel and cross):
+  16 frames. The complements roughly halve the specular normals' noise (the gradient is
+  ``I_k - I_k_inv`` instead of ``2 I_k - I_c``); ``complements=False`` gives the 10-frame
+  sequence.
 - ``olat``: one light at a time, each light in each polarization (any rig with discrete
   lights; ``olat`` rigs take this sequence by default).
 
@@ -176,7 +177,7 @@ def build_sequence(rig: Any, *, kind: str | None = None, exposure_s: float = 0.0
     kind : ``gradient`` (default for dome12 and led-sphere) or ``olat`` (default for olat rigs).
     exposure_s : the full_on exposure; other conditions are lengthened to match its irradiance.
     polarizations : default ``parallel, cross`` for polarized rigs, ``none`` otherwise.
-    complements : add gradient_x_inv ...; default on for led-sphere only.
+    complements : add gradient_x_inv ... (default on).
     flash : add the point pair where the rig has a flash.
     """
     if kind is None:
@@ -197,7 +198,7 @@ def build_sequence(rig: Any, *, kind: str | None = None, exposure_s: float = 0.0
     shots: list[Shot] = []
     if kind == "gradient":
         if complements is None:
-            complements = rig.kind == "led-sphere"
+            complements = True
         conditions = ["full_on", "gradient_x", "gradient_y", "gradient_z"]
         if complements:
             conditions += ["gradient_x_inv", "gradient_y_inv", "gradient_z_inv"]

@@ -182,18 +182,19 @@ class ConditionImage:
         raise ValueError(f"polarization must be parallel, cross or none, got {polarization!r}")
 
 
-def capture_sequence(rig: Rig) -> list[tuple[Condition, str]]:
+def capture_sequence(rig: Rig, *, complements: bool = True) -> list[tuple[Condition, str]]:
     """The frames a rig captures, in order, as (condition, polarization).
 
-    dome12: full-on and the three gradients, then the point flash; led-sphere: the same plus
-    the complements; olat: one light at a time (and the flash where the rig has one). Each in
-    parallel then cross, or ``none`` for an unpolarized rig.
+    dome12 and led-sphere: full-on, the three gradients and (``complements``, the default)
+    their complements (Wilson et al. 2010), then the point flash; olat: one light at a time
+    (and the flash where the rig has one). Each in parallel then cross, or ``none`` for an
+    unpolarized rig.
     """
     pols = ("parallel", "cross") if rig.polarized else ("none",)
     conds: list[Condition] = []
     if rig.kind in ("dome12", "led-sphere"):
         conds += [Condition("full_on")] + [Condition(f"gradient_{k}") for k in "xyz"]
-        if rig.kind == "led-sphere":
+        if complements:
             conds += [Condition(f"gradient_{k}_inv") for k in "xyz"]
     else:
         conds += [Condition("olat", light=li.id) for li in rig.lights]
@@ -801,6 +802,8 @@ def simulate_session(
     motion_px: float = 0.0,
     seed: int = 0,
     client_session_id: str | None = None,
+    complements: bool = True,
+    exposure: str = "per_condition",
     progress=None,
 ) -> Path:
     """Simulate a capture session of a skin patch and write it with its ground truth.
@@ -819,6 +822,12 @@ def simulate_session(
     motion_px : RMS subject translation of each frame against the first, in pixels.
     seed : seeds the default albedo maps, the motion and the noise.
     client_session_id : default ``sim/<rig id>/<subject>/<region>/<digest of the inputs>``.
+    complements : gradient rigs also capture the complement gradients (default; see
+        :func:`capture_sequence`).
+    exposure : ``per_condition`` (default): each condition exposed so the ``target_percentile``
+        of its parallel (or unpolarized) frame sits at ``target_level`` of full scale, as a
+        rig that meters each pattern does; ``shared``: one exposure for every frame, metered
+        on the brightest (parallel full-on) frame.
     progress : ``progress(fraction, message)`` callback.
 
     Returns
@@ -830,8 +839,8 @@ def simulate_session(
 
     Notes
     -----
-    All frames share one exposure, chosen so the brightest frame's 99.9th percentile sits at
-    80 % of full scale. Frame k shows the subject translated by ``offset_px[k]``: its pixel
+    Each frame's ``exposure_s`` is in the manifest (per condition by default; see
+    ``exposure``). Frame k shows the subject translated by ``offset_px[k]``: its pixel
     (x, y) holds the reference frame's (x - dx, y - dy), x along columns, y down the rows.
     The ground truth is in the reference (first) frame's position.
     """
@@ -839,6 +848,8 @@ def simulate_session(
     camera = camera or CameraModel()
     if noise not in ("realistic", "none"):
         raise ValueError(f"noise must be 'realistic' or 'none', got {noise!r}")
+    if exposure not in ("per_condition", "shared"):
+        raise ValueError(f"exposure must be 'per_condition' or 'shared', got {exposure!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"seed must be an integer, got {seed!r}")  # noqa: TRY004 (bad input: ValueError)
     report = progress or (lambda f, m="": None)
@@ -854,35 +865,50 @@ def simulate_session(
     scene, lobes_key, eta = _prepare(height_um, pixel_size_um, brdf_lobes, eta, specular_albedo,
                                      diffuse_albedo, single_scatter_albedo, optics, rng_albedo)
     h, w = scene.shape
-    sequence = capture_sequence(rig)
+    sequence = capture_sequence(rig, complements=complements)
     conds: list[Condition] = []
     for c, _ in sequence:
         if c not in conds:
             conds.append(c)
     offsets = motion_offsets(len(sequence), float(motion_px), rng_motion)
 
-    # Exposure from the brightest frame: full-on through the parallel analyser (or none);
-    # an OLAT rig without full-on renders twice (once for the statistics).
+    # Exposure. "per_condition": each condition metered on its brighter (parallel, or
+    # unpolarized) frame, both polarizations of a condition taking that exposure; "shared":
+    # one exposure from the brightest frame (full-on through the parallel analyser), and an
+    # OLAT rig without full-on renders twice (once for the statistics).
     bright_pol = "parallel" if rig.polarized else "none"
-    cache: dict[Condition, ConditionImage] = {}
-    if any(c.name == "full_on" for c in conds):
-        first = _render_one(scene, rig, conds[0], lobes_key, eta)
-        cache[conds[0]] = first
-        peak = float(np.percentile(first.image(bright_pol).max(axis=-1), camera.target_percentile))
-    else:
-        peak = 0.0
-        for i, c in enumerate(conds):
-            img = _render_one(scene, rig, c, lobes_key, eta).image(bright_pol)
-            peak = max(peak, float(np.percentile(img.max(axis=-1), camera.target_percentile)))
-            report(0.4 * (i + 1) / len(conds), f"metering {c.tag}")
-    if not peak > 0:
-        raise ValueError("the simulated frames are black (no light reaches the camera)")
-    exposure_s = camera.target_level / (peak * camera.sensitivity)
 
-    frames, motion = [], []
-    base = 0.0 if cache or not conds else 0.4
+    def meter(img: np.ndarray) -> float:
+        return float(np.percentile(img.max(axis=-1), camera.target_percentile))
+
+    cache: dict[Condition, ConditionImage] = {}
+    base = 0.0
+    exposure_s = 0.0
+    if exposure == "shared":
+        if any(c.name == "full_on" for c in conds):
+            first = _render_one(scene, rig, conds[0], lobes_key, eta)
+            cache[conds[0]] = first
+            peak = meter(first.image(bright_pol))
+        else:
+            peak = 0.0
+            for i, c in enumerate(conds):
+                peak = max(peak, meter(_render_one(scene, rig, c, lobes_key, eta).image(bright_pol)))
+                report(0.4 * (i + 1) / len(conds), f"metering {c.tag}")
+            base = 0.4
+        if not peak > 0:
+            raise ValueError("the simulated frames are black (no light reaches the camera)")
+        exposure_s = camera.target_level / (peak * camera.sensitivity)
+
+    frames, motion, exposures = [], [], {}
     for ci, cond in enumerate(conds):
         rendered = cache.pop(cond, None) or _render_one(scene, rig, cond, lobes_key, eta)
+        if exposure == "per_condition":
+            peak = meter(rendered.image(bright_pol))
+            if peak > 0:
+                exposure_s = camera.target_level / (peak * camera.sensitivity)
+            elif not exposure_s > 0:  # a black first condition: nothing to meter yet
+                raise ValueError(f"the simulated {cond.tag} frame is black (no light reaches the camera)")
+        exposures[cond.tag] = exposure_s
         for c2, pol in sequence:
             if c2 != cond:
                 continue
@@ -920,7 +946,7 @@ def simulate_session(
         dig = hashlib.sha256()
         dig.update(np.ascontiguousarray(height).tobytes())
         dig.update(json.dumps([rig.to_dict(), lobes, eta, noise, motion_px, seed, scene.px, subject,
-                               region_spec], sort_keys=True, default=str).encode())
+                               region_spec, complements, exposure], sort_keys=True, default=str).encode())
         client_session_id = f"sim/{rig.id}/{subject}/{region_spec}/{dig.hexdigest()[:16]}"
     manifest = {
         "schema": "microgeo.capture/1",
@@ -945,7 +971,7 @@ def simulate_session(
                    "subsurface": "Lambertian on the blurred normal, spread by the profile, times rho_d/pi on exit"},
         "fresnel_hemispherical_average": brdf.hemispherical_fresnel_average(eta, n=64),
         "specular_full_on_flat_sphere": flat_spec,
-        "camera": {**asdict(camera), "noise": noise, "exposure_s": exposure_s,
+        "camera": {**asdict(camera), "noise": noise, "exposure": exposure, "exposure_s": exposures,
                    "black_level": 0.0, "white_level": 1.0,
                    "radiance_from_pixel": "radiance = pixel / (exposure_s * sensitivity)"},
         "motion": {"motion_px": float(motion_px),

@@ -42,9 +42,11 @@ def _rig_dome(rig, **kw):
 
 def test_dome12_gradient_sequence(dome12):
     shots = build_sequence(dome12)
+    conds = ("full_on", "gradient_x", "gradient_y", "gradient_z", "gradient_x_inv", "gradient_y_inv", "gradient_z_inv")
     assert [(s.condition, s.polarization) for s in shots] == [
-        (c, p) for p in ("parallel", "cross") for c in ("full_on", "gradient_x", "gradient_y", "gradient_z")
+        (c, p) for p in ("parallel", "cross") for c in conds
     ] + [("point", "parallel"), ("point", "cross")]
+    assert len(build_sequence(dome12, complements=False)) == 10
     layout = channel_layout(dome12)
     assert layout.n_channels == 13 and layout.flash == 12
     for s in shots:
@@ -103,7 +105,8 @@ def test_capture_dome12_session_is_valid(tmp_path, dome12):
         manifest = json.loads((s.folder / "session.json").read_text())
         validate_manifest(manifest)
         sess = load_session(s.folder)  # sha256, sizes, not saturated, not black
-        assert len(sess.frames) == 10 and (sess.width, sess.height) == (64, 64)
+        assert len(sess.frames) == 16 and (sess.width, sess.height) == (64, 64)
+        assert sess.frame("gradient_x_inv", "cross") is not None
         assert manifest["rig"]["kind"] == "dome12" and len(manifest["rig"]["lights"]) == 12
         point = sess.frame("point", "parallel")
         assert point.direction == pytest.approx(dome12.point_light.direction)
@@ -114,7 +117,7 @@ def test_capture_dome12_session_is_valid(tmp_path, dome12):
         assert float(np.mean(par - cross)) > 0
         assert len(spool.sessions()) == 1 and not list(spool.incoming_dir.iterdir())
     # The dome showed each shot's pattern for its exposure, and was switched off at the end.
-    assert len(backend.dome.exposure_log) == 10
+    assert len(backend.dome.exposure_log) == 16
     assert [us for _, us in backend.dome.exposure_log] == [round(f.exposure_s * 1e6) for f in sess.frames]
     assert sum(backend.dome.pattern().intensities) == 0
     dome.close()
@@ -225,7 +228,7 @@ def test_cli_capture_simulated(tmp_path, monkeypatch, capsys):
     assert main(["agent", "capture", "--rig", "dome12", "--simulated", "--subject", "S9", "--region", "Cheek",
                  "--size", "32"]) == 0
     out = capsys.readouterr().out
-    assert "10 frames" in out
+    assert "16 frames" in out
     with Spool(tmp_path / "agent") as spool:
         (s,) = spool.sessions()
         assert json.loads((s.folder / "session.json").read_text())["subject"] == {"id": "S9", "region": "cheeks"}

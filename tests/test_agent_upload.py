@@ -121,7 +121,7 @@ def _abort(s: socket.socket) -> None:
 # -- fixtures -------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def template(tmp_path_factory) -> Path:
-    """One simulated dome12 capture (64 x 64, 10 frames), copied into each test's agent home."""
+    """One simulated dome12 capture (64 x 64, 16 frames), copied into each test's agent home."""
     home = tmp_path_factory.mktemp("template-agent")
     with Agent(AgentSettings(home=home, station="rig-t")) as agent:
         s = agent.capture("dome12", subject="S1", region="forehead", simulated=True, size=64)
@@ -361,7 +361,7 @@ def test_spool_recovers_orphans_and_partials(tmp_path, template):
     (home / "incoming" / "x.partial" / "full_on_par.exr").write_bytes(b"half")
     with Spool(home) as spool:
         (s,) = spool.sessions()
-        assert s.state == SessionState.spooled and len(spool.frames(s.local_id)) == 10
+        assert s.state == SessionState.spooled and len(spool.frames(s.local_id)) == 16
         assert not (home / "incoming" / "x.partial").exists()
     with Spool(home) as spool:  # reopening adopts nothing twice
         assert len(spool.sessions()) == 1

@@ -127,9 +127,10 @@ def test_load_rig_unknown_name():
 
 def test_capture_sequences():
     dome = [(c.tag, p) for c, p in capture_sequence(load_rig("dome12"))]
-    assert len(dome) == 10
+    assert len(dome) == 16
     assert dome[:2] == [("full_on", "parallel"), ("full_on", "cross")]
-    assert ("point", "cross") in dome and ("grad_z", "parallel") in dome
+    assert ("point", "cross") in dome and ("grad_z", "parallel") in dome and ("grad_x_inv", "cross") in dome
+    assert len(capture_sequence(load_rig("dome12"), complements=False)) == 10
     sphere = [(c.tag, p) for c, p in capture_sequence(load_rig("led-sphere"))]
     assert len(sphere) == 16 and ("grad_y_inv", "cross") in sphere
     olat = rig_from_dict({"kind": "olat", "polarized": False, "lights": [
@@ -268,7 +269,7 @@ def test_energy_no_pixel_reflects_more_than_incident(rig):
 def test_render_conditions_dtype_and_shape(dtype):
     h = generate_skin((40, 56), region="cheek", seed=2).astype(dtype)
     imgs = render_conditions(h, rig="dome12")
-    assert len(imgs) == 5
+    assert len(imgs) == 8  # full-on, three gradients, three complements, the flash
     for img in imgs:
         for a in (img.specular, img.single_scatter, img.diffuse):
             assert a.shape == (40, 56, 3) and a.dtype == np.float32
@@ -323,9 +324,15 @@ def test_session_json_is_valid(dome_session):
     assert m["rig"]["kind"] == "dome12" and len(m["rig"]["lights"]) == 12
     assert m["camera"] == {"pixel_size_um": 7.0, "width": 64, "height": 64, "black_level": 0.0,
                            "white_level": 1.0, "view": [0.0, 0.0, 1.0]}
-    assert len(m["frames"]) == 10
-    exposures = {f["exposure_s"] for f in m["frames"]}
-    assert len(exposures) == 1 and exposures.pop() > 0
+    assert len(m["frames"]) == 16
+    # One exposure per condition (metered on its parallel frame), shared by both polarizations;
+    # the dimmer patterns (gradients, complements) get longer exposures than full-on.
+    by_cond: dict = {}
+    for f in m["frames"]:
+        by_cond.setdefault(f["condition"], set()).add(f["exposure_s"])
+    assert all(len(v) == 1 for v in by_cond.values())
+    full = by_cond["full_on"].pop()
+    assert full > 0 and all(by_cond[f"gradient_{k}_inv"].pop() > full for k in "xyz")
     for f in m["frames"]:
         file = path.parent / f["file"]
         assert file.is_file()

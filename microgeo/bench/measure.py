@@ -5,7 +5,9 @@
   written normals against the simulator's ground truth, per rig (``led-sphere``, ``dome12``),
   noise (``none``, ``realistic``) and slope bin (ground-truth tilt), with the per-pixel
   (not height-projected) normals beside them at realistic noise. Goals: led-sphere 0.5
-  degrees noise-free and 1.5 at realistic noise, dome12 2 degrees.
+  degrees noise-free and 1.5 at realistic noise, dome12 2 degrees; and, as a reference, dome12
+  at realistic noise captured the first version's way (10 frames, no complements, one
+  exposure for all frames).
 - ``motion``: the same with subject motion between frames, compensated or not.
 - ``brdf``: m1, m2, w recovered from sessions rendered with the paper's Table 1 values
   (goal: within 5 %), on the led-sphere noise-free, plus the dome12 and realistic noise.
@@ -49,15 +51,17 @@ def _log(msg: str) -> None:
 
 
 def _session(root: Path, rig: str, noise: str, size: int, *, region: str = "forehead", lobes=None,
-             motion_px: float = 0.0, seed: int = 7) -> Path:
+             motion_px: float = 0.0, seed: int = 7, legacy: bool = False) -> Path:
     from services.simulate import simulate_session
     from services.skin import generate_skin
 
-    tag = f"{rig}_{noise}_{size}_{region}_{motion_px}_{seed}" + (
+    tag = f"{rig}_{noise}_{size}_{region}_{motion_px}_{seed}" + ("_legacy" if legacy else "") + (
         "" if lobes is None else "_" + "_".join(f"{lb['m']}-{lb['weight']}" for lb in lobes))
     out = root / "sessions" / tag
     if not (out / "session.json").is_file():
         kw = {} if lobes is None else {"brdf_lobes": lobes}
+        if legacy:  # the 10-frame sequence under one shared exposure (the first version's capture)
+            kw.update(complements=False, exposure="shared")
         simulate_session(generate_skin(size, region=region, seed=seed), rig=rig, out_dir=out, noise=noise,
                          seed=seed, region=region, motion_px=motion_px, **kw)
     return out
@@ -115,6 +119,13 @@ def bench_normals(work: Path, size: int, quick: bool) -> dict:
                 _, ex_raw = _measure(s, work / "raw", brdf_iterations=1, integrable=False)
                 row["per_pixel_normals"] = {k: v for k, v in _errors(s, ex_raw).items() if k != "by_tilt_deg"}
             table[key] = row
+    if not quick:  # reference: what the complements and per-condition exposure buy on dome12
+        _log(f"specular normals dome12/realistic, 10 frames, shared exposure {size}x{size}")
+        s = _session(work, "dome12", "realistic", size, legacy=True)
+        rep, ex = _measure(s, work / "legacy", brdf_iterations=1)
+        row = {k: v for k, v in _errors(s, ex).items() if k != "by_tilt_deg"}
+        row["capture"] = "no complements, one exposure for all frames (reference, not a goal)"
+        table["dome12/realistic/10-frame-shared-exposure"] = row
     return table
 
 
@@ -214,8 +225,9 @@ def run(args: argparse.Namespace) -> dict:
         "noise_model": {**asdict(CameraModel()),
                         "description": "realistic: Poisson shot noise of full_well_e electrons at the white "
                         "level, Gaussian read noise read_noise_e RMS, 14-bit quantization, clipping at "
-                        "white; one exposure for all frames puts the 99.9th percentile of the brightest "
-                        "(parallel full-on) frame at 80 % of full scale"},
+                        "white; one shot per frame; each condition's exposure puts the 99.9th "
+                        "percentile of its parallel frame at 80 % of full scale (both polarizations "
+                        "share it); gradient rigs capture the complements (16 frames)"},
     }
     out_dir = getattr(args, "out", None)
     keep = out_dir is not None
@@ -242,7 +254,7 @@ def run(args: argparse.Namespace) -> dict:
     brdf_rows = result["brdf"]
     result["summary"] = {
         "specular_normals_mean_deg": {k: v["mean_deg"] for k, v in normals.items()},
-        "specular_normals_goals_met": {k: v["meets_goal"] for k, v in normals.items()},
+        "specular_normals_goals_met": {k: v["meets_goal"] for k, v in normals.items() if "meets_goal" in v},
         "brdf_within_5_percent": {k: v["within_5_percent"] for k, v in brdf_rows.items()},
         "diligent": result["diligent_ball"].get("meets_goals", result["diligent_ball"].get("skipped")),
     }
