@@ -167,11 +167,18 @@ def bench_brdf(work: Path, size: int, quick: bool) -> dict:
         fl = rep["brdf"]["lobes"]
         got = (fl[0]["m"], fl[1]["m"], fl[0]["weight"])
         rel = [abs(g / t - 1) for g, t in zip(got, (m1, m2, w))]
+        # The lobe shape itself: near-equal lobes (cheek) leave w weakly determined while the
+        # distribution they describe is recovered closely.
+        from services.brdf_fit import _mix
+
+        theta = np.radians(np.linspace(0.0, 20.0, 81))
+        d_err = np.abs(_mix(theta, *got) / _mix(theta, m1, m2, w) - 1)
         out[f"{region}/{rig}/{noise}"] = {
             "truth": {"m1": m1, "m2": m2, "w": w},
             "fitted": {"m1": round(got[0], 5), "m2": round(got[1], 5), "w": round(got[2], 5)},
             "rel_error": {"m1": round(rel[0], 4), "m2": round(rel[1], 4), "w": round(rel[2], 4)},
             "within_5_percent": max(rel) <= 0.05,
+            "lobe_d_max_rel_error_0_20_deg": round(float(d_err.max()), 4),
             "residual": rep["brdf"]["residual"],
             "confidence_rel_sd": (rep["brdf"].get("confidence") or {}).get("relative"),
             "rounds": rep["brdf"]["iterations"],
