@@ -7,6 +7,10 @@
 holds every problem found. Unknown keys are kept as they are, so that a newer capture agent's
 extra fields survive a round trip.
 
+Beyond SPEC section 4, ``camera`` may carry ``intrinsics``: ``{"fx", "fy", "cx", "cy"}`` in
+pixels, the pinhole K of the frames' pixel grid (docs/measurement.md, section 1); with it the
+displacement is integrated with a perspective camera.
+
 The API, the capture agent and ``process-patch`` share this one validator.
 """
 
@@ -285,8 +289,31 @@ def _check_camera(c: _Checker, cam: Any, out: dict) -> None:
         if view[2] <= 0:
             c.err("camera.view", "must point towards the camera (+z > 0)")
         out["camera"]["view"] = view
-    if "intrinsics" in cam and not isinstance(cam["intrinsics"], dict):
-        c.err("camera.intrinsics", f"must be an object, got {_json_type(cam['intrinsics'])}")
+    if "intrinsics" in cam:
+        _check_intrinsics(c, cam["intrinsics"], out)
+
+
+#: Keys of ``camera.intrinsics`` (an extension of SPEC section 4, docs/measurement.md).
+INTRINSICS_KEYS = ("fx", "fy", "cx", "cy")
+
+
+def _check_intrinsics(c: _Checker, k: Any, out: dict) -> None:
+    """``camera.intrinsics``: the pinhole K of the frames' pixel grid, in pixels (optional).
+
+    ``fx``, ``fy`` (focal lengths) must be finite and > 0, ``cx``, ``cy`` (principal point)
+    finite; all four are required. Other keys are kept, as elsewhere, but not used.
+    """
+    k = c.obj(k, "camera.intrinsics")
+    if k is None:
+        return
+    for key in INTRINSICS_KEYS:
+        field = f"camera.intrinsics.{key}"
+        if key not in k:
+            c.err(field, "is required (the pinhole K in pixels: fx, fy, cx, cy)")
+            continue
+        x = c.number(k[key], field, positive=key in ("fx", "fy"))
+        if x is not None:
+            out["camera"]["intrinsics"][key] = x
 
 
 def _check_frames(c: _Checker, frames: Any, out: dict, light_ids: set, max_frames: int) -> None:

@@ -14,7 +14,9 @@
 4. the two-lobe Beckmann BRDF fitted to the point-lit polarization difference
    (:mod:`services.brdf_fit`), alternated with step 3 so that the normals' rig correction and
    the albedo's normalization use the fitted lobes;
-5. displacement by integrating the specular normals (:func:`services.integrate.integrate_normals`);
+5. displacement by integrating the specular normals (:func:`services.integrate.integrate_normals`):
+   orthographic, or perspective when the manifest gives ``camera.intrinsics``
+   (:func:`integrate_displacement`);
 6. the exemplar folder: ``normals.exr``, ``diffuse_normals.exr``, ``displacement.exr``,
    ``specular_albedo.exr``, ``diffuse_albedo.exr``, ``single_scatter_albedo.exr``,
    ``brdf.json``, ``report.json`` and ``previews/``, written into a temporary folder beside
@@ -40,6 +42,7 @@ from microgeo.progress import Progress, scaled
 from services import brdf, brdf_fit, motion, photometry
 from services.errors import InvalidInput
 from services.imageio import write_exr
+from services.manifest import INTRINSICS_KEYS
 from services.session import Session, load_session, require
 
 REPORT_SCHEMA = "microgeo.exemplar-report/1"
@@ -581,10 +584,10 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
         normals = photometry.integrable_normals(normals_raw) if integrable else normals_raw
     progress(0.82, "integrating the displacement")
     with timer("integrate"):
-        from services.integrate import integrate_normals
-
-        disp = integrate_normals(normals.astype(np.float32), pixel_size_um=sess.pixel_size_um,
-                                 progress=scaled(progress, 0.82, 0.9))
+        disp, camera_model = integrate_displacement(sess, normals, scaled(progress, 0.82, 0.9))
+    extra = sorted(set(sess.manifest["camera"].get("intrinsics") or {}) - set(INTRINSICS_KEYS))
+    if extra:
+        warnings.append(f"camera.intrinsics: {', '.join(extra)} not used (only the pinhole fx, fy, cx, cy)")
     white = float(photometry.LUMA @ cal.white) if cal.white.size == 3 else float(np.mean(cal.white))
     r_pp = s_img["full_on"] / radiance / max(white, 1e-12)
     if sc_constant == "model":
@@ -661,8 +664,9 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
             "specular_vs_diffuse_deg": _stats(photometry.angular_error_deg(normals, n_diff)),
             "beyond_calibrated_tilt": float(np.mean(_tilt_deg(normals_raw) > cal.valid_tilt_deg("specular"))),
         },
-        "displacement": {"units": "um", "rms": float(np.std(disp)), "min": float(disp.min()),
-                         "max": float(disp.max())},
+        "camera": camera_model,
+        "displacement": {"units": "um", "meaning": DISPLACEMENT_MEANING[camera_model["model"]],
+                         "rms": float(np.std(disp)), "min": float(disp.min()), "max": float(disp.max())},
         "specular_albedo": _stats(spec_alb),
         "diffuse_albedo_mean_rgb": [float(v) for v in np.mean(rho_d.reshape(-1, rho_d.shape[-1]) if rho_d.ndim == 3
                                                               else rho_d.reshape(-1, 1), axis=0)],
@@ -679,6 +683,61 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
         "warnings": warnings,
     }
     return report
+
+
+DISPLACEMENT_MEANING = {
+    "orthographic": "height along the camera's +z (towards the camera), zero mean; x, y at pixel_size_um",
+    "perspective": "height along the optical axis (+z towards the camera) = working_distance_um * "
+                   "(mean(d) - d), d the relative depth of the perspective integration; zero mean",
+}
+
+
+def working_distance_um(pixel_size_um: float, intrinsics: dict[str, float]) -> float:
+    """The distance along the optical axis at which one pixel spans ``pixel_size_um``.
+
+    A pinhole's pixel spans ``Z / fx`` (``Z / fy`` along y) at depth Z, so the manifest's
+    pitch fixes the scale the perspective integration leaves free:
+    ``Z0 = pixel_size_um * sqrt(fx fy)`` (the geometric mean of the two focal lengths, exact
+    for square pixels), in micrometres.
+    """
+    return float(pixel_size_um) * math.sqrt(float(intrinsics["fx"]) * float(intrinsics["fy"]))
+
+
+def integrate_displacement(sess: Session, normals: np.ndarray,
+                           progress: Progress | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    """Displacement (float32 um, zero mean, positive towards the camera) and the camera model.
+
+    Orthographic (no ``camera.intrinsics``): ``integrate_normals(normals,
+    pixel_size_um=pitch)``, the SPEC's height in micrometres. Perspective:
+    ``d = integrate_normals(normals, intrinsics=K)`` is depth along the optical axis known up
+    to scale (geometric mean 1); the pitch gives the scale (:func:`working_distance_um`
+    ``Z0``), and the displacement is the height towards the camera,
+    ``Z0 * (mean(d) - d)`` (float64, then float32). The map stays on the frames' pixel grid,
+    whose pitch is ``pixel_size_um`` at depth Z0.
+
+    Raises
+    ------
+    InvalidInput
+        Perspective only: normals that face away from the camera along their rays under K
+        (a K that does not belong to these frames, typically), naming ``camera.intrinsics``.
+    """
+    from services.integrate import integrate_normals
+
+    K = sess.camera_matrix()
+    if K is None:
+        disp = integrate_normals(normals.astype(np.float32), pixel_size_um=sess.pixel_size_um,
+                                 progress=progress)
+        return disp, {"model": "orthographic", "view": list(sess.view), "pixel_size_um": sess.pixel_size_um}
+    try:
+        depth = integrate_normals(normals.astype(np.float32), intrinsics=K, progress=progress)
+    except ValueError as exc:
+        raise InvalidInput(f"session.json: camera.intrinsics: the measured normals do not face the camera "
+                           f"along their rays under this K ({exc})") from None
+    z0 = working_distance_um(sess.pixel_size_um, sess.intrinsics)
+    d = depth.astype(np.float64)
+    disp = (z0 * (d.mean() - d)).astype(np.float32)
+    return disp, {"model": "perspective", "intrinsics": dict(sess.intrinsics), "K": K.tolist(),
+                  "working_distance_um": z0, "pixel_size_um": sess.pixel_size_um, "view": list(sess.view)}
 
 
 def _sha256_file(path: Path) -> str:

@@ -4,8 +4,9 @@ A session folder holds ``session.json`` (schema ``microgeo.capture/1``) and the 
 lists. :func:`load_session` checks the manifest against the files before any science runs:
 
 - the manifest: schema, rig kind and lights, camera (pitch, size, black and white level,
-  view), each frame's condition, polarization, ``direction`` (``point``) or ``light``
-  (``olat``), exposure, and no two frames for the same condition and polarization (and light);
+  view, the optional pinhole ``intrinsics``), each frame's condition, polarization,
+  ``direction`` (``point``) or ``light`` (``olat``), exposure, and no two frames for the same
+  condition and polarization (and light);
 - the files: present, SHA-256 as listed, the camera's width and height, the same channel count
   for every frame, finite values;
 - the signal: not saturated (at most ``max_saturated_fraction`` of the pixels at the white
@@ -104,6 +105,9 @@ class Session:
     view: tuple[float, float, float]
     frames: list[Frame]
     channels: int = 0
+    #: ``camera.intrinsics`` (fx, fy, cx, cy in pixels; an extension of SPEC section 4) or
+    #: None: an orthographic camera.
+    intrinsics: dict[str, float] | None = None
     max_saturated_fraction: float = MAX_SATURATED_FRACTION
     min_signal: float = MIN_SIGNAL
     saturated: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
@@ -128,6 +132,13 @@ class Session:
         if frame.file not in self._cache:
             self._cache[frame.file] = _read_frame(self, frame)
         return self._cache[frame.file]
+
+    def camera_matrix(self) -> np.ndarray | None:
+        """The pinhole K ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (pixels), or None."""
+        if self.intrinsics is None:
+            return None
+        k = self.intrinsics
+        return np.array([[k["fx"], 0.0, k["cx"]], [0.0, k["fy"], k["cy"]], [0.0, 0.0, 1.0]])
 
     def light_by_id(self, light_id: int | str) -> Light | None:
         for light in self.lights:
@@ -253,6 +264,7 @@ def parse_manifest(data: Any, root: str | os.PathLike = ".") -> Session:
     view = _vector(cam.get("view", [0.0, 0.0, 1.0]), "session.json: camera.view")
     if view[2] <= 0:
         raise _fail("session.json: camera.view", "must point towards the camera (+z)")
+    intrinsics = _parse_intrinsics(cam.get("intrinsics"))
     frames_raw = data.get("frames")
     if not isinstance(frames_raw, list) or not frames_raw:
         raise _fail("session.json: frames", "must be a non-empty list")
@@ -313,8 +325,24 @@ def parse_manifest(data: Any, root: str | os.PathLike = ".") -> Session:
         raise _fail("session.json: frames", "mixes unpolarized ('none') and polarized frames")
     sess = Session(root=root, manifest=dict(data), rig_kind=kind, rig_id=str(rig.get("id", kind)),
                    lights=lights, pixel_size_um=pitch, width=dims[0], height=dims[1],
-                   black_level=black, white_level=white, view=view, frames=frames)
+                   black_level=black, white_level=white, view=view, frames=frames,
+                   intrinsics=intrinsics)
     return sess
+
+
+def _parse_intrinsics(value: Any) -> dict[str, float] | None:
+    """``camera.intrinsics`` (optional): fx, fy > 0 and cx, cy finite, in pixels."""
+    if value is None:
+        return None
+    where = "session.json: camera.intrinsics"
+    if not isinstance(value, Mapping):
+        raise _fail(where, f"must be an object {{fx, fy, cx, cy}} (pixels), got {value!r}")
+    out = {}
+    for key in ("fx", "fy", "cx", "cy"):
+        if key not in value:
+            raise _fail(f"{where}.{key}", "is required (the pinhole K in pixels: fx, fy, cx, cy)")
+        out[key] = _number(value[key], f"{where}.{key}", positive=key in ("fx", "fy"))
+    return out
 
 
 def _read_frame(sess: Session, frame: Frame) -> np.ndarray:

@@ -272,3 +272,101 @@ def test_cli_process_patch_bad_session_exits_2(small_session, tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "point_cross.exr" in err[0]
     assert not (tmp_path / "ex").exists()
     assert main(["process-patch", str(tmp_path / "nothing"), "--out", str(tmp_path / "ex"), "--quiet"]) == 2
+
+
+# ------------------------------------------------ camera.intrinsics: perspective integration
+
+_K = {"fx": 5000.0, "fy": 5000.0, "cx": 12.0, "cy": 19.5}  # pixels; principal point off-centre
+
+
+@pytest.mark.parametrize("intrinsics, field, needle", [
+    ({**_K, "fx": 0}, "camera.intrinsics.fx", "> 0"),
+    ({**_K, "fy": -5000.0}, "camera.intrinsics.fy", "> 0"),
+    ({**_K, "fx": float("nan")}, "camera.intrinsics.fx", "finite"),
+    ({**_K, "cy": float("inf")}, "camera.intrinsics.cy", "finite"),
+    ({**_K, "cx": "12"}, "camera.intrinsics.cx", "number"),
+    ({**_K, "fy": True}, "camera.intrinsics.fy", "number"),
+    ({k: v for k, v in _K.items() if k != "cy"}, "camera.intrinsics.cy", "required"),
+    ([[5000, 0, 12], [0, 5000, 19.5], [0, 0, 1]], "camera.intrinsics", "object"),
+])
+def test_bad_intrinsics_are_refused(small_session, tmp_path, intrinsics, field, needle):
+    from services.manifest import ManifestError, validate_manifest
+    from services.session import parse_manifest
+
+    data = _manifest(small_session)
+    data["camera"]["intrinsics"] = intrinsics
+    # The shared validator (API commit, worker) and the session parser each refuse it,
+    # naming the field.
+    with pytest.raises(ManifestError) as exc:
+        validate_manifest(data)
+    assert any(e.startswith(f"{field}:") and needle in e for e in exc.value.errors), exc.value.errors
+    with pytest.raises(InvalidInput) as exc:
+        parse_manifest(data, small_session)
+    assert f"session.json: {field}:" in str(exc.value) and needle in str(exc.value)
+    s = _copy(small_session, tmp_path / "s")
+    _save_manifest(s, data)
+    _assert_refused(s, tmp_path, field, needle)
+
+
+def test_intrinsics_are_parsed(small_session):
+    from services.manifest import validate_manifest
+    from services.session import parse_manifest
+
+    data = _manifest(small_session)
+    assert parse_manifest(data, small_session).camera_matrix() is None  # orthographic
+    data["camera"]["intrinsics"] = {"fx": 5000, "fy": 5100.5, "cx": -3, "cy": 40}
+    assert validate_manifest(data)["camera"]["intrinsics"] == {"fx": 5000.0, "fy": 5100.5, "cx": -3.0, "cy": 40.0}
+    sess = parse_manifest(validate_manifest(data), small_session)
+    np.testing.assert_array_equal(sess.camera_matrix(), [[5000, 0, -3], [0, 5100.5, 40], [0, 0, 1]])
+
+
+def _process_small(session: Path, out: Path) -> dict:
+    from services.measure import process_session
+
+    return process_session(session, out, brdf_iterations=1, compensate_motion=False)
+
+
+def test_orthographic_session_displacement_and_camera_model(small_session, tmp_path):
+    from services.integrate import integrate_normals
+
+    rep = _process_small(small_session, tmp_path / "ex")
+    assert rep["camera"] == {"model": "orthographic", "view": [0.0, 0.0, 1.0], "pixel_size_um": 7.0}
+    assert rep["displacement"]["units"] == "um"
+    n = read_image(tmp_path / "ex" / "normals.exr").pixels
+    disp = read_image(tmp_path / "ex" / "displacement.exr")
+    assert disp.units == "um"
+    np.testing.assert_array_equal(disp.pixels, integrate_normals(n, pixel_size_um=7.0))
+
+
+def test_perspective_session_integrates_with_intrinsics(small_session, tmp_path):
+    from services.integrate import integrate_normals
+
+    s = _copy(small_session, tmp_path / "s")
+    data = _manifest(s)
+    data["camera"]["intrinsics"] = {**_K, "lens": "100mm macro"}  # extra keys: kept, warned
+    _save_manifest(s, data)
+    rep = _process_small(s, tmp_path / "ex")
+    K = [[5000.0, 0.0, 12.0], [0.0, 5000.0, 19.5], [0.0, 0.0, 1.0]]
+    z0 = 7.0 * 5000.0  # the working distance at which a pixel spans the 7 um pitch
+    assert rep["camera"]["model"] == "perspective" and rep["camera"]["K"] == K
+    assert rep["camera"]["working_distance_um"] == pytest.approx(z0)
+    assert rep["displacement"]["units"] == "um" and "optical axis" in rep["displacement"]["meaning"]
+    assert any("lens" in w for w in rep["warnings"])
+    # The displacement is the perspective integrator's relative depth d of the written normals,
+    # scaled by the working distance and turned into a height towards the camera.
+    n = read_image(tmp_path / "ex" / "normals.exr").pixels
+    d = integrate_normals(n, intrinsics=np.array(K)).astype(np.float64)
+    disp = read_image(tmp_path / "ex" / "displacement.exr")
+    assert disp.units == "um" and disp.pixel_size_um == 7.0
+    np.testing.assert_array_equal(disp.pixels, (z0 * (d.mean() - d)).astype(np.float32))
+    # A 0.2 mm patch 35 mm away is nearly orthographic: the heights agree to a fraction of a percent.
+    ortho = integrate_normals(n, pixel_size_um=7.0)
+    assert np.std(disp.pixels - ortho) < 0.01 * np.std(ortho)
+
+
+def test_intrinsics_that_do_not_fit_the_normals_are_refused(small_session, tmp_path):
+    s = _copy(small_session, tmp_path / "s")
+    data = _manifest(s)
+    data["camera"]["intrinsics"] = {"fx": 1.0, "fy": 1.0, "cx": 15.5, "cy": 15.5}  # rays up to 87 degrees off axis
+    _save_manifest(s, data)
+    _assert_refused(s, tmp_path, "camera.intrinsics", "face the camera")
