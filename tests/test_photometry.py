@@ -12,6 +12,7 @@ import pytest
 
 from services import brdf
 from services import photometry as P
+from services.photometry import calibration
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BALL = DATA / "diligent" / "ballPNG"
@@ -163,7 +164,7 @@ def test_calibrate_rig_sphere_matches_brute_force_integration():
     # Gauss-Laguerre half-vector quadrature against a dense Fibonacci sphere.
     normals = P.normalize(np.array([[0.0, 0.0, 1.0], [0.3, -0.2, 0.93]]))
     v = np.array([0.0, 0.0, 1.0])
-    ours = P._sphere_forward("specular", normals, v, brdf.DEFAULT_LOBES, 1.33)
+    ours = calibration._sphere_forward("specular", normals, v, brdf.DEFAULT_LOBES, 1.33)
     m = 400_000
     j = np.arange(m) + 0.5
     z = 1 - 2 * j / m
@@ -184,7 +185,7 @@ def test_calibration_corrects_the_dome12_bias():
     n = _random_normals(400, 30.0, seed=5)
     v = np.array([0.0, 0.0, 1.0])
     # the forward model rendered independently, with more samples per source
-    out = P._discrete_forward("specular", n, v, cal.lobes, cal.eta, P._rig_samples(lights, 500))
+    out = calibration._discrete_forward("specular", n, v, cal.lobes, cal.eta, calibration._rig_samples(lights, 500))
     raw = P.normalize(P.normalize(2 * out[:, 1:] - out[:, :1]) + v)
     before = P.angular_error_deg(raw, n).mean()
     after = P.angular_error_deg(cal.correct(raw, "specular"), n)

@@ -1,0 +1,221 @@
+"""The polarization-difference image as specular reflection plus a polarization-preserving
+Lambertian single-scattering layer (Ghosh et al. 2008): :func:`separate_specular`, and the
+specular and diffuse albedos (Ma et al. 2007, section 4)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.photometry._common import _EPS, LUMA, _float_dtype, normalize
+from services.photometry.calibration import RigCalibration
+from services.photometry.gradients import gradient_vectors
+
+
+@dataclass
+class SpecularLayers:
+    """Result of :func:`separate_specular`: unit ``normals`` (H, W, 3), the specular albedo
+    ``rho_s`` and the polarization-preserving single-scattering albedo ``rho_ss`` (H, W), and
+    how many fixed-point ``iterations`` ran."""
+
+    normals: np.ndarray
+    specular_albedo: np.ndarray
+    single_scatter_albedo: np.ndarray
+    iterations: int
+
+
+def _solve3(m: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Batched 3 x 3 solve by Cramer's rule: m (P, 3, 3), r (P, 3) -> (P, 3); 0 where
+    singular."""
+    c0, c1, c2 = m[:, :, 0], m[:, :, 1], m[:, :, 2]
+    x12 = np.cross(c1, c2)
+    det = np.sum(c0 * x12, axis=1)
+    ok = np.abs(det) > 1e-300
+    det = np.where(ok, det, 1.0)
+    out = np.stack([np.sum(r * x12, 1), np.sum(c0 * np.cross(r, c2), 1),
+                    np.sum(c0 * np.cross(c1, r), 1)], axis=1) / det[:, None]
+    return np.where(ok[:, None] & np.isfinite(out), out, 0.0)
+
+
+def _layered_newton(cal: RigCalibration, g: np.ndarray, b: np.ndarray, n0: np.ndarray,
+                    iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Solve ``a F_s,g(n) + b F_d,g(n) = g`` for (nx, ny, a) per pixel by damped Newton.
+
+    g (P, 3), b (P,), n0 (P, 3) -> n (P, 3), a (P,). Tables are bilinear, their Jacobians
+    from finite differences; steps in n are limited to 0.05 and n kept inside the table.
+    """
+    key = "newton"
+    if key not in cal._cache:
+        js, jd = cal.jacobian("specular"), cal.jacobian("diffuse")
+        g_ = js.shape[0]
+        cal._cache[key] = np.ascontiguousarray(np.concatenate([
+            cal.tables["specular"][..., 1:], cal.tables["diffuse"][..., 1:],
+            js[..., 1:, :].reshape(g_, g_, 6), jd[..., 1:, :].reshape(g_, g_, 6)], axis=-1))
+    table = cal._cache[key]
+    lim = math.sin(math.radians(cal.max_tilt_deg)) * 0.999
+    x = n0[:, :2].astype(np.float64).copy()
+    t = cal._lookup(table, x)
+    a = np.linalg.norm(g - b[:, None] * t[:, 3:6], axis=1) / np.maximum(np.linalg.norm(t[:, 0:3], axis=1), _EPS)
+    jac = np.empty((len(x), 3, 3))
+    for _ in range(int(iterations)):
+        t = cal._lookup(table, x)
+        r = a[:, None] * t[:, 0:3] + b[:, None] * t[:, 3:6] - g
+        jac[:, :, :2] = (a[:, None, None] * t[:, 6:12].reshape(-1, 3, 2)
+                         + b[:, None, None] * t[:, 12:18].reshape(-1, 3, 2))
+        jac[:, :, 2] = t[:, 0:3]
+        step = _solve3(jac, -r)
+        size = np.hypot(step[:, 0], step[:, 1])
+        step *= np.minimum(1.0, 0.05 / np.maximum(size, _EPS))[:, None]
+        x += step[:, :2]
+        a += step[:, 2]
+        rad = np.hypot(x[:, 0], x[:, 1])
+        x *= np.minimum(1.0, lim / np.maximum(rad, _EPS))[:, None]
+        if float(size.max(initial=0.0)) < 1e-8:
+            break
+    n = np.empty((len(x), 3))
+    n[:, :2] = x
+    n[:, 2] = np.sqrt(np.maximum(1.0 - np.sum(x * x, axis=1), 1e-12))
+    return n, a
+
+
+def separate_specular(
+    full: np.ndarray,
+    gradients: Sequence[np.ndarray],
+    *,
+    complements: Sequence[np.ndarray] | None = None,
+    calibration: RigCalibration,
+    single_scatter: bool = True,
+    smooth_sigma_px: float = 24.0,
+    candidates: int = 25,
+    max_samples: int = 40000,
+) -> SpecularLayers:
+    """Specular normals and albedo with the single-scattering layer taken out.
+
+    Parameters
+    ----------
+    full, gradients, complements
+        Polarization-difference images (grey), as for :func:`specular_normals`.
+    calibration : RigCalibration
+        The rig's forward tables.
+    single_scatter : bool
+        Model the polarization-preserving single scattering; False gives Ma et al. with the
+        per-rig correction only.
+    smooth_sigma_px : float
+        Gaussian standard deviation (pixels) over which the evidence for the
+        single-scattering albedo is pooled: it varies slowly, a per-pixel estimate is noisy.
+    candidates : int
+        Trial single-scattering albedos (between 0 and the largest the images allow).
+    max_samples : int
+        The trials run on a regular subset of about this many pixels.
+
+    Returns
+    -------
+    SpecularLayers
+
+    Notes
+    -----
+    The polarization-difference image holds the specular reflection and, as skin's shallow
+    single scattering also keeps the polarization, a Lambertian layer on the same normal
+    (Ghosh et al. 2008): ``[S_c, g] = rho_s F_s(n) + rho_ss F_d(n)`` with the calibration's
+    tables (``g`` the gradient vector). Left in, the layer pulls the reflection vector
+    towards the normal and under-estimates tilts (2 degrees mean error on a simulated
+    forehead patch). For a known ``b = rho_ss`` the three gradient equations
+    ``a F_s,g(n) + b F_d,g(n) = g`` give ``n`` and ``a = rho_s`` (Newton per pixel); the
+    full-on equation is left as evidence: ``m(b) = S_c - a_b F_s,c(n_b) - b F_d,c(n_b)``
+    (it works because a specular lobe has ``|F_s,g| ~ F_s,c`` and a Lambertian layer
+    ``|F_d,g| = 2/3 F_d,c``). ``m`` is computed for ``candidates`` trial values of ``b`` on a
+    pixel subset, pooled with a Gaussian of ``smooth_sigma_px``, and its zero crossing gives
+    ``rho_ss``; the normal and ``rho_s`` then follow per pixel. Cost
+    O(candidates x max_samples + H W) table lookups.
+
+    References
+    ----------
+    .. [1] Ma et al. 2007, section 4; A. Ghosh et al., "Practical modeling and acquisition of
+       layered facial reflectance", SIGGRAPH Asia 2008 (single scattering keeps polarization).
+    """
+    import cv2
+
+    v = calibration.view
+    g = gradient_vectors(full, gradients, complements=complements).astype(np.float64)
+    c = np.asarray(full, dtype=np.float64)
+    h, w = c.shape
+    n0 = calibration.correct(normalize(normalize(g) + v), "specular").reshape(-1, 3)
+    rho_ss = np.zeros_like(c)
+    if single_scatter:
+        stride = max(1, math.ceil(math.sqrt(h * w / max(int(max_samples), 1))))
+        cs, gs = c[::stride, ::stride], g[::stride, ::stride]
+        shape = cs.shape
+        cs, gs = cs.reshape(-1), gs.reshape(-1, 3)
+        ns = n0.reshape(h, w, 3)[::stride, ::stride].reshape(-1, 3)
+        fd_c = np.maximum(calibration.full_response(ns, "diffuse"), _EPS)
+        b_hi = float(np.percentile(np.maximum(cs, 0.0) / fd_c, 99.0))
+        trials = np.linspace(0.0, max(b_hi, _EPS), int(candidates))
+        sigma = max(float(smooth_sigma_px) / stride, 0.0)
+        pooled, n_b = [], ns
+        for b in trials:
+            n_b, a_b = _layered_newton(calibration, gs, np.full(len(gs), b), n_b)
+            m = cs - a_b * calibration.full_response(n_b, "specular") - b * calibration.full_response(
+                n_b, "diffuse")
+            m = m.reshape(shape)
+            if sigma > 0:
+                m = cv2.GaussianBlur(m, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+            pooled.append(m)
+        mm = np.stack(pooled)  # (J, h', w'): decreasing in b where the model holds
+        neg = mm < 0
+        first = np.where(neg.any(0), neg.argmax(0), len(trials) - 1)
+        j1 = np.clip(first, 1, len(trials) - 1)
+        m0 = np.take_along_axis(mm, (j1 - 1)[None], 0)[0]
+        m1 = np.take_along_axis(mm, j1[None], 0)[0]
+        frac = np.clip(m0 / np.where(np.abs(m0 - m1) > _EPS, m0 - m1, _EPS), 0.0, 1.0)
+        b_coarse = trials[j1 - 1] + frac * (trials[j1] - trials[j1 - 1])
+        b_coarse = np.where(first == 0, 0.0, b_coarse)  # evidence for no single scattering
+        rho_ss = cv2.resize(b_coarse.astype(np.float64), (w, h), interpolation=cv2.INTER_LINEAR)
+        if stride > 1:
+            rho_ss = cv2.GaussianBlur(rho_ss, (0, 0), float(stride), borderType=cv2.BORDER_REFLECT)
+        rho_ss = np.maximum(rho_ss, 0.0)
+    n, _ = _layered_newton(calibration, g.reshape(-1, 3), rho_ss.reshape(-1), n0)
+    n = n.reshape(h, w, 3)
+    fs_c = calibration.full_response(n, "specular")
+    fd_c = calibration.full_response(n, "diffuse")
+    rho_s = (c - rho_ss * fd_c) / np.maximum(fs_c, _EPS)
+    dtype = _float_dtype(np.asarray(full))
+    return SpecularLayers(n.astype(dtype), rho_s.astype(dtype), rho_ss.astype(dtype), 1)
+
+
+def specular_albedo(
+    full: np.ndarray, normals: np.ndarray, calibration: RigCalibration
+) -> np.ndarray:
+    """Specular albedo ``rho_s`` (the scale of :func:`services.brdf.specular_two_lobe`).
+
+    ``rho_s = S_c / A_s(n)`` with ``S_c`` the polarization-difference full-on image (grey) and
+    ``A_s(n)`` the rig's full-on radiance of a unit ``rho_s`` surface with the calibration's
+    lobes; so a render with the same lobes under the same light reproduces the measurement.
+    """
+    full = np.asarray(full)
+    resp = calibration.full_response(normals, "specular")
+    return (full / np.maximum(resp, _EPS)).astype(_float_dtype(full))
+
+
+def diffuse_albedo(
+    full: np.ndarray, normals: np.ndarray, calibration: RigCalibration, *, transmission: float = 1.0
+) -> np.ndarray:
+    """Diffuse albedo per channel from the cross-polarized full-on image.
+
+    ``rho_d = I_c / (t W A_d(n) / A_d(z))``: the image over the radiance ``W`` of a white
+    Lambertian diffuser facing the camera (per channel), the Lambertian full-on response at the
+    diffuse normal relative to that at +z (1 under the full sphere), and the analyser's
+    transmission ``t`` of depolarized light.
+    """
+    full = np.asarray(full)
+    rel = calibration.full_response(normals, "diffuse") / max(
+        float(calibration.full_response(np.array([0.0, 0.0, 1.0]), "diffuse")), _EPS
+    )
+    denom = np.maximum(rel * transmission, _EPS)
+    if full.ndim == 3:
+        white = calibration.white[: full.shape[-1]] if full.shape[-1] == 3 else np.full(
+            full.shape[-1], float(LUMA @ calibration.white))
+        return (full / (denom[..., None] * white)).astype(_float_dtype(full))
+    return (full / (denom * float(LUMA @ calibration.white))).astype(_float_dtype(full))
