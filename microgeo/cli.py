@@ -12,7 +12,8 @@ import importlib
 import sys
 
 # Modules in microgeo.commands, each with ``register(subparsers)``.
-COMMAND_MODULES = ("core", "simulate", "measure", "integrate", "synthesize", "render", "agent", "bench", "demo")
+COMMAND_MODULES = ("core", "simulate", "measure", "integrate", "synthesize", "exemplar", "render", "agent", "bench",
+                   "demo")
 
 
 class CliError(Exception):

@@ -1,0 +1,71 @@
+"""``microgeo exemplar import DIR --region R [--subject S]``: register an exemplar folder.
+
+An exemplar folder (SPEC section 5: ``displacement.exr`` with its pixel pitch, optional
+``specular_albedo.exr``, ``normals.exr``, ... ``brdf.json``, ``report.json``, ``previews/``), as
+``microgeo synthesize --exemplar`` reads it, becomes an exemplar in the workspace's database
+(``MICROGEO_HOME`` / ``MICROGEO_DATABASE_URL`` / ``MICROGEO_STORE_URL``), usable in
+``POST /v1/synthesis``. Every file is checked before anything is stored; a bad folder is
+refused in one line (exit 2) and leaves nothing behind. Prints the new exemplar's id.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "exemplar",
+        help="manage exemplars (import a folder)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    esub = p.add_subparsers(dest="exemplar_command", metavar="ACTION")
+    c = esub.add_parser(
+        "import",
+        help="register an exemplar folder in the database",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    c.add_argument("folder", metavar="DIR", help="exemplar folder (displacement.exr, ...)")
+    c.add_argument(
+        "--region", required=True, help="forehead, temples, nose, cheeks, chin or upper_eyelids"
+    )
+    c.add_argument(
+        "--subject", default=None, help="subject id (default: 'unknown'; created if new)"
+    )
+    c.add_argument("--json", action="store_true", help="print the exemplar record as JSON")
+    c.set_defaults(func=import_cmd)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def import_cmd(args: argparse.Namespace) -> int:
+    from microgeo.cli import CliError
+    from microgeo.config import get_settings
+    from services.db.session import migrate
+    from services.errors import InvalidInput
+    from services.exemplar_import import import_exemplar
+
+    settings = get_settings()
+    settings.home.mkdir(parents=True, exist_ok=True)
+    migrate(settings.database_url)
+    try:
+        rec = import_exemplar(
+            args.folder, region=args.region, subject=args.subject, settings=settings
+        )
+    except InvalidInput as exc:
+        raise CliError(str(exc)) from None
+    if args.json:
+        print(json.dumps(rec, indent=2))
+    else:
+        print(
+            f"microgeo exemplar import: {rec['region']} of {rec['subject_id']}, {rec['width']}x{rec['height']} "
+            f"at {rec['pixel_size_um']:g} um, {len(rec['maps'])} files",
+            file=sys.stderr,
+        )
+        if rec["ignored"]:
+            print(f"microgeo exemplar import: ignored {', '.join(rec['ignored'])}", file=sys.stderr)
+        print(rec["id"])
+    return 0
