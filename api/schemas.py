@@ -116,6 +116,15 @@ class ManifestRig(BaseModel):
     )
 
 
+class ManifestIntrinsics(BaseModel):
+    """Pinhole K of the frames' pixel grid (a microgeo extension of SPEC section 4)."""
+
+    fx: float = Field(gt=0, description="focal length in pixels along x")
+    fy: float = Field(gt=0, description="focal length in pixels along y")
+    cx: float = Field(description="principal point x, pixels")
+    cy: float = Field(description="principal point y, pixels")
+
+
 class ManifestCamera(BaseModel):
     pixel_size_um: float = Field(ge=0.1, le=1000)
     width: int = Field(ge=1)
@@ -123,6 +132,9 @@ class ManifestCamera(BaseModel):
     black_level: float = 0.0
     white_level: float = 1.0
     view: list[float] = Field([0.0, 0.0, 1.0], min_length=3, max_length=3)
+    intrinsics: ManifestIntrinsics | None = Field(
+        None, description="optional: the displacement is then integrated under perspective"
+    )
 
 
 class ManifestFrame(BaseModel):
