@@ -195,3 +195,69 @@ def test_prepare_exemplar_refuses_a_too_small_exemplar():
 def test_params_are_checked(kw):
     with pytest.raises(ValueError):
         an.SynthesisParams(**kw)
+
+
+def test_guide_map_gives_the_band_the_exemplars_histogram_and_spectrum(pyr):
+    # A guide band unlike A: white, uniform (light-tailed) noise, as 8-bit quantization of a
+    # real scan leaves. The remapping gives it A's quantiles and (nearly) A's radial spectrum.
+    rng = np.random.default_rng(5)
+    b = rng.uniform(-12.0, 12.0, (160, 160)).astype(np.float32)
+    g = pyr.guide_map(b)
+    band = an.scan_band(b, B_PITCH, pyr.cutoff_um)
+    out = g.apply(band)
+    np.testing.assert_allclose(
+        np.quantile(out, [0.01, 0.25, 0.5, 0.75, 0.99]),
+        np.quantile(pyr.a_quantiles, [0.01, 0.25, 0.5, 0.75, 0.99]),
+        rtol=0.05,
+        atol=0.02 * pyr.a_std,
+    )
+    edges = an.guide_edges(B_PITCH, pyr.cutoff_um)
+
+    def shape_distance(x):
+        _, s = metrics.radial_power_spectrum(x, pixel_size_um=B_PITCH, bin_edges=edges)
+        d = np.log10(s) - np.log10(pyr.a_psd)
+        return float(np.sqrt(np.mean((d - d.mean()) ** 2)))
+
+    assert shape_distance(out) < 0.6 * shape_distance(band)
+    # "std" keeps Hertzmann's remapping: one gain, no filter.
+    std = dataclasses.replace(pyr, params=dataclasses.replace(pyr.params, guide_remap="std"))
+    gain, none = std.guide(b)
+    assert none is None and gain == pytest.approx(pyr.guide_gain(b))
+
+
+def test_params_refuse_an_unknown_guide_remap():
+    with pytest.raises(ValueError, match="guide_remap"):
+        an.SynthesisParams(guide_remap="histogram")
+
+
+def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
+    # Issue 4: on the Lee Perry-Smith nose the scan's band (4 to 2 texels) is mostly 8-bit
+    # quantization terraces, light-tailed and of another spectrum than A. Scaled by its std
+    # only, it steers the matches away from the exemplar's deep pores: the output loses power
+    # at 200 to 550 um (spectrum distance 0.19 on this crop); remapped, 0.08.
+    from services import scan
+
+    if scan.lps_data_dir() is None:
+        pytest.skip("real data not available: ../shared/data/lee-perry-smith is absent")
+    s = scan.load_lps_scan()
+    p = s["pixel_size_um"]
+    b = s["displacement_um"][1519:1647, 1983:2111]
+    assert np.all(s["region_mask"][1519:1647, 1983:2111] == 3)  # inside the nose
+    ex = generate_skin((1152, 1728), region="nose", pixel_size_um=EX_PITCH, seed=102)
+    dist = {}
+    for remap in ("std", "spectrum"):
+        res = an.synthesize(b, p, ex, EX_PITCH, params=an.SynthesisParams(guide_remap=remap))
+        q = metrics.quality_report(
+            res.displacement,
+            b,
+            ex,
+            out_pixel_size_um=res.pitch_um,
+            meso_pixel_size_um=p,
+            exemplar_pixel_size_um=EX_PITCH,
+            cutoff_um=res.pitch_um * 16,
+        )
+        dist[remap] = q["microstructure"]["spectrum_distance"]
+        assert q["mesostructure"]["corr"] >= 0.999
+        assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
+    assert dist["spectrum"] <= 0.12
+    assert dist["std"] >= dist["spectrum"] + 0.06

@@ -101,3 +101,43 @@ def test_blend_crossfades_disagreeing_tiles_without_a_step():
     assert row[0] == 0 and row[-1] == 1
     assert np.max(np.diff(row)) <= 1.0 / 16 + 1e-6  # spread over the 16-pixel overlap
     assert np.all(out["covered"])
+
+
+def test_tiles_reproduce_one_solve_with_the_guide_remapped(problem):
+    # The default guide remapping (spectrum and histogram, ``GuideMap``) is fitted once per
+    # region by ``solve_coarse`` and shared: each tile's core is still exactly the single solve.
+    b, pyr = problem
+    out_shape = (b.shape[0] * 4, b.shape[1] * 4)
+    box = (0, out_shape[0], 0, out_shape[1])
+    region = np.zeros(b.shape, bool)
+    region[4:44, 6:40] = True
+    coarse = tiles.solve_coarse(b, b.shape, pyr, box, out_shape, overlap=8, region_mask=region)
+    assert coarse.guide is not None and coarse.guide.coef != (1.0, 0.0, 0.0)
+    whole, origin = an.solve_levels(
+        b,
+        pyr,
+        box,
+        out_shape,
+        first=pyr.plan.n_levels - 1,
+        coarse=(coarse.coords, coarse.origin),
+        guide=coarse.guide,
+    )
+    inp = tiles.TileInputs(b, b.shape, pyr, coarse, out_shape)
+    for t in list(tiles.plan_tiles(out_shape, 96, 8))[:2]:
+        res = tiles.synthesize_tile(inp, t)
+        y0, y1, x0, x1 = t.box
+        ref = an.render_band(whole, origin, t.box, pyr.levels[-1].ex)
+        o = t.outer
+        got = res["band"][y0 - o[0] : y1 - o[0], x0 - o[2] : x1 - o[2]]
+        np.testing.assert_allclose(got, ref, atol=1e-5)
+
+
+def test_coarse_solution_keeps_its_guide_map(tmp_path, problem):
+    b, pyr = problem
+    out_shape = (b.shape[0] * 4, b.shape[1] * 4)
+    coarse = tiles.solve_coarse(b, b.shape, pyr, (0, 96, 0, 96), out_shape)
+    back = tiles.CoarseSolution.load(coarse.save(tmp_path / "c.npz"))
+    assert back.guide.coef == coarse.guide.coef and back.gain == coarse.gain
+    np.testing.assert_array_equal(back.guide.qa, coarse.guide.qa)
+    band = an.scan_band(b, B_PITCH, pyr.cutoff_um)
+    np.testing.assert_array_equal(back.guide.apply(band), coarse.guide.apply(band))

@@ -6,7 +6,10 @@ The analogy is A : A' :: B : B' (Hertzmann et al. 2001) set up as in Graham et a
 - A is A' blurred to the scan's resolution (resampled to the scan's pitch and back, through
   the very filters that bring the scan to each level, so A and B share their spectra);
 - B is the scan's mesostructure, high-passed at the same cut-off, so its mid frequencies
-  guide which exemplar pixels are placed where;
+  guide which exemplar pixels are placed where; before its features are taken the band is
+  remapped to A's radial spectrum and histogram (``GuideMap``; Hertzmann et al.'s luminance
+  remapping matches mean and variance only), since a real scan's band (8-bit quantization,
+  on the Lee Perry-Smith map) is not A's kind of signal;
 - B' = lowpass(B) + the synthesized band: the scan's low frequencies are kept as they are.
 
 Synthesis is multiresolution, coarse to fine, each level at its own pitch (``pyramid``), with
@@ -69,6 +72,7 @@ from services.synthesis.pyramid import (
 __all__ = [
     "ExemplarLevel",
     "ExemplarPyramid",
+    "GuideMap",
     "NumpySolver",
     "SynthesisParams",
     "TargetLevel",
@@ -89,6 +93,14 @@ OFFS8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 OFFS5 = ((0, 0), (-1, 0), (0, -1), (0, 1), (1, 0))
 SUBPASSES = ((0, 0), (1, 1), (0, 1), (1, 0))
 _M32 = 0xFFFFFFFF
+GUIDE_REMAPS = ("spectrum", "std")
+# The guide's spectral remapping: a linear filter c0 + c1 G(0.6) + c2 G(1.2) (Gaussians of
+# sigma in scan pixels) fitted to sqrt(S_A / S_B) over GUIDE_BINS log-spaced bins from 0.8 /
+# cutoff to the scan's Nyquist frequency; then a histogram match on GUIDE_QUANTILES quantiles.
+GUIDE_SIGMAS_PX = (0.6, 1.2)
+GUIDE_BINS = 9
+GUIDE_QUANTILES = 1001
+GUIDE_MARGIN_PX = math.ceil(4.0 * max(GUIDE_SIGMAS_PX)) + 1
 
 
 @dataclass(frozen=True)
@@ -110,6 +122,10 @@ class SynthesisParams:
     k : k-coherence candidates per neighbour.
     random_samples : PatchMatch random-search samples per pixel below the coarsest level.
     seed : the random stream.
+    guide_remap : how the scan's band is brought to the exemplar's statistics before its
+        features are taken: ``"spectrum"`` (default) matches its radial spectrum and its
+        histogram to A's (``GuideMap``); ``"std"`` only its standard deviation (Hertzmann et
+        al.'s luminance remapping, ``ExemplarPyramid.guide_gain``).
     """
 
     alpha: float = 0.5
@@ -126,8 +142,13 @@ class SynthesisParams:
     random_samples: int = 3
     seed: int = 0
     kcoh_max_points: int = 8000
+    guide_remap: str = "spectrum"
 
     def __post_init__(self) -> None:
+        if self.guide_remap not in GUIDE_REMAPS:
+            raise ValueError(
+                f"guide_remap must be one of {', '.join(GUIDE_REMAPS)}, got {self.guide_remap!r}"
+            )
         if not 0.0 <= self.alpha <= 1.0:
             raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
         if not self.kappa >= 0:
@@ -202,6 +223,98 @@ def hash_u32(key: int, gy: np.ndarray, gx: np.ndarray, sample: int = 0) -> np.nd
 # Exemplar and target levels
 
 
+def guide_edges(b_pitch_um: float, cutoff_um: float) -> np.ndarray:
+    """Frequency bins (cycles/um) of the guide's spectral remapping: the scan's band."""
+    return np.geomspace(0.8 / cutoff_um, 0.5 / b_pitch_um, GUIDE_BINS + 1)
+
+
+@dataclass(eq=False)
+class GuideMap:
+    """How the scan's band becomes the guide B of the A/B term (the same for every tile).
+
+    ``apply(band) = Q(c0 band + c1 G_0.6 band + c2 G_1.2 band)``: a short linear filter
+    (Gaussians of ``GUIDE_SIGMAS_PX`` scan pixels) that gives the band A's radial spectrum,
+    then ``Q``, the monotone map of the filtered band's quantiles over the region onto A's
+    (histogram matching). It generalizes Hertzmann et al.'s luminance remapping (mean and
+    standard deviation, section 3.4) to the spectrum and the histogram: on a real scan the
+    band the guide comes from (4 to 2 scan pixels) has a different spectrum and a lighter-
+    tailed histogram than A (the Lee Perry-Smith band is mostly 8-bit quantization terraces),
+    and matching A's windows to such a guide selects against the exemplar's distinctive
+    features (the nose's deep pores, the temples' cell scale) so the output loses them.
+    """
+
+    coef: tuple[float, ...]
+    qb: np.ndarray  # (GUIDE_QUANTILES,) quantiles of the filtered band over the region
+    qa: np.ndarray  # (GUIDE_QUANTILES,) quantiles of A
+
+    def filtered(self, band: np.ndarray) -> np.ndarray:
+        b = np.asarray(band, dtype=np.float32)
+        out = np.float32(self.coef[0]) * b
+        for c, sg in zip(self.coef[1:], GUIDE_SIGMAS_PX, strict=True):
+            if c != 0.0:
+                out += np.float32(c) * gaussian_lowpass(b, sg)
+        return out
+
+    def apply(self, band: np.ndarray) -> np.ndarray:
+        return np.interp(self.filtered(band), self.qb, self.qa).astype(np.float32)
+
+    @property
+    def gain(self) -> float:
+        """The equivalent scalar gain (A's spread over the filtered band's), for reports."""
+        sb = float(self.qb[-1] - self.qb[0])
+        return float(self.qa[-1] - self.qa[0]) / sb if sb > 0 else 1.0
+
+    def arrays(self, prefix: str = "guide_") -> dict[str, np.ndarray]:
+        return {
+            f"{prefix}coef": np.asarray(self.coef, np.float64),
+            f"{prefix}qb": np.asarray(self.qb, np.float64),
+            f"{prefix}qa": np.asarray(self.qa, np.float64),
+        }
+
+    @classmethod
+    def from_arrays(cls, z, prefix: str = "guide_") -> GuideMap | None:
+        if f"{prefix}coef" not in z:
+            return None
+        return cls(
+            tuple(float(v) for v in z[f"{prefix}coef"]),
+            np.asarray(z[f"{prefix}qb"], np.float64),
+            np.asarray(z[f"{prefix}qa"], np.float64),
+        )
+
+
+def _increasing(q: np.ndarray) -> np.ndarray:
+    """Quantiles made strictly increasing (``np.interp`` needs it; ties come from flat maps)."""
+    q = np.maximum.accumulate(np.asarray(q, np.float64))
+    span = max(float(q[-1] - q[0]), 1e-6)
+    return q + np.arange(q.size) * (span * 1e-9)
+
+
+def fit_guide_filter(s_b: np.ndarray, s_a: np.ndarray, f: np.ndarray, b_pitch_um: float):
+    """Coefficients of ``c0 + c1 G_0.6(f) + c2 G_1.2(f)`` closest (least squares over the bins)
+    to ``sqrt(S_A / S_B)``; ``(1, 0, 0)`` where too few bins hold power or the fit is not
+    positive over the band."""
+    ok = np.isfinite(s_b) & np.isfinite(s_a) & (s_b > 0) & (s_a > 0)
+    if ok.sum() < 4:
+        return (1.0, 0.0, 0.0)
+    h = np.sqrt(s_a[ok] / s_b[ok])
+    h = h / h.mean()
+    fp = f[ok] * b_pitch_um
+    g = np.stack(
+        [np.ones_like(fp)] + [np.exp(-2.0 * np.pi**2 * sg**2 * fp**2) for sg in GUIDE_SIGMAS_PX],
+        axis=1,
+    )
+    coef, *_ = np.linalg.lstsq(g, h, rcond=None)
+    dense = np.linspace(fp.min(), 0.5, 64)
+    gd = np.stack(
+        [np.ones_like(dense)]
+        + [np.exp(-2.0 * np.pi**2 * sg**2 * dense**2) for sg in GUIDE_SIGMAS_PX],
+        axis=1,
+    )
+    if not np.all(np.isfinite(coef)) or np.min(gd @ coef) <= 0.1 * h.min():
+        return (1.0, 0.0, 0.0)
+    return tuple(float(c) for c in coef)
+
+
 @dataclass(eq=False)
 class ExemplarLevel:
     """One level of an exemplar: its band, features and k-coherence sets."""
@@ -247,6 +360,50 @@ class ExemplarPyramid:
     a_std: float = 1.0  # std of A at the scan's pitch (the guide's reference amplitude)
     albedo: np.ndarray | None = None  # specular albedo at the output pitch (He, We) or (He, We, C)
     band_full: np.ndarray | None = field(default=None, repr=False)  # A' at the output pitch
+    a_quantiles: np.ndarray | None = field(default=None, repr=False)  # A's, GUIDE_QUANTILES
+    a_psd: np.ndarray | None = field(default=None, repr=False)  # A's radial PSD, guide_edges
+
+    def guide_map(self, meso_b: np.ndarray, mask: np.ndarray | None = None) -> GuideMap:
+        """The guide remapping of ``SynthesisParams.guide_remap = "spectrum"`` for the scan
+        (or a crop) ``meso_b`` over ``mask`` (its pixels of the region): the filter fitted on
+        the largest square inside the region, the quantiles over all of it."""
+        from services import metrics
+
+        band = scan_band(meso_b, self.b_pitch_um, self.cutoff_um)
+        sel = np.asarray(mask, bool) if mask is not None and np.any(mask) else None
+        coef = (1.0, 0.0, 0.0)
+        if self.a_psd is not None:
+            try:
+                r, c, hh, ww = metrics.inscribed_window(
+                    sel if sel is not None else np.ones(band.shape, bool)
+                )
+            except ValueError:
+                hh = 0
+            if hh >= 24:
+                edges = guide_edges(self.b_pitch_um, self.cutoff_um)
+                f, s_b = metrics.radial_power_spectrum(
+                    band[r : r + hh, c : c + ww], pixel_size_um=self.b_pitch_um, bin_edges=edges
+                )
+                coef = fit_guide_filter(s_b, np.asarray(self.a_psd), f, self.b_pitch_um)
+        g = GuideMap(coef, np.zeros(2), np.zeros(2))
+        fb = g.filtered(band)
+        vals = fb[sel] if sel is not None else fb.ravel()
+        qs = np.linspace(0.0, 1.0, GUIDE_QUANTILES)
+        qb = _increasing(np.quantile(vals.astype(np.float64), qs))
+        if self.a_quantiles is not None:
+            qa = np.asarray(self.a_quantiles, np.float64)
+        else:  # an exemplar prepared without them: the standard deviation only
+            sd = float(np.std(vals))
+            qa = (qb - float(np.mean(vals))) * (self.a_std / sd if sd > 1e-12 else 1.0)
+        return GuideMap(coef, qb, _increasing(qa))
+
+    def guide(self, meso_b: np.ndarray, mask: np.ndarray | None = None):
+        """``(gain, guide map or None)`` for the scan over ``mask``, as ``params.guide_remap``
+        asks."""
+        if self.params.guide_remap == "spectrum":
+            g = self.guide_map(meso_b, mask)
+            return g.gain, g
+        return self.guide_gain(meso_b, mask), None
 
     def guide_gain(self, meso_b: np.ndarray, mask: np.ndarray | None = None) -> float:
         """Gain that brings the scan's band to the exemplar's amplitude (Hertzmann et al.'s
@@ -377,9 +534,30 @@ def prepare_exemplar(
     r = fin.r
     hp_std = float(fin.ex[r:-r, r:-r].std())
     m = max(1, min(a_at_b.shape) // 16)
-    a_std = float(a_at_b[m:-m, m:-m].std()) if min(a_at_b.shape) > 2 * m else float(a_at_b.std())
+    a_in = a_at_b[m:-m, m:-m] if min(a_at_b.shape) > 2 * m else a_at_b
+    a_std = float(a_in.std())
+    a_q = np.quantile(a_in.astype(np.float64), np.linspace(0.0, 1.0, GUIDE_QUANTILES))
+    a_psd = None
+    if min(a_in.shape) >= 8:
+        from services import metrics
+
+        _, a_psd = metrics.radial_power_spectrum(
+            a_in, pixel_size_um=b_pitch_um, bin_edges=guide_edges(b_pitch_um, cutoff)
+        )
     return ExemplarPyramid(
-        pitch_um, a1.shape, b_pitch_um, cutoff, plan, params, levels, hp_std, a_std, albedo, fin.ex
+        pitch_um,
+        a1.shape,
+        b_pitch_um,
+        cutoff,
+        plan,
+        params,
+        levels,
+        hp_std,
+        a_std,
+        albedo,
+        fin.ex,
+        a_q,
+        a_psd,
     )
 
 
@@ -409,7 +587,8 @@ def scan_band(
 
 def b_margin(b_pitch_um: float, cutoff_um: float) -> int:
     """Scan pixels a crop needs around its use so its low-pass equals the whole scan's."""
-    return int(math.ceil(4.0 * sigma_for_cutoff(cutoff_um, b_pitch_um))) + 1
+    # The cut-off's filter and the guide's remapping filter (GUIDE_SIGMAS_PX) after it.
+    return int(math.ceil(4.0 * sigma_for_cutoff(cutoff_um, b_pitch_um))) + 1 + GUIDE_MARGIN_PX
 
 
 def b_crop_box(
@@ -443,19 +622,22 @@ def target_level(
     b_origin: tuple[int, int] = (0, 0),
     b_full_shape: tuple[int, int] | None = None,
     gain: float = 1.0,
+    guide: GuideMap | None = None,
     backend: str = "numpy",
 ) -> TargetLevel:
     """Features of the scan over ``box`` (global rows y0:y1, cols x0:x1 at ``level``).
 
     ``meso_b`` may be a crop of the whole scan (top-left at ``b_origin``, whole shape
     ``b_full_shape``); it must hold ``b_crop_box(...)`` for exact results. ``gain`` scales
-    the scan's band before its features are taken (``ExemplarPyramid.guide_gain``).
+    the scan's band before its features are taken (``ExemplarPyramid.guide_gain``); ``guide``,
+    when given, remaps it instead (``GuideMap``, ``ExemplarPyramid.guide_map``).
     """
     lev = pyr.levels[level]
     full = b_full_shape or np.shape(meso_b)
     r = lev.r
     y0, y1, x0, x1 = box
-    band_crop = scan_band(meso_b, b_pitch_um, pyr.cutoff_um) * np.float32(gain)
+    band_crop = scan_band(meso_b, b_pitch_um, pyr.cutoff_um)
+    band_crop = guide.apply(band_crop) if guide is not None else band_crop * np.float32(gain)
     big = resample(
         band_crop,
         src_pitch=b_pitch_um,
@@ -771,6 +953,7 @@ def solve_levels(
     progress=None,
     halo_scale: float = 1.0,
     gain: float = 1.0,
+    guide: GuideMap | None = None,
 ) -> tuple[np.ndarray, tuple[int, int]]:
     """Synthesize levels ``first..last`` so the source map over ``box_out`` is exact.
 
@@ -781,6 +964,7 @@ def solve_levels(
     coarse : (source map, origin) of level ``first - 1`` when ``first > 0``.
     halo_scale : scales the halo of every level's domain (1: exact over ``box_out``).
     gain : the guide's gain (``ExemplarPyramid.guide_gain``); the same for every tile.
+    guide : the guide's remapping (``ExemplarPyramid.guide_map``), instead of ``gain``.
 
     Returns
     -------
@@ -813,6 +997,7 @@ def solve_levels(
             b_origin=b_origin,
             b_full_shape=full_b,
             gain=gain,
+            guide=guide,
             backend=backend,
         )
         shape = tgt.shape
@@ -965,8 +1150,9 @@ def synthesize(
     b_pitch_um : its pixel pitch.
     exemplar : (h, w) exemplar displacement (um) or an already prepared ``ExemplarPyramid``.
     exemplar_pitch_um : the exemplar's pitch (for an array).
-    normalize_guide : scale the scan's band to the exemplar's amplitude for matching
-        (``ExemplarPyramid.guide_gain``), so the output keeps the exemplar's statistics.
+    normalize_guide : bring the scan's band to the exemplar's statistics for matching
+        (``ExemplarPyramid.guide``: spectrum and histogram, or the standard deviation only,
+        as ``params.guide_remap`` says), so the output keeps the exemplar's statistics.
     match_std : scale the synthesized band so its standard deviation is the exemplar's band's
         (variance matching, as the histogram matching of Kaspar et al. 2015): parallel L2
         correction favours the exemplar's shallower parts, which costs 10 to 20 % of the
@@ -1002,8 +1188,10 @@ def synthesize(
         int(round(b.shape[1] * pyr.params.scale)),
     )
     box = (0, out_shape[0], 0, out_shape[1])
-    gain = pyr.guide_gain(b) if normalize_guide else 1.0
-    s, origin = solve_levels(b, pyr, box, out_shape, backend=backend, progress=progress, gain=gain)
+    gain, guide = pyr.guide(b) if normalize_guide else (1.0, None)
+    s, origin = solve_levels(
+        b, pyr, box, out_shape, backend=backend, progress=progress, gain=gain, guide=guide
+    )
     coords = crop_coords(s, origin, box)
     fin = pyr.levels[-1]
     render = render_band_on(resolve_backend(backend))
@@ -1044,6 +1232,10 @@ def save_pyramid(pyr: ExemplarPyramid, path: str | os.PathLike) -> Path:
             arrays[f"l{i}_ba"] = lev.basis_a.filters
     if pyr.albedo is not None:
         arrays["albedo"] = pyr.albedo
+    if pyr.a_quantiles is not None:
+        arrays["a_quantiles"] = np.asarray(pyr.a_quantiles, np.float64)
+    if pyr.a_psd is not None:
+        arrays["a_psd"] = np.asarray(pyr.a_psd, np.float64)
     meta = {
         "pitch_um": pyr.pitch_um,
         "shape": list(pyr.shape),
@@ -1097,6 +1289,8 @@ def load_pyramid(path: str | os.PathLike) -> ExemplarPyramid:
                 )
             )
         albedo = z["albedo"] if "albedo" in z.files else None
+        a_q = z["a_quantiles"] if "a_quantiles" in z.files else None
+        a_psd = z["a_psd"] if "a_psd" in z.files else None
     return ExemplarPyramid(
         meta["pitch_um"],
         tuple(meta["shape"]),
@@ -1109,4 +1303,6 @@ def load_pyramid(path: str | os.PathLike) -> ExemplarPyramid:
         meta.get("a_std", 1.0),
         albedo,
         levels[-1].ex,
+        a_q,
+        a_psd,
     )

@@ -436,6 +436,7 @@ def plan_face(
                 region_mask=inputs.mask == c["label"],
             )
             c["guide_gain"] = co.gain
+            c["guide_filter"] = list(co.guide.coef) if co.guide is not None else None
             co.save(work / f"coarse_{c['index']}.npz")
             t_coarse += time.perf_counter() - t
             for tl in _tiles.plan_tiles(out_shape, tile, overlap, within=c["out_box"]):
@@ -819,6 +820,15 @@ def finish_face(
             "work_items": len(plan["items"]),
             "band_gains": {
                 f"{c['region']}#{c['index']}": c.get("band_gain", 1.0) for c in plan["components"]
+            },
+            # The guide's remapping per component (``analogies.GuideMap``): its equivalent gain
+            # and the coefficients of its spectral filter (None: the std-only remapping).
+            "guide_remap": {
+                f"{c['region']}#{c['index']}": {
+                    "gain": c.get("guide_gain"),
+                    "filter": c.get("guide_filter"),
+                }
+                for c in plan["components"]
             },
             "regions": {},
         }

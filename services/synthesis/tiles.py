@@ -32,6 +32,7 @@ import numpy as np
 
 from services.synthesis.analogies import (
     ExemplarPyramid,
+    GuideMap,
     b_crop_box,
     crop_coords,
     level_domains,
@@ -153,6 +154,7 @@ class CoarseSolution:
     origin: tuple[int, int]
     level: int
     gain: float = 1.0  # the guide's gain, shared by the region's tiles
+    guide: GuideMap | None = None  # the guide's remapping (instead of the gain), shared too
 
     def save(self, path: str | os.PathLike) -> Path:
         return _atomic_npz(
@@ -161,13 +163,17 @@ class CoarseSolution:
             origin=np.array(self.origin),
             level=np.array(self.level),
             gain=np.array(self.gain),
+            **(self.guide.arrays() if self.guide is not None else {}),
         )
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> CoarseSolution:
         with np.load(path) as z:
             gain = float(z["gain"]) if "gain" in z.files else 1.0
-            return cls(z["coords"], tuple(int(v) for v in z["origin"]), int(z["level"]), gain)
+            guide = GuideMap.from_arrays({k: z[k] for k in z.files})
+            return cls(
+                z["coords"], tuple(int(v) for v in z["origin"]), int(z["level"]), gain, guide
+            )
 
 
 def _atomic_npz(path, **arrays) -> Path:
@@ -209,8 +215,10 @@ def solve_coarse(
     The result covers every tile of ``box_out`` (with its overlap and halo): tiles then solve
     only the finest ``tile_levels`` levels. The coarse domains need no full halo (every tile
     reads the same coarse map, so its edges cannot make tiles disagree): ``halo_scale``
-    keeps a little, so the region's own edge sees some context. ``gain`` defaults to the
-    exemplar's ``guide_gain`` over ``region_mask`` (a bool mask of the whole scan).
+    keeps a little, so the region's own edge sees some context. Without ``gain`` the guide
+    is remapped as ``pyr.params.guide_remap`` says (``ExemplarPyramid.guide``: the exemplar's
+    spectrum and histogram, or its standard deviation) over ``region_mask`` (a bool mask of
+    the whole scan); a given ``gain`` scales it instead.
     """
     plan = pyr.plan
     L = plan.n_levels
@@ -227,6 +235,7 @@ def solve_coarse(
     need = (d0[0] * f, d0[1] * f, d0[2] * f, d0[3] * f)
     need = (need[0], min(need[1], out_shape[0]), need[2], min(need[3], out_shape[1]))
     b = _crop_for(meso_b, b_shape, pyr, need, out_shape, 0, last)
+    guide = None
     if gain is None:
         y0, x0 = b["origin"]
         m = None
@@ -234,7 +243,7 @@ def solve_coarse(
             m = np.asarray(
                 region_mask[y0 : y0 + b["crop"].shape[0], x0 : x0 + b["crop"].shape[1]], bool
             )
-        gain = pyr.guide_gain(b["crop"], m)
+        gain, guide = pyr.guide(b["crop"], m)
     s, origin = solve_levels(
         b["crop"],
         pyr,
@@ -247,9 +256,10 @@ def solve_coarse(
         backend=backend,
         progress=progress,
         gain=gain,
+        guide=guide,
         halo_scale=halo_scale,
     )
-    return CoarseSolution(s, origin, last, float(gain))
+    return CoarseSolution(s, origin, last, float(gain), guide)
 
 
 def _grow(box, m, shape):
@@ -344,6 +354,7 @@ def synthesize_tile(
         backend=inputs.backend,
         progress=progress,
         gain=inputs.coarse.gain,
+        guide=inputs.coarse.guide,
     )
     coords = np.ascontiguousarray(crop_coords(s, origin, tile.outer))
     fin = pyr.levels[-1]
