@@ -38,6 +38,7 @@ import numpy as np
 EBSYNTH_S_PER_2048 = 160.0
 FULL_FACE_GOAL_S = 20 * 60.0
 FULL_FACE_GOAL_GIB = 6.0
+PARTS = ("procedural", "backends", "real-scan", "full-face")
 THROUGHPUT_GOAL_MPX_S = 0.3
 
 
@@ -46,6 +47,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--full-face",
         action="store_true",
         help="synthesis bench: also run the full 16K face (five regions; long)",
+    )
+    parser.add_argument(
+        "--queue",
+        action="store_true",
+        help="synthesis bench: run --full-face through the queue (private Redis, API, worker)",
+    )
+    parser.add_argument(
+        "--queue-concurrency",
+        type=int,
+        default=1,
+        help="synthesis bench: worker processes for --queue (default 1: PoCL uses every core)",
+    )
+    parser.add_argument(
+        "--only",
+        default=None,
+        help="synthesis bench: comma-separated parts to run (procedural, backends, real-scan, "
+        "full-face); default all",
     )
 
 
@@ -315,29 +333,45 @@ def _full_face(out_dir: Path) -> dict:
     return res
 
 
-def _child_full_face(out_dir: str) -> None:
+FACE_REGIONS = ("forehead", "temples", "nose", "cheeks", "chin")
+
+
+def _face_inputs(work_in: Path, quick: bool = False) -> tuple[Path, Path, dict[str, Path], dict]:
+    """The full-face inputs: the Lee Perry-Smith mesostructure and mask, and five procedural
+    exemplar folders (2304x3456 at 7 um, seeds 100 + i, with a specular albedo).
+
+    ``quick`` (a smoke run of the plumbing, not the goals): a 256^2 crop of the scan across
+    several regions and 1024x1536 exemplars for the regions in it."""
     from services import scan
     from services.imageio import write_exr, write_mask_png
     from services.skin import generate_skin
-    from services.synthesis.face import synthesize_face
 
-    out = Path(out_dir)
-    work_in = out / "inputs"
-    t0 = time.perf_counter()
     s = scan.load_lps_scan()
+    disp, labels = s["displacement_um"], s["region_mask"]
+    ex_shape = (2304, 3456)
+    if quick:
+        from microgeo.demo import _crop_origin
+
+        y0, x0 = _crop_origin(labels, 256)
+        disp = np.ascontiguousarray(disp[y0 : y0 + 256, x0 : x0 + 256])
+        labels = np.ascontiguousarray(labels[y0 : y0 + 256, x0 : x0 + 256])
+        ex_shape = (1024, 1536)
+    present = {int(v) for v in np.unique(labels)}
     meso = write_exr(
         work_in / "meso.exr",
-        s["displacement_um"],
+        disp,
         kind="displacement",
         pixel_size_um=s["pixel_size_um"],
         units="um",
         source=s["source"],
         extra=s["exr_extra"],
     )
-    mask = write_mask_png(work_in / "mask.png", s["region_mask"])
+    mask = write_mask_png(work_in / "mask.png", labels)
     exemplars = {}
-    for i, region in enumerate(("forehead", "temples", "nose", "cheeks", "chin")):
-        ex = generate_skin((2304, 3456), region=region, pixel_size_um=7.0, seed=100 + i)
+    for i, region in enumerate(FACE_REGIONS):
+        if quick and i + 1 not in present and not (region == "forehead" and 6 in present):
+            continue
+        ex = generate_skin(ex_shape, region=region, pixel_size_um=7.0, seed=100 + i)
         d = work_in / f"exemplar_{region}"
         write_exr(d / "displacement.exr", ex, kind="displacement", pixel_size_um=7.0, units="um")
         spec = (0.06 + 0.015 * np.tanh(ex / ex.std())).astype(np.float32)
@@ -345,19 +379,11 @@ def _child_full_face(out_dir: str) -> None:
             d / "specular_albedo.exr", spec, kind="specular_albedo", pixel_size_um=7.0, half=True
         )
         exemplars[region] = d
-    t_inputs = time.perf_counter() - t0
-    marks = []
+    return meso, mask, exemplars, s
 
-    def progress(f, m):
-        if not marks or m.split()[0] != marks[-1][1].split()[0] or f >= 1.0:
-            marks.append((round(time.perf_counter() - t1, 1), m, round(f, 3)))
-            _log(f"full face {f * 100:5.1f}% {m}")
 
-    t1 = time.perf_counter()
-    rep = synthesize_face(
-        meso, mask, exemplars, out_dir=out / "face", progress=progress, extra=s["exr_extra"]
-    )
-    t_syn = time.perf_counter() - t1
+def _region_figures(rep: dict) -> dict:
+    """Each region's measures from a face report (``report.json``)."""
     regions = {}
     for name, q in rep["regions"].items():
         if "mesostructure" in q:
@@ -371,6 +397,28 @@ def _child_full_face(out_dir: str) -> None:
             }
         else:
             regions[name] = q
+    return regions
+
+
+def _child_full_face(out_dir: str) -> None:
+    from services.synthesis.face import synthesize_face
+
+    out = Path(out_dir)
+    t0 = time.perf_counter()
+    meso, mask, exemplars, s = _face_inputs(out / "inputs")
+    t_inputs = time.perf_counter() - t0
+    marks = []
+
+    def progress(f, m):
+        if not marks or m.split()[0] != marks[-1][1].split()[0] or f >= 1.0:
+            marks.append((round(time.perf_counter() - t1, 1), m, round(f, 3)))
+            _log(f"full face {f * 100:5.1f}% {m}")
+
+    t1 = time.perf_counter()
+    rep = synthesize_face(
+        meso, mask, exemplars, out_dir=out / "face", progress=progress, extra=s["exr_extra"]
+    )
+    t_syn = time.perf_counter() - t1
     sizes = {p.name: p.stat().st_size for p in (out / "face").glob("*.exr")}
     result = {
         "out_shape": rep["out_shape"],
@@ -379,7 +427,7 @@ def _child_full_face(out_dir: str) -> None:
         "synthesis_s": t_syn,
         "stages_s": rep["timings_s"],
         "work_items": rep["work_items"],
-        "regions": regions,
+        "regions": _region_figures(rep),
         "file_bytes": sizes,
         "device": rep["device"],
         "progress_marks": marks[-40:],
@@ -398,9 +446,20 @@ def run(args: argparse.Namespace) -> dict:
     except Exception as exc:  # noqa: BLE001
         res["device"] = f"none ({exc})"
     res["load_avg_start"] = list(os.getloadavg())
-    res.update(_procedural(quick))
-    res["backends"] = _backends()
-    res["real_scan"] = _real_scan(quick)
+    parts = set(PARTS)
+    if getattr(args, "only", None):
+        parts = {p.strip() for p in args.only.split(",") if p.strip()}
+        unknown = sorted(parts - set(PARTS))
+        if unknown:
+            raise ValueError(f"--only: unknown part(s) {unknown}; known: {', '.join(PARTS)}")
+        if "full-face" in parts:
+            args.full_face = True
+    if "procedural" in parts:
+        res.update(_procedural(quick))
+    if "backends" in parts:
+        res["backends"] = _backends()
+    if "real-scan" in parts:
+        res["real_scan"] = _real_scan(quick)
     if getattr(args, "full_face", False):
         out = (
             Path(args.out)
@@ -408,13 +467,27 @@ def run(args: argparse.Namespace) -> dict:
             else Path(tempfile.mkdtemp(prefix="microgeo-bench-face-"))
         )
         out.mkdir(parents=True, exist_ok=True)
-        res["full_face"] = _full_face(out)
-        if getattr(args, "out", None):
-            res["full_face"]["out_dir"] = str(out)
-        else:  # 3.7 GB of 16K maps in a temporary folder: not kept
-            import shutil
+        key = "full_face_queue" if getattr(args, "queue", False) else "full_face"
+        try:
+            if getattr(args, "queue", False):
+                from microgeo.bench._face_queue import run_face_queue
 
-            shutil.rmtree(out, ignore_errors=True)
+                res[key] = run_face_queue(
+                    out,
+                    concurrency=int(getattr(args, "queue_concurrency", 1) or 1),
+                    goal_s=FULL_FACE_GOAL_S,
+                    goal_gib=FULL_FACE_GOAL_GIB,
+                    quick=quick,
+                )
+            else:
+                res[key] = _full_face(out)
+        finally:
+            if getattr(args, "out", None):
+                res.setdefault(key, {})["out_dir"] = str(out)
+            else:  # GBs of 16K maps (and for --queue the workspace) in a temporary folder
+                import shutil
+
+                shutil.rmtree(out, ignore_errors=True)
     res["load_avg_end"] = list(os.getloadavg())
     res["wall_s"] = time.perf_counter() - t0
     return _round(res)

@@ -1,0 +1,411 @@
+"""The full 16K face through the queue (``microgeo bench synthesis --full-face --queue``).
+
+A private stack (``_stack.Stack``: Redis broker, SQLite, local store, API, one worker) in a
+folder of its own; the five procedural exemplars of the command-line run imported with
+``microgeo exemplar import``; the Lee Perry-Smith scan uploaded through ``POST /v1/scans``; one
+``POST /v1/synthesis`` with the command line's parameters; then the job polled to the end of its
+stitch and of the render that follows. Figures: wall time from submit, per-stage times from the
+jobs' timestamps, tile count and durations, the worker process tree's peak memory (sampled from
+/proc), and each region's measures from the stored report.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+
+import httpx
+
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+def _log(msg: str) -> None:
+    print(f"[bench synthesis] {msg}", file=sys.stderr, flush=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Memory of a process tree, sampled from /proc
+
+
+def _children_map() -> dict[int, list[int]]:
+    kids: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as f:
+                stat = f.read().decode(errors="replace")
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        kids.setdefault(ppid, []).append(int(d))
+    return kids
+
+
+def tree(pid: int) -> list[int]:
+    """``pid`` and all its descendants."""
+    kids = _children_map()
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo.extend(kids.get(p, []))
+    return out
+
+
+def _status_kib(pid: int, fields=("VmRSS", "VmHWM")) -> dict[str, int]:
+    out = {}
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                k, _, v = line.partition(":")
+                if k in fields:
+                    out[k] = int(v.split()[0])
+    except OSError:
+        pass
+    return out
+
+
+def _pss_kib(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+class TreeSampler(threading.Thread):
+    """Peak summed RSS and PSS of a process tree, and the largest single-process high-water mark."""
+
+    def __init__(self, pid: int, interval_s: float = 0.5):
+        super().__init__(daemon=True)
+        self.pid, self.interval = pid, interval_s
+        self.stop_event = threading.Event()
+        self.peak_rss_kib = self.peak_pss_kib = self.peak_hwm_kib = 0
+        self.peak_procs = 0
+        self.samples = 0
+
+    def run(self) -> None:
+        while not self.stop_event.is_set():
+            self.sample()
+            self.stop_event.wait(self.interval)
+
+    def sample(self) -> None:
+        pids = tree(self.pid)
+        rss = pss = 0
+        for p in pids:
+            st = _status_kib(p)
+            rss += st.get("VmRSS", 0)
+            self.peak_hwm_kib = max(self.peak_hwm_kib, st.get("VmHWM", 0))
+            pss += _pss_kib(p)
+        self.peak_rss_kib = max(self.peak_rss_kib, rss)
+        self.peak_pss_kib = max(self.peak_pss_kib, pss)
+        self.peak_procs = max(self.peak_procs, len(pids))
+        self.samples += 1
+
+    def stop(self) -> dict:
+        self.stop_event.set()
+        self.join(5)
+        gib = 2.0**20
+        return {
+            "peak_tree_rss_gib": self.peak_rss_kib / gib,
+            "peak_tree_pss_gib": self.peak_pss_kib / gib,
+            "peak_process_hwm_gib": self.peak_hwm_kib / gib,
+            "processes": self.peak_procs,
+            "samples": self.samples,
+        }
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _t(value: str | None) -> float | None:
+    return datetime.fromisoformat(value).timestamp() if value else None
+
+
+def _span(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else b - a
+
+
+class _Api:
+    def __init__(self, url: str, token: str):
+        self.http = httpx.Client(
+            base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=600
+        )
+
+    def get(self, path: str, **kw) -> dict:
+        for attempt in range(5):  # the API shares 2 cores with the worker: be patient
+            try:
+                r = self.http.get(path, **kw)
+                r.raise_for_status()
+                return r.json()
+            except httpx.TransportError:
+                if attempt == 4:
+                    raise
+                time.sleep(2)
+        raise AssertionError
+
+    def post(self, path: str, **kw) -> dict:
+        r = self.http.post(path, **kw)
+        if r.status_code >= 400:
+            raise RuntimeError(f"POST {path}: {r.status_code} {r.text[:500]}")
+        return r.json()
+
+    def children(self, parent: str) -> list[dict]:
+        items, cursor = [], None
+        while True:
+            params = {"parent": parent, "limit": 200}
+            if cursor:
+                params["cursor"] = cursor
+            page = self.get("/v1/jobs", params=params)
+            items += page["items"]
+            cursor = page.get("next_cursor")
+            if not cursor:
+                return items
+
+
+def _import_exemplars(stack, exemplars: dict[str, Path]) -> tuple[dict[str, str], float]:
+    t0 = time.perf_counter()
+    ids = {}
+    for region, folder in exemplars.items():
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "microgeo.cli",
+                "exemplar",
+                "import",
+                str(folder),
+                "--region",
+                region,
+                "--subject",
+                "PROCEDURAL",
+            ],
+            env=stack.env,
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if r.returncode != 0:
+            raise RuntimeError(f"exemplar import {region}: {r.stderr.strip()[-500:]}")
+        ids[region] = r.stdout.strip().splitlines()[-1]
+    return ids, time.perf_counter() - t0
+
+
+def _wait(api: _Api, job_id: str, *, timeout_s: float, label: str, t_submit: float) -> dict:
+    last = None
+    t0 = time.time()
+    while time.time() - t0 < timeout_s:
+        job = api.get(f"/v1/jobs/{job_id}")
+        msg = (job["state"], job.get("message") or "")
+        if msg != last:
+            _log(
+                f"{label} +{time.time() - t_submit:6.1f} s {job['state']} {float(job.get('progress') or 0) * 100:5.1f}% "
+                f"{msg[1]}"
+            )
+            last = msg
+        if job["state"] in TERMINAL:
+            return job
+        time.sleep(1.0)
+    raise TimeoutError(f"{label} job {job_id} did not finish in {timeout_s:.0f} s")
+
+
+def run_face_queue(
+    out: Path,
+    *,
+    concurrency: int = 1,
+    goal_s: float,
+    goal_gib: float,
+    timeout_s: float = 3600,
+    quick: bool = False,
+) -> dict:
+    """The full face through a private stack in ``out`` (its workspace is ``out/workspace``)."""
+    from microgeo.bench.synthesis import _face_inputs
+
+    t0 = time.perf_counter()
+    meso, mask, exemplars, _ = _face_inputs(out / "inputs", quick=quick)
+    res: dict = {
+        "quick": quick,
+        "inputs_s": time.perf_counter() - t0,
+        "concurrency": concurrency,
+        "broker": "redis",
+    }
+    home = out / "workspace"
+    # The private stack must be stopped however the bench ends: SIGTERM (and SIGINT, which a
+    # shell ignores in background jobs) raise here so that Stack.__exit__ runs.
+    prev = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def _stop(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    for sig in prev:
+        signal.signal(sig, _stop)
+    try:
+        return _run_stack(
+            out,
+            home,
+            res,
+            meso,
+            mask,
+            exemplars,
+            concurrency=concurrency,
+            goal_s=goal_s,
+            goal_gib=goal_gib,
+            timeout_s=timeout_s,
+        )
+    finally:
+        for sig, handler in prev.items():
+            signal.signal(sig, handler)
+
+
+def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, goal_gib, timeout_s):
+    from microgeo.bench._stack import Stack
+    from microgeo.bench.synthesis import _region_figures
+
+    _log(
+        f"queue: private stack in {home} (Redis, SQLite, local store; 1 worker, concurrency {concurrency})"
+    )
+    with Stack(
+        home, redis=True, workers=1, concurrency=concurrency, queues="synthesis,render"
+    ) as stack:
+        worker_proc = stack.procs[-1]
+        api_proc = stack.procs[-2]
+        sampler = TreeSampler(worker_proc.pid)
+        api_sampler = TreeSampler(api_proc.pid, interval_s=2.0)
+        sampler.start()
+        api_sampler.start()
+        try:
+            api = _Api(stack.url, stack.token("staff"))
+            ex_ids, res["import_s"] = _import_exemplars(stack, exemplars)
+            _log(f"queue: imported {len(ex_ids)} exemplars in {res['import_s']:.1f} s")
+            t = time.perf_counter()
+            with open(meso, "rb") as fd, open(mask, "rb") as fm:
+                scan = api.post(
+                    "/v1/scans",
+                    files={
+                        "displacement": ("meso.exr", fd, "image/x-exr"),
+                        "mask": ("mask.png", fm, "image/png"),
+                    },
+                    data={"name": "Lee Perry-Smith (bench)", "subject_id": "LPS"},
+                )
+            res["upload_s"] = time.perf_counter() - t
+            res["scan"] = {
+                "id": scan["id"],
+                "width": scan.get("width"),
+                "height": scan.get("height"),
+                "pixel_size_um": scan.get("pixel_size_um"),
+            }
+            body = {
+                "scan_id": scan["id"],
+                "exemplars": ex_ids,
+                "alpha": 0.5,
+                "kappa": 1.0,
+                "seed": 0,
+                "scale": 4,
+            }
+            t_submit = time.time()
+            job = api.post("/v1/synthesis", json=body)
+            job_id = job["id"]
+            _log(f"queue: submitted synthesis {job_id}")
+            job = _wait(api, job_id, timeout_s=timeout_s, label="synthesis", t_submit=t_submit)
+            t_stitched = time.time()
+            res["state"] = job["state"]
+            if job["state"] != "succeeded":
+                res["error"] = job.get("error") or job.get("message")
+            kids = api.children(job_id)
+            tiles = [k for k in kids if k["kind"] == "synthesis_tile"]
+            stitch = [k for k in kids if k["kind"] == "synthesis_stitch"]
+            render = None
+            if job["state"] == "succeeded":
+                t = time.time()
+                while render is None and time.time() - t < 120:
+                    for j in api.get("/v1/jobs", params={"kind": "render", "limit": 50})["items"]:
+                        if (j.get("params") or {}).get("job_id") == job_id:
+                            render = j
+                    if render is None:
+                        time.sleep(1)
+                if render is not None:
+                    render = _wait(
+                        api, render["id"], timeout_s=timeout_s, label="render", t_submit=t_submit
+                    )
+            t_end = time.time()
+        finally:
+            mem = sampler.stop()
+            api_mem = api_sampler.stop()
+        res["memory"] = mem
+        res["api_memory"] = api_mem
+        res["worker_log_tail"] = (
+            (home / "worker0.log").read_text(errors="replace")[-1500:]
+            if res.get("state") != "succeeded"
+            else None
+        )
+    p_created, p_started, p_finished = (
+        _t(job.get(k)) for k in ("created_at", "started_at", "finished_at")
+    )
+    tile_created = [_t(k["created_at"]) for k in tiles]
+    tile_start = [_t(k["started_at"]) for k in tiles if k.get("started_at")]
+    tile_end = [_t(k["finished_at"]) for k in tiles if k.get("finished_at")]
+    tile_dur = sorted(
+        _span(_t(k.get("started_at")), _t(k.get("finished_at")))
+        for k in tiles
+        if k.get("started_at") and k.get("finished_at")
+    )
+    st = stitch[0] if stitch else {}
+    stages = {
+        "queue_wait_s": _span(p_created, p_started),
+        "plan_coarse_s": _span(p_started, min(tile_created) if tile_created else None),
+        "tiles_s": _span(
+            min(tile_start) if tile_start else None, max(tile_end) if tile_end else None
+        ),
+        "stitch_s": _span(_t(st.get("started_at")), _t(st.get("finished_at"))),
+        "last_tile_to_stitch_start_s": _span(
+            max(tile_end) if tile_end else None, _t(st.get("started_at"))
+        ),
+    }
+    if render:
+        stages["render_s"] = _span(_t(render.get("started_at")), _t(render.get("finished_at")))
+        stages["stitch_end_to_render_start_s"] = _span(
+            _t(st.get("finished_at")), _t(render.get("started_at"))
+        )
+    res["stages_s"] = stages
+    res["tiles"] = {
+        "count": len(tiles),
+        "succeeded": sum(1 for k in tiles if k["state"] == "succeeded"),
+        "attempts_max": max((k.get("attempts") or 0 for k in tiles), default=0),
+        "duration_mean_s": sum(tile_dur) / len(tile_dur) if tile_dur else None,
+        "duration_median_s": tile_dur[len(tile_dur) // 2] if tile_dur else None,
+        "duration_max_s": tile_dur[-1] if tile_dur else None,
+        "duration_sum_s": sum(tile_dur) if tile_dur else None,
+    }
+    res["wall_submit_to_stitch_done_s"] = _span(t_submit, p_finished) or (t_stitched - t_submit)
+    res["wall_submit_to_render_done_s"] = (
+        _span(t_submit, _t(render.get("finished_at"))) if render else None
+    )
+    res["render_state"] = render["state"] if render else None
+    res["wall_submit_to_all_done_s"] = t_end - t_submit
+    report = (job.get("result") or {}).get("report") or {}
+    if report:
+        res["out_shape"] = report.get("out_shape")
+        res["out_pixel_size_um"] = report.get("out_pixel_size_um")
+        res["device"] = report.get("device")
+        res["report_stages_s"] = report.get("timings_s")
+        res["work_items"] = report.get("work_items")
+        res["regions"] = _region_figures(report)
+    store = home / "store"
+    res["store_bytes"] = (
+        sum(p.stat().st_size for p in store.rglob("*") if p.is_file()) if store.exists() else 0
+    )
+    res["goals"] = {
+        "time": res["state"] == "succeeded" and res["wall_submit_to_stitch_done_s"] <= goal_s,
+        "memory": mem["peak_tree_rss_gib"] <= goal_gib,
+    }
+    return res
