@@ -88,6 +88,7 @@ class BrdfFit:
     theta_max_deg: float
     single_scatter_scale: float = 1.0
     notes: list[str] = field(default_factory=list)
+    normal_sigma_rad: float = 0.0
 
     @property
     def lobes(self) -> list[dict[str, float]]:
@@ -101,6 +102,85 @@ class BrdfFit:
 def _mix(theta: np.ndarray, m1: float, m2: float, w: float) -> np.ndarray:
     c = np.cos(theta)
     return w * brdf.beckmann_d(c, m1) + (1.0 - w) * brdf.beckmann_d(c, m2)
+
+
+def _blur_nodes(sigma_rad: float, order: int = 9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Hermite nodes (ex, ey) and weights of an isotropic 2D Gaussian of standard
+    deviation ``sigma_rad`` per axis (nodes of negligible weight dropped)."""
+    x, w = np.polynomial.hermite_e.hermegauss(order)
+    w = w / w.sum()
+    ex, ey = np.meshgrid(x * sigma_rad, x * sigma_rad, indexing="xy")
+    wk = np.outer(w, w)
+    keep = wk > 1e-6 * wk.max()
+    return ex[keep], ey[keep], wk[keep] / wk[keep].sum()
+
+
+def observed_mix(theta: np.ndarray, m1: float, m2: float, w: float, normal_sigma_rad: float = 0.0) -> np.ndarray:
+    """The two-lobe distribution as seen through normals with isotropic Gaussian errors of
+    ``normal_sigma_rad`` per axis: ``D`` convolved over the tangent plane (small angles),
+    ``D_obs(theta) = E_e[D(|t - e|)]`` with ``|t| = theta``. For one Beckmann lobe this is
+    close to a lobe of ``m^2 + 2 sigma^2``: a measured lobe is broadened by the normals' noise
+    (errors in variables), which the fit undoes by modelling it. ``normal_sigma_rad = 0``
+    is :func:`_mix`.
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    if not normal_sigma_rad > 0:
+        return _mix(theta, m1, m2, w)
+    ex, ey, wk = _blur_nodes(float(normal_sigma_rad))
+    th = np.hypot(theta.reshape(-1, 1) - ex, ey)
+    return (_mix(th, m1, m2, w) @ wk).reshape(theta.shape)
+
+
+def normal_noise_sigma(normals: np.ndarray, *, border: int = 8) -> float:
+    """Standard deviation per axis (radians) of the random error of a measured normal map.
+
+    A surface's normals are a gradient field; white noise added to them splits evenly
+    between a gradient part and a curl part (Helmholtz). The projection onto the nearest
+    integrable field (:func:`services.photometry.integrable_normals`) removes the curl part,
+    so the mean squared difference of the two fields' slopes (both components, away from the
+    border where the projection bends) estimates the noise variance per axis.
+    """
+    from services.photometry import integrable_normals
+
+    n = np.asarray(normals, dtype=np.float64)
+    if n.ndim != 3 or n.shape[-1] != 3 or min(n.shape[:2]) <= 2 * border + 2:
+        raise ValueError(f"normals must be (H, W, 3) larger than the border, got {n.shape}")
+    d = n - integrable_normals(n)
+    d = d[border:-border, border:-border] if border > 0 else d
+    return float(np.sqrt(np.mean(d[..., 0] ** 2 + d[..., 1] ** 2)))
+
+
+def posterior_normals(
+    normals: np.ndarray, sigma_rad: float, mask: np.ndarray | None = None
+) -> tuple[np.ndarray, float]:
+    """Expected true normals given normals measured with isotropic Gaussian errors.
+
+    Empirical Bayes on the slopes ``p = (nx, ny) / nz``: the prior is a Gaussian with the
+    measured slopes' mean and covariance less ``sigma_rad^2`` (their spread without the
+    noise), the posterior mean shrinks each pixel's slope towards the prior's mean, and the
+    posterior's remaining spread (isotropic average, radians) is returned with it. Binning
+    pixels by the measured half-angle would otherwise see the lobe both blurred by the noise
+    and skewed by the slope distribution (pixels measured far from the mean are more often
+    noise); :func:`fit_two_lobe` then models the remaining spread (``normal_sigma_rad``).
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    sigma = float(sigma_rad)
+    if not sigma > 0:
+        return n, 0.0
+    p = n[..., :2] / np.maximum(n[..., 2:], 1e-6)
+    sel = np.ones(n.shape[:-1], bool) if mask is None else np.asarray(mask, bool)
+    ps = p[sel & (n[..., 2] > 0.05)].reshape(-1, 2)
+    if len(ps) < 16:
+        return n, sigma
+    mu = ps.mean(axis=0)
+    evals, evecs = np.linalg.eigh(np.cov(ps.T))
+    evals = np.maximum(evals - sigma**2, (0.1 * sigma) ** 2)  # the spread without the noise
+    prior_inv = evecs @ np.diag(1.0 / evals) @ evecs.T
+    post = np.linalg.inv(prior_inv + np.eye(2) / sigma**2)
+    ph = (p.reshape(-1, 2) / sigma**2 + prior_inv @ mu) @ post.T
+    out = np.concatenate([ph, np.ones((len(ph), 1))], axis=1)
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    return out.reshape(n.shape), float(np.sqrt(np.trace(post) / 2.0))
 
 
 def observed_lobe(
@@ -126,7 +206,8 @@ def observed_lobe(
     point_specular : (H, W) array
         Polarization-difference image under the point light (grey, radiance).
     normals : (H, W, 3) array
-        Measured specular normals.
+        Measured specular normals (for :func:`fit_brdf` with ``normal_sigma_rad``, their
+        posterior means from :func:`posterior_normals`).
     specular_albedo : (H, W) array
         Measured ``rho_s``.
     light, view : 3 floats
@@ -199,6 +280,7 @@ def fit_two_lobe(
     albedo_lobes: Sequence[dict[str, float]] | None = None,
     fit_single_scatter: bool = True,
     single_lobe: bool = False,
+    normal_sigma_rad: float = 0.0,
 ) -> BrdfFit:
     """Least-squares fit of ``(m1, m2, w)`` to binned lobe samples.
 
@@ -227,6 +309,11 @@ def fit_two_lobe(
         Fit a scale ``beta`` (0.5 to 1.5) of the single-scattering term too: where the lobe
         has decayed the single scattering dominates the image, and a 0.1 % error in
         ``rho_ss`` would otherwise bend the tail of the measured lobe by percents.
+    normal_sigma_rad : float
+        Standard deviation per axis (radians) of the measured normals' random error. Each
+        pixel is binned by its measured half-angle, so the data show the lobe convolved with
+        that error; the model is convolved the same way (:func:`observed_mix`) and the lobes
+        reported are the deconvolved ones. 0: the normals are taken as exact.
 
     Returns
     -------
@@ -278,8 +365,12 @@ def fit_two_lobe(
     if albedo_response is not None and albedo_lobes is not None:
         scale_ref = float(albedo_response(brdf.validate_lobes(list(albedo_lobes))))
 
+    sigma_n = float(normal_sigma_rad)
+    if not (math.isfinite(sigma_n) and 0.0 <= sigma_n < 0.2):
+        raise ValueError(f"normal_sigma_rad must be in [0, 0.2), got {normal_sigma_rad!r}")
+
     def spec_sum(p: np.ndarray) -> np.ndarray:
-        d = _mix(theta, p[0], p[1], p[2])
+        d = observed_mix(theta, p[0], p[1], p[2], sigma_n)
         out = np.bincount(which, weights=x * d, minlength=len(bins))
         if scale_ref is not None:
             lobes = [{"m": float(p[0]), "weight": float(p[2])}, {"m": float(p[1]), "weight": 1.0 - float(p[2])}]
@@ -346,10 +437,12 @@ def fit_two_lobe(
         "count": samples.count.astype(int).tolist(),
         "d_fit": fitted.tolist(),
     }
+    if sigma_n > 0:  # what the measured column is to be compared with
+        table["d_fit_observed"] = observed_mix(np.radians(samples.centres_deg), m1, m2, w, sigma_n).tolist()
     return BrdfFit(m1=m1, m2=m2, w=w, eta=float(eta), residual=float(math.sqrt(s2)),
                    sigma={"m1": float(sd[0]), "m2": float(sd[1]), "w": float(sd[2])}, table=table,
                    n_pixels=int(np.count_nonzero(keep)), theta_max_deg=float(samples.centres_deg[bins].max()),
-                   single_scatter_scale=beta, notes=notes)
+                   single_scatter_scale=beta, notes=notes, normal_sigma_rad=sigma_n)
 
 
 def fit_brdf(
@@ -363,13 +456,17 @@ def fit_brdf(
     single_scatter_albedo: np.ndarray | float = 0.0,
     eta: float = brdf.DEFAULT_ETA,
     mask: np.ndarray | None = None,
+    normal_noise_rad: float = 0.0,
     **kwargs: Any,
 ) -> BrdfFit:
     """Fit the two-lobe Beckmann BRDF to a point-lit polarization-difference image.
 
     Parameters are those of :func:`observed_lobe` (``bin_deg``, ``max_theta_deg``,
     ``max_pixels`` through ``kwargs``) plus ``min_count``, ``init``, ``albedo_response`` and
-    ``albedo_lobes`` for :func:`fit_two_lobe`.
+    ``albedo_lobes`` for :func:`fit_two_lobe`, and ``normal_noise_rad``: the normals' random
+    error per axis (e.g. :func:`normal_noise_sigma`); when > 0 the pixels are binned by their
+    :func:`posterior_normals` and the fit models the posterior spread (errors in variables:
+    at realistic noise the measured lobe is otherwise some 15 % too wide in its narrow lobe).
 
     Returns
     -------
@@ -388,10 +485,14 @@ def fit_brdf(
     (0.15, 0.05, 0.88)
     """
     fit_keys = {"min_count", "init", "albedo_response", "albedo_lobes", "fit_single_scatter", "single_lobe"}
+    if not (math.isfinite(float(normal_noise_rad)) and 0.0 <= float(normal_noise_rad) < 0.2):
+        raise ValueError(f"normal_noise_rad must be in [0, 0.2) radians, got {normal_noise_rad!r}")
+    normals, spread = posterior_normals(normals, float(normal_noise_rad), mask)
     samples = observed_lobe(point_specular, normals, specular_albedo, light=light, view=view,
                             irradiance=irradiance, single_scatter_albedo=single_scatter_albedo, eta=eta,
                             mask=mask, **{k: v for k, v in kwargs.items() if k not in fit_keys})
-    return fit_two_lobe(samples, eta=eta, **{k: v for k, v in kwargs.items() if k in fit_keys})
+    return fit_two_lobe(samples, eta=eta, normal_sigma_rad=spread,
+                        **{k: v for k, v in kwargs.items() if k in fit_keys})
 
 
 def single_scatter_albedo(

@@ -502,6 +502,7 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
     history = []
     fit_error = None
     fits: list[brdf_fit.BrdfFit] = []
+    normal_noise: float | None = None
     for it in range(iterations + (1 if s_point is not None else 0)):
         # Round 0 fits a single lobe to start the calibration from a lobe of about the right
         # width (the paper's forehead default sends narrower-lobed regions into a poor basin).
@@ -526,13 +527,15 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
                                           weights, motion_report)
         progress(base + 0.3 / (iterations + 1), f"fitting the BRDF (round {it + 1})")
         with timer("brdf_fit"):
+            if normal_noise is None:  # the normals' random error, for the errors-in-variables fit
+                normal_noise = brdf_fit.normal_noise_sigma(layers.normals) if min(layers.normals.shape[:2]) > 40 else 0.0
             try:
                 fit = brdf_fit.fit_brdf(
                     s_point, layers.normals, layers.specular_albedo, light=point_frame.direction, view=view,
                     irradiance=flash, single_scatter_albedo=layers.single_scatter_albedo, eta=eta,
                     mask=point_mask,
                     albedo_response=response_curve,
-                    albedo_lobes=cal.lobes, single_lobe=(it == 0))
+                    albedo_lobes=cal.lobes, single_lobe=(it == 0), normal_noise_rad=normal_noise)
             except ValueError as exc:
                 fit_error = str(exc)
                 break
@@ -635,6 +638,8 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
             brdf_doc["pixels"] = fit.n_pixels
             brdf_doc["theta_h_max_deg"] = fit.theta_max_deg
             brdf_doc["single_scatter_scale"] = round(fit.single_scatter_scale, 5)
+            brdf_doc["normal_noise_deg"] = round(math.degrees(normal_noise or 0.0), 4)
+            brdf_doc["posterior_spread_deg"] = round(math.degrees(fit.normal_sigma_rad), 4)
             brdf_doc["iterations"] = history
             if fit.notes:
                 brdf_doc["notes"] = fit.notes
@@ -677,7 +682,8 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
                            "polarization_preserving_reflectance_mean": float(r_pp.mean())},
         "brdf": {"fitted": fit is not None, "lobes": brdf_doc["lobes"], "residual": brdf_doc["residual"],
                  "confidence": brdf_doc.get("confidence"), "iterations": history,
-                 "flash_irradiance": flash if s_point is not None else None},
+                 "flash_irradiance": flash if s_point is not None else None,
+                 "normal_noise_deg": brdf_doc.get("normal_noise_deg")},
         "calibration": {"kind": cal.kind, "valid_tilt_deg": round(cal.valid_tilt_deg("specular"), 2),
                         "white": [float(v) for v in cal.white], "sphere_radiance": radiance},
         "warnings": warnings,

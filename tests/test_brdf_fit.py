@@ -89,3 +89,47 @@ def test_single_scatter_albedo_rule(dtype):
     assert c2 == 0.063 and m2[0, 1] == pytest.approx(0.037, rel=1e-5)
     with pytest.raises(ValueError, match="constant"):
         BF.single_scatter_albedo(r, constant=-1.0)
+
+
+def _skin_normals(n: int = 192, seed: int = 5) -> np.ndarray:
+    from services.simulate import normals_from_height
+    from services.skin import generate_skin
+
+    return normals_from_height(generate_skin(n, region="forehead", seed=seed), 7.0).astype(np.float64)
+
+
+def _jitter(normals: np.ndarray, sigma_rad: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    p = normals[..., :2] / normals[..., 2:] + rng.normal(0.0, sigma_rad, normals[..., :2].shape)
+    out = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1)
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def test_normal_noise_sigma_measures_the_added_noise():
+    n = _skin_normals()
+    assert BF.normal_noise_sigma(n) < np.radians(0.1)  # a height field's normals: no curl
+    for deg in (0.5, 1.5):
+        est = BF.normal_noise_sigma(_jitter(n, np.radians(deg), seed=1))
+        assert est == pytest.approx(np.radians(deg), rel=0.1)
+
+
+def test_errors_in_variables_fit_undoes_the_normal_noise():
+    # Forehead lobes rendered on true normals; fitted on normals with 1.3 deg noise (what the
+    # led-sphere gives at realistic camera noise). The plain fit widens the narrow lobe.
+    n = _skin_normals(256)
+    lobes = [{"m": 0.15, "weight": 0.88}, {"m": 0.05, "weight": 0.12}]
+    s = brdf.specular_two_lobe(n, L_FLASH, V, lobes) * np.maximum(n @ L_FLASH, 0.0)
+    noisy = _jitter(n, np.radians(1.3), seed=2)
+    sigma = BF.normal_noise_sigma(noisy)
+    plain = BF.fit_brdf(s, noisy, np.ones(s.shape), light=L_FLASH)
+    eiv = BF.fit_brdf(s, noisy, np.ones(s.shape), light=L_FLASH, normal_noise_rad=sigma)
+    # Measured on this patch: plain m2 0.071 (+42 %); errors in variables m1 0.146, m2 0.0529,
+    # w 0.917 (within 6 %; the session benchmark, where the prior is closer to Gaussian, within 3.2 %).
+    assert plain.m2 > 1.3 * 0.05
+    assert eiv.m1 == pytest.approx(0.15, rel=0.05)
+    assert eiv.m2 == pytest.approx(0.05, rel=0.07)
+    assert eiv.w == pytest.approx(0.88, rel=0.05)
+    assert abs(eiv.m2 / 0.05 - 1) < 0.2 * abs(plain.m2 / 0.05 - 1)
+    assert eiv.normal_sigma_rad > 0 and "d_fit_observed" in eiv.table
+    with pytest.raises(ValueError, match="normal_noise_rad"):
+        BF.fit_brdf(s, noisy, np.ones(s.shape), light=L_FLASH, normal_noise_rad=float("nan"))
