@@ -243,7 +243,7 @@ class GuideMap:
     features (the nose's deep pores, the temples' cell scale) so the output loses them.
     """
 
-    coef: tuple[float, ...]
+    coef: tuple[float, ...]  # fitted over the band only; below 0.8 / cut-off it is not held
     qb: np.ndarray  # (GUIDE_QUANTILES,) quantiles of the filtered band over the region
     qa: np.ndarray  # (GUIDE_QUANTILES,) quantiles of A
 
@@ -260,9 +260,12 @@ class GuideMap:
 
     @property
     def gain(self) -> float:
-        """The equivalent scalar gain (A's spread over the filtered band's), for reports."""
-        sb = float(self.qb[-1] - self.qb[0])
-        return float(self.qa[-1] - self.qa[0]) / sb if sb > 0 else 1.0
+        """An equivalent scalar gain for reports: A's spread over the filtered band's, between
+        the 16th and 84th percentiles (one standard deviation either side for a Gaussian)."""
+        n = len(self.qb) - 1
+        i0, i1 = round(0.1587 * n), round(0.8413 * n)
+        sb = float(self.qb[i1] - self.qb[i0])
+        return float(self.qa[i1] - self.qa[i0]) / sb if sb > 0 else 1.0
 
     def arrays(self, prefix: str = "guide_") -> dict[str, np.ndarray]:
         return {
