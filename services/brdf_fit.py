@@ -429,6 +429,10 @@ def fit_two_lobe(
     notes = []
     if not single_lobe and (w <= 1e-3 or w >= 1 - 1e-3):
         notes.append("one lobe carries all the weight: the data do not resolve two lobes")
+    elif not single_lobe and abs(m1 - m2) <= 0.01 * max(m1, m2):
+        # Coinciding lobes: any w gives the same distribution; report the one lobe it is.
+        notes.append("the two lobes coincide: the data resolve one lobe (w is undetermined, reported as 1)")
+        m2, w = m1, 1.0
     d_meas = np.where(use, (samples.y_sum - beta * samples.z_sum) / np.maximum(samples.weight, _EPS), np.nan)
     fitted = _mix(np.radians(samples.centres_deg), m1, m2, w)
     table = {
