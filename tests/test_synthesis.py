@@ -261,3 +261,68 @@ def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
         assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
     assert dist["spectrum"] <= 0.12
     assert dist["std"] >= dist["spectrum"] + 0.06
+
+
+def test_params_refuse_an_unknown_band_match():
+    with pytest.raises(ValueError, match="band_match"):
+        an.SynthesisParams(band_match="histogram")
+
+
+def test_subbands_sum_to_the_band_and_equal_gains_are_one_gain(result):
+    band = result.band
+    subs = an.subbands(band)
+    assert len(subs) == len(an.BAND_SIGMAS_PX) + 1
+    np.testing.assert_allclose(np.sum(subs, axis=0), band, atol=1e-5)
+    np.testing.assert_allclose(
+        an.apply_subband_gains(band, (1.3,) * len(subs)), 1.3 * band, rtol=1e-5, atol=1e-6
+    )
+    g = (2.0, 1.0, 1.0, 0.5)
+    np.testing.assert_allclose(
+        an.apply_subband_gains(band, g),
+        sum(gk * sb for gk, sb in zip(g, subs, strict=True)),
+        atol=1e-5,
+    )
+
+
+def test_subband_matching_gives_each_octave_the_exemplars_amplitude(result, pyr):
+    # The default band_match="subbands": each octave sub-band of the output band near the
+    # exemplar band's standard deviation (the sub-bands overlap in frequency, so a gain on one
+    # moves its neighbours a little), the whole band exactly the exemplar's.
+    assert result.subband_gains is not None
+    ratio = an.subband_std_of(an.subband_stats(result.band)) / an.exemplar_subband_std(pyr)
+    assert np.all(np.abs(ratio - 1.0) < 0.15)
+    assert abs(result.band.std() / pyr.hp_std - 1.0) < 0.01
+
+
+def test_subband_matching_undoes_the_temples_frequency_dependent_wash_out():
+    # Issue 4: on the Lee Perry-Smith temples parallel L2 matching loses about half of the
+    # exemplar's power below 300 um and little above 400 um; one gain (1.42) for the whole
+    # band leaves the long wavelengths too strong and the short ones too weak (spectrum
+    # distance 0.112 on this crop). Per octave sub-band gains (1.06 below the cut-off's
+    # octave, 1.37 to 1.45 above) give 0.087.
+    from services import scan
+
+    if scan.lps_data_dir() is None:
+        pytest.skip("real data not available: ../shared/data/lee-perry-smith is absent")
+    s = scan.load_lps_scan()
+    p = s["pixel_size_um"]
+    b = s["displacement_um"][920:1112, 1170:1362]
+    assert np.all(s["region_mask"][920:1112, 1170:1362] == 2)  # inside the temples
+    ex = generate_skin((1152, 1728), region="temples", pixel_size_um=EX_PITCH, seed=101)
+    dist = {}
+    for match in ("std", "subbands"):
+        res = an.synthesize(b, p, ex, EX_PITCH, params=an.SynthesisParams(band_match=match))
+        q = metrics.quality_report(
+            res.displacement,
+            b,
+            ex,
+            out_pixel_size_um=res.pitch_um,
+            meso_pixel_size_um=p,
+            exemplar_pixel_size_um=EX_PITCH,
+            cutoff_um=res.pitch_um * 16,
+        )
+        dist[match] = q["microstructure"]["spectrum_distance"]
+        assert q["mesostructure"]["corr"] >= 0.999
+        assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
+    assert dist["subbands"] <= 0.10
+    assert dist["std"] >= dist["subbands"] + 0.015

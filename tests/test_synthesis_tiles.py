@@ -141,3 +141,46 @@ def test_coarse_solution_keeps_its_guide_map(tmp_path, problem):
     np.testing.assert_array_equal(back.guide.qa, coarse.guide.qa)
     band = an.scan_band(b, B_PITCH, pyr.cutoff_um)
     np.testing.assert_array_equal(back.guide.apply(band), coarse.guide.apply(band))
+
+
+def test_subband_gains_from_tile_sums_and_the_filtered_stitch_equal_one_solve(tmp_path, problem):
+    # The sub-band variance matching (band_match="subbands") in tiles: the tiles' core sums give
+    # the whole band's sub-band statistics, and the stitch filters the blended band over a
+    # margin, so the stitched output is the filter of the single solve's band.
+    import functools
+
+    b, pyr = problem
+    out_shape = (b.shape[0] * 4, b.shape[1] * 4)
+    box = (0, out_shape[0], 0, out_shape[1])
+    gain = pyr.guide_gain(b)
+    coarse = tiles.solve_coarse(b, b.shape, pyr, box, out_shape, overlap=16, gain=gain)
+    whole, origin = an.solve_levels(
+        b,
+        pyr,
+        box,
+        out_shape,
+        first=pyr.plan.n_levels - 1,
+        coarse=(coarse.coords, coarse.origin),
+        gain=gain,
+    )
+    ref_band = an.render_band(whole, origin, box, pyr.levels[-1].ex)
+    inp = tiles.TileInputs(b, b.shape, pyr, coarse, out_shape)
+    files, sums = [], 0
+    for t in tiles.plan_tiles(out_shape, 96, 16):
+        res = tiles.synthesize_tile(inp, t)
+        sums = sums + res["substats"]
+        files.append(tiles.save_tile(tmp_path / f"t{t.index}.npz", res))
+    np.testing.assert_allclose(sums, an.subband_stats(ref_band), rtol=1e-4, atol=1e-3)
+    gains = an.subband_gains(sums, an.exemplar_subband_std(pyr), pyr.hp_std)
+    assert len({round(g, 3) for g in gains}) > 1  # a frequency-dependent correction
+    filt = functools.partial(an.apply_subband_gains, gains=gains)
+    paths = tiles.stitch_tiles(
+        files,
+        tmp_path / "out",
+        out_shape=out_shape,
+        pixel_size_um=B_PITCH / 4,
+        tile=64,
+        band_filters={"0": filt},
+    )
+    got = exr_tiles.read_region(paths["displacement"], 0, out_shape[0], 0, out_shape[1])
+    np.testing.assert_allclose(got, an.apply_subband_gains(ref_band, gains), atol=1e-4)

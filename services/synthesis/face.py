@@ -38,11 +38,15 @@ import numpy as np
 from services.errors import ImageFileError, InvalidInput
 from services.synthesis import tiles as _tiles
 from services.synthesis.analogies import (
+    BAND_SIGMAS_PX,
     SynthesisParams,
+    apply_subband_gains,
+    exemplar_subband_std,
     load_pyramid,
     prepare_exemplar,
     resolve_backend,
     save_pyramid,
+    subband_gains,
 )
 from services.synthesis.pyramid import gaussian_lowpass, resample, sigma_for_cutoff
 
@@ -416,6 +420,7 @@ def plan_face(
             "shape": list(src.shape),
             "sha256": _sha256(src.displacement),
             "hp_std_um": pyr.hp_std,
+            "subband_std_um": [float(v) for v in exemplar_subband_std(pyr)],
             "mean_albedo": None if alb is None else float(np.mean(alb)),
             "pca_explained": [lev.basis_p.explained for lev in pyr.levels],
         }
@@ -730,8 +735,16 @@ def finish_face(
         )
         comp = _Composer(work, plan, plan["exemplars"])
         files = [item_path(work, it["index"]) for it in plan["items"]]
+        band_filters = {}
         if plan.get("match_std", True):
             comp.gains = _region_gains(files, plan)
+            for c in plan["components"]:
+                if c.get("subband_gains") is not None:
+                    # The sub-band gains replace the scalar one (stitch_tiles filters the band).
+                    band_filters[str(c["index"])] = functools.partial(
+                        apply_subband_gains, gains=tuple(c["subband_gains"])
+                    )
+                    comp.gains[c["index"]] = 1.0
         f = comp.preview_factor
         prev = {
             "displacement": np.zeros((-(-out_shape[0] // f), -(-out_shape[1] // f)), np.float32)
@@ -783,6 +796,7 @@ def finish_face(
             tile=st,
             compose=compose,
             outputs=outputs,
+            band_filters=band_filters,
             progress=progress,
         )
         timings["stitch_s"] = time.perf_counter() - t
@@ -821,6 +835,13 @@ def finish_face(
             "band_gains": {
                 f"{c['region']}#{c['index']}": c.get("band_gain", 1.0) for c in plan["components"]
             },
+            # Per octave sub-band (``SynthesisParams.band_match = "subbands"``): the gains
+            # applied instead of ``band_gains`` (which is then the whole band's std ratio), for
+            # sub-bands split by Gaussians of ``sigmas_px`` output pixels, finest first.
+            "subband_gains": {
+                f"{c['region']}#{c['index']}": c.get("subband_gains") for c in plan["components"]
+            },
+            "subband_sigmas_px": list(BAND_SIGMAS_PX),
             # The guide's remapping per component (``analogies.GuideMap``): its equivalent gain
             # and the coefficients of its spectral filter (None: the std-only remapping).
             "guide_remap": {
@@ -851,12 +872,23 @@ def finish_face(
 
 def _region_gains(files, plan) -> dict[int, float]:
     """Variance matching per region component: the exemplar band's std over the synthesized
-    band's, from the tiles' core sums (``tiles.synthesize_tile``), limited to [0.5, 2]."""
+    band's, from the tiles' core sums (``tiles.synthesize_tile``), limited to [0.5, 2]. With
+    ``band_match="subbands"`` also the per-sub-band gains (``analogies.subband_gains``) from
+    the tiles' sub-band sums, stored as the component's ``subband_gains``."""
     sums: dict[int, np.ndarray] = {}
+    subs: dict[int, np.ndarray] = {}
+    without: set[int] = set()  # components with a tile from before the sub-band sums
     for f in files:
         with np.load(f) as z:
             g = int(str(z["meta_group"]))
             sums[g] = sums.get(g, 0) + z["stats"]
+            if "substats" in z.files:
+                subs[g] = subs.get(g, 0) + z["substats"]
+            else:
+                without.add(g)
+    for g in without:
+        subs.pop(g, None)
+    per_band = plan["params"].get("band_match", "std") == "subbands"
     gains = {}
     for c in plan["components"]:
         st = sums.get(c["index"])
@@ -869,6 +901,9 @@ def _region_gains(files, plan) -> dict[int, float]:
         if sd > 1e-12:
             gains[c["index"]] = float(np.clip(target / sd, 0.5, 2.0))
         c["band_gain"] = gains[c["index"]]
+        ex_sub = plan["exemplars"][c["exemplar"]].get("subband_std_um")
+        if per_band and subs.get(c["index"]) is not None and ex_sub is not None:
+            c["subband_gains"] = list(subband_gains(subs[c["index"]], ex_sub, target))
     return gains
 
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from services.synthesis.analogies import (
+    BAND_MARGIN_PX,
     ExemplarPyramid,
     GuideMap,
     b_crop_box,
@@ -39,6 +40,7 @@ from services.synthesis.analogies import (
     render_band_on,
     resolve_backend,
     solve_levels,
+    subband_stats,
 )
 
 __all__ = [
@@ -333,8 +335,9 @@ def synthesize_tile(
     dict with ``outer`` and ``box`` (int arrays of 4), ``band`` (h, w) float32 (the
     synthesized high-pass, um, seam-voted by ``render_band``, before variance matching),
     ``coords`` (h, w, 2) int32 (source map at the output pitch), ``albedo`` when the exemplar
-    has one, and ``stats`` (count, sum, sum of squares of the core's band) for the region's
-    variance matching. ``params`` is accepted for symmetry with the
+    has one, ``stats`` (count, sum, sum of squares of the core's band) for the region's
+    variance matching and ``substats`` (``analogies.subband_stats`` of the core) for its
+    per-sub-band variance matching. ``params`` is accepted for symmetry with the
     queue task; the parameters are the pyramid's own.
     """
     pyr = inputs.pyramid
@@ -380,6 +383,9 @@ def synthesize_tile(
         )
     )
     out["stats"] = np.array([wc.sum(), (wc * core).sum(), (wc * core * core).sum()])
+    # The same per octave sub-band (``analogies.subband_stats``), taken over the outer box so
+    # the core (the overlap inside it) sees no border: the region's sub-band gains.
+    out["substats"] = subband_stats(out["band"], wc, core=tuple(int(v) for v in c))
     return out
 
 
@@ -488,6 +494,7 @@ def stitch_tiles(
     compose: Callable[[tuple[int, int, int, int], list[dict[str, Any]]], dict[str, np.ndarray]]
     | None = None,
     outputs: dict[str, dict[str, Any]] | None = None,
+    band_filters: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None,
     progress=None,
 ) -> dict[str, Path]:
     """Stream tile results into tiled EXR files, one output tile at a time.
@@ -504,6 +511,11 @@ def stitch_tiles(
         default: ``{"displacement": band}`` of the single group.
     outputs : ``{name: {"nchannels", "kind", ...TiledExrWriter options}}``; default one
         displacement map.
+    band_filters : ``{group: filter}``: a linear filter (reading at most ``BAND_MARGIN_PX -
+        1`` pixels around a pixel, ``analogies.apply_subband_gains``) applied to the group's
+        blended band before ``compose``. The band is blended over the grid tile grown by
+        ``BAND_MARGIN_PX`` (within the map), filtered and cropped, so the result is the filter
+        of the whole map's band.
 
     Returns
     -------
@@ -542,14 +554,21 @@ def stitch_tiles(
             )
         cache = _ItemCache()
         grid = plan_tiles(out_shape, tile)
+        band_filters = band_filters or {}
         for i, t in enumerate(grid):
+            grown = _grow(t.box, BAND_MARGIN_PX, out_shape) if band_filters else t.box
             groups: dict[str, list] = {}
             for outer, group, f in index:
-                if _intersect(outer, t.box) is not None:
+                if _intersect(outer, t.box if group not in band_filters else grown) is not None:
                     groups.setdefault(group, []).append(cache.get(f))
             blended = []
             for g, items in groups.items():
-                b = blend_items(items, t.box)
+                if g in band_filters:
+                    b = blend_items(items, grown)
+                    if b is not None:
+                        b = _filtered_crop(b, band_filters[g], grown, t.box)
+                else:
+                    b = blend_items(items, t.box)
                 if b is not None:
                     b["group"] = g
                     blended.append(b)
@@ -565,6 +584,19 @@ def stitch_tiles(
             wr.abort()
         raise
     return {name: out_dir / f"{name}.exr" for name in outputs}
+
+
+def _filtered_crop(blended, filt, grown, box):
+    """A group's blend over ``grown`` with its band filtered, cropped to ``box``; None where
+    no tile covers ``box`` itself."""
+    ys = slice(box[0] - grown[0], box[1] - grown[0])
+    xs = slice(box[2] - grown[2], box[3] - grown[2])
+    out = {}
+    for k, v in blended.items():
+        if k == "band":
+            v = filt(v)
+        out[k] = np.ascontiguousarray(v[ys, xs])
+    return out if np.any(out["covered"]) else None
 
 
 def _default_compose(box, groups):
