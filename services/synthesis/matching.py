@@ -1,0 +1,245 @@
+"""Source maps and the correction pass, the NumPy reference of the OpenCL kernels.
+
+The search is the parallel form of Lefebvre & Hoppe 2005: a random map at the coarsest level
+(``init_coords``), ``S(q) = 2 S(q / 2) + q mod 2`` below it (``upsample_coords``); each pass
+corrects the four 2x2 colour classes in turn (``SUBPASSES``), every pixel choosing between
+BestCoherenceMatch candidates (Ashikhmin 2001; jump-flood distances at the coarsest level)
+and BestApproximateMatch candidates (its match, k-coherence candidates of Tong et al. 2002,
+PatchMatch random search of Barnes et al. 2009), and keeping the coherent winner when
+``d_coh <= d_app (1 + 2^(l - L) kappa)`` (Hertzmann et al. 2001, section 3.2, ``pass_config``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.synthesis.exemplar import ExemplarLevel, ExemplarPyramid
+from services.synthesis.params import SUBPASSES
+from services.synthesis.rng import hash_u32, pass_key
+from services.synthesis.target import TargetLevel
+
+OFFS8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+OFFS5 = ((0, 0), (-1, 0), (0, -1), (0, 1), (1, 0))
+
+
+# --------------------------------------------------------------------------------------------
+# Source maps
+
+
+def _clamp_valid(s: np.ndarray, lev: ExemplarLevel) -> np.ndarray:
+    he, we = lev.shape
+    r = lev.r
+    out = np.empty_like(s)
+    out[..., 0] = np.clip(s[..., 0], r, he - 1 - r)
+    out[..., 1] = np.clip(s[..., 1], r, we - 1 - r)
+    return out
+
+
+def init_coords(
+    lev: ExemplarLevel, origin: tuple[int, int], shape: tuple[int, int], *, seed: int, level: int
+) -> np.ndarray:
+    """Random source map of the coarsest level (counter-based: tile-independent)."""
+    gy, gx = np.meshgrid(
+        np.arange(shape[0]) + origin[0], np.arange(shape[1]) + origin[1], indexing="ij"
+    )
+    key = pass_key(seed, level, 0xFFFF, 0, 1)
+    he, we = lev.shape
+    r = lev.r
+    s = np.empty(shape + (2,), np.int32)
+    s[..., 0] = r + (hash_u32(key, gy, gx, 0) % np.uint32(he - 2 * r)).astype(np.int32)
+    s[..., 1] = r + (hash_u32(key, gy, gx, 1) % np.uint32(we - 2 * r)).astype(np.int32)
+    return s
+
+
+def upsample_coords(
+    coarse: np.ndarray,
+    coarse_origin: tuple[int, int],
+    origin: tuple[int, int],
+    shape: tuple[int, int],
+    lev: ExemplarLevel,
+) -> np.ndarray:
+    """S_l(q) = 2 S_{l-1}(q // 2) + q mod 2, clamped to the valid exemplar area of level l."""
+    gy = np.arange(shape[0]) + origin[0]
+    gx = np.arange(shape[1]) + origin[1]
+    py, px = gy // 2 - coarse_origin[0], gx // 2 - coarse_origin[1]
+    if py.min() < 0 or px.min() < 0 or py.max() >= coarse.shape[0] or px.max() >= coarse.shape[1]:
+        raise ValueError("coarser source map does not cover the parents of this domain")
+    s = 2 * coarse[py[:, None], px[None, :]]
+    s[..., 0] += (gy % 2)[:, None]
+    s[..., 1] += (gx % 2)[None, :]
+    return _clamp_valid(s.astype(np.int32), lev)
+
+
+# --------------------------------------------------------------------------------------------
+# The correction pass (NumPy reference)
+
+
+@dataclass
+class PassConfig:
+    """What one correction pass of one level does (shared by both backends)."""
+
+    level: int
+    n_levels: int
+    pass_: int
+    jump: int
+    coh_factor: float
+    rs_radius: int
+    rs_samples: int
+    seed: int
+    k: int
+    pca: bool
+
+
+def pass_config(
+    pyr: ExemplarPyramid, level: int, pass_: int, domain_shape: tuple[int, int]
+) -> PassConfig:
+    """Jump-flood distance, random-search radius and coherence factor of one pass."""
+    prm = pyr.params
+    lev = pyr.levels[level]
+    L = pyr.plan.n_levels
+    he, we = lev.shape
+    if level == 0:
+        j0 = 1 << max(0, int(math.floor(math.log2(max(1, max(domain_shape) // 4)))))
+        jump = max(1, j0 >> pass_)
+        rs_radius = max(he, we)
+        rs_samples = max(1, int(math.ceil(math.log2(max(he, we)))))
+    else:
+        jump = 1
+        rs_samples = prm.random_samples
+        rs_radius = 1 << (rs_samples + 1) if rs_samples else 0
+    coh = 1.0 + 2.0 ** ((level + 1) - L) * prm.kappa
+    return PassConfig(level, L, pass_, jump, coh, rs_radius, rs_samples, prm.seed, prm.k, prm.pca)
+
+
+class NumpySolver:
+    """One level of synthesis on the CPU with NumPy: the reference for the OpenCL kernels.
+
+    Parameters
+    ----------
+    pyr : the prepared exemplar.
+    level : level index (0 = coarsest).
+    target : the scan's features over the domain.
+    coords : (h, w, 2) int32 initial source map (rows, cols at this level).
+    """
+
+    chunk = 32768
+
+    def __init__(
+        self, pyr: ExemplarPyramid, level: int, target: TargetLevel, coords: np.ndarray
+    ) -> None:
+        self.pyr, self.level, self.target = pyr, level, target
+        self.lev = pyr.levels[level]
+        self.s = np.ascontiguousarray(coords, dtype=np.int32)
+        if self.s.shape != target.shape + (2,):
+            raise ValueError(f"coords {self.s.shape} do not match the domain {target.shape}")
+
+    def run_pass(self, pass_: int) -> None:
+        cfg = pass_config(self.pyr, self.level, pass_, self.target.shape)
+        for sub, (cy, cx) in enumerate(SUBPASSES):
+            self.s = correct_subpass_numpy(
+                self.s, self.lev, self.target, cfg, sub, cy, cx, chunk=self.chunk
+            )
+
+    def coords(self) -> np.ndarray:
+        return self.s
+
+
+def _class_pixels(shape, origin, cy, cx):
+    y0 = (cy - origin[0]) % 2
+    x0 = (cx - origin[1]) % 2
+    ys = np.arange(y0, shape[0], 2)
+    xs = np.arange(x0, shape[1], 2)
+    qy, qx = np.meshgrid(ys, xs, indexing="ij")
+    return qy.ravel(), qx.ravel()
+
+
+def target_features(
+    s: np.ndarray, lev: ExemplarLevel, qy: np.ndarray, qx: np.ndarray
+) -> np.ndarray:
+    """F_B'(q) (N, dp): the current B' window around each q projected on the A' basis."""
+    h, w = s.shape[:2]
+    n, r = lev.n, lev.r
+    filt = lev.basis_p.filters.reshape(n * n, -1)
+    vals = np.empty((qy.size, n * n), np.float32)
+    i = 0
+    for dy in range(-r, r + 1):
+        yy = np.clip(qy + dy, 0, h - 1)
+        for dx in range(-r, r + 1):
+            xx = np.clip(qx + dx, 0, w - 1)
+            sv = s[yy, xx]
+            vals[:, i] = lev.ex[sv[:, 0], sv[:, 1]]
+            i += 1
+    if lev.basis_p.dims == n * n and np.count_nonzero(filt - np.diag(np.diag(filt))) == 0:
+        return vals * np.diag(filt)[None, :]
+    return vals @ filt
+
+
+def _candidates(s, lev, cfg: PassConfig, qy, qx, gy, gx, key):
+    """Candidate coordinates (N, C, 2) and the number of coherent ones (first columns)."""
+    h, w = s.shape[:2]
+    cands = []
+    jumps = [1] if cfg.jump <= 1 else [1, cfg.jump]
+    for j in jumps:
+        for dy, dx in OFFS8:
+            sv = s[np.clip(qy + j * dy, 0, h - 1), np.clip(qx + j * dx, 0, w - 1)]
+            cands.append(sv - np.array([j * dy, j * dx], np.int32))
+    n_coh = len(cands)
+    cur = s[qy, qx]
+    cands.append(cur)
+    for dy, dx in OFFS5:
+        sv = s[np.clip(qy + dy, 0, h - 1), np.clip(qx + dx, 0, w - 1)]
+        ks = lev.kset[sv[:, 0], sv[:, 1]]  # (N, k, 2)
+        for j in range(cfg.k):
+            cands.append(ks[:, j] - np.array([dy, dx], np.int32))
+    for i in range(cfg.rs_samples):
+        rad = max(1, cfg.rs_radius >> i)
+        hv = hash_u32(key, gy, gx, i)
+        m = np.uint32(2 * rad + 1)
+        oy = ((hv & np.uint32(0xFFFF)) % m).astype(np.int32) - rad
+        ox = ((hv >> np.uint32(16)) % m).astype(np.int32) - rad
+        cands.append(cur + np.stack([oy, ox], 1))
+    c = np.stack(cands, axis=1)
+    return _clamp_valid(c, lev), n_coh
+
+
+def correct_subpass_numpy(
+    s: np.ndarray,
+    lev: ExemplarLevel,
+    target: TargetLevel,
+    cfg: PassConfig,
+    sub: int,
+    cy: int,
+    cx: int,
+    *,
+    chunk: int = 32768,
+) -> np.ndarray:
+    """One sub-pass: pixels of colour (cy, cx) (global parity) pick their best candidate.
+
+    Reads ``s`` and returns a new map (pixels of other colours unchanged), so the result does
+    not depend on the order pixels are visited in.
+    """
+    out = s.copy()
+    qy_all, qx_all = _class_pixels(s.shape[:2], target.origin, cy, cx)
+    key = pass_key(cfg.seed, cfg.level, cfg.pass_, sub)
+    fex = lev.fex
+    for a in range(0, qy_all.size, chunk):
+        qy, qx = qy_all[a : a + chunk], qx_all[a : a + chunk]
+        gy, gx = qy + target.origin[0], qx + target.origin[1]
+        fq = target_features(s, lev, qy, qx)
+        if lev.da:
+            fq = np.concatenate([fq, target.fb[qy, qx]], axis=1)
+        cand, n_coh = _candidates(s, lev, cfg, qy, qx, gy, gx, key)
+        f = fex[cand[..., 0], cand[..., 1]].astype(np.float32)  # (N, C, D)
+        d = f - fq[:, None, :]
+        dist = np.einsum("ncd,ncd->nc", d, d)
+        ic = np.argmin(dist[:, :n_coh], axis=1)
+        ia = n_coh + np.argmin(dist[:, n_coh:], axis=1)
+        rows = np.arange(qy.size)
+        dc, da = dist[rows, ic], dist[rows, ia]
+        use_coh = dc <= da * np.float32(cfg.coh_factor)
+        pick = np.where(use_coh, ic, ia)
+        out[qy, qx] = cand[rows, pick]
+    return out

@@ -1,0 +1,123 @@
+"""Parameters of constrained Image Analogies and the constants the modules share.
+
+``SynthesisParams`` holds the choices of SPEC section 6: alpha, the weight of the A'/B'
+neighbourhood term against the A/B (mesostructure) term (Graham et al. 2013, section 5), and
+kappa, the coherence of Hertzmann et al. 2001's rule ``d_coh <= d_app (1 + 2^(l - L) kappa)``
+(section 3.2); the output scale and high-pass cut-off, the level plan (``pyramid``), windows
+of 5x5 to 13x13, PCA, passes, k-coherence and random search. The constants: ``SUBPASSES``,
+the order of the four 2x2 colour classes of a correction pass (Lefebvre & Hoppe 2005),
+``GUIDE_*``, the guide's spectral and histogram remapping (``guide``), and ``BAND_*``, the
+octave sub-bands of the output's variance matching (``bandmatch``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from services.synthesis.pyramid import LevelPlan, plan_levels
+
+SUBPASSES = ((0, 0), (1, 1), (0, 1), (1, 0))
+GUIDE_REMAPS = ("spectrum", "std")
+# The guide's spectral remapping: a linear filter c0 + c1 G(0.6) + c2 G(1.2) (Gaussians of
+# sigma in scan pixels) fitted to sqrt(S_A / S_B) over GUIDE_BINS log-spaced bins from 0.8 /
+# cutoff to the scan's Nyquist frequency; then a histogram match on GUIDE_QUANTILES quantiles.
+GUIDE_SIGMAS_PX = (0.6, 1.2)
+GUIDE_BINS = 9
+GUIDE_QUANTILES = 1001
+GUIDE_MARGIN_PX = math.ceil(4.0 * max(GUIDE_SIGMAS_PX)) + 1
+BAND_MATCHES = ("subbands", "std")
+# Octave sub-bands of the output band (Gaussians of these sigmas in output pixels: 50 %
+# transmission at periods of 4, 8 and 16 pixels) for the per-sub-band variance matching.
+BAND_SIGMAS_PX = (0.75, 1.5, 3.0)
+BAND_MARGIN_PX = math.ceil(4.0 * max(BAND_SIGMAS_PX)) + 1
+
+
+@dataclass(frozen=True)
+class SynthesisParams:
+    """Parameters of microstructure synthesis (SPEC section 6).
+
+    alpha : weight of the A'/B' neighbourhood term; 1 - alpha weighs the A/B (mesostructure)
+        term. 1.0 ignores the mesostructure constraint.
+    kappa : coherence (Hertzmann's kappa).
+    scale : output pitch = scan pitch / scale (4: a 4K scan gives a 16K map).
+    cutoff_um : high-pass cut-off (ISO Gaussian, 50 % at this wavelength); default the larger
+        of 4 scan pixels and 480 um.
+    levels : pyramid levels; default from the cut-off (``pyramid.plan_levels``).
+    window_coarsest, window_finest : window sides (5 and 13 in the paper).
+    pca : reduce neighbourhoods by PCA (False: full windows, for comparison).
+    pca_dims : dimensions kept; default n for an n x n window.
+    passes : correction passes at the (coarsest, middle, finest) levels; the coarsest level
+        starts from random coordinates and is cheap, so it gets many.
+    k : k-coherence candidates per neighbour.
+    random_samples : PatchMatch random-search samples per pixel below the coarsest level.
+    seed : the random stream.
+    guide_remap : how the scan's band is brought to the exemplar's statistics before its
+        features are taken: ``"spectrum"`` (default) matches its radial spectrum and its
+        histogram to A's (``GuideMap``); ``"std"`` only its standard deviation (Hertzmann et
+        al.'s luminance remapping, ``ExemplarPyramid.guide_gain``).
+    band_match : the variance matching of the output band: ``"subbands"`` (default) scales
+        each octave sub-band (``BAND_SIGMAS_PX``) to the exemplar band's standard deviation in
+        that sub-band (``subband_gains``), so the correction of parallel L2 synthesis' wash-out
+        depends on frequency; ``"std"`` one gain for the whole band (``band_gain``).
+    """
+
+    alpha: float = 0.5
+    kappa: float = 1.0
+    scale: float = 4.0
+    cutoff_um: float | None = None
+    levels: int | None = None
+    window_coarsest: int = 5
+    window_finest: int = 13
+    pca: bool = True
+    pca_dims: int | None = None
+    passes: tuple[int, int, int] = (16, 2, 1)
+    k: int = 2
+    random_samples: int = 3
+    seed: int = 0
+    kcoh_max_points: int = 8000
+    guide_remap: str = "spectrum"
+    band_match: str = "subbands"
+
+    def __post_init__(self) -> None:
+        if self.band_match not in BAND_MATCHES:
+            raise ValueError(
+                f"band_match must be one of {', '.join(BAND_MATCHES)}, got {self.band_match!r}"
+            )
+        if self.guide_remap not in GUIDE_REMAPS:
+            raise ValueError(
+                f"guide_remap must be one of {', '.join(GUIDE_REMAPS)}, got {self.guide_remap!r}"
+            )
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+        if not self.kappa >= 0:
+            raise ValueError(f"kappa must be >= 0, got {self.kappa}")
+        if not self.scale >= 1:
+            raise ValueError(f"scale must be >= 1, got {self.scale}")
+        if self.cutoff_um is not None and not self.cutoff_um > 0:
+            raise ValueError(f"cutoff_um must be positive, got {self.cutoff_um}")
+        if self.k < 0 or self.random_samples < 0 or min(self.passes) < 1:
+            raise ValueError("k and random_samples must be >= 0 and passes >= 1")
+
+    def cutoff_for(self, b_pitch_um: float) -> float:
+        if self.cutoff_um is not None:
+            return self.cutoff_um
+        # At least 4 scan pixels (finer, a scan holds little but noise: 8-bit quantization is
+        # most of the Lee Perry-Smith band above 4 texels) and at least 480 um (the scale of
+        # skin furrow cells and pores, which the exemplar must supply).
+        return max(4.0 * b_pitch_um, 480.0)
+
+    def plan(self, b_pitch_um: float) -> LevelPlan:
+        return plan_levels(
+            b_pitch_um / self.scale,
+            cutoff_um=self.cutoff_for(b_pitch_um),
+            levels=self.levels,
+            window_coarsest=self.window_coarsest,
+            window_finest=self.window_finest,
+            pca_dims=self.pca_dims,
+            passes=tuple(self.passes),
+        )
+
+
+def with_params(pyr_params: SynthesisParams, **changes) -> SynthesisParams:
+    return replace(pyr_params, **changes)
