@@ -51,6 +51,10 @@ class Settings(BaseSettings):
     max_frames: int = 512
     max_upload_bytes: int = 2 << 30
     max_chunk_bytes: int = 64 << 20
+    # Idle keep-alive connections are closed after this long: longer than clients keep theirs
+    # (httpx 5 s, load balancers 60 s), or a request sent on a connection the server is just
+    # closing fails with a read error (seen under 100 concurrent uploading sessions).
+    api_keep_alive_s: int = Field(default=75, ge=1)
     # Queue behaviour.
     task_time_limit_s: int = 4 * 3600
     visibility_timeout_s: int = 6 * 3600

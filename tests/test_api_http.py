@@ -210,3 +210,27 @@ def test_errors_over_http_are_problem_json(live_api, tokens):
             headers=bearer(tokens["capture"], **{"Content-Type": "application/json"}),
         )
         assert r.status_code == 413 and r.json()["status"] == 413
+
+
+def test_serve_keeps_idle_connections_longer_than_clients_do(api_server):
+    """uvicorn's default closes idle keep-alive connections after 5 s, the same as httpx's
+    pool expiry: a request sent as the server closes fails with a read error (seen once in
+    100 concurrent uploading sessions). ``microgeo serve`` keeps them 75 s."""
+    import http.client
+    import time
+    from urllib.parse import urlsplit
+
+    u = urlsplit(api_server)
+    conn = http.client.HTTPConnection(u.hostname, u.port, timeout=10)
+    try:
+        conn.request("GET", "/v1/health")
+        first = conn.getresponse()
+        assert first.status == 200 and first.read()
+        sock = conn.sock
+        time.sleep(6.5)  # past uvicorn's default 5 s keep-alive
+        conn.request("GET", "/v1/health")  # on the same socket: raises if the server closed it
+        second = conn.getresponse()
+        assert second.status == 200 and second.read()
+        assert conn.sock is sock
+    finally:
+        conn.close()

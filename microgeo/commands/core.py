@@ -64,13 +64,15 @@ def token_create(args: argparse.Namespace) -> int:
 def serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    _init_db()
+    settings = _init_db()
+    keep = {"timeout_keep_alive": int(settings.api_keep_alive_s)}
     if args.workers > 1:
-        uvicorn.run("api.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers)
+        uvicorn.run("api.main:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
+                    **keep)
     else:
         from api.main import create_app
 
-        uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info")
+        uvicorn.run(create_app(), host=args.host, port=args.port, log_level="info", **keep)
     return 0
 
 
