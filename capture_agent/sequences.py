@@ -167,7 +167,7 @@ def sequence_kinds(rig: Any) -> tuple[str, ...]:
 
 
 def build_sequence(rig: Any, *, kind: str | None = None, exposure_s: float = 0.01,
-                   polarizations: Sequence[str] | None = None, complements: bool | None = None,
+                   polarizations: Sequence[str] | None = None, complements: bool = True,
                    flash: bool = True) -> list[Shot]:
     """The shots of a capture sequence for ``rig`` (see the module docstring).
 
@@ -197,8 +197,6 @@ def build_sequence(rig: Any, *, kind: str | None = None, exposure_s: float = 0.0
     layout = channel_layout(rig)
     shots: list[Shot] = []
     if kind == "gradient":
-        if complements is None:
-            complements = True
         conditions = ["full_on", "gradient_x", "gradient_y", "gradient_z"]
         if complements:
             conditions += ["gradient_x_inv", "gradient_y_inv", "gradient_z_inv"]

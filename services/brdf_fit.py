@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -104,15 +105,20 @@ def _mix(theta: np.ndarray, m1: float, m2: float, w: float) -> np.ndarray:
     return w * brdf.beckmann_d(c, m1) + (1.0 - w) * brdf.beckmann_d(c, m2)
 
 
+@lru_cache(maxsize=8)
 def _blur_nodes(sigma_rad: float, order: int = 9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gauss-Hermite nodes (ex, ey) and weights of an isotropic 2D Gaussian of standard
-    deviation ``sigma_rad`` per axis (nodes of negligible weight dropped)."""
+    deviation ``sigma_rad`` per axis (nodes of negligible weight dropped); cached, since the
+    least-squares fit evaluates the model with the same spread thousands of times."""
     x, w = np.polynomial.hermite_e.hermegauss(order)
     w = w / w.sum()
     ex, ey = np.meshgrid(x * sigma_rad, x * sigma_rad, indexing="xy")
     wk = np.outer(w, w)
     keep = wk > 1e-6 * wk.max()
-    return ex[keep], ey[keep], wk[keep] / wk[keep].sum()
+    out = ex[keep], ey[keep], wk[keep] / wk[keep].sum()
+    for a in out:  # cached: shared by every evaluation of the fit
+        a.flags.writeable = False
+    return out
 
 
 def observed_mix(theta: np.ndarray, m1: float, m2: float, w: float, normal_sigma_rad: float = 0.0) -> np.ndarray:

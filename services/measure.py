@@ -528,7 +528,8 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
         progress(base + 0.3 / (iterations + 1), f"fitting the BRDF (round {it + 1})")
         with timer("brdf_fit"):
             if normal_noise is None:  # the normals' random error, for the errors-in-variables fit
-                normal_noise = brdf_fit.normal_noise_sigma(layers.normals) if min(layers.normals.shape[:2]) > 40 else 0.0
+                big_enough = min(layers.normals.shape[:2]) > 40
+                normal_noise = brdf_fit.normal_noise_sigma(layers.normals) if big_enough else 0.0
             try:
                 fit = brdf_fit.fit_brdf(
                     s_point, layers.normals, layers.specular_albedo, light=point_frame.direction, view=view,

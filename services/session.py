@@ -36,6 +36,7 @@ import numpy as np
 
 from services.errors import ImageFileError, InvalidInput
 from services.imageio import read_image
+from services.manifest import INTRINSICS_KEYS
 from services.storage import sha256_file
 
 SCHEMA = "microgeo.capture/1"
@@ -338,7 +339,7 @@ def _parse_intrinsics(value: Any) -> dict[str, float] | None:
     if not isinstance(value, Mapping):
         raise _fail(where, f"must be an object {{fx, fy, cx, cy}} (pixels), got {value!r}")
     out = {}
-    for key in ("fx", "fy", "cx", "cy"):
+    for key in INTRINSICS_KEYS:
         if key not in value:
             raise _fail(f"{where}.{key}", "is required (the pinhole K in pixels: fx, fy, cx, cy)")
         out[key] = _number(value[key], f"{where}.{key}", positive=key in ("fx", "fy"))

@@ -84,7 +84,9 @@ __all__ = [
 DEFAULT_LOBES: tuple[dict[str, float], ...] = tuple(dict(lobe) for lobe in brdf.DEFAULT_LOBES)
 TRUTH_SCHEMA = "microgeo.simulation-truth/1"
 _VIEW = np.array([0.0, 0.0, 1.0])
-_GRID = 193  # table nodes per axis over the normal's (nx, ny); 97 left a 0.1 % interpolation error that moved the cheek BRDF fit by 20 %
+# Table nodes per axis over the normal's (nx, ny); 97 left a 0.1 % interpolation error that
+# moved the (nearly degenerate) cheek BRDF fit by 20 %.
+_GRID = 193
 _TILT_MAX = math.sin(math.radians(75.0))  # table range; steeper normals are clamped
 _LAGUERRE_U, _LAGUERRE_PHI = 12, 24
 # A fixed EXR DateTime (OpenImageIO writes the wall clock otherwise), so that the same inputs

@@ -169,10 +169,10 @@ def bench_brdf(work: Path, size: int, quick: bool) -> dict:
         rel = [abs(g / t - 1) for g, t in zip(got, (m1, m2, w))]
         # The lobe shape itself: near-equal lobes (cheek) leave w weakly determined while the
         # distribution they describe is recovered closely.
-        from services.brdf_fit import _mix
+        from services.brdf_fit import observed_mix
 
         theta = np.radians(np.linspace(0.0, 20.0, 81))
-        d_err = np.abs(_mix(theta, *got) / _mix(theta, m1, m2, w) - 1)
+        d_err = np.abs(observed_mix(theta, *got) / observed_mix(theta, m1, m2, w) - 1)
         out[f"{region}/{rig}/{noise}"] = {
             "truth": {"m1": m1, "m2": m2, "w": w},
             "fitted": {"m1": round(got[0], 5), "m2": round(got[1], 5), "w": round(got[2], 5)},
