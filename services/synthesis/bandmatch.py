@@ -15,7 +15,7 @@ import numpy as np
 
 from services.synthesis.exemplar import ExemplarPyramid
 from services.synthesis.params import BAND_MARGIN_PX, BAND_SIGMAS_PX
-from services.synthesis.pyramid import gaussian_lowpass
+from services.synthesis.pyramid import gaussian_lowpass, gaussian_mix
 
 
 def band_gain(band: np.ndarray, pyr: ExemplarPyramid, *, std: float | None = None) -> float:
@@ -104,13 +104,7 @@ def subband_gains(stats: np.ndarray, ex_std, total_std: float) -> tuple[float, .
 def apply_subband_gains(band: np.ndarray, gains, sigmas=BAND_SIGMAS_PX) -> np.ndarray:
     """``sum_k g_k subband_k(band)``, as the filter ``g_0 band + sum_k (g_{k+1} - g_k) G_sk
     band``; a pixel reads at most ``BAND_MARGIN_PX - 1`` pixels around it."""
-    b = np.asarray(band, dtype=np.float32)
     g = [float(v) for v in gains]
     if len(g) != len(sigmas) + 1:
         raise ValueError(f"{len(sigmas) + 1} sub-band gains expected, got {len(g)}")
-    out = np.float32(g[0]) * b
-    for k, sg in enumerate(sigmas):
-        c = g[k + 1] - g[k]
-        if c != 0.0:
-            out += np.float32(c) * gaussian_lowpass(b, sg)
-    return out
+    return gaussian_mix(band, g[0], [g[k + 1] - g[k] for k in range(len(sigmas))], sigmas)

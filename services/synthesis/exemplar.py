@@ -22,7 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from services.synthesis import pca as _pca
-from services.synthesis.guide import GuideMap, _increasing, fit_guide_filter, guide_edges
+from services.synthesis.guide import (
+    GuideMap,
+    _increasing,
+    fit_guide_filter,
+    guide_edges,
+    guide_filter,
+)
 from services.synthesis.params import GUIDE_QUANTILES, SynthesisParams
 from services.synthesis.pyramid import (
     LevelPlan,
@@ -104,8 +110,7 @@ class ExemplarPyramid:
                     band[r : r + hh, c : c + ww], pixel_size_um=self.b_pitch_um, bin_edges=edges
                 )
                 coef = fit_guide_filter(s_b, np.asarray(self.a_psd), f, self.b_pitch_um)
-        g = GuideMap(coef, np.zeros(2), np.zeros(2))
-        fb = g.filtered(band)
+        fb = guide_filter(band, coef)
         vals = fb[sel] if sel is not None else fb.ravel()
         qs = np.linspace(0.0, 1.0, GUIDE_QUANTILES)
         qb = _increasing(np.quantile(vals.astype(np.float64), qs))

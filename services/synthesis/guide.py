@@ -15,7 +15,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.synthesis.params import GUIDE_BINS, GUIDE_SIGMAS_PX
-from services.synthesis.pyramid import gaussian_lowpass
+from services.synthesis.pyramid import gaussian_mix
+
+
+def guide_filter(band: np.ndarray, coef) -> np.ndarray:
+    """The guide's spectral filter ``c0 band + c1 G_0.6 band + c2 G_1.2 band`` (float32)."""
+    return gaussian_mix(band, coef[0], coef[1:], GUIDE_SIGMAS_PX)
+
+
+def _filter_response(fp: np.ndarray) -> np.ndarray:
+    """The columns ``1, G_0.6(f), G_1.2(f)`` of the guide filter's transfer function at ``fp``
+    cycles per scan pixel."""
+    return np.stack(
+        [np.ones_like(fp)] + [np.exp(-2.0 * np.pi**2 * sg**2 * fp**2) for sg in GUIDE_SIGMAS_PX],
+        axis=1,
+    )
 
 
 def guide_edges(b_pitch_um: float, cutoff_um: float) -> np.ndarray:
@@ -43,12 +57,7 @@ class GuideMap:
     qa: np.ndarray  # (GUIDE_QUANTILES,) quantiles of A
 
     def filtered(self, band: np.ndarray) -> np.ndarray:
-        b = np.asarray(band, dtype=np.float32)
-        out = np.float32(self.coef[0]) * b
-        for c, sg in zip(self.coef[1:], GUIDE_SIGMAS_PX, strict=True):
-            if c != 0.0:
-                out += np.float32(c) * gaussian_lowpass(b, sg)
-        return out
+        return guide_filter(band, self.coef)
 
     def apply(self, band: np.ndarray) -> np.ndarray:
         return np.interp(self.filtered(band), self.qb, self.qa).astype(np.float32)
@@ -97,17 +106,8 @@ def fit_guide_filter(s_b: np.ndarray, s_a: np.ndarray, f: np.ndarray, b_pitch_um
     h = np.sqrt(s_a[ok] / s_b[ok])
     h = h / h.mean()
     fp = f[ok] * b_pitch_um
-    g = np.stack(
-        [np.ones_like(fp)] + [np.exp(-2.0 * np.pi**2 * sg**2 * fp**2) for sg in GUIDE_SIGMAS_PX],
-        axis=1,
-    )
-    coef, *_ = np.linalg.lstsq(g, h, rcond=None)
-    dense = np.linspace(fp.min(), 0.5, 64)
-    gd = np.stack(
-        [np.ones_like(dense)]
-        + [np.exp(-2.0 * np.pi**2 * sg**2 * dense**2) for sg in GUIDE_SIGMAS_PX],
-        axis=1,
-    )
+    coef, *_ = np.linalg.lstsq(_filter_response(fp), h, rcond=None)
+    gd = _filter_response(np.linspace(fp.min(), 0.5, 64))
     if not np.all(np.isfinite(coef)) or np.min(gd @ coef) <= 0.1 * h.min():
         return (1.0, 0.0, 0.0)
     return tuple(float(c) for c in coef)

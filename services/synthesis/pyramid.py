@@ -24,6 +24,7 @@ __all__ = [
     "ISO_SIGMA_PER_CUTOFF",
     "LevelPlan",
     "gaussian_lowpass",
+    "gaussian_mix",
     "highpass",
     "plan_levels",
     "resample",
@@ -78,6 +79,17 @@ def gaussian_lowpass(image: np.ndarray, sigma: float) -> np.ndarray:
         return img.copy()
     k = _gauss_kernel(sigma).astype(dtype)
     return cv2.sepFilter2D(img, -1, k, k, borderType=cv2.BORDER_REFLECT_101)
+
+
+def gaussian_mix(image: np.ndarray, c0: float, coefs, sigmas) -> np.ndarray:
+    """The linear filter ``c0 image + sum_k coefs[k] gaussian_lowpass(image, sigmas[k])`` in
+    float32 (a zero coefficient's low-pass is skipped)."""
+    b = np.asarray(image, dtype=np.float32)
+    out = np.float32(c0) * b
+    for c, sg in zip(coefs, sigmas, strict=True):
+        if c != 0.0:
+            out += np.float32(c) * gaussian_lowpass(b, sg)
+    return out
 
 
 def highpass(image: np.ndarray, *, cutoff_um: float, pixel_size_um: float) -> np.ndarray:

@@ -172,7 +172,7 @@ class CoarseSolution:
     def load(cls, path: str | os.PathLike) -> CoarseSolution:
         with np.load(path) as z:
             gain = float(z["gain"]) if "gain" in z.files else 1.0
-            guide = GuideMap.from_arrays({k: z[k] for k in z.files})
+            guide = GuideMap.from_arrays(z)  # reads only the guide's arrays
             return cls(
                 z["coords"], tuple(int(v) for v in z["origin"]), int(z["level"]), gain, guide
             )
