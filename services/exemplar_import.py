@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from services.errors import ImageFileError, InvalidInput
+from services.storage import content_type as _content_type
 
 #: Map files of an exemplar folder (SPEC section 5): name -> (artifact kind, allowed channels).
 MAP_FILES: dict[str, tuple[str, tuple[int, ...]]] = {
@@ -32,17 +33,7 @@ MAP_FILES: dict[str, tuple[str, tuple[int, ...]]] = {
     "single_scatter_albedo.exr": ("single_scatter_albedo", (1, 3)),
 }
 JSON_FILES = {"brdf.json": "brdf", "report.json": "report"}
-#: Plausible exemplar pitch in um/px (the same bounds synthesis checks).
-PITCH_RANGE_UM = (0.5, 100.0)
 DEFAULT_SUBJECT = "unknown"
-
-
-def _content_type(path: Path) -> str:
-    import mimetypes
-
-    if path.suffix.lower() == ".exr":
-        return "image/x-exr"
-    return mimetypes.guess_type(path.name)[0] or "application/octet-stream"
 
 
 def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
@@ -52,6 +43,7 @@ def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
     path)], "ignored": [names]}``.
     """
     from services.imageio import read_image
+    from services.synthesis.face import EXEMPLAR_PITCH_RANGE_UM  # the bounds synthesis checks
 
     root = Path(folder)
     if not root.exists():
@@ -63,7 +55,7 @@ def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
         raise InvalidInput(f"exemplar folder {root} has no displacement.exr (SPEC section 5)")
     disp = read_image(disp_path, kind="displacement", channels=1, require_pixel_size=True)
     pitch = float(disp.pixel_size_um)
-    lo, hi = PITCH_RANGE_UM
+    lo, hi = EXEMPLAR_PITCH_RANGE_UM
     if not (lo <= pitch <= hi):
         raise ImageFileError(
             disp_path,

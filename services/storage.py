@@ -9,6 +9,7 @@ see half an object. Ranged reads serve HTTP ``Range`` requests.
 from __future__ import annotations
 
 import hashlib
+import mimetypes
 import os
 import shutil
 import tempfile
@@ -29,6 +30,14 @@ def sha256_file(path: str | os.PathLike) -> str:
         for block in iter(lambda: f.read(CHUNK), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def content_type(path: str | os.PathLike) -> str:
+    """The MIME type an object is served with, from its file name (EXR: ``image/x-exr``)."""
+    path = Path(path)
+    if path.suffix.lower() == ".exr":
+        return "image/x-exr"
+    return mimetypes.guess_type(path.name)[0] or "application/octet-stream"
 
 
 def atomic_savez(path: str | os.PathLike, **arrays) -> Path:

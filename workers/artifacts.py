@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import mimetypes
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy.orm import Session
 
 from services.db.models import Artifact
+from services.storage import content_type
 
 _KIND_BY_NAME = {
     "normals.exr": "normal",
@@ -21,12 +21,6 @@ _KIND_BY_NAME = {
     "brdf.json": "brdf",
     "report.json": "report",
 }
-
-
-def content_type(path: Path) -> str:
-    if path.suffix.lower() == ".exr":
-        return "image/x-exr"
-    return mimetypes.guess_type(path.name)[0] or "application/octet-stream"
 
 
 def kind_of(path: Path, base: Path) -> str:

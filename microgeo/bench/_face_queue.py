@@ -22,6 +22,8 @@ from pathlib import Path
 
 import httpx
 
+from microgeo.demo import Client
+
 TERMINAL = ("succeeded", "failed", "cancelled")
 
 
@@ -136,11 +138,12 @@ def _span(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None else b - a
 
 
-class _Api:
+class _Api(Client):
+    """``microgeo.demo.Client`` with a long timeout, retried GETs and a job's children."""
+
     def __init__(self, url: str, token: str):
-        self.http = httpx.Client(
-            base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=600
-        )
+        super().__init__(url, token)
+        self.http.timeout = httpx.Timeout(600)
 
     def get(self, path: str, **kw) -> dict:
         for attempt in range(5):  # the API shares 2 cores with the worker: be patient
@@ -153,12 +156,6 @@ class _Api:
                     raise
                 time.sleep(2)
         raise AssertionError
-
-    def post(self, path: str, **kw) -> dict:
-        r = self.http.post(path, **kw)
-        if r.status_code >= 400:
-            raise RuntimeError(f"POST {path}: {r.status_code} {r.text[:500]}")
-        return r.json()
 
     def children(self, parent: str) -> list[dict]:
         items, cursor = [], None
