@@ -327,6 +327,9 @@ class SynthesisRequest(BaseModel):
     cutoff_um: float | None = Field(None, gt=0, le=100000,
                                     description="high-pass cut-off in um (default: the larger of 4 scan pixels "
                                                 "and 480 um)")
+    tile: int | None = Field(None, ge=256, le=4096, multiple_of=64,
+                             description="output tile side in pixels for the queue's work items "
+                                         "(default 1024); 256 to 4096, a multiple of 64")
 
     @field_validator("exemplars")
     @classmethod

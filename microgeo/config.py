@@ -60,6 +60,11 @@ class Settings(BaseSettings):
     visibility_timeout_s: int = 6 * 3600
     job_lease_s: int = Field(default=120, description="a running job with no heartbeat for this long is re-queued")
     webhook_timeout_s: float = 5.0
+    # This machine's name in job results and benchmarks (default: the host name).
+    machine: str = ""
+    # Keep a synthesis' intermediate artifacts (its plan, its tiles) in the store after the
+    # stitch, for debugging; by default they are deleted once the outputs are stored.
+    keep_intermediates: bool = False
     opencl_device: str = ""  # e.g. "pocl:0" or "nvidia:0"; empty: first device, CPU last
 
     @classmethod
@@ -87,6 +92,10 @@ class Settings(BaseSettings):
             self.broker_url = "filesystem://"
         if not self.store_url:
             self.store_url = f"file://{home / 'store'}"
+        if not self.machine:
+            import socket
+
+            self.machine = socket.gethostname()
         if self.env == "production":
             if self.database_url.startswith("sqlite") or self.broker_url.startswith("filesystem"):
                 raise ValueError(

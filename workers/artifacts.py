@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import uuid
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy.orm import Session
 
 from services.db.models import Artifact
+from services.errors import NotFound
 from services.storage import content_type
 
 _KIND_BY_NAME = {
@@ -61,7 +64,44 @@ def store_file(db: Session, store, path: Path, *, name: str, kind: str, job_id: 
 
 
 def fetch(store, key: str, dest: Path) -> Path:
-    """Bring an object to a local path (a link-free copy for the local store too)."""
+    """Bring an object to a local path (a link-free copy for the local store too).
+
+    Written under a temporary name and renamed: a file at ``dest`` is always complete, also
+    when two processes of one machine fetch it at once into a shared cache.
+    """
     if dest.exists():
         return dest
-    return store.get_to_file(key, dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex[:8]}.part")
+    try:
+        store.get_to_file(key, tmp)
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return dest
+
+
+def delete_artifacts(db: Session, artifacts: list[Artifact]) -> set[str]:
+    """Delete artifact rows; returns the object keys no other row still names.
+
+    Objects are content addressed, so the same bytes may belong to another job's artifact
+    (two syntheses of one scan share ``meso.npy``): those keys are not returned. The caller
+    commits, then removes the returned objects (``delete_objects``): a rolled-back deletion
+    never loses bytes.
+    """
+    keys = {a.key for a in artifacts}
+    for a in artifacts:
+        db.delete(a)
+    db.flush()
+    still = {k for (k,) in db.query(Artifact.key).filter(Artifact.key.in_(keys))} if keys else set()
+    return keys - still
+
+
+def delete_objects(store, keys) -> int:
+    """Remove objects from the store (already gone: fine). Returns how many were asked."""
+    for key in sorted(keys):
+        try:
+            store.delete(key)
+        except NotFound:
+            pass
+    return len(keys)

@@ -84,8 +84,8 @@ def _mark_session(ctx: JobContext, session_id: str, state: SessionState) -> None
             sess.state = state
 
 
-def exemplar_folder(ctx: JobContext, exemplar_id: str, dest: Path) -> Path:
-    """Rebuild an exemplar's on-disk folder (SPEC section 5) from its artifacts."""
+def exemplar_folder(ctx: JobContext, exemplar_id: str, dest: Path, *, only: tuple[str, ...] | None = None) -> Path:
+    """Rebuild an exemplar's on-disk folder (SPEC section 5) from its artifacts (``only``: those files)."""
     with session_scope(ctx.db_url) as db:
         ex = db.get(Exemplar, exemplar_id)
         if ex is None:
@@ -93,7 +93,7 @@ def exemplar_folder(ctx: JobContext, exemplar_id: str, dest: Path) -> Path:
         arts = [(a.name, a.key) for a in db.query(Artifact).filter(Artifact.exemplar_id == exemplar_id)]
     store = ctx.store
     for name, key in arts:
-        if name.startswith("previews/"):
+        if name.startswith("previews/") or (only is not None and name not in only):
             continue
         fetch(store, key, dest / name)
     return dest

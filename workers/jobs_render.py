@@ -22,7 +22,8 @@ def _job_outputs(ctx: JobContext, job_id: str, dest: Path) -> Path:
         job = db.get(Job, job_id)
         if job is None:
             raise NotFound(f"job {job_id} no longer exists")
-        arts = [(a.name, a.key) for a in db.query(Artifact).filter(Artifact.job_id == job_id)]
+        arts = [(a.name, a.key) for a in db.query(Artifact).filter(Artifact.job_id == job_id)
+                if a.kind not in ("plan", "tile")]  # intermediates kept for debugging
     if not arts:
         raise InvalidInput(f"job {job_id} has no outputs to render")
     for name, key in arts:

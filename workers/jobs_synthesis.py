@@ -1,31 +1,44 @@
-"""Synthesis job bodies (issue 4): plan + global stage, tiles, stitch.
+"""Synthesis job bodies (issues 4 and 11): plan + global stage, tiles, stitch, on any machines.
 
-The parent ``synthesis`` job validates inputs, solves the coarse levels once for the whole
-face, stores that state, and creates one ``synthesis_tile`` child job per tile. Each tile job
-records its completion in the database; the one that finishes last (checked under a row lock
-on the parent) queues the ``synthesis_stitch`` job. This is a chord whose counter lives in the
-database rather than a Celery result backend, so a lost worker costs one tile, and it works on
-every broker, the filesystem one included.
+The parent ``synthesis`` job fetches the scan and the exemplars, solves the coarse levels once
+for the whole face (``services.synthesis.jobs.prepare``), stores the plan folder's files as
+``plan/...`` artifacts of the parent, and fans out one ``synthesis_tile`` job per work item
+(``workers.runtime.FanOut``). A tile fetches only the plan files its item reads into this
+machine's cache (``runtime.cache_dir``; nothing when the planner ran here), synthesizes, stores
+its result, and marks itself done under the parent's lock; the last one queues the
+``synthesis_stitch``, which fetches the plan, the tiles and the exemplar maps on whichever
+machine it lands, writes the outputs, finishes the parent and deletes the intermediates (plan
+and tiles) from the store unless ``MICROGEO_KEEP_INTERMEDIATES`` is set. Job params carry ids
+only: ``root_job_id`` and ``tile_index``.
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
-
-from sqlalchemy import select
 
 from microgeo.progress import scaled
 from services.db.models import Artifact, FaceScan, Job, JobState
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
-from workers.artifacts import fetch, store_file, store_folder
-from workers.runtime import JobContext
+from workers.artifacts import delete_artifacts, delete_objects, fetch, store_file, store_folder
+from workers.runtime import (
+    FanOut,
+    JobContext,
+    cache_dir,
+    child_done,
+    complete_parent,
+    spawn_children,
+)
 
 LABELS = {"forehead": 1, "temples": 2, "nose": 3, "cheeks": 4, "chin": 5, "upper_eyelids": 6}
+TILES = FanOut(child_kind="synthesis_tile", key="tile_index", then_kind="synthesis_stitch")
+PLAN_PREFIX = "plan/"
+_PLAN_PROGRESS = 0.3  # the parent's progress when its tiles are queued; tiles take it to 0.95
 
 
-def _scan_files(ctx: JobContext, scan_id: str, dest: Path) -> dict[str, Path]:
+def _scan_files(ctx: JobContext, scan_id: str, dest: Path, only: tuple[str, ...] | None = None) -> dict[str, Path]:
     with session_scope(ctx.db_url) as db:
         scan = db.get(FaceScan, scan_id)
         if scan is None:
@@ -34,59 +47,97 @@ def _scan_files(ctx: JobContext, scan_id: str, dest: Path) -> dict[str, Path]:
         keys = {name: db.get(Artifact, aid).key for name, aid in maps.items() if db.get(Artifact, aid)}
     out = {}
     for name, key in keys.items():
+        if only is not None and name not in only:
+            continue
         suffix = ".png" if name == "mask" else ".exr"
         out[name] = fetch(ctx.store, key, dest / f"{name}{suffix}")
     return out
 
 
-def _inputs(ctx: JobContext) -> dict[str, Any]:
-    """Materialize the scan and exemplar folders locally (cached per job folder)."""
+def _root_params(ctx: JobContext, root: str) -> dict[str, Any]:
+    with session_scope(ctx.db_url) as db:
+        job = db.get(Job, root)
+        if job is None:
+            raise NotFound(f"synthesis job {root} no longer exists")
+        return dict(job.params or {})
+
+
+def _inputs(ctx: JobContext, root: str, params: dict[str, Any], *, only: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """The scan and exemplar folders in this machine's cache for ``root`` (fetched once).
+
+    ``only``: the exemplar files to fetch (all of them by default).
+    """
     from workers.jobs import exemplar_folder
 
-    p = ctx.params
-    base = ctx.settings.work_dir / "synthesis-inputs" / (ctx.params.get("root_job_id") or ctx.job_id)
-    scan = _scan_files(ctx, p["scan_id"], base / "scan")
-    exemplars = {}
-    for region, ex_id in p["exemplars"].items():
-        exemplars[region] = exemplar_folder(ctx, ex_id, base / "exemplars" / ex_id)
+    base = cache_dir(ctx.settings, root)
+    scan = _scan_files(ctx, params["scan_id"], base / "scan",
+                       only=None if only is None else ("displacement", "mask", "specular_albedo"))
+    exemplars = {region: exemplar_folder(ctx, ex_id, base / "exemplars" / ex_id, only=only)
+                 for region, ex_id in params["exemplars"].items()}
     return {"scan": scan, "exemplars": exemplars, "base": base}
 
 
-def synthesis(ctx: JobContext) -> dict[str, Any]:
+def _plan_keys(ctx: JobContext, root: str) -> dict[str, str]:
+    """The stored plan's files of ``root``: {file name in the plan folder: object key}."""
+    with session_scope(ctx.db_url) as db:
+        arts = db.query(Artifact).filter(Artifact.job_id == root, Artifact.kind == "plan").all()
+        return {a.name[len(PLAN_PREFIX):]: a.key for a in arts}
+
+
+def _fetch_plan(ctx: JobContext, root: str, files) -> tuple[Path, float]:
+    """Bring the plan files ``files(plan)`` names into this machine's cache; (folder, seconds).
+
+    ``plan.json`` comes first (it says which other files a step reads); files already here are
+    not fetched again. A machine that planned the face has them all.
+    """
     from services.synthesis import jobs as sj
 
-    inp = _inputs(ctx)
-    params = _params(ctx.params)
-    plan = sj.prepare(inp["scan"], inp["exemplars"], inp["base"] / "plan", params=params,
-                      progress=scaled(ctx.progress, 0.0, 0.3))
-    tiles = plan["tiles"]
-    from workers.dispatch import create_job, reset_for_retry
+    plan_dir = cache_dir(ctx.settings, root) / "plan"
+    t0 = time.perf_counter()
+    keys: dict[str, str] | None = None
+    if not (plan_dir / "plan.json").exists():
+        keys = _plan_keys(ctx, root)
+        if "plan.json" not in keys:
+            raise InvalidInput(f"synthesis {root} has no stored plan; retry the synthesis job to plan it again")
+        fetch(ctx.store, keys["plan.json"], plan_dir / "plan.json")
+    plan = sj.load_plan(plan_dir)
+    missing = [n for n in files(plan) if not (plan_dir / n).exists()]
+    if missing:
+        keys = keys or _plan_keys(ctx, root)
+        for name in missing:
+            if name not in keys:
+                raise InvalidInput(f"synthesis {root}: the stored plan has no {name}")
+            fetch(ctx.store, keys[name], plan_dir / name)
+    return plan_dir, (time.perf_counter() - t0) if (missing or keys) else 0.0
 
-    with session_scope(ctx.db_url) as db:
-        made = []
-        existing = {}
-        for j in db.query(Job).filter(Job.parent_id == ctx.job_id, Job.kind == "synthesis_tile"):
-            existing[j.params.get("tile_index")] = j
-            if j.state in (JobState.failed, JobState.cancelled):  # a retried face redoes lost tiles
-                reset_for_retry(db, j)
-                made.append(j.id)
-        for stale in db.query(Job).filter(Job.parent_id == ctx.job_id, Job.kind == "synthesis_stitch"):
-            if stale.state in (JobState.failed, JobState.cancelled):
-                db.delete(stale)
-        for i in range(len(tiles)):
-            if i in existing:
-                continue
-            child = create_job(db, kind="synthesis_tile", parent_id=ctx.job_id, subject_id=None,
-                               params={**ctx.params, "root_job_id": ctx.job_id, "tile_index": i,
-                                       "plan_dir": str(inp["base"] / "plan")})
-            made.append(child.id)
-    from workers.dispatch import enqueue
 
-    for cid in made:
-        enqueue(cid, "synthesis_tile")
-    ctx.progress(0.3, f"{len(tiles)} tiles queued", force=True)
-    ctx.defer_to_children()
-    return {"tiles": len(tiles), "plan": plan.get("summary", {})}
+def synthesis(ctx: JobContext) -> dict[str, Any]:
+    """Plan the face (or, on a retry, reuse the stored plan) and fan out its tiles."""
+    from services.synthesis import jobs as sj
+
+    root = ctx.job_id
+    keys = _plan_keys(ctx, root)
+    if "plan.json" in keys:  # a retry: the plan is stored; redo only what is missing
+        plan_dir, _ = _fetch_plan(ctx, root, lambda plan: [])
+        plan = sj.load_plan(plan_dir)
+        ctx.log("plan found in the store: not planned again")
+        summary = sj.summary(plan)
+        n_items = len(plan["items"])
+    else:
+        inp = _inputs(ctx, root, ctx.params)
+        prepared = sj.prepare(inp["scan"], inp["exemplars"], inp["base"] / "plan",
+                              params=_params(ctx.params),
+                              progress=scaled(ctx.progress, 0.0, _PLAN_PROGRESS))
+        plan_dir = inp["base"] / "plan"
+        with session_scope(ctx.db_url) as db:
+            for path in sorted(p for p in plan_dir.iterdir() if p.is_file()):
+                store_file(db, ctx.store, path, name=PLAN_PREFIX + path.name, kind="plan", job_id=root)
+        summary = prepared["summary"]
+        n_items = len(prepared["tiles"])
+    counts = spawn_children(ctx, TILES, n_items, {"root_job_id": root})
+    ctx.log(f"tiles: {counts['created']} created, {counts['requeued']} re-queued, {counts['kept']} kept")
+    ctx.progress(_PLAN_PROGRESS, f"{n_items} tiles queued", force=True)
+    return {"tiles": n_items, "plan": summary, "machine": ctx.settings.machine}
 
 
 def _params(p: dict[str, Any]) -> dict[str, Any]:
@@ -97,67 +148,56 @@ def _params(p: dict[str, Any]) -> dict[str, Any]:
 def synthesis_tile(ctx: JobContext) -> dict[str, Any]:
     from services.synthesis import jobs as sj
 
-    plan_dir = Path(ctx.params["plan_dir"])
-    if not plan_dir.exists():  # another machine: rebuild the shared inputs and the plan
-        inp = _inputs(ctx)
-        sj.prepare(inp["scan"], inp["exemplars"], plan_dir, params=_params(ctx.params))
+    root = ctx.params["root_job_id"]
     idx = int(ctx.params["tile_index"])
+    plan_dir, fetch_s = _fetch_plan(ctx, root, lambda plan: sj.item_files(plan, idx))
     out = sj.run_tile(plan_dir, idx, progress=ctx.progress)
     with session_scope(ctx.db_url) as db:
         art = store_file(db, ctx.store, Path(out), name=f"tiles/{idx:04d}.npz", kind="tile", job_id=ctx.job_id)
         art_id = art.id
-    _maybe_stitch(ctx)
-    return {"tile_index": idx, "artifact_id": art_id}
-
-
-def _maybe_stitch(ctx: JobContext) -> None:
-    """Queue the stitch once every tile of the parent has succeeded (under the parent's lock)."""
-    from workers.dispatch import create_job, enqueue
-
-    root = ctx.params["root_job_id"]
-    stitch_id = None
-    with session_scope(ctx.db_url) as db:
-        parent = db.execute(select(Job).where(Job.id == root).with_for_update()).scalar_one_or_none()
-        if parent is None:
-            return
-        tiles = db.query(Job).filter(Job.parent_id == root, Job.kind == "synthesis_tile").all()
-        done = sum(1 for t in tiles if t.state == JobState.succeeded or t.id == ctx.job_id)
-        total = int((parent.result or {}).get("tiles", len(tiles)))
-        parent.progress = max(parent.progress or 0.0, min(0.95, 0.3 + 0.65 * done / max(total, 1)))
-        parent.message = f"{done}/{total} tiles"
-        already = db.query(Job).filter(Job.parent_id == root, Job.kind == "synthesis_stitch").first()
-        if done >= total and already is None:
-            stitch = create_job(db, kind="synthesis_stitch", parent_id=root,
-                                params={**ctx.params, "tile_index": None})
-            stitch_id = stitch.id
-    if stitch_id:
-        enqueue(stitch_id, "synthesis_stitch")
+    child_done(ctx, TILES, {"root_job_id": root}, progress=(_PLAN_PROGRESS, 0.95))
+    return {"tile_index": idx, "artifact_id": art_id, "machine": ctx.settings.machine,
+            "fetch_s": round(fetch_s, 3)}
 
 
 def synthesis_stitch(ctx: JobContext) -> dict[str, Any]:
     from services.synthesis import jobs as sj
 
     root = ctx.params["root_job_id"]
-    plan_dir = Path(ctx.params["plan_dir"])
+    t0 = time.perf_counter()
+    plan_dir, _ = _fetch_plan(ctx, root, sj.stitch_files)
+    plan = sj.load_plan(plan_dir)
     with session_scope(ctx.db_url) as db:
-        tiles = db.query(Job).filter(Job.parent_id == root, Job.kind == "synthesis_tile").all()
+        tiles = db.query(Job).filter(Job.parent_id == root, Job.kind == TILES.child_kind).all()
         keys = {}
         for t in tiles:
-            art = db.query(Artifact).filter(Artifact.job_id == t.id).first()
+            art = db.query(Artifact).filter(Artifact.job_id == t.id, Artifact.kind == "tile").first()
             if art is None:
                 raise InvalidInput(f"tile job {t.id} has no output")
             keys[int(t.params["tile_index"])] = art.key
+    missing = sorted(set(range(len(plan["items"]))) - set(keys))
+    if missing:
+        raise InvalidInput(f"{len(missing)} tiles have no output (first: {missing[:5]})")
     tile_files = {i: fetch(ctx.store, k, ctx.workdir / "tiles" / f"{i:04d}.npz") for i, k in sorted(keys.items())}
+    # The region reports read the exemplars' displacement maps, beside the plan folder.
+    _inputs(ctx, root, _root_params(ctx, root), only=("displacement.exr",))
+    fetch_s = time.perf_counter() - t0
     out = ctx.workdir / "out"
     report = sj.stitch(plan_dir, tile_files, out, progress=scaled(ctx.progress, 0.0, 0.9))
     with session_scope(ctx.db_url) as db:
         stored = store_folder(db, ctx.store, out, job_id=root)
-    import shutil
-
-    from workers.runtime import complete_parent
-
-    shutil.rmtree(ctx.settings.work_dir / "synthesis-inputs" / root, ignore_errors=True)
     complete_parent(root, ctx.settings, state=JobState.succeeded, message="stitched",
                     result={"artifacts": stored, "report": report})
+    removed = 0
+    if not ctx.settings.keep_intermediates:
+        ids = [t.id for t in tiles]
+        with session_scope(ctx.db_url) as db:
+            arts = db.query(Artifact).filter(
+                ((Artifact.job_id == root) & (Artifact.kind == "plan"))
+                | (Artifact.job_id.in_(ids) & (Artifact.kind == "tile"))).all()
+            removed = len(arts)
+            orphans = delete_artifacts(db, arts)
+        delete_objects(ctx.store, orphans)
     ctx.then("render", {"job_id": root})
-    return {"artifacts": stored}
+    return {"artifacts": stored, "machine": ctx.settings.machine, "fetch_s": round(fetch_s, 3),
+            "intermediates_deleted": removed}

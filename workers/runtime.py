@@ -8,12 +8,16 @@ returns the job's result dict. The runtime
 - beats a heartbeat from a thread while the body runs, so other workers can tell a live job
   from one whose worker was killed (``requeue_stale``);
 - turns ``ctx.progress`` into job-row updates and cancellation checks (``JobCancelled``);
-- writes the final state, fires webhooks, and starts follow-up jobs after the commit.
+- writes the final state, fires webhooks, and starts follow-up jobs after the commit;
+- fans a job out to child jobs and back in (``FanOut``: ``spawn_children`` / ``child_done``),
+  with the counter in the parent's row under its lock, so any broker and any machine works;
+- removes this machine's cached inputs of root jobs that have ended (``sweep_caches``).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import socket
 import threading
 import time
@@ -39,6 +43,15 @@ _PROGRESS_MIN_INTERVAL_S = 0.5
 
 def worker_identity() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def cache_dir(settings: Settings, root_job_id: str) -> Path:
+    """This machine's folder for a root job's fetched inputs, shared by its jobs run here.
+
+    Computed on each machine from its own settings: no job parameter carries a local path.
+    Removed by ``sweep_caches`` once the root job has ended.
+    """
+    return settings.work_dir / "cache" / root_job_id
 
 
 def _now() -> datetime:
@@ -230,10 +243,9 @@ def run_job(job_id: str, body: Callable[[JobContext], dict[str, Any]], *, settin
                 message=f"failed: {type(exc).__name__}: {exc}", log=[*ctx._log, tb])
     finally:
         stop.set()
-        import shutil
-
         shutil.rmtree(workdir, ignore_errors=True)
     _after(job_id, state, ctx, settings)
+    sweep_caches(settings)
     return state.value
 
 
@@ -315,3 +327,133 @@ def requeue_stale(settings: Settings | None = None) -> list[str]:
         enqueue(jid, kind)
     return [j for j, _ in stale]
 
+
+
+# --------------------------------------------------------------------------------------------
+# Fan-out and fan-in
+
+
+@dataclass(frozen=True)
+class FanOut:
+    """A job that fans out to ``child_kind`` jobs keyed ``0..total-1`` by the param ``key``,
+    then, once every child has succeeded, to one ``then_kind`` job that finishes the parent."""
+
+    child_kind: str
+    key: str
+    then_kind: str
+
+
+def spawn_children(ctx: JobContext, fan: FanOut, total: int, params: dict[str, Any]) -> dict[str, int]:
+    """Create the parent's children, or on a retry re-queue exactly what is missing.
+
+    Succeeded and running children are kept; failed or cancelled ones are reset, queued ones
+    sent again (their message may be lost; a duplicate is skipped at claim); missing ones are
+    created with ``{**params, fan.key: i}``. When every child has already succeeded (a retry
+    after a failed follow-up) the follow-up is queued instead. The parent then waits on its
+    children (``defer_to_children``). Returns counts for the log.
+    """
+    from workers.dispatch import create_job, enqueue, reset_for_retry
+
+    send: list[tuple[str, str]] = []
+    counts = {"created": 0, "requeued": 0, "kept": 0}
+    with session_scope(ctx.db_url) as db:
+        parent = db.execute(select(Job).where(Job.id == ctx.job_id).with_for_update()).scalar_one()
+        children = db.query(Job).filter(Job.parent_id == ctx.job_id, Job.kind == fan.child_kind).all()
+        by_key = {int(c.params.get(fan.key)): c for c in children if c.params.get(fan.key) is not None}
+        done = []
+        for i in range(total):
+            child = by_key.get(i)
+            if child is None:
+                child = create_job(db, kind=fan.child_kind, parent_id=ctx.job_id, params={**params, fan.key: i})
+                send.append((child.id, fan.child_kind))
+                counts["created"] += 1
+            elif child.state in (JobState.failed, JobState.cancelled):
+                reset_for_retry(db, child)
+                send.append((child.id, fan.child_kind))
+                counts["requeued"] += 1
+            elif child.state == JobState.queued:
+                send.append((child.id, fan.child_kind))
+                counts["requeued"] += 1
+            else:
+                counts["kept"] += 1
+                if child.state == JobState.succeeded:
+                    done.append(i)
+        parent.result = {**(parent.result or {}),
+                         "fan_out": {"child_kind": fan.child_kind, "then_kind": fan.then_kind,
+                                     "total": total, "done": done}}
+        parent.worker = CHILDREN  # now, not when the body returns: a child may end first
+        if len(done) == total:
+            then = _follow_up_job(db, ctx.job_id, fan, params)
+            if then is not None:
+                send.append((then.id, fan.then_kind))
+    for jid, kind in send:
+        enqueue(jid, kind)
+    ctx.defer_to_children()
+    return counts
+
+
+def _follow_up_job(db, parent_id: str, fan: FanOut, params: dict[str, Any]) -> Job | None:
+    """The parent's follow-up, created or reset for a retry; None while one is queued or running."""
+    from workers.dispatch import create_job, reset_for_retry
+
+    then = db.query(Job).filter(Job.parent_id == parent_id, Job.kind == fan.then_kind).first()
+    if then is None:
+        return create_job(db, kind=fan.then_kind, parent_id=parent_id, params=dict(params))
+    if then.state in (JobState.failed, JobState.cancelled):
+        return reset_for_retry(db, then)
+    if then.state == JobState.queued:
+        return then  # sent again: its message may be lost
+    return None
+
+
+def child_done(ctx: JobContext, fan: FanOut, params: dict[str, Any], *, progress: tuple[float, float] = (0.0, 1.0)) -> bool:
+    """Record that this child's output is stored; the last one queues the follow-up, once.
+
+    The completion is counted in the parent's row under its lock (``fan_out.done``), not from
+    the children's states: two children finishing together each see the other's mark. Moves the
+    parent's progress within ``progress``. Returns True when this call queued the follow-up.
+    """
+    root = ctx.params["root_job_id"]
+    key = int(ctx.params[fan.key])
+    then_id = None
+    with session_scope(ctx.db_url) as db:
+        parent = db.execute(select(Job).where(Job.id == root).with_for_update()).scalar_one_or_none()
+        if parent is None or parent.state != JobState.running:
+            return False  # failed or cancelled meanwhile: a retry decides what runs
+        result = dict(parent.result or {})
+        state = dict(result.get("fan_out") or {})
+        total = int(state.get("total", 0))
+        done = sorted(set(state.get("done", [])) | {key})
+        state["done"] = done
+        parent.result = {**result, "fan_out": state}
+        lo, hi = progress
+        parent.progress = max(parent.progress or 0.0, min(hi, lo + (hi - lo) * len(done) / max(total, 1)))
+        parent.message = f"{len(done)}/{total} {fan.child_kind.split('_')[-1]}s"
+        if total and len(done) >= total:
+            then = _follow_up_job(db, root, fan, params)
+            then_id = then.id if then is not None else None
+    if then_id:
+        from workers.dispatch import enqueue
+
+        enqueue(then_id, fan.then_kind)
+    return then_id is not None
+
+
+def sweep_caches(settings: Settings) -> list[str]:
+    """Remove this machine's cached inputs (``cache_dir``) of root jobs that have ended."""
+    base = settings.work_dir / "cache"
+    try:
+        roots = [p.name for p in base.iterdir() if p.is_dir()]
+    except FileNotFoundError:
+        return []
+    if not roots:
+        return []
+    try:
+        with session_scope(settings.database_url) as db:
+            live = {j.id for j in db.query(Job).filter(Job.id.in_(roots)) if not j.state.finished}
+    except Exception:  # the database is unreachable: keep everything, sweep next time
+        return []
+    gone = [r for r in roots if r not in live]
+    for r in gone:
+        shutil.rmtree(base / r, ignore_errors=True)
+    return gone

@@ -51,6 +51,8 @@ def create_synthesis(
     }
     if body.cutoff_um is not None:
         params["cutoff_um"] = body.cutoff_um
+    if body.tile is not None:
+        params["tile"] = body.tile
     job = create_job(
         db, kind="synthesis", params=params, owner_token_id=token.id, subject_id=scan.subject_id
     )

@@ -77,16 +77,19 @@ def serve(args: argparse.Namespace) -> int:
 
 
 def _reaper(interval_s: float) -> None:
-    """Re-queue jobs whose worker died, now and every ``interval_s`` (job-farm style lease)."""
+    """Re-queue jobs whose worker died, now and every ``interval_s`` (job-farm style lease), and
+    remove this machine's cached inputs of root jobs that have ended (also on idle machines)."""
     import time
 
-    from workers.runtime import requeue_stale
+    from microgeo.config import get_settings
+    from workers.runtime import requeue_stale, sweep_caches
 
     while True:
         try:
             ids = requeue_stale()
             if ids:
                 print(f"microgeo worker: re-queued {len(ids)} job(s) whose worker was lost: {ids}", file=sys.stderr)
+            sweep_caches(get_settings())
         except Exception as exc:  # the reaper must never take the worker down
             print(f"microgeo worker: reaper error: {exc}", file=sys.stderr)
         time.sleep(interval_s)

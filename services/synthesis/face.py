@@ -518,6 +518,11 @@ def load_plan(work_dir) -> dict[str, Any]:
     return json.loads((Path(work_dir) / "plan.json").read_text())
 
 
+def write_plan(work_dir, plan: dict[str, Any]) -> None:
+    """Replace ``work_dir/plan.json`` atomically."""
+    _write_json(Path(work_dir) / "plan.json", plan)
+
+
 @functools.lru_cache(maxsize=2)
 def _cached_pyramid(path: str, mtime: float):
     return load_pyramid(path)
@@ -963,7 +968,7 @@ def _region_reports(
         ex_info = plan["exemplars"][c["exemplar"]]
         from services.imageio import read_map
 
-        ex = read_map(ex_info["displacement"], "displacement").pixels
+        ex = read_map(work / ex_info["displacement"], "displacement").pixels  # relative: see jobs.prepare
         try:
             q = metrics.quality_report(
                 outp,

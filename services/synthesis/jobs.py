@@ -6,6 +6,11 @@ output maps. Each call is idempotent: re-running ``prepare`` with the same input
 same plan (random numbers are hashed from global pixel coordinates), ``run_tile`` skips an item
 whose result exists, and ``stitch`` writes into a temporary folder renamed at the end. No queue
 code here: ``workers/jobs_synthesis.py`` turns these into Celery tasks.
+
+A plan folder can move to another machine: the input files it names (the scan, the exemplars)
+are recorded relative to the plan folder when they sit beside it (under its parent folder), and
+``item_files`` / ``stitch_files`` say which of its files each step reads, so a machine fetches
+only those.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from services.synthesis.face import (
     plan_face,
     run_face_tile,
     validate_inputs,
+    write_plan,
 )
 
 _PARAM_KEYS = ("alpha", "kappa", "scale", "seed", "cutoff_um")
@@ -58,16 +64,60 @@ def prepare(
         tmp = work.with_name(work.name + ".part")
         shutil.rmtree(tmp, ignore_errors=True)
         plan_face(inputs, tmp, tile=int(params.get("tile", 1024)), progress=progress)
+        _relative_inputs(tmp, work)
         shutil.rmtree(work, ignore_errors=True)
         os.replace(tmp, work)  # a plan is complete or absent
         plan = load_plan(work)
-    summary = {
+    return {"tiles": plan["items"], "summary": summary(plan)}
+
+
+def summary(plan: dict[str, Any]) -> dict[str, Any]:
+    """A plan's size in a few numbers (for the job's result)."""
+    return {
         "out_shape": plan.get("out_shape"),
         "out_pitch_um": plan.get("out_pitch_um"),
         "components": len(plan.get("components", [])),
         "items": len(plan["items"]),
     }
-    return {"tiles": plan["items"], "summary": summary}
+
+
+def _relative_inputs(tmp: Path, work: Path) -> None:
+    """Record the input paths under ``work``'s parent relative to ``work`` (the plan moves with them)."""
+    plan = load_plan(tmp)
+    base = work.parent.resolve()
+
+    def rel(p):
+        if not p:
+            return p
+        q = Path(p).resolve()
+        return os.path.relpath(q, work.resolve()) if base in q.parents else str(p)
+
+    for ex in plan["exemplars"].values():
+        for k in ("path", "displacement", "specular_albedo"):
+            ex[k] = rel(ex.get(k))
+    plan["meso_source"] = rel(plan.get("meso_source"))
+    write_plan(tmp, plan)
+
+
+def item_files(plan: dict[str, Any], index: int) -> list[str]:
+    """The plan folder's files that ``run_tile(index)`` reads."""
+    comp = plan["components"][plan["items"][index]["component"]]
+    return ["plan.json", "meso.npy", f"exemplar_{comp['exemplar']}.npz",
+            f"coarse_{comp['index']}.npz", f"weight_{comp['index']}.npy"]
+
+
+def stitch_files(plan: dict[str, Any]) -> list[str]:
+    """The plan folder's files that ``stitch`` reads (besides the items and the exemplar maps)."""
+    names = ["plan.json", "meso.npy", *(f"weight_{c['index']}.npy" for c in plan["components"])]
+    if plan.get("has_scan_specular"):
+        names.append("scan_specular.npy")
+    return names
+
+
+def exemplar_displacements(plan: dict[str, Any]) -> dict[str, str]:
+    """Region -> the exemplar displacement path the stitch's region reports read (relative to
+    the plan folder when the plan was prepared beside its inputs)."""
+    return {name: ex["displacement"] for name, ex in plan["exemplars"].items()}
 
 
 def run_tile(work_dir: str | os.PathLike, index: int, *, progress=None) -> Path:

@@ -14,6 +14,11 @@ def run() -> None:
     with engine.connect() as conn:
         context.configure(connection=conn, target_metadata=target_metadata, render_as_batch=True)
         with context.begin_transaction():
+            key = config.attributes.get("advisory_lock_key")
+            if key is not None and conn.dialect.name == "postgresql":
+                # Serializes concurrent first starts: the others wait here, then find the
+                # schema at head (PostgreSQL runs the DDL in this same transaction).
+                conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({int(key)})")
             context.run_migrations()
         conn.commit()
 
