@@ -4,6 +4,11 @@ Objects are addressed by the SHA-256 of their bytes (``sha256/ab/cdef...``); wri
 bytes twice is a no-op, so tasks that store their outputs are idempotent. Local writes go to a
 temporary file in the same folder and are renamed into place (atomic on POSIX); readers never
 see half an object. Ranged reads serve HTTP ``Range`` requests.
+
+Besides content-addressed objects a store holds *staged* objects at plain keys (never under
+``sha256/``): the chunks of resumable uploads in progress (``uploads/<id>/<offset>``, see
+``api/routers/uploads.py``), written with ``put_staged``, listed with ``list_staged``, read with
+``open_range`` and removed with ``delete_prefix``.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from pathlib import Path
 from typing import BinaryIO, Protocol
 from urllib.parse import urlparse
 
-from services.errors import NotFound, TransientError
+from services.errors import MicrogeoError, NotFound, TransientError
 
 CHUNK = 1 << 20
 
@@ -74,6 +79,22 @@ class ObjectStore(Protocol):
     def open_range(self, key: str, start: int = 0, end: int | None = None) -> Iterator[bytes]: ...
     def get_to_file(self, key: str, dest: str | os.PathLike) -> Path: ...
     def delete(self, key: str) -> None: ...
+    def put_staged(self, key: str, path: str | os.PathLike) -> int: ...
+    def list_staged(self, prefix: str) -> list[tuple[str, int]]: ...
+    def delete_prefix(self, prefix: str) -> int: ...
+
+
+def _staged_key(key: str) -> str:
+    """A staging key: relative, normalized and outside the content-addressed ``sha256/``."""
+    parts = key.split("/")
+    if parts[0] == "sha256" or any(p in ("", ".", "..") for p in parts):
+        raise ValueError(f"not a staging key: {key!r}")
+    return key
+
+
+def _staged_prefix(prefix: str) -> str:
+    """A folder-like prefix for listing and deleting staged objects (ends with ``/``)."""
+    return _staged_key(prefix.rstrip("/")) + "/"
 
 
 class LocalStore:
@@ -182,6 +203,41 @@ class LocalStore:
         if p.exists():
             p.unlink()
 
+    def put_staged(self, key: str, path: str | os.PathLike) -> int:
+        """Store a file's bytes at exactly ``key`` (replacing what is there); returns the size."""
+        dest = self._path(_staged_key(key))
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=".tmp-")
+        os.close(fd)
+        try:
+            shutil.copyfile(path, tmp)
+            os.replace(tmp, dest)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return dest.stat().st_size
+
+    def list_staged(self, prefix: str) -> list[tuple[str, int]]:
+        """``(key, size)`` of the staged objects under ``prefix``, sorted by key."""
+        folder = self._path(_staged_prefix(prefix))
+        if not folder.is_dir():
+            return []
+        out = []
+        for p in folder.rglob("*"):
+            if p.is_file() and not p.name.startswith(".tmp-"):
+                out.append((p.relative_to(self.root.resolve()).as_posix(), p.stat().st_size))
+        return sorted(out)
+
+    def delete_prefix(self, prefix: str) -> int:
+        """Delete every staged object under ``prefix``; returns how many there were."""
+        folder = self._path(_staged_prefix(prefix))
+        if not folder.is_dir():
+            return 0
+        n = sum(1 for p in folder.rglob("*") if p.is_file())
+        shutil.rmtree(folder, ignore_errors=True)
+        return n
+
 
 class S3Store:
     """Objects in an S3-compatible bucket (AWS, MinIO, Ceph) through boto3."""
@@ -251,6 +307,40 @@ class S3Store:
 
     def delete(self, key: str) -> None:
         self._call(self._s3.delete_object, Bucket=self.bucket, Key=self._k(key))
+
+    def put_staged(self, key: str, path: str | os.PathLike) -> int:
+        """Store a file's bytes at exactly ``key`` (replacing what is there); returns the size."""
+        size = os.path.getsize(path)
+        self._call(self._s3.upload_file, str(path), self.bucket, self._k(_staged_key(key)))
+        return size
+
+    def list_staged(self, prefix: str) -> list[tuple[str, int]]:
+        """``(key, size)`` of the staged objects under ``prefix``, sorted by key."""
+        full = self._k(_staged_prefix(prefix))
+        strip = len(self._k(""))
+
+        def run() -> list[tuple[str, int]]:
+            out = []
+            for page in self._s3.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=full):
+                out.extend((o["Key"][strip:], int(o["Size"])) for o in page.get("Contents", []))
+            return out
+
+        return sorted(self._call(run))
+
+    def delete_prefix(self, prefix: str) -> int:
+        """Delete every staged object under ``prefix``; returns how many there were."""
+        keys = [k for k, _ in self.list_staged(prefix)]
+        for i in range(0, len(keys), 1000):  # DeleteObjects takes at most 1000 keys
+            batch = [{"Key": self._k(k)} for k in keys[i : i + 1000]]
+            resp = self._call(self._s3.delete_objects, Bucket=self.bucket, Delete={"Objects": batch, "Quiet": True})
+            if resp.get("Errors"):
+                err = resp["Errors"][0]
+                code = str(err.get("Code", ""))
+                msg = f"deleting {err.get('Key')}: {code} {err.get('Message', '')}"
+                if code in ("InternalError", "SlowDown", "ServiceUnavailable") or code.startswith("5"):
+                    raise TransientError(msg)
+                raise MicrogeoError(msg)
+        return len(keys)
 
 
 def open_store(url: str, *, s3_endpoint_url: str | None = None) -> LocalStore | S3Store:

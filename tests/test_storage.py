@@ -37,12 +37,50 @@ def _exercise(store, tmp_path):
         store.size(k2)
 
 
+def _exercise_staged(store, tmp_path):
+    """Staged objects (upload chunks): plain keys, listed by prefix, replaced, deleted by prefix."""
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    a.write_bytes(b"A" * 1000)
+    b.write_bytes(b"B" * 10)
+    c.write_bytes(b"C" * 7)
+    assert store.put_staged("uploads/u1/00000000000000000000", a) == 1000
+    assert store.put_staged("uploads/u1/00000000000000001000", b) == 10
+    assert store.put_staged("uploads/u10/00000000000000000000", c) == 7  # a prefix's neighbour
+    assert store.list_staged("uploads/u1/") == [
+        ("uploads/u1/00000000000000000000", 1000),
+        ("uploads/u1/00000000000000001000", 10),
+    ]
+    assert store.list_staged("uploads/u1") == store.list_staged("uploads/u1/")
+    assert b"".join(store.open_range("uploads/u1/00000000000000001000")) == b"B" * 10
+    # Sending a chunk again replaces its object.
+    assert store.put_staged("uploads/u1/00000000000000001000", c) == 7
+    assert b"".join(store.open_range("uploads/u1/00000000000000001000")) == b"C" * 7
+    assert store.list_staged("uploads/nothing/") == []
+    assert store.delete_prefix("uploads/u1/") == 2
+    assert store.list_staged("uploads/u1/") == []
+    assert store.delete_prefix("uploads/u1/") == 0
+    assert store.list_staged("uploads/u10/") == [("uploads/u10/00000000000000000000", 7)]
+    assert store.delete_prefix("uploads/u10") == 1
+    for bad in ("sha256/ab/cd", "../x", "uploads//x", "", "uploads/./x"):
+        with pytest.raises(ValueError, match="staging key"):
+            store.put_staged(bad, a)
+    for bad in ("sha256/", "sha256", "/", ""):
+        with pytest.raises(ValueError):
+            store.delete_prefix(bad)
+
+
 def test_local_store_atomic_content_addressed(tmp_path):
     store = LocalStore(tmp_path / "store")
     _exercise(store, tmp_path)
     assert not list((tmp_path / "store").rglob(".tmp-*"))
     with pytest.raises(ValueError, match="escapes"):
         store.exists("../../etc/passwd")
+
+
+def test_local_store_staged_objects(tmp_path):
+    store = LocalStore(tmp_path / "store")
+    _exercise_staged(store, tmp_path)
+    assert not [p for p in (tmp_path / "store").rglob("*") if p.is_file()]
 
 
 def test_open_store_refuses_unknown_scheme():
@@ -77,3 +115,6 @@ def test_s3_store_over_http(tmp_path, s3_endpoint):
     store = open_store("s3://microgeo/prefix", s3_endpoint_url=s3_endpoint)
     assert isinstance(store, S3Store)
     _exercise(store, tmp_path)
+    _exercise_staged(store, tmp_path)
+    unprefixed = open_store("s3://microgeo", s3_endpoint_url=s3_endpoint)
+    _exercise_staged(unprefixed, tmp_path)
