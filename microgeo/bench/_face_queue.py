@@ -7,6 +7,11 @@ folder of its own; the five procedural exemplars of the command-line run importe
 stitch and of the render that follows. Figures: wall time from submit, per-stage times from the
 jobs' timestamps, tile count and durations, the worker process tree's peak memory (sampled from
 /proc), and each region's measures from the stored report.
+
+``run_face_cluster`` (``--workers N[,N...]``): the same input through a fresh ``_cluster.Cluster``
+per N (PostgreSQL, Redis, S3, N isolated worker machines); per N the wall time from submit to
+stitched and each machine's tile figures (``cluster_figures``): its first tile against the median
+tile of the planner's machine.
 """
 
 from __future__ import annotations
@@ -170,7 +175,9 @@ class _Api(Client):
                 return items
 
 
-def _import_exemplars(stack, exemplars: dict[str, Path]) -> tuple[dict[str, str], float]:
+def _import_exemplars(
+    env: dict[str, str], exemplars: dict[str, Path]
+) -> tuple[dict[str, str], float]:
     t0 = time.perf_counter()
     ids = {}
     for region, folder in exemplars.items():
@@ -187,7 +194,7 @@ def _import_exemplars(stack, exemplars: dict[str, Path]) -> tuple[dict[str, str]
                 "--subject",
                 "PROCEDURAL",
             ],
-            env=stack.env,
+            env=env,
             capture_output=True,
             text=True,
             check=False,
@@ -198,11 +205,22 @@ def _import_exemplars(stack, exemplars: dict[str, Path]) -> tuple[dict[str, str]
     return ids, time.perf_counter() - t0
 
 
-def _wait(api: _Api, job_id: str, *, timeout_s: float, label: str, t_submit: float) -> dict:
+def _wait(
+    api: _Api,
+    job_id: str,
+    *,
+    timeout_s: float,
+    label: str,
+    t_submit: float,
+    seen: list | None = None,
+) -> dict:
+    """Poll a job to its end; ``seen`` collects each poll's ``worker``."""
     last = None
     t0 = time.time()
     while time.time() - t0 < timeout_s:
         job = api.get(f"/v1/jobs/{job_id}")
+        if seen is not None and job.get("worker"):
+            seen.append(job["worker"])
         msg = (job["state"], job.get("message") or "")
         if msg != last:
             _log(
@@ -216,6 +234,60 @@ def _wait(api: _Api, job_id: str, *, timeout_s: float, label: str, t_submit: flo
     raise TimeoutError(f"{label} job {job_id} did not finish in {timeout_s:.0f} s")
 
 
+def _submit(
+    api: _Api, meso: Path, mask: Path, ex_ids: dict[str, str], res: dict
+) -> tuple[str, float]:
+    """Upload the scan and submit its synthesis (the command line's parameters); the job id and
+    the submit time. Fills ``res["upload_s"]`` and ``res["scan"]``."""
+    t = time.perf_counter()
+    with open(meso, "rb") as fd, open(mask, "rb") as fm:
+        scan = api.post(
+            "/v1/scans",
+            files={
+                "displacement": ("meso.exr", fd, "image/x-exr"),
+                "mask": ("mask.png", fm, "image/png"),
+            },
+            data={"name": "Lee Perry-Smith (bench)", "subject_id": "LPS"},
+        )
+    res["upload_s"] = time.perf_counter() - t
+    res["scan"] = {
+        "id": scan["id"],
+        "width": scan.get("width"),
+        "height": scan.get("height"),
+        "pixel_size_um": scan.get("pixel_size_um"),
+    }
+    body = {
+        "scan_id": scan["id"],
+        "exemplars": ex_ids,
+        "alpha": 0.5,
+        "kappa": 1.0,
+        "seed": 0,
+        "scale": 4,
+    }
+    t_submit = time.time()
+    job_id = api.post("/v1/synthesis", json=body)["id"]
+    _log(f"queue: submitted synthesis {job_id}")
+    return job_id, t_submit
+
+
+class _StopOnSignal:
+    """SIGTERM (and SIGINT, which a shell ignores in background jobs) raise KeyboardInterrupt
+    inside the block, so that the private stack's ``__exit__`` runs however the bench ends."""
+
+    def __enter__(self):
+        self.prev = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+        for sig in self.prev:
+            signal.signal(sig, self._stop)
+
+    @staticmethod
+    def _stop(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    def __exit__(self, *exc):
+        for sig, handler in self.prev.items():
+            signal.signal(sig, handler)
+
+
 def run_face_queue(
     out: Path,
     *,
@@ -224,29 +296,23 @@ def run_face_queue(
     goal_gib: float,
     timeout_s: float = 3600,
     quick: bool = False,
+    size: int | None = None,
 ) -> dict:
-    """The full face through a private stack in ``out`` (its workspace is ``out/workspace``)."""
+    """The full face (or a ``size``^2 crop) through a private stack in ``out`` (its workspace is
+    ``out/workspace``)."""
     from microgeo.bench.synthesis import _face_inputs
 
     t0 = time.perf_counter()
-    meso, mask, exemplars, _ = _face_inputs(out / "inputs", quick=quick)
+    meso, mask, exemplars, _ = _face_inputs(out / "inputs", quick=quick, size=size)
     res: dict = {
         "quick": quick,
+        "size": size,
         "inputs_s": time.perf_counter() - t0,
         "concurrency": concurrency,
         "broker": "redis",
     }
     home = out / "workspace"
-    # The private stack must be stopped however the bench ends: SIGTERM (and SIGINT, which a
-    # shell ignores in background jobs) raise here so that Stack.__exit__ runs.
-    prev = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
-
-    def _stop(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    for sig in prev:
-        signal.signal(sig, _stop)
-    try:
+    with _StopOnSignal():
         return _run_stack(
             out,
             home,
@@ -259,9 +325,6 @@ def run_face_queue(
             goal_gib=goal_gib,
             timeout_s=timeout_s,
         )
-    finally:
-        for sig, handler in prev.items():
-            signal.signal(sig, handler)
 
 
 def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, goal_gib, timeout_s):
@@ -282,37 +345,9 @@ def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, go
         api_sampler.start()
         try:
             api = _Api(stack.url, stack.token("staff"))
-            ex_ids, res["import_s"] = _import_exemplars(stack, exemplars)
+            ex_ids, res["import_s"] = _import_exemplars(stack.env, exemplars)
             _log(f"queue: imported {len(ex_ids)} exemplars in {res['import_s']:.1f} s")
-            t = time.perf_counter()
-            with open(meso, "rb") as fd, open(mask, "rb") as fm:
-                scan = api.post(
-                    "/v1/scans",
-                    files={
-                        "displacement": ("meso.exr", fd, "image/x-exr"),
-                        "mask": ("mask.png", fm, "image/png"),
-                    },
-                    data={"name": "Lee Perry-Smith (bench)", "subject_id": "LPS"},
-                )
-            res["upload_s"] = time.perf_counter() - t
-            res["scan"] = {
-                "id": scan["id"],
-                "width": scan.get("width"),
-                "height": scan.get("height"),
-                "pixel_size_um": scan.get("pixel_size_um"),
-            }
-            body = {
-                "scan_id": scan["id"],
-                "exemplars": ex_ids,
-                "alpha": 0.5,
-                "kappa": 1.0,
-                "seed": 0,
-                "scale": 4,
-            }
-            t_submit = time.time()
-            job = api.post("/v1/synthesis", json=body)
-            job_id = job["id"]
-            _log(f"queue: submitted synthesis {job_id}")
+            job_id, t_submit = _submit(api, meso, mask, ex_ids, res)
             job = _wait(api, job_id, timeout_s=timeout_s, label="synthesis", t_submit=t_submit)
             t_stitched = time.time()
             res["state"] = job["state"]
@@ -404,5 +439,177 @@ def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, go
     res["goals"] = {
         "time": res["state"] == "succeeded" and res["wall_submit_to_stitch_done_s"] <= goal_s,
         "memory": mem["peak_tree_rss_gib"] <= goal_gib,
+    }
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# The face through a cluster of worker machines (``--workers N[,N...]``)
+
+
+def _median(values: list[float]) -> float | None:
+    v = sorted(values)
+    if not v:
+        return None
+    m = len(v) // 2
+    return v[m] if len(v) % 2 else (v[m - 1] + v[m]) / 2
+
+
+def _machine(job: dict, seen_workers: list[str], pid_machine: dict[int, str]) -> str | None:
+    """``result["machine"]``, else the machine whose process had the job (``job.worker``,
+    "host:pid", or the first such value seen while polling)."""
+    m = (job.get("result") or {}).get("machine")
+    if m:
+        return m
+    for w in [job.get("worker") or "", *seen_workers]:
+        pid = w.rpartition(":")[2]
+        if pid.isdigit() and int(pid) in pid_machine:
+            return pid_machine[int(pid)]
+    return None
+
+
+def cluster_figures(
+    parent: dict, tiles: list[dict], *, seen_workers: list[str], pid_machine: dict[int, str]
+) -> dict:
+    """Per-machine tile figures and the first-tile ratio of a synthesis job and its tiles."""
+    planner = _machine(parent, seen_workers, pid_machine)
+    if planner is None and len(set(pid_machine.values())) == 1:
+        planner = next(iter(pid_machine.values()))
+    per: dict[str, list[tuple[float, float, float | None]]] = {}
+    for k in tiles:
+        start, end = _t(k.get("started_at")), _t(k.get("finished_at"))
+        if start is None or end is None:
+            continue
+        m = _machine(k, [], pid_machine) or "unknown"
+        per.setdefault(m, []).append((start, end - start, (k.get("result") or {}).get("fetch_s")))
+    machines = {}
+    for m, rows in sorted(per.items()):
+        rows.sort()
+        fetch = [f for _, _, f in rows if f is not None]
+        machines[m] = {
+            "tiles": len(rows),
+            "first_tile_s": rows[0][1],
+            "median_tile_s": _median([d for _, d, _ in rows]),
+            "fetch_s": sum(fetch) if fetch else None,
+        }
+    basis = "planner"
+    ref = _median([d for _, d, _ in per.get(planner, [])]) if planner else None
+    if ref is None:  # the planner's machine ran no tile: every machine's tiles but its first
+        basis = "all_but_first_tiles"
+        ref = _median([d for rows in per.values() for _, d, _ in sorted(rows)[1:]])
+    ratio = max((v["first_tile_s"] / ref for v in machines.values()), default=None) if ref else None
+    return {
+        "tiles": len(tiles),
+        "planner_machine": planner,
+        "planner_median_tile_s": ref,
+        "planner_median_basis": basis,
+        "machines": machines,
+        "first_tile_ratio": ratio,
+        "goals": {"first_tile_ratio": ratio is not None and ratio <= 2.0},
+    }
+
+
+def _cluster_run(
+    base: Path, n: int, meso, mask, exemplars, *, concurrency: int, timeout_s: float
+) -> dict:
+    from microgeo.bench._cluster import Cluster, group_alive
+
+    res: dict = {"workers": n}
+    t0 = time.perf_counter()
+    _log(
+        f"cluster: {n} worker machine(s) in {base} (PostgreSQL, Redis, S3; concurrency {concurrency})"
+    )
+    with Cluster(base, n, concurrency=concurrency, queues="synthesis,render") as cluster:
+        res["isolated"] = cluster.isolated
+        res["start_s"] = time.perf_counter() - t0
+        _log(f"cluster: started in {res['start_s']:.1f} s (isolated: {cluster.isolated})")
+        api = _Api(cluster.url, cluster.token("staff"))
+        ex_ids, res["import_s"] = _import_exemplars(cluster.env("api"), exemplars)
+        _log(f"cluster: imported {len(ex_ids)} exemplars in {res['import_s']:.1f} s")
+        job_id, t_submit = _submit(api, meso, mask, ex_ids, res)
+        seen: list[str] = []
+        job = _wait(
+            api, job_id, timeout_s=timeout_s, label=f"synthesis N={n}", t_submit=t_submit, seen=seen
+        )
+        t_stitched = time.time()
+        pid_machine = {
+            pid: m for m in cluster.machines() for pid in group_alive(cluster.procs[m].pid)
+        }
+        kids = api.children(job_id)
+        res["state"] = job["state"]
+        if job["state"] != "succeeded":
+            res["error"] = job.get("error") or job.get("message")
+            failed = [k for k in kids if k["state"] == "failed"]
+            if failed:
+                res["first_failed_child"] = {
+                    "kind": failed[0]["kind"],
+                    "error": failed[0].get("error"),
+                }
+            res["worker_log_tails"] = {
+                m: cluster.worker_log(i)[-1500:] for i, m in enumerate(cluster.machines(), 1)
+            }
+    res["submit_to_stitched_s"] = _span(t_submit, _t(job.get("finished_at"))) or (
+        t_stitched - t_submit
+    )
+    tiles = [k for k in kids if k["kind"] == "synthesis_tile"]
+    res.update(cluster_figures(job, tiles, seen_workers=seen, pid_machine=pid_machine))
+    _log(
+        f"cluster N={n}: {res['state']} in {res['submit_to_stitched_s']:.1f} s, {res['tiles']} tiles, "
+        f"planner {res['planner_machine']}, first-tile ratio {res['first_tile_ratio']}"
+    )
+    return res
+
+
+def run_face_cluster(
+    out: Path,
+    *,
+    workers: list[int],
+    concurrency: int = 1,
+    size: int | None = None,
+    quick: bool = False,
+    timeout_s: float = 3600,
+) -> dict:
+    """The face (or a ``size``^2 crop) once per N in ``workers``, each on a fresh ``Cluster`` of N
+    worker machines in ``out/cluster-<N>``; the inputs are made once."""
+    from microgeo.bench.synthesis import _face_inputs
+
+    t0 = time.perf_counter()
+    meso, mask, exemplars, _ = _face_inputs(out / "inputs", quick=quick, size=size)
+    res: dict = {
+        "quick": quick,
+        "size": size,
+        "concurrency": concurrency,
+        "inputs_s": time.perf_counter() - t0,
+    }
+    runs = res["runs"] = {}
+    with _StopOnSignal():
+        for n in workers:
+            try:
+                runs[str(n)] = _cluster_run(
+                    out / f"cluster-{n}",
+                    n,
+                    meso,
+                    mask,
+                    exemplars,
+                    concurrency=concurrency,
+                    timeout_s=timeout_s,
+                )
+            except Exception as exc:  # noqa: BLE001 - the other N still run
+                _log(f"cluster N={n}: {type(exc).__name__}: {exc}")
+                runs[str(n)] = {
+                    "workers": n,
+                    "state": "error",
+                    "error": f"{type(exc).__name__}: {exc}",
+                }
+    walls = {
+        n: r.get("submit_to_stitched_s") for n, r in runs.items() if r.get("state") == "succeeded"
+    }
+    res["wall_ratio_3_vs_1"] = (
+        walls["3"] / walls["1"] if walls.get("1") and walls.get("3") else None
+    )
+    res["goals"] = {
+        "first_tile_ratio": all(
+            r.get("goals", {}).get("first_tile_ratio", False) for r in runs.values()
+        )
     }
     return res

@@ -16,7 +16,9 @@ Sections (each a dict in the result):
 - ``full_face`` (``--full-face`` only, long): the whole Lee Perry-Smith map with five
   procedural exemplars to 16K through ``synthesize_face``, in a child process (its peak
   resident memory is its own), with per-stage times and each region's measures. Goals:
-  20 minutes, 6 GiB.
+  20 minutes, 6 GiB. ``--queue``: through a private stack instead (``full_face_queue``);
+  ``--workers N[,N...]``: through a cluster of N worker machines per N (``full_face_cluster``);
+  ``--size S``: an S^2 crop instead of the whole face.
 
 Nothing is printed on stdout; progress goes to stderr.
 """
@@ -60,11 +62,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="synthesis bench: worker processes for --queue (default 1: PoCL uses every core)",
     )
     parser.add_argument(
+        "--workers",
+        type=_worker_counts,
+        default=None,
+        metavar="N[,N...]",
+        help="synthesis bench: run the face through a cluster of N worker machines on one host "
+        "(PostgreSQL, Redis, S3; bench/_cluster.py), once per N on a fresh cluster, e.g. 1,2,3; "
+        "implies --full-face --queue and runs only the face unless --only names other parts",
+    )
+    parser.add_argument(
+        "--size",
+        type=int,
+        default=None,
+        help="synthesis bench: --queue output side in pixels (a crop of the scan of size/4 across "
+        "the most regions, e.g. 2048); default the whole 16K face",
+    )
+    parser.add_argument(
         "--only",
         default=None,
         help="synthesis bench: comma-separated parts to run (procedural, backends, real-scan, "
         "full-face); default all",
     )
+
+
+def _worker_counts(text: str) -> list[int]:
+    try:
+        counts = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(
+            f"--workers: positive integers, e.g. 3 or 1,2,3 (not {text!r})"
+        )
+    return counts
 
 
 def _log(msg: str) -> None:
@@ -336,26 +366,30 @@ def _full_face(out_dir: Path) -> dict:
 FACE_REGIONS = ("forehead", "temples", "nose", "cheeks", "chin")
 
 
-def _face_inputs(work_in: Path, quick: bool = False) -> tuple[Path, Path, dict[str, Path], dict]:
+def _face_inputs(
+    work_in: Path, quick: bool = False, size: int | None = None
+) -> tuple[Path, Path, dict[str, Path], dict]:
     """The full-face inputs: the Lee Perry-Smith mesostructure and mask, and five procedural
     exemplar folders (2304x3456 at 7 um, seeds 100 + i, with a specular albedo).
 
     ``quick`` (a smoke run of the plumbing, not the goals): a 256^2 crop of the scan across
-    several regions and 1024x1536 exemplars for the regions in it."""
+    several regions and 1024x1536 exemplars for the regions in it. ``size``: a crop of the scan
+    (the one across the most regions) for a ``size``^2 output at scale 4, with exemplars only for
+    the regions in it (full-size ones unless ``quick``)."""
     from services import scan
     from services.imageio import write_exr, write_mask_png
     from services.skin import generate_skin
 
     s = scan.load_lps_scan()
     disp, labels = s["displacement_um"], s["region_mask"]
-    ex_shape = (2304, 3456)
-    if quick:
+    ex_shape = (1024, 1536) if quick else (2304, 3456)
+    crop = size // 4 if size else (256 if quick else None)
+    if crop:
         from microgeo.demo import _crop_origin
 
-        y0, x0 = _crop_origin(labels, 256)
-        disp = np.ascontiguousarray(disp[y0 : y0 + 256, x0 : x0 + 256])
-        labels = np.ascontiguousarray(labels[y0 : y0 + 256, x0 : x0 + 256])
-        ex_shape = (1024, 1536)
+        y0, x0 = _crop_origin(labels, crop)
+        disp = np.ascontiguousarray(disp[y0 : y0 + crop, x0 : x0 + crop])
+        labels = np.ascontiguousarray(labels[y0 : y0 + crop, x0 : x0 + crop])
     present = {int(v) for v in np.unique(labels)}
     meso = write_exr(
         work_in / "meso.exr",
@@ -369,7 +403,7 @@ def _face_inputs(work_in: Path, quick: bool = False) -> tuple[Path, Path, dict[s
     mask = write_mask_png(work_in / "mask.png", labels)
     exemplars = {}
     for i, region in enumerate(FACE_REGIONS):
-        if quick and i + 1 not in present and not (region == "forehead" and 6 in present):
+        if crop and i + 1 not in present and not (region == "forehead" and 6 in present):
             continue
         ex = generate_skin(ex_shape, region=region, pixel_size_um=7.0, seed=100 + i)
         d = work_in / f"exemplar_{region}"
@@ -447,6 +481,10 @@ def run(args: argparse.Namespace) -> dict:
         res["device"] = f"none ({exc})"
     res["load_avg_start"] = list(os.getloadavg())
     parts = set(PARTS)
+    workers = getattr(args, "workers", None)
+    if workers:  # a cluster run: the face only, through the queue
+        args.full_face, args.queue = True, True
+        parts = set()
     if getattr(args, "only", None):
         parts = {p.strip() for p in args.only.split(",") if p.strip()}
         unknown = sorted(parts - set(PARTS))
@@ -468,8 +506,20 @@ def run(args: argparse.Namespace) -> dict:
         )
         out.mkdir(parents=True, exist_ok=True)
         key = "full_face_queue" if getattr(args, "queue", False) else "full_face"
+        if workers:
+            key = "full_face_cluster"
         try:
-            if getattr(args, "queue", False):
+            if workers:
+                from microgeo.bench._face_queue import run_face_cluster
+
+                res[key] = run_face_cluster(
+                    out,
+                    workers=workers,
+                    concurrency=int(getattr(args, "queue_concurrency", 1) or 1),
+                    size=getattr(args, "size", None),
+                    quick=quick,
+                )
+            elif getattr(args, "queue", False):
                 from microgeo.bench._face_queue import run_face_queue
 
                 res[key] = run_face_queue(
@@ -478,6 +528,7 @@ def run(args: argparse.Namespace) -> dict:
                     goal_s=FULL_FACE_GOAL_S,
                     goal_gib=FULL_FACE_GOAL_GIB,
                     quick=quick,
+                    size=getattr(args, "size", None),
                 )
             else:
                 res[key] = _full_face(out)
