@@ -24,9 +24,9 @@ from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from api.problems import Problem
-from microgeo.config import Settings
 from services.db.models import ApiToken, Artifact, CaptureSession, Job, Role, Upload
 from services.db.session import make_session
+from services.settings import Settings
 from services.storage import LocalStore, S3Store
 from services.tokens import authenticate
 

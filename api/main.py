@@ -35,8 +35,8 @@ from api.routers import (
 )
 from api.routers.health import VERSION
 from api.schemas import Manifest
-from microgeo.config import Settings, get_settings
 from services.db.session import migrate
+from services.settings import Settings, get_settings
 from services.storage import open_store
 
 API_PREFIX = "/v1"

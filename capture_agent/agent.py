@@ -19,9 +19,9 @@ from typing import Any, Self
 from capture_agent.config import AgentSettings
 from capture_agent.spool import SessionState, Spool, SpooledSession
 from capture_agent.uploader import PushReport, Uploader
+from services.progress import Progress
 
 log = logging.getLogger(__name__)
-Progress = Callable[[float, str], None]
 
 
 class Agent:

@@ -40,7 +40,7 @@ import datetime as _dt
 import json
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,8 +48,7 @@ from typing import Any
 import numpy as np
 
 from capture_agent import protocol as P
-
-Progress = Callable[[float, str], None]
+from services.progress import Progress
 
 LED_SPHERE_LEDS = 156
 MAX_EXPOSURE_FACTOR = 64.0
@@ -316,8 +315,8 @@ def build_manifest(*, client_session_id: str, subject: str, region: str, rig: An
 def run_sequence(dome: Any, camera: Any, shots: Sequence[Shot], layout: ChannelLayout, out_dir: Path,
                  *, pixel_size_um: float, progress: Progress | None = None) -> list[dict[str, Any]]:
     """Shoot every shot into ``out_dir``; returns the manifest's frame entries (with sha256)."""
+    from services.files import sha256_file
     from services.imageio import write_exr
-    from services.storage import sha256_file
 
     frames = []
     for k, shot in enumerate(shots):

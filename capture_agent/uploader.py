@@ -49,12 +49,12 @@ import httpx
 
 from capture_agent.config import AgentSettings
 from capture_agent.spool import FrameState, SessionState, Spool, SpooledFrame, SpooledSession
+from services.progress import Progress
 
 log = logging.getLogger(__name__)
 
 TUS_VERSION = "1.0.0"
 RETRY_STATUS = frozenset({423, 429, 500, 502, 503, 504})  # 423: a cut PATCH still holds the upload
-Progress = Callable[[float, str], None]
 
 
 class UploadError(Exception):

@@ -37,6 +37,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _configure_device() -> None:
+    """The process's OpenCL device from the settings (``MICROGEO_OPENCL_DEVICE``); a command's
+    own ``--device`` overrides it."""
+    from services import opencl
+    from services.settings import get_settings
+
+    opencl.configure(get_settings().opencl_device)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -44,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        _configure_device()
         rc = args.func(args)
     except KeyboardInterrupt:
         print("microgeo: interrupted", file=sys.stderr)

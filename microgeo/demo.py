@@ -26,7 +26,7 @@ from microgeo.bench._stack import Stack
 from microgeo.progress import cli_bar
 
 REGIONS = ("forehead", "temples", "nose", "cheeks", "chin")
-LABELS = {"forehead": 1, "temples": 2, "nose": 3, "cheeks": 4, "chin": 5, "upper_eyelids": 6}
+
 
 
 def _say(msg: str) -> None:

@@ -1,24 +1,11 @@
-"""Progress reporting for long work: a callback type shared by services, tasks and the CLI."""
+"""The CLI's progress bar, driven by a ``services.progress.Progress`` callback."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from contextlib import contextmanager
 from typing import Iterator
 
-# progress(fraction in [0, 1], message) -> None. Services accept ``progress=None``.
-Progress = Callable[[float, str], None]
-
-
-def noop(fraction: float, message: str = "") -> None:  # noqa: ARG001
-    return None
-
-
-def scaled(progress: Progress | None, start: float, stop: float) -> Progress:
-    """A callback mapping [0, 1] onto [start, stop] of ``progress``."""
-    if progress is None:
-        return noop
-    return lambda f, m="": progress(start + (stop - start) * min(max(f, 0.0), 1.0), m)
+from services.progress import Progress
 
 
 @contextmanager

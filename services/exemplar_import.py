@@ -140,10 +140,11 @@ def import_exemplar(
         raise InvalidInput("subject: must be 1 to 100 characters")
     info = check_folder(folder)
 
-    from microgeo.config import get_settings
     from services.db.models import Artifact, Exemplar, Subject
     from services.db.session import session_scope
-    from services.storage import key_for, open_store, sha256_file
+    from services.files import sha256_file
+    from services.settings import get_settings
+    from services.storage import key_for, open_store
 
     settings = settings or get_settings()
     store = open_store(settings.store_url, s3_endpoint_url=settings.s3_endpoint_url or None)

@@ -22,20 +22,12 @@ import re
 import unicodedata
 from typing import Any
 
+from services import regions
 from services.errors import InvalidInput
+from services.regions import REGIONS
 
 SCHEMA = "microgeo.capture/1"
 
-#: Region names (SPEC section 3), in mask label order: label i + 1 is REGIONS[i].
-REGIONS = ("forehead", "temples", "nose", "cheeks", "chin", "upper_eyelids")
-REGION_LABELS = {name: i + 1 for i, name in enumerate(REGIONS)}
-_REGION_ALIASES = {
-    "temple": "temples",
-    "cheek": "cheeks",
-    "upper_eyelid": "upper_eyelids",
-    "eyelid": "upper_eyelids",
-    "eyelids": "upper_eyelids",
-}
 
 RIG_KINDS = ("dome12", "led-sphere", "olat")
 GRADIENT_CONDITIONS = (
@@ -71,9 +63,8 @@ def normalize_region(name: Any) -> str:
     if not isinstance(name, str):
         # ValueError, not TypeError: callers treat every bad manifest value alike.
         raise ValueError(f"must be a string naming a region, got {type(name).__name__}")  # noqa: TRY004
-    key = name.strip().lower().replace("-", "_").replace(" ", "_")
-    key = _REGION_ALIASES.get(key, key)
-    if key not in REGION_LABELS:
+    key = regions.canonical(name)
+    if key is None:
         raise ValueError(f"{name!r} is not a known region (known: {', '.join(REGIONS)})")
     return key
 
@@ -109,7 +100,7 @@ def check_file_name(name: Any) -> str:
 def manifest_size_limit(settings: Any | None = None) -> int:
     """The largest ``session.json`` accepted, in bytes (``settings.max_manifest_bytes``)."""
     if settings is None:
-        from microgeo.config import get_settings
+        from services.settings import get_settings
 
         settings = get_settings()
     return int(settings.max_manifest_bytes)

@@ -38,11 +38,12 @@ from typing import Any
 
 import numpy as np
 
-from microgeo.progress import Progress, scaled
 from services import brdf, brdf_fit, motion, photometry
 from services.errors import InvalidInput
+from services.files import sha256_file
 from services.imageio import write_exr
 from services.manifest import INTRINSICS_KEYS
+from services.progress import Progress, scaled
 from services.session import Session, load_session, require
 
 REPORT_SCHEMA = "microgeo.exemplar-report/1"
@@ -653,7 +654,7 @@ def _measure(sess: Session, plan: dict, tmp: Path, timer: _Timer, progress: Prog
         "session": {"client_session_id": sess.manifest.get("client_session_id"),
                     "subject": sess.manifest.get("subject"), "rig": {"id": sess.rig_id, "kind": sess.rig_kind},
                     "mode": plan["mode"], "complements": plan["complements"], "frames": len(sess.frames),
-                    "session_json_sha256": _sha256_file(sess.root / "session.json")},
+                    "session_json_sha256": sha256_file(sess.root / "session.json")},
         "inputs_sha256": inputs,
         "pixel_size_um": px,
         "width": sess.width,
@@ -746,11 +747,6 @@ def integrate_displacement(sess: Session, normals: np.ndarray,
     return disp, {"model": "perspective", "intrinsics": dict(sess.intrinsics), "K": K.tolist(),
                   "working_distance_um": z0, "pixel_size_um": sess.pixel_size_um, "view": list(sess.view)}
 
-
-def _sha256_file(path: Path) -> str:
-    from services.storage import sha256_file
-
-    return sha256_file(path)
 
 
 def _write_previews(folder: Path, maps: dict[str, tuple[np.ndarray, str, str | None]]) -> None:

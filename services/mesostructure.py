@@ -17,11 +17,7 @@ import math
 import cv2
 import numpy as np
 
-__all__ = ["REGION_LABELS", "generate_face_mesostructure"]
-
-REGION_LABELS: dict[str, int] = {
-    "forehead": 1, "temples": 2, "nose": 3, "cheeks": 4, "chin": 5, "upper_eyelids": 6,
-}
+__all__ = ["generate_face_mesostructure"]
 
 # Large pores visible at scan resolution: (pores per mm^2, diameter range um, depth range um).
 _PORES = {1: (0.35, (150, 260), (12, 25)), 2: (0.12, (130, 200), (8, 15)),

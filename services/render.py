@@ -61,7 +61,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from microgeo.progress import Progress, noop
 from services.brdf import (
     DEFAULT_LOBES,
     fresnel_dielectric,
@@ -69,6 +68,7 @@ from services.brdf import (
     shadowing_masking,
     validate_lobes,
 )
+from services.progress import Progress, noop
 
 __all__ = [
     "DEFAULT_DIFFUSE_ALBEDO",
@@ -652,7 +652,7 @@ _cl_programs: dict[int, Any] = {}
 
 
 def opencl_available() -> bool:
-    """True where the OpenCL device of ``services.synthesis.cl`` can be opened."""
+    """True where the OpenCL device of ``services.opencl`` can be opened."""
     try:
         _cl_program()
         return True
@@ -662,7 +662,7 @@ def opencl_available() -> bool:
 
 def _cl_program(config: tuple[tuple[str, int], ...] = ()):
     """(context, queue, kernel) for one configuration, built once per context."""
-    from services.synthesis.cl import get_context  # the one place that picks the device
+    from services.opencl import get_context  # the one place that picks the device
 
     ctx, queue, _ = get_context()
     key = (id(ctx), config)

@@ -37,7 +37,6 @@ References
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -50,6 +49,8 @@ import cv2
 import numpy as np
 
 from services.errors import ImageFileError, InvalidInput
+from services.files import sha256_file
+from services.regions import LABEL_REGIONS
 
 __all__ = [
     "ATTRIBUTION",
@@ -59,7 +60,6 @@ __all__ = [
     "DISPLACEMENT_FILE",
     "MESH_FILE",
     "NORMAL_FILE",
-    "REGION_LABELS",
     "TEXTURE_SIZE",
     "calibrate_height_scale_um",
     "load_lps_displacement",
@@ -78,7 +78,6 @@ ATTRIBUTION = (
     "work at triplegangers.com. Modified by microgeo (scaled, resampled, region mask, "
     "synthesized microstructure)."
 )
-REGION_LABELS = {1: "forehead", 2: "temples", 3: "nose", 4: "cheeks", 5: "chin", 6: "upper_eyelids"}
 
 SCAN_DIRNAME = "lee-perry-smith"
 DISPLACEMENT_FILE = "Infinite-Level_02_Disp_NoSmoothUV-4096.jpg"
@@ -139,14 +138,6 @@ def require_lps_data_dir(data_dir: str | os.PathLike | None = None) -> Path:
     return d
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 # --------------------------------------------------------------------------------------------
 # Region mask
 
@@ -159,7 +150,7 @@ def _load_regions(path: str) -> dict[int, dict[str, Any]]:
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InvalidInput(f"{path}: not a region polygon file ({exc})") from None
     for label, reg in regions.items():
-        if label not in REGION_LABELS:
+        if label not in LABEL_REGIONS:
             raise InvalidInput(f"{path}: unknown region label {label}")
         for poly in reg["polygons"]:
             a = np.asarray(poly, dtype=np.float64)
@@ -545,7 +536,7 @@ def mesh_texel_pitch_um(
                 continue
             a3 = float((area3 * f).sum())
             regions[label] = {
-                "name": REGION_LABELS.get(label, str(label)),
+                "name": LABEL_REGIONS.get(label, str(label)),
                 "pixel_size_um": math.sqrt(a3 / a_t) * cm_per_unit * 1e4,
                 "anisotropy": float((lx * area_t * f).sum() / (ly * area_t * f).sum()),
                 "area_cm2": a3 * cm_per_unit**2,
@@ -682,7 +673,7 @@ def calibrate_height_scale_um(
     for lab in labels:
         s = (mask == lab) & has
         if s.any():
-            by_region[REGION_LABELS[lab]] = fit(s)[0]
+            by_region[LABEL_REGIONS[lab]] = fit(s)[0]
     return {
         "height_scale_um": k,
         "height_scale_um_x": kx,
@@ -737,13 +728,13 @@ def load_lps_scan(
         else float(height_scale_um)
     )
     disp = load_lps_displacement(height_scale_um=hs, path=d / DISPLACEMENT_FILE)
-    files = {name: _sha256(d / name) for name in (DISPLACEMENT_FILE, MESH_FILE)}
+    files = {name: sha256_file(d / name) for name in (DISPLACEMENT_FILE, MESH_FILE)}
     source = "lee-perry-smith: " + ", ".join(f"{k} sha256:{v}" for k, v in files.items())
     return {
         "displacement_um": disp,
         "pixel_size_um": float(pitch["pixel_size_um"]),
         "region_mask": mask,
-        "region_labels": dict(REGION_LABELS),
+        "region_labels": dict(LABEL_REGIONS),
         "height_scale_um": hs,
         "pitch": pitch,
         "attribution": ATTRIBUTION,

@@ -35,9 +35,9 @@ from typing import Any
 import numpy as np
 
 from services.errors import ImageFileError, InvalidInput
+from services.files import sha256_file
 from services.imageio import read_image
 from services.manifest import INTRINSICS_KEYS
-from services.storage import sha256_file
 
 SCHEMA = "microgeo.capture/1"
 RIG_KINDS = ("dome12", "led-sphere", "olat")

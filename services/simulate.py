@@ -60,9 +60,9 @@ import cv2
 import numpy as np
 
 from services import brdf
+from services.files import atomic_write_text, sha256_file
 from services.imageio import write_exr
 from services.rigs import Light, Rig, condition_weights, load_rig
-from services.storage import sha256_file
 
 __all__ = [
     "DEFAULT_LOBES",
@@ -1003,7 +1003,4 @@ def _json_text(data: Any) -> str:
 
 
 def _write_json(path: Path, data: Any) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(_json_text(data), encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, _json_text(data))

@@ -24,17 +24,7 @@ from typing import BinaryIO, Protocol
 from urllib.parse import urlparse
 
 from services.errors import MicrogeoError, NotFound, TransientError
-
-CHUNK = 1 << 20
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(CHUNK), b""):
-            h.update(block)
-    return h.hexdigest()
+from services.files import CHUNK, sha256_file
 
 
 def content_type(path: str | os.PathLike) -> str:
@@ -43,24 +33,6 @@ def content_type(path: str | os.PathLike) -> str:
     if path.suffix.lower() == ".exr":
         return "image/x-exr"
     return mimetypes.guess_type(path.name)[0] or "application/octet-stream"
-
-
-def atomic_savez(path: str | os.PathLike, **arrays) -> Path:
-    """``numpy.savez`` to a temporary file beside ``path``, then rename: complete or absent."""
-    import numpy as np
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 def key_for(digest: str) -> str:

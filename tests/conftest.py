@@ -76,8 +76,8 @@ def pytest_configure(config):
 
 @pytest.fixture
 def workspace(request, tmp_path, monkeypatch):
-    from microgeo.config import get_settings, reset_settings
     from services.db.session import dispose_all, migrate
+    from services.settings import get_settings, reset_settings
 
     backend = getattr(request, "param", "sqlite")
     home = tmp_path / "home"

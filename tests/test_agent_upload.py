@@ -166,7 +166,8 @@ def assert_exactly_once(workspace, url: str, token: str, server_id: str, folder:
 
     from services.db.models import Frame, Upload, UploadState
     from services.db.session import session_scope
-    from services.storage import key_for, sha256_file
+    from services.files import sha256_file
+    from services.storage import key_for
 
     manifest = json.loads((folder / "session.json").read_text())
     doc = httpx.get(f"{url}/v1/sessions/{server_id}", headers={"Authorization": f"Bearer {token}"}).json()

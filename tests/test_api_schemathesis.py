@@ -37,7 +37,7 @@ _PROXY = _CurrentApp()
 
 def _document() -> dict:
     from api.main import create_app
-    from microgeo.config import Settings
+    from services.settings import Settings
 
     with tempfile.TemporaryDirectory() as home:
         return create_app(Settings(home=home, database_url="sqlite://")).openapi()

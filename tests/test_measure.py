@@ -14,9 +14,9 @@ import pytest
 from services import brdf, motion
 from services import photometry as P
 from services.errors import InvalidInput
+from services.files import sha256_file
 from services.imageio import read_image, write_exr
 from services.session import load_session
-from services.storage import sha256_file
 
 simulate = pytest.importorskip("services.simulate")
 skin = pytest.importorskip("services.skin")

@@ -117,7 +117,7 @@ def test_cancel_queued_job_never_runs(workspace, tmp_path):
 
 
 def test_redis_broker_runs_jobs_and_survives_killed_child(workspace, redis_url, monkeypatch, tmp_path):
-    from microgeo.config import reset_settings, get_settings
+    from services.settings import get_settings, reset_settings
 
     monkeypatch.setenv("MICROGEO_BROKER_URL", redis_url)
     reset_settings()

@@ -47,7 +47,7 @@ def test_region_mask_has_every_label_with_plausible_areas(size):
         6: (0.001, 0.006),
     }
     for label, (lo, hi) in expect.items():
-        assert lo < frac[label] < hi, (S.REGION_LABELS[label], frac[label])
+        assert lo < frac[label] < hi, (S.LABEL_REGIONS[label], frac[label])
     assert frac[0] > 0.8
 
 
@@ -75,9 +75,9 @@ def test_region_mask_rejects_bad_shape():
 
 def test_region_polygons_file_is_normalized():
     doc = json.loads((Path(S.__file__).parent / "data" / "lps_regions.json").read_text())
-    assert {int(k) for k in doc["regions"]} == set(S.REGION_LABELS)
+    assert {int(k) for k in doc["regions"]} == set(S.LABEL_REGIONS)
     for k, reg in doc["regions"].items():
-        assert reg["name"] == S.REGION_LABELS[int(k)]
+        assert reg["name"] == S.LABEL_REGIONS[int(k)]
         for poly in reg["polygons"]:
             a = np.asarray(poly)
             assert a.shape[1] == 2 and a.shape[0] >= 3 and 0 <= a.min() and a.max() <= 1

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from services import brdf
+from services.files import sha256_file
 from services.imageio import read_image
 from services.rigs import Rig, condition_weights, dome12_directions, load_rig, rig_from_dict
 from services.simulate import (
@@ -22,7 +23,6 @@ from services.simulate import (
     simulate_session,
 )
 from services.skin import generate_skin
-from services.storage import sha256_file
 
 FLAT = np.zeros((24, 24), np.float32)
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.mesostructure import REGION_LABELS, generate_face_mesostructure
+from services.mesostructure import generate_face_mesostructure
+from services.regions import REGION_LABELS
 from services.skin import REGION_PARAMS, SkinParams, canonical_region, generate_skin
 
 REGIONS = tuple(REGION_PARAMS)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from services import opencl
 from services.skin import generate_skin
 from services.synthesis import analogies as an
 from services.synthesis import cl, pyramid
@@ -16,11 +17,11 @@ pytestmark = pytest.mark.opencl
 
 @pytest.fixture(scope="module", autouse=True)
 def device():
-    if not cl.available():
+    if not opencl.available():
         pytest.skip(
-            f"no OpenCL device: {cl.describe()} (install pyopencl[pocl] for the CPU device)"
+            f"no OpenCL device: {opencl.describe()} (install pyopencl[pocl] for the CPU device)"
         )
-    return cl.describe()
+    return opencl.describe()
 
 
 @pytest.fixture(scope="module")
@@ -94,10 +95,19 @@ def test_kernel_result_does_not_depend_on_work_group_shape(data, pyramids, local
     np.testing.assert_array_equal(base.coords(), other.coords())
 
 
-def test_device_spec_from_environment(monkeypatch):
+def test_device_spec_from_settings(monkeypatch):
+    """The environment reaches the device choice through the settings and the entry point's
+    ``configure``; the science reads no environment."""
+    from services.settings import Settings
+
     monkeypatch.setenv("MICROGEO_OPENCL_DEVICE", "pocl:0")
-    assert cl.device_spec() == "pocl:0"
+    before = opencl.device_spec()
+    try:
+        opencl.configure(Settings().opencl_device)
+        assert opencl.device_spec() == "pocl:0"
+    finally:
+        opencl.configure(before)
     with pytest.raises(RuntimeError, match="not found"):
-        cl._pick("no-such-platform:3")
-    platform, device = cl._pick("")  # the default: first GPU, else the first device
+        opencl._pick("no-such-platform:3")
+    platform, device = opencl._pick("")  # the default: first GPU, else the first device
     assert device is not None and platform is not None

@@ -12,7 +12,7 @@ from __future__ import annotations
 from celery import Celery
 from kombu import Queue
 
-from microgeo.config import Settings, get_settings
+from services.settings import Settings, get_settings
 
 QUEUES = ("measure", "synthesis", "render")
 TASK_QUEUE = {

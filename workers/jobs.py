@@ -6,10 +6,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-from microgeo.progress import scaled
 from services.db.models import Artifact, CaptureSession, Exemplar, SessionState
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
+from services.progress import scaled
 from workers.artifacts import fetch, store_folder
 from workers.runtime import JobContext
 

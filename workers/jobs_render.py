@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from microgeo.progress import scaled
 from services.db.models import Artifact, Exemplar, Job
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
+from services.progress import scaled
 from workers.artifacts import fetch, store_folder
 from workers.runtime import JobContext
 
@@ -35,7 +35,8 @@ def _job_outputs(ctx: JobContext, job_id: str, dest: Path) -> Path:
 def _synthesis_context(ctx: JobContext, job_id: str, dest: Path) -> dict[str, Any]:
     """The scan's mesostructure, mask and per-region lobes of a synthesis job, for the strips."""
     from services import imageio
-    from workers.jobs_synthesis import LABELS, _scan_files
+    from services.regions import REGION_LABELS
+    from workers.jobs_synthesis import _scan_files
 
     with session_scope(ctx.db_url) as db:
         job = db.get(Job, job_id)
@@ -43,8 +44,8 @@ def _synthesis_context(ctx: JobContext, job_id: str, dest: Path) -> dict[str, An
         brdfs = {}
         for region, ex_id in (params.get("exemplars") or {}).items():
             ex = db.get(Exemplar, ex_id)
-            if ex is not None and ex.brdf and region in LABELS:
-                brdfs[LABELS[region]] = ex.brdf
+            if ex is not None and ex.brdf and region in REGION_LABELS:
+                brdfs[REGION_LABELS[region]] = ex.brdf
     if not params.get("scan_id"):
         return {}
     files = _scan_files(ctx, params["scan_id"], dest)

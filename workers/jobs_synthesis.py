@@ -15,13 +15,14 @@ only: ``root_job_id`` and ``tile_index``.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from microgeo.progress import scaled
 from services.db.models import Artifact, FaceScan, Job, JobState
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
+from services.progress import scaled
 from workers.artifacts import delete_artifacts, delete_objects, fetch, store_file, store_folder
 from workers.runtime import (
     FanOut,
@@ -32,7 +33,6 @@ from workers.runtime import (
     spawn_children,
 )
 
-LABELS = {"forehead": 1, "temples": 2, "nose": 3, "cheeks": 4, "chin": 5, "upper_eyelids": 6}
 TILES = FanOut(child_kind="synthesis_tile", key="tile_index", then_kind="synthesis_stitch")
 PLAN_PREFIX = "plan/"
 _PLAN_PROGRESS = 0.3  # the parent's progress when its tiles are queued; tiles take it to 0.95
@@ -104,10 +104,14 @@ def _fetch_plan(ctx: JobContext, root: str, files) -> tuple[Path, float]:
     missing = [n for n in files(plan) if not (plan_dir / n).exists()]
     if missing:
         keys = keys or _plan_keys(ctx, root)
-        for name in missing:
-            if name not in keys:
-                raise InvalidInput(f"synthesis {root}: the stored plan has no {name}")
-            fetch(ctx.store, keys[name], plan_dir / name)
+        absent = [n for n in missing if n not in keys]
+        if absent:
+            raise InvalidInput(f"synthesis {root}: the stored plan has no {absent[0]}")
+        store = ctx.store
+        # In parallel: a tile's first fetch is a few objects of very different sizes (the scan,
+        # an exemplar pyramid, a coarse solution), and object stores serve requests concurrently.
+        with ThreadPoolExecutor(max_workers=min(8, len(missing))) as pool:
+            list(pool.map(lambda name: fetch(store, keys[name], plan_dir / name), missing))
     return plan_dir, (time.perf_counter() - t0) if (missing or keys) else 0.0
 
 

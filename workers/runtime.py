@@ -30,10 +30,10 @@ from typing import Any
 
 from sqlalchemy import select
 
-from microgeo.config import Settings, get_settings
 from services.db.models import Job, JobState
 from services.db.session import session_scope
 from services.errors import InvalidInput, JobCancelled, NotFound
+from services.settings import Settings, get_settings
 from services.storage import open_store
 
 HEARTBEAT_S = 5.0

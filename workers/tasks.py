@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import time
 
+from services import opencl
 from services.errors import TransientError
+from services.settings import get_settings
 from workers import jobs
 from workers.app import app
 from workers.runtime import JobContext, run_job
+
+opencl.configure(get_settings().opencl_device)  # the worker's device, from its settings
 
 _COMMON = dict(
     bind=True,

@@ -14,9 +14,9 @@ import time
 
 import httpx
 
-from microgeo.config import Settings
 from services.db.models import Job, Webhook
 from services.db.session import session_scope
+from services.settings import Settings
 
 
 def job_summary(job: Job) -> dict:

@@ -68,10 +68,11 @@ from starlette.requests import ClientDisconnect
 
 from api.deps import DB, CaptureToken, IdPath, SettingsDep, Store, UploadForToken
 from api.problems import Problem, problems
-from microgeo.config import Settings
 from services.db.models import CaptureSession, Frame, Role, SessionState, Upload, UploadState
+from services.files import sha256_file
 from services.manifest import check_file_name
-from services.storage import LocalStore, sha256_file
+from services.settings import Settings
+from services.storage import LocalStore
 
 log = logging.getLogger(__name__)
 

@@ -287,12 +287,12 @@ def _procedural(quick: bool) -> dict:
 
 
 def _backends() -> dict:
+    from services import opencl
     from services.skin import generate_skin
-    from services.synthesis import cl
     from services.synthesis.analogies import SynthesisParams, prepare_exemplar, synthesize
 
-    if not cl.available():
-        return {"skipped": f"no OpenCL device ({cl.describe()})"}
+    if not opencl.available():
+        return {"skipped": f"no OpenCL device ({opencl.describe()})"}
     ex = generate_skin((640, 896), region="nose", pixel_size_um=7.0, seed=5)
     b = _scan_band(64, 60.0, seed=6, region="nose")
     pyr = prepare_exemplar(ex, 7.0, b_pitch_um=60.0, params=SynthesisParams())
@@ -303,7 +303,7 @@ def _backends() -> dict:
     c = synthesize(b, 60.0, pyr, backend="opencl")
     tc = time.perf_counter() - t
     return {
-        "device": cl.describe(),
+        "device": opencl.describe(),
         "output_px": list(a.displacement.shape),
         "numpy_s": tn,
         "opencl_s": tc,
@@ -474,9 +474,9 @@ def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     res: dict = {"quick": quick}
     try:
-        from services.synthesis import cl
+        from services import opencl
 
-        res["device"] = cl.describe()
+        res["device"] = opencl.describe()
     except Exception as exc:  # noqa: BLE001
         res["device"] = f"none ({exc})"
     res["load_avg_start"] = list(os.getloadavg())

@@ -34,8 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _init_db():
-    from microgeo.config import get_settings
     from services.db.session import migrate as _migrate
+    from services.settings import get_settings
 
     settings = get_settings()
     settings.home.mkdir(parents=True, exist_ok=True)
@@ -81,7 +81,7 @@ def _reaper(interval_s: float) -> None:
     remove this machine's cached inputs of root jobs that have ended (also on idle machines)."""
     import time
 
-    from microgeo.config import get_settings
+    from services.settings import get_settings
     from workers.runtime import requeue_stale, sweep_caches
 
     while True:

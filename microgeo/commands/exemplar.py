@@ -43,10 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def import_cmd(args: argparse.Namespace) -> int:
     from microgeo.cli import CliError
-    from microgeo.config import get_settings
     from services.db.session import migrate
     from services.errors import InvalidInput
     from services.exemplar_import import import_exemplar
+    from services.settings import get_settings
 
     settings = get_settings()
     settings.home.mkdir(parents=True, exist_ok=True)

@@ -29,14 +29,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _sha256(path: Path) -> str:
-    from services.storage import sha256_file
-
-    return sha256_file(path)
-
 
 def run(args: argparse.Namespace) -> int:
     from microgeo.progress import cli_bar
+    from services.files import sha256_file
     from services.integrate import integrate_file
 
     normals, out = Path(args.normals), Path(args.out)
@@ -46,9 +42,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.mask}: no such file")
     if out.resolve() == normals.resolve():
         raise ValueError("--out must not be the input file")
-    inputs = [f"normals={normals.name} sha256={_sha256(normals)}"]
+    inputs = [f"normals={normals.name} sha256={sha256_file(normals)}"]
     if args.mask:
-        inputs.append(f"mask={Path(args.mask).name} sha256={_sha256(Path(args.mask))}")
+        inputs.append(f"mask={Path(args.mask).name} sha256={sha256_file(Path(args.mask))}")
     source = "microgeo integrate; " + "; ".join(inputs)
     with cli_bar("integrate", disable=args.quiet) as bar:
         integrate_file(normals, out, mask=args.mask, progress=bar, tile=args.tile, source=source)

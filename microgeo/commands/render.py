@@ -63,15 +63,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _sha256(path: Path) -> str:
-    from services.storage import sha256_file
-
-    return sha256_file(path)
-
 
 def run(args: argparse.Namespace) -> int:
     from services.brdf import load_brdf
     from services.exr_tiles import image_info
+    from services.files import sha256_file
     from services.imageio import write_exr
     from services.render import DEFAULT_DIFFUSE_SIGMA_PX, DEFAULT_LIGHT, render_downsampled
 
@@ -105,8 +101,8 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - t0
     source = json.dumps({
         "command": "microgeo render",
-        "inputs": {k: {"path": str(v), "sha256": _sha256(Path(v))} for k, v in inputs.items() if v},
-        "brdf": {"path": str(args.brdf), "sha256": _sha256(Path(args.brdf))},
+        "inputs": {k: {"path": str(v), "sha256": sha256_file(Path(v))} for k, v in inputs.items() if v},
+        "brdf": {"path": str(args.brdf), "sha256": sha256_file(Path(args.brdf))},
     }, sort_keys=True)
     extra = {"microgeo:brdf": json.dumps({"lobes": brdf["lobes"], "eta": brdf["eta"]}),
              "microgeo:polarization": args.polarization, "microgeo:downsample": int(args.downsample),

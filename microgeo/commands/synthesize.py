@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
 
@@ -88,7 +87,9 @@ def run(args: argparse.Namespace) -> int:
         if args.device.lower() == "numpy":
             backend = "numpy"
         else:
-            os.environ["MICROGEO_OPENCL_DEVICE"] = args.device
+            from services import opencl
+
+            opencl.configure(args.device)
             backend = "opencl"
     exemplars: dict[str, str] = {}
     for region, path in args.exemplar:
@@ -113,10 +114,10 @@ def run(args: argparse.Namespace) -> int:
         specular_albedo=args.specular_albedo,
     )
     if backend == "opencl":
-        from services.synthesis import cl
+        from services import opencl
 
-        if not cl.available():
-            raise CliError(f"OpenCL device {args.device!r}: {cl.describe()}")
+        if not opencl.available():
+            raise CliError(f"OpenCL device {args.device!r}: {opencl.describe()}")
     with cli_bar("synthesize", disable=args.quiet) as bar:
         rep = synthesize_face(
             args.meso,

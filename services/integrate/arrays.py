@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from microgeo.progress import Progress
 from services.integrate.checks import (
     _check_mask,
     _check_pitch,
@@ -15,6 +14,7 @@ from services.integrate.checks import (
 from services.integrate.driver import _run
 from services.integrate.perspective import _check_intrinsics
 from services.integrate.sources import _GradientSource, _NormalSource
+from services.progress import Progress
 
 
 def integrate_normals(

@@ -25,11 +25,11 @@ from scipy import ndimage
 # The rectangle solve is looked up on the package at call time, so that patching
 # ``services.integrate._solve_rect`` (the dtype test does) reaches every call.
 import services.integrate as _pkg  # partially initialised at import: used at call time only
-from microgeo.progress import Progress, scaled
 from services.integrate.parallel import _ordered_map
 from services.integrate.solvers import _fix_components, _solve_masked
 from services.integrate.sources import _Source
 from services.integrate.steps import _edges, _steps_along_x, _steps_along_y
+from services.progress import Progress, scaled
 
 _STRIP_PIXELS = 1 << 22  # pixels per strip of the coarse pass
 

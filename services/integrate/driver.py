@@ -21,7 +21,6 @@ import numpy as np
 # The rectangle solve is looked up on the package at call time, so that patching
 # ``services.integrate._solve_rect`` (the dtype test does) reaches every call.
 import services.integrate as _pkg  # partially initialised at import: used at call time only
-from microgeo.progress import Progress, noop, scaled
 from services.integrate.coarse import _coarse_solve
 from services.integrate.parallel import _THREADS, _ordered_map
 from services.integrate.plan import _plan
@@ -29,6 +28,7 @@ from services.integrate.solvers import _fix_components, _solve_masked
 from services.integrate.sources import _Source
 from services.integrate.steps import _edges
 from services.integrate.windows import _apply_ramp, _ramp, _window
+from services.progress import Progress, noop, scaled
 
 
 def _run(src: _Source, sink, tile: int, progress: Progress | None) -> None:

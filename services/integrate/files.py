@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from microgeo.progress import Progress
 from services.integrate.checks import _check_mask, _check_pitch, _check_shape2, _check_tile
 from services.integrate.driver import _run
 from services.integrate.perspective import _check_intrinsics
 from services.integrate.sources import _NormalSource
+from services.progress import Progress
 
 
 def _read_mask_file(path, shape) -> np.ndarray:

@@ -323,9 +323,9 @@ def resolve_backend(backend: str) -> str:
     if backend not in ("auto", "numpy", "opencl"):
         raise ValueError(f"backend must be auto, numpy or opencl, got {backend!r}")
     if backend == "auto":
-        from services.synthesis import cl
+        from services import opencl
 
-        return "opencl" if cl.available() else "numpy"
+        return "opencl" if opencl.available() else "numpy"
     return backend
 
 

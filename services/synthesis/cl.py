@@ -1,11 +1,7 @@
-"""The OpenCL path of synthesis: device choice, program cache, and the level solver.
+"""The OpenCL path of synthesis: program cache and the level solver.
 
-One place chooses the platform and device: ``MICROGEO_OPENCL_DEVICE`` (or the setting
-``opencl_device``), as ``"<platform>:<index>"`` where ``<platform>`` is matched against the
-platform's name and vendor (``pocl:0``, ``nvidia:0``, ``intel:1``), or ``gpu`` / ``cpu`` for
-the first device of that type; empty: the first GPU, else the first CPU device. The choice is
-logged once per process. Kernels live in ``kernels/*.cl`` and are built once per context and
-set of compile-time constants.
+The device is the process's one choice (``services.opencl``). Kernels live in ``kernels/*.cl``
+and are built once per context and set of compile-time constants.
 
 The kernels run exactly the algorithm of ``analogies.NumpySolver`` (same candidates, same
 order, same hash-based random numbers); only floating-point summation order differs.
@@ -14,120 +10,25 @@ order, same hash-based random numbers); only floating-point summation order diff
 from __future__ import annotations
 
 import logging
-import os
 import threading
 from pathlib import Path
 
 import numpy as np
 
+from services.opencl import get_context
+
 log = logging.getLogger(__name__)
 
 __all__ = [
     "ClSolver",
-    "available",
-    "describe",
-    "device_spec",
-    "get_context",
     "project_target",
     "render_band",
 ]
 
 _KERNELS = Path(__file__).with_name("kernels")
 _lock = threading.Lock()
-_state: dict = {}
 _programs: dict = {}
 _exemplar_buffers: dict = {}
-
-
-def device_spec() -> str:
-    """The requested device: env ``MICROGEO_OPENCL_DEVICE``, else the setting, else ``""``."""
-    spec = os.environ.get("MICROGEO_OPENCL_DEVICE")
-    if spec is None:
-        try:
-            from microgeo.config import get_settings
-
-            spec = get_settings().opencl_device
-        except Exception:  # noqa: BLE001 - settings are optional for the science
-            spec = ""
-    return (spec or "").strip()
-
-
-def _pick(spec: str):
-    import pyopencl as cl
-
-    try:
-        platforms = cl.get_platforms()
-    except cl.Error as exc:  # no ICD loader / no platform
-        raise RuntimeError(f"no OpenCL platform ({exc})") from exc
-    devices = []
-    for p in platforms:
-        try:
-            for d in p.get_devices():
-                devices.append((p, d))
-        except cl.Error:
-            continue
-    if not devices:
-        raise RuntimeError("no OpenCL device")
-    s = spec.lower()
-    if s in ("gpu", "cpu"):
-        want = cl.device_type.GPU if s == "gpu" else cl.device_type.CPU
-        found = [pd for pd in devices if pd[1].type & want]
-        if not found:
-            raise RuntimeError(f"no OpenCL {s.upper()} device (asked by {spec!r})")
-        return found[0]
-    if s:
-        name, _, idx = s.partition(":")
-        idx = int(idx) if idx.strip() else 0
-        found = [
-            pd
-            for pd in devices
-            if name in pd[0].name.lower()
-            or name in pd[0].vendor.lower()
-            or (name == "pocl" and "portable computing" in pd[0].name.lower())
-        ]
-        if len(found) <= idx:
-            names = ", ".join(f"{p.name}: {d.name}" for p, d in devices)
-            raise RuntimeError(f"OpenCL device {spec!r} not found (have: {names})")
-        return found[idx]
-    gpus = [pd for pd in devices if pd[1].type & cl.device_type.GPU]
-    return gpus[0] if gpus else devices[0]
-
-
-def get_context():
-    """The process's (context, queue, device), chosen once and logged."""
-    with _lock:
-        if "ctx" not in _state:
-            import pyopencl as cl
-
-            spec = device_spec()
-            platform, device = _pick(spec)
-            ctx = cl.Context([device])
-            queue = cl.CommandQueue(ctx)
-            _state.update(
-                ctx=ctx, queue=queue, device=device, desc=f"{platform.name} / {device.name.strip()}"
-            )
-            log.info(
-                "synthesis OpenCL device: %s (requested %r)", _state["desc"], spec or "default"
-            )
-        return _state["ctx"], _state["queue"], _state["device"]
-
-
-def describe() -> str:
-    """The chosen device in words, or why there is none."""
-    try:
-        get_context()
-        return _state["desc"]
-    except Exception as exc:  # noqa: BLE001
-        return f"none ({exc})"
-
-
-def available() -> bool:
-    """True where an OpenCL device can be opened."""
-    try:
-        get_context()
-        return True
-    except Exception:  # noqa: BLE001
-        return False
 
 
 def kernel(name: str, entry: str, defines: dict[str, int]):

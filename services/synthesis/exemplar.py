@@ -327,7 +327,7 @@ def save_pyramid(pyr: ExemplarPyramid, path: str | os.PathLike) -> Path:
         ],
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    from services.storage import atomic_savez
+    from services.files import atomic_savez
 
     return atomic_savez(path, **arrays)
 

@@ -36,6 +36,8 @@ from typing import Any
 import numpy as np
 
 from services.errors import ImageFileError, InvalidInput
+from services.files import atomic_write_json, sha256_file
+from services.regions import EXEMPLAR_FALLBACK, LABEL_REGIONS, region_name
 from services.synthesis import tiles as _tiles
 from services.synthesis.analogies import (
     BAND_SIGMAS_PX,
@@ -53,7 +55,6 @@ from services.synthesis.pyramid import gaussian_lowpass, resample, sigma_for_cut
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "REGION_LABELS",
     "ExemplarSource",
     "FaceInputs",
     "finish_face",
@@ -65,31 +66,9 @@ __all__ = [
     "validate_inputs",
 ]
 
-REGION_LABELS = {1: "forehead", 2: "temples", 3: "nose", 4: "cheeks", 5: "chin", 6: "upper_eyelids"}
-_ALIASES = {
-    "temple": "temples",
-    "cheek": "cheeks",
-    "eyelid": "upper_eyelids",
-    "eyelids": "upper_eyelids",
-    "upper_eyelid": "upper_eyelids",
-    "upper-eyelids": "upper_eyelids",
-    "upper eyelids": "upper_eyelids",
-}
-_FALLBACK = {"upper_eyelids": "forehead"}
 # Plausible pitches: a facial scan's texture (um/px) and a measured skin patch.
 SCAN_PITCH_RANGE_UM = (5.0, 2000.0)
 EXEMPLAR_PITCH_RANGE_UM = (0.5, 100.0)
-
-
-def region_name(name: str) -> str:
-    """The canonical region name (``temples``, ``upper_eyelids``...) or ``InvalidInput``."""
-    key = str(name).strip().lower()
-    key = _ALIASES.get(key, key)
-    if key not in REGION_LABELS.values():
-        raise InvalidInput(
-            f"unknown region {name!r}: expected one of {', '.join(REGION_LABELS.values())}"
-        )
-    return key
 
 
 @dataclass
@@ -269,7 +248,7 @@ def validate_inputs(
             f"mask is {m.shape[1]}x{m.shape[0]} but the scan is {arr.shape[1]}x{arr.shape[0]}"
         )
     labels = set(int(v) for v in np.unique(m)) - {0}
-    unknown = sorted(v for v in labels if v not in REGION_LABELS)
+    unknown = sorted(v for v in labels if v not in LABEL_REGIONS)
     if unknown:
         raise InvalidInput(f"mask has unknown labels {unknown} (expected 0..6, SPEC section 3)")
     if not labels:
@@ -282,11 +261,11 @@ def validate_inputs(
         srcs[key] = path if isinstance(path, ExemplarSource) else resolve_exemplar(path)
     used: dict[int, str] = {}
     for lab in sorted(labels):
-        name = REGION_LABELS[lab]
+        name = LABEL_REGIONS[lab]
         if name in srcs:
             used[lab] = name
-        elif _FALLBACK.get(name) in srcs:
-            used[lab] = _FALLBACK[name]
+        elif EXEMPLAR_FALLBACK.get(name) in srcs:
+            used[lab] = EXEMPLAR_FALLBACK[name]
         else:
             raise InvalidInput(
                 f"the mask has region {lab} ({name}) but no exemplar was given for it"
@@ -352,7 +331,7 @@ def _components(mask: np.ndarray, labels: dict[int, str], feather_px: float) -> 
             comps.append(
                 {
                     "label": lab,
-                    "region": REGION_LABELS[lab],
+                    "region": LABEL_REGIONS[lab],
                     "exemplar": labels[lab],
                     "b_box": box,
                     "area_px": area,
@@ -418,7 +397,7 @@ def plan_face(
             "specular_albedo": str(src.specular_albedo) if src.specular_albedo else None,
             "pitch_um": src.pitch_um,
             "shape": list(src.shape),
-            "sha256": _sha256(src.displacement),
+            "sha256": sha256_file(src.displacement),
             "hp_std_um": pyr.hp_std,
             "subband_std_um": [float(v) for v in exemplar_subband_std(pyr)],
             "mean_albedo": None if alb is None else float(np.mean(alb)),
@@ -466,7 +445,7 @@ def plan_face(
         "meso_shape": list(inputs.meso.shape),
         "meso_pitch_um": pb,
         "meso_source": inputs.meso_source,
-        "meso_sha256": _sha256(inputs.meso_source) if inputs.meso_source else None,
+        "meso_sha256": sha256_file(inputs.meso_source) if inputs.meso_source else None,
         "params": dataclasses.asdict(prm),
         "cutoff_um": prm.cutoff_for(pb),
         "tile": tile,
@@ -487,21 +466,8 @@ def plan_face(
     return plan
 
 
-def _sha256(path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _write_json(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2, default=_json_default)
-    os.replace(tmp, path)
+    atomic_write_json(path, obj, default=_json_default)
 
 
 def _json_default(o):
@@ -915,9 +881,9 @@ def _region_gains(files, plan) -> dict[int, float]:
 def _device_words(backend: str) -> str:
     if backend != "opencl":
         return "numpy (CPU)"
-    from services.synthesis import cl
+    from services import opencl
 
-    return cl.describe()
+    return opencl.describe()
 
 
 def _region_reports(
@@ -1071,7 +1037,7 @@ def synthesize_face(
     >>> rep = synthesize_face("scan.exr", "mask.png", {"forehead": "ex/forehead"},
     ...                       out_dir="out")                                   # doctest: +SKIP
     """
-    from microgeo.progress import scaled
+    from services.progress import scaled
 
     prm = SynthesisParams(alpha=alpha, kappa=kappa, scale=scale, seed=seed, **params)
     t0 = time.perf_counter()

@@ -179,7 +179,7 @@ class CoarseSolution:
 
 
 def _atomic_npz(path, **arrays) -> Path:
-    from services.storage import atomic_savez
+    from services.files import atomic_savez
 
     return atomic_savez(path, **arrays)
 
