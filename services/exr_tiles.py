@@ -25,7 +25,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from services.errors import ImageFileError
-from services.imageio import KINDS, _default_channels
+from services.imageio import KINDS, _default_channels, set_map_attributes
 
 log = logging.getLogger(__name__)
 
@@ -233,20 +233,14 @@ class TiledExrWriter:
         spec.tile_width = spec.tile_height = self.tile
         spec.attribute("compression", compression)
         spec.attribute("openexr:lineOrder", "randomY")
-        spec.attribute("microgeo:kind", kind)
-        if pixel_size_um is not None:
-            spec.attribute("microgeo:pixel_size_um", float(pixel_size_um))
-        if units:
-            spec.attribute("microgeo:units", units)
-        if source:
-            spec.attribute("microgeo:source", source)
-        for key, value in (extra or {}).items():
-            spec.attribute(key, value if isinstance(value, (int, float)) else str(value))
+        set_map_attributes(spec, kind=kind, pixel_size_um=pixel_size_um, units=units,
+                           source=source, extra=extra)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, self._tmp = tempfile.mkstemp(
             prefix=f".{self.path.name}.", suffix=".exr", dir=self.path.parent
         )
         os.close(fd)
+        os.chmod(self._tmp, 0o644)  # mkstemp makes 0600; maps are shared with other users
         self._out = oiio.ImageOutput.create(self._tmp)
         if self._out is None or not self._out.open(self._tmp, spec):
             err = oiio.geterror()

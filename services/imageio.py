@@ -37,6 +37,11 @@ CHANNELS = {"displacement": ("Y",), "normal": ("R", "G", "B"), "source_map": ("X
 _LOSSLESS = {"zip", "zips", "piz", "none"}
 TILE_THRESHOLD = 4096
 TILE_SIZE = 64
+#: The largest image ``read_image`` decodes whole, checked from the header before any pixel is
+#: read (a 16K map: 16384^2). Callers at a trust boundary pass a tighter ``max_pixels``.
+MAX_DECODE_PIXELS = 16384 * 16384
+# OpenImageIO's own guard against absurd headers (its default is most of the machine's memory).
+oiio.attribute("limits:imagesize_MB", 8192)
 
 
 @dataclass
@@ -70,6 +75,26 @@ def _default_channels(kind: str, nch: int) -> tuple[str, ...]:
     return {1: ("Y",), 2: ("X", "Y"), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(
         nch, tuple(f"C{i}" for i in range(nch))
     )
+
+
+def set_map_attributes(spec, *, kind: str, pixel_size_um: float | None = None, units: str | None = None,
+                       source: str | None = None, extra: dict[str, Any] | None = None) -> None:
+    """The metadata block of every map microgeo writes (SPEC section 6), on an OIIO ImageSpec.
+
+    A fixed ``DateTime`` (OpenEXR's ``capDate``) keeps files byte-identical for identical
+    inputs, so a re-run task stores the same content address (idempotence); provenance lives in
+    ``microgeo:source`` instead. ``extra`` attributes are written in sorted key order.
+    """
+    spec.attribute("microgeo:kind", kind)
+    if pixel_size_um is not None:
+        spec.attribute("microgeo:pixel_size_um", float(pixel_size_um))
+    if units:
+        spec.attribute("microgeo:units", units)
+    if source:
+        spec.attribute("microgeo:source", source)
+    spec.attribute("DateTime", "1970:01:01 00:00:00")
+    for key, value in sorted((extra or {}).items()):
+        spec.attribute(key, value if isinstance(value, (int, float)) else str(value))
 
 
 def write_exr(
@@ -121,18 +146,8 @@ def write_exr(
     if tiled:
         spec.tile_width = TILE_SIZE
         spec.tile_height = TILE_SIZE
-    spec.attribute("microgeo:kind", kind)
-    if pixel_size_um is not None:
-        spec.attribute("microgeo:pixel_size_um", float(pixel_size_um))
-    if units:
-        spec.attribute("microgeo:units", units)
-    if source:
-        spec.attribute("microgeo:source", source)
-    # A fixed DateTime keeps files byte-identical for identical inputs, so a re-run task stores
-    # the same content address (idempotence); provenance lives in microgeo:source instead.
-    spec.attribute("DateTime", "1970:01:01 00:00:00")
-    for key, value in (extra or {}).items():
-        spec.attribute(key, value if isinstance(value, (int, float)) else str(value))
+    set_map_attributes(spec, kind=kind, pixel_size_um=pixel_size_um, units=units, source=source,
+                       extra=extra)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".exr", dir=path.parent)
     os.close(fd)
@@ -172,6 +187,7 @@ def read_image(
     channels: int | tuple[int, ...] | None = None,
     require_pixel_size: bool = False,
     finite: bool = True,
+    max_pixels: int | None = None,
 ) -> Image:
     """Read any image OpenImageIO knows; EXR metadata is returned in the ``Image``.
 
@@ -181,6 +197,8 @@ def read_image(
     channels : allowed channel count(s); others are refused.
     require_pixel_size : refuse a file without ``microgeo:pixel_size_um``.
     finite : refuse NaN or Inf.
+    max_pixels : refuse, from the header and before decoding, an image of more pixels
+        (default ``MAX_DECODE_PIXELS``).
 
     Returns
     -------
@@ -193,6 +211,11 @@ def read_image(
         spec = inp.spec()
         if spec.width <= 0 or spec.height <= 0:
             raise ImageFileError(path, "image has no pixels")
+        limit = MAX_DECODE_PIXELS if max_pixels is None else int(max_pixels)
+        if spec.width * spec.height > limit:
+            raise ImageFileError(
+                path, f"is {spec.width} x {spec.height} pixels, above the limit of {limit} pixels"
+            )
         pixels = inp.read_image(0, 0, 0, spec.nchannels, "float")
         if pixels is None:
             raise ImageFileError(path, f"truncated or corrupt ({inp.geterror().strip()})")

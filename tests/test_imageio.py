@@ -97,3 +97,67 @@ def test_mask_png_labels_exact(tmp_path):
 def test_srgb_encode_matches_standard_points():
     x = np.array([0.0, 0.0031308, 0.18, 1.0], np.float32)
     np.testing.assert_allclose(imageio.srgb_encode(x), [0.0, 0.04045, 0.4614, 1.0], atol=2e-4)
+
+
+def _png_bomb(path, width: int, height: int) -> None:
+    """A valid 8-bit grey PNG of ``width`` x ``height`` zeros: a few hundred KB on disk."""
+    import struct
+    import zlib
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+    z = zlib.compressobj(9)
+    row = bytes(width + 1)  # filter byte 0, then the pixels
+    idat = b"".join(z.compress(row) for _ in range(height)) + z.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def test_read_refuses_oversized_image_from_its_header(tmp_path):
+    """A 20000^2 mask of 0.4 MB is refused before a pixel is decoded (issue 12: it took the API
+    from 216 MB to 4.9 GB), with the file, its size and the limit in the message."""
+    import resource
+
+    bomb = tmp_path / "mask.png"
+    _png_bomb(bomb, 20000, 20000)
+    assert bomb.stat().st_size < 1_000_000
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ImageFileError, match=r"mask\.png.*20000 x 20000 pixels, above the limit of 268435456"):
+        imageio.read_mask_png(bomb)
+    grown_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    assert grown_mib < 64, f"peak memory grew by {grown_mib:.0f} MiB"
+    small = imageio.write_exr(tmp_path / "s.exr", np.zeros((64, 64), np.float32), kind="displacement",
+                              pixel_size_um=7.0)
+    with pytest.raises(ImageFileError, match=r"64 x 64 pixels, above the limit of 4000"):
+        imageio.read_image(small, max_pixels=4000)
+    assert imageio.read_image(small, max_pixels=4096).pixels.shape == (64, 64)
+
+
+def test_maps_are_byte_reproducible_and_world_readable(tmp_path):
+    """The same pixels give the same bytes (fixed capDate, sorted extra attributes), whole-image
+    and tiled writers alike, at mode 0644."""
+    import hashlib
+    import stat
+    import time
+
+    from services import exr_tiles
+
+    px = np.random.default_rng(0).normal(size=(130, 70)).astype(np.float32)
+
+    def tiled(path):
+        with exr_tiles.TiledExrWriter(path, 70, 130, 1, kind="displacement", pixel_size_um=7.0, tile=64,
+                                      extra={"b": 1, "a": "x"}) as w:
+            for y in range(0, 130, 64):
+                w.write_block(y, 0, px[y:y + 64])
+        return path
+
+    for write in (tiled, lambda p: imageio.write_exr(p, px, kind="displacement", pixel_size_um=7.0,
+                                                      extra={"b": 1, "a": "x"})):
+        a = write(tmp_path / "a.exr")
+        time.sleep(1.1)  # a clock stamped into the header would differ now
+        b = write(tmp_path / "b.exr")
+        assert hashlib.sha256(a.read_bytes()).digest() == hashlib.sha256(b.read_bytes()).digest()
+        assert stat.S_IMODE(a.stat().st_mode) == 0o644
+        a.unlink()
+        b.unlink()
