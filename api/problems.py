@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import http
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -143,14 +144,13 @@ def _loc(loc: tuple | list) -> str:
     return "".join(parts)
 
 
-def _allowed_methods(request: Request) -> list[str]:
-    from api.main import route_table
+def install(app: FastAPI, *, allowed_methods: Callable[[Request], list[str]] | None = None) -> None:
+    """Register the handlers that turn every error into a problem document.
 
-    return sorted(route_table(request.app).methods_for(request.url.path) or ())
-
-
-def install(app: FastAPI) -> None:
-    """Register the handlers that turn every error into a problem document."""
+    ``allowed_methods(request)`` lists every method of the request's path for the ``Allow``
+    of a 405 (``api.middleware.allowed_methods``, from the route table); without it the
+    405 keeps Starlette's ``Allow``.
+    """
 
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem) -> Response:
@@ -176,7 +176,8 @@ def install(app: FastAPI) -> None:
         headers = dict(getattr(exc, "headers", None) or {})
         if exc.status_code == 405:
             # Starlette names only the first route that matched the path; list them all.
-            headers["Allow"] = ", ".join(_allowed_methods(request)) or headers.get("Allow", "")
+            listed = allowed_methods(request) if allowed_methods is not None else []
+            headers["Allow"] = ", ".join(listed) or headers.get("Allow", "")
             if detail is None:
                 detail = f"{request.method} is not allowed on {request.url.path}; allowed: {headers['Allow']}"
         return problem_response(request, exc.status_code, detail=detail, headers=headers or None)

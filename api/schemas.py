@@ -1,7 +1,9 @@
 """Request and response schemas of the HTTP API, kept apart from the database models so that
 internal fields (token hashes, webhook secrets, object keys, job logs) never leak.
 
-Times are UTC, ISO 8601 with an offset. Ids are opaque strings.
+Times are UTC, ISO 8601 with an offset. Ids are opaque strings. The manifest's models
+(``Manifest`` and its parts, the body of ``POST /v1/sessions``) are defined once, in
+``services.manifest_models``; ``Manifest`` is imported here for the OpenAPI document.
 """
 
 from __future__ import annotations
@@ -21,7 +23,12 @@ from pydantic import (
 )
 
 from services.db.models import JobState, Role, SessionState, UploadState
-from services.manifest import CONDITIONS, POLARIZATIONS, REGIONS, RIG_KINDS, normalize_region
+from services.manifest import normalize_region
+from services.manifest_models import (
+    POLARIZATIONS,
+    Manifest,  # noqa: F401  (the OpenAPI body of POST /v1/sessions)
+)
+from services.regions import REGIONS
 
 
 def _utc(dt: datetime) -> datetime:
@@ -92,80 +99,6 @@ class TokenPage(Page[TokenOut]):
 
 
 # --- sessions -------------------------------------------------------------------------------
-
-
-class ManifestSubject(BaseModel):
-    id: str = Field(min_length=1, max_length=100)
-    region: str = Field(description=f"one of {', '.join(REGIONS)} (singular aliases accepted)")
-
-
-class ManifestLight(BaseModel):
-    id: int | str
-    direction: list[float] = Field(
-        min_length=3, max_length=3, description="unit vector towards the light"
-    )
-    solid_angle_sr: float | None = Field(None, gt=0)
-    intensity: list[float] | None = None
-
-
-class ManifestRig(BaseModel):
-    id: str = Field(min_length=1)
-    kind: Literal[RIG_KINDS]  # type: ignore[valid-type]
-    lights: list[ManifestLight] | None = Field(
-        None, description="may be omitted by led-sphere rigs only"
-    )
-
-
-class ManifestIntrinsics(BaseModel):
-    """Pinhole K of the frames' pixel grid (a microgeo extension of SPEC section 4)."""
-
-    fx: float = Field(gt=0, description="focal length in pixels along x")
-    fy: float = Field(gt=0, description="focal length in pixels along y")
-    cx: float = Field(description="principal point x, pixels")
-    cy: float = Field(description="principal point y, pixels")
-
-
-class ManifestCamera(BaseModel):
-    pixel_size_um: float = Field(ge=0.1, le=1000)
-    width: int = Field(ge=1)
-    height: int = Field(ge=1)
-    black_level: float = 0.0
-    white_level: float = 1.0
-    view: list[float] = Field([0.0, 0.0, 1.0], min_length=3, max_length=3)
-    intrinsics: ManifestIntrinsics | None = Field(
-        None, description="optional: the displacement is then integrated under perspective"
-    )
-
-
-class ManifestFrame(BaseModel):
-    file: str = Field(
-        min_length=1,
-        max_length=255,
-        pattern=r"^[^./\\:][^/\\:]*$",
-        description="a plain file name: no '/', '\\', '..', ':' or leading '.'",
-    )
-    condition: Literal[CONDITIONS]  # type: ignore[valid-type]
-    polarization: Literal[POLARIZATIONS]  # type: ignore[valid-type]
-    sha256: str = Field(pattern=r"^[0-9a-fA-F]{64}$")
-    exposure_s: float | None = Field(None, gt=0)
-    direction: list[float] | None = Field(
-        None, description="point frames: unit vector towards the flash"
-    )
-    light: int | str | None = Field(
-        None, description="olat frames: the id of a light in rig.lights"
-    )
-
-
-class Manifest(BaseModel):
-    """``session.json`` (SPEC section 4); checked in full by ``services.manifest``."""
-
-    model_config = ConfigDict(title="Manifest")
-    schema_: Literal["microgeo.capture/1"] = Field(alias="schema")
-    client_session_id: str = Field(min_length=1, max_length=200)
-    subject: ManifestSubject
-    rig: ManifestRig
-    camera: ManifestCamera
-    frames: list[ManifestFrame] = Field(min_length=1)
 
 
 class UploadBrief(Out):
@@ -324,12 +257,20 @@ class SynthesisRequest(BaseModel):
     kappa: float = Field(1.0, ge=0, le=100, description="coherence")
     seed: int = Field(0, ge=0, le=2**63 - 1)
     scale: Literal[1, 2, 4, 8] = Field(4, description="output size / input size")
-    cutoff_um: float | None = Field(None, gt=0, le=100000,
-                                    description="high-pass cut-off in um (default: the larger of 4 scan pixels "
-                                                "and 480 um)")
-    tile: int | None = Field(None, ge=256, le=4096, multiple_of=64,
-                             description="output tile side in pixels for the queue's work items "
-                                         "(default 1024); 256 to 4096, a multiple of 64")
+    cutoff_um: float | None = Field(
+        None,
+        gt=0,
+        le=100000,
+        description="high-pass cut-off in um (default: the larger of 4 scan pixels and 480 um)",
+    )
+    tile: int | None = Field(
+        None,
+        ge=256,
+        le=4096,
+        multiple_of=64,
+        description="output tile side in pixels for the queue's work items "
+        "(default 1024); 256 to 4096, a multiple of 64",
+    )
 
     @field_validator("exemplars")
     @classmethod

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Self
 
 from capture_agent.config import AgentSettings
-from capture_agent.spool import SessionState, Spool, SpooledSession
+from capture_agent.spool import Spool, SpooledSession, SpoolState
 from capture_agent.uploader import PushReport, Uploader
 from services.progress import Progress
 
@@ -50,8 +50,8 @@ class Agent:
     def open_dome(self, rig: Any, *, simulated: bool = False, backend: Any = None,
                   serial: str | None = None, time_scale: float = 1.0):
         """The dome for ``rig``: the simulated one (a pyusb backend) or the first on USB."""
+        from capture_agent.channels import channel_layout
         from capture_agent.dome import Dome
-        from capture_agent.sequences import channel_layout
 
         if backend is None and simulated:
             from capture_agent.simdome import SimulatedDomeBackend
@@ -123,4 +123,4 @@ class Agent:
 
     @staticmethod
     def finished(s: SpooledSession) -> bool:
-        return s.state in (SessionState.verified, SessionState.deleted)
+        return s.state in (SpoolState.verified, SpoolState.deleted)

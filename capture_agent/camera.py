@@ -67,7 +67,7 @@ class SimulatedCamera:
     def __init__(self, dome: Any, rig: Any, *, height_um: np.ndarray | None = None, size: int = 64,
                  region: str = "forehead", pixel_size_um: float = 7.0, exposure_s: float = 0.01,
                  level: float = 0.45, noise: str = "realistic", motion_px: float = 0.0, seed: int = 0):
-        from capture_agent.sequences import channel_layout
+        from capture_agent.channels import channel_layout
         from services import simulate
         from services.skin import generate_skin
 
@@ -128,7 +128,7 @@ class SimulatedCamera:
 
     def radiance(self, pattern: Any) -> np.ndarray:
         """Noise-free radiance (H, W, 3) of the patch under a dome pattern."""
-        from capture_agent.sequences import classify_pattern, pattern_emission
+        from capture_agent.channels import classify_pattern, pattern_emission
         from services import simulate
 
         c = classify_pattern(self.layout, pattern)

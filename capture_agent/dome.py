@@ -38,6 +38,7 @@ import usb.core
 import usb.util
 
 from capture_agent import protocol as P
+from capture_agent.channels import channel_layout
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -143,8 +144,6 @@ class Dome:
                                     f"not a {P.VENDOR_STRING!r}")
         self.rig = None
         if rig is not None:
-            from capture_agent.sequences import channel_layout
-
             self.rig = _load_rig(rig)
             channels = channel_layout(self.rig).n_channels
             if channels != self.identity.n_lights:

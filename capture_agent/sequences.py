@@ -1,10 +1,8 @@
 """Capture sequences built from a rig file, and the session folder they produce (SPEC section 4).
 
-The dome's channels follow the rig file (``channel_layout``): the rig's lights in file order,
-then the flash (``point_light``) when the rig has one. A continuous ``led-sphere`` rig lists no
-lights; its hardware is a dense sphere of ``LED_SPHERE_LEDS`` LEDs on a Fibonacci lattice
-(as Ma et al. 2007's 156-LED sphere), which the agent drives with the gradient weights of
-their directions; its manifest still says ``continuous`` (no light list).
+The dome's channels follow the rig file (``capture_agent.channels.channel_layout``): the rig's
+lights, then the flash; a continuous ``led-sphere`` rig's manifest still says ``continuous``
+(no light list).
 
 Sequences (``build_sequence``):
 
@@ -38,7 +36,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -48,73 +45,15 @@ from typing import Any
 import numpy as np
 
 from capture_agent import protocol as P
+from capture_agent.channels import ChannelLayout, channel_layout, channel_weights
+from capture_agent.dome import DomeError
 from services.progress import Progress
 
-LED_SPHERE_LEDS = 156
 MAX_EXPOSURE_FACTOR = 64.0
 _COND_SHORT = {"full_on": "full_on", "point": "point", "olat": "olat",
                **{f"gradient_{a}": f"grad_{a}" for a in "xyz"},
                **{f"gradient_{a}_inv": f"grad_{a}_inv" for a in "xyz"}}
 _POL_SHORT = {"parallel": "par", "cross": "cross", "none": "none"}
-
-
-@dataclass(frozen=True)
-class ChannelLayout:
-    """The dome's channels for a rig: directions (N, 3), irradiance scale per channel (N,),
-    calibrated mean intensity (N,), the rig light id of each channel (None for LEDs of a
-    continuous sphere and for the flash) and the flash channel (or None)."""
-
-    directions: np.ndarray
-    solid_angles: np.ndarray
-    intensities: np.ndarray
-    light_ids: tuple[int | None, ...]
-    flash: int | None
-
-    @property
-    def n_channels(self) -> int:
-        return len(self.light_ids)
-
-    @property
-    def lights(self) -> np.ndarray:
-        """Indices of the channels that are rig lights or sphere LEDs (not the flash)."""
-        return np.array([i for i in range(self.n_channels) if i != self.flash], dtype=int)
-
-
-def fibonacci_sphere(n: int) -> np.ndarray:
-    """``n`` nearly uniform unit directions on the whole sphere (golden-angle spiral)."""
-    k = np.arange(n, dtype=np.float64) + 0.5
-    z = 1.0 - 2.0 * k / n
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-
-
-def channel_layout(rig: Any) -> ChannelLayout:
-    """The dome channels of a rig (see the module docstring)."""
-    dirs, sas, ints, ids = [], [], [], []
-    if rig.lights:
-        for li in rig.lights:
-            dirs.append(li.direction)
-            sas.append(li.solid_angle_sr if li.solid_angle_sr > 0 else 1.0)
-            ints.append(float(np.mean(li.intensity)))
-            ids.append(li.id)
-    elif getattr(rig, "continuous", False):
-        for d in fibonacci_sphere(LED_SPHERE_LEDS):
-            dirs.append(tuple(d))
-            sas.append(4 * math.pi / LED_SPHERE_LEDS)
-            ints.append(float(getattr(rig, "radiance", 1.0)))
-            ids.append(None)
-    else:
-        raise ValueError(f"rig {rig.id}: no lights to drive")
-    flash = None
-    if getattr(rig, "point_light", None) is not None:
-        flash = len(ids)
-        dirs.append(rig.point_light.direction)
-        sas.append(1.0)
-        ints.append(float(np.mean(rig.point_light.intensity)))
-        ids.append(None)
-    return ChannelLayout(np.asarray(dirs, np.float64), np.asarray(sas, np.float64),
-                         np.asarray(ints, np.float64), tuple(ids), flash)
 
 
 @dataclass(frozen=True)
@@ -138,21 +77,13 @@ def _file_name(condition: str, polarization: str, light: int | None = None) -> s
     return f"{base}_{_POL_SHORT[polarization]}.exr"
 
 
-def _condition_weights(layout: ChannelLayout, condition: str) -> np.ndarray:
-    from services.rigs import condition_weights
-
-    w = np.zeros(layout.n_channels)
-    w[layout.lights] = condition_weights(layout.directions[layout.lights], condition)
-    return w
-
-
 def _irradiance(layout: ChannelLayout, w: np.ndarray) -> float:
     cos = np.clip(layout.directions[:, 2], 0.0, None)
     return float(np.sum(w * layout.intensities * layout.solid_angles * cos))
 
 
 def _exposure(layout: ChannelLayout, w: np.ndarray, base: float) -> float:
-    full = _irradiance(layout, _condition_weights(layout, "full_on"))
+    full = _irradiance(layout, channel_weights(layout, "full_on"))
     e = _irradiance(layout, w)
     factor = 1.0 if e <= 0 else min(max(full / e, 1.0), MAX_EXPOSURE_FACTOR)
     return float(min(round(base * factor, 6), P.MAX_EXPOSURE_US / 1e6))
@@ -201,7 +132,7 @@ def build_sequence(rig: Any, *, kind: str | None = None, exposure_s: float = 0.0
             conditions += ["gradient_x_inv", "gradient_y_inv", "gradient_z_inv"]
         for pol in polarizations:
             for cond in conditions:
-                w = _condition_weights(layout, cond)
+                w = channel_weights(layout, cond)
                 shots.append(Shot(_file_name(cond, pol), cond, pol, tuple(w), _exposure(layout, w, exposure_s)))
     else:
         for pol in polarizations:
@@ -242,48 +173,6 @@ def shot_pattern(layout: ChannelLayout, shot: Shot) -> P.Pattern:
     pol = P.Polarizer.from_name(shot.polarization)
     pols = tuple(pol if lv > 0 else P.Polarizer.OFF for lv in levels)
     return P.Pattern(tuple(int(v) for v in levels), pols)
-
-
-def pattern_emission(layout: ChannelLayout, pattern: P.Pattern) -> np.ndarray:
-    """Relative emitted power per channel (0..1 of full drive, times calibrated intensity)."""
-    return np.asarray(pattern.intensities, np.float64) / P.MAX_INTENSITY * layout.intensities
-
-
-def classify_pattern(layout: ChannelLayout, pattern: P.Pattern, *, tol: float = 2e-3) -> dict[str, Any] | None:
-    """Which condition a pattern shows: ``{"condition", "polarization", "light", "scale"}``.
-
-    Returns None for a pattern that is no known condition (e.g. a mix), and the condition
-    ``dark`` when every channel is off. ``scale`` is the emitted power relative to the rig's
-    nominal condition (1 for the patterns ``shot_pattern`` makes with equal intensities).
-    """
-    if pattern.n_lights != layout.n_channels:
-        raise ValueError(f"pattern has {pattern.n_lights} channels, the rig {layout.n_channels}")
-    emitted = pattern_emission(layout, pattern)
-    on = [i for i, v in enumerate(pattern.intensities) if v > 0]
-    if not on:
-        return {"condition": "dark", "polarization": "none", "light": None, "scale": 0.0}
-    pols = {pattern.polarizers[i] for i in on}
-    if len(pols) != 1:
-        return None
-    pol = pols.pop().manifest_name
-    if len(on) == 1 and on[0] == layout.flash:
-        return {"condition": "point", "polarization": pol, "light": None,
-                "scale": float(pattern.intensities[on[0]] / P.MAX_INTENSITY)}
-    if layout.flash is not None and layout.flash in on:
-        return None
-    lights = layout.lights
-    if len(on) == 1 and layout.light_ids[on[0]] is not None:
-        return {"condition": "olat", "polarization": pol, "light": layout.light_ids[on[0]],
-                "scale": float(pattern.intensities[on[0]] / P.MAX_INTENSITY)}
-    got = emitted[lights]
-    for cond in ("full_on", *[f"gradient_{a}{s}" for s in ("", "_inv") for a in "xyz"]):
-        w = _condition_weights(layout, cond)[lights]
-        if not np.any(w > 0):
-            continue
-        scale = float(np.dot(got, w) / np.dot(w, w))
-        if scale > 0 and np.max(np.abs(got - scale * w)) <= tol * max(scale, 1e-9) + 1.5 / P.MAX_INTENSITY:
-            return {"condition": cond, "polarization": pol, "light": None, "scale": scale}
-    return None
 
 
 # -- the session folder ------------------------------------------------------------------------
@@ -388,8 +277,6 @@ def capture_session(dome: Any, camera: Any, rig: Any, spool: Any, *, subject: st
         return spool.add_session(partial, local_id)
     except BaseException:
         spool.discard_partial(partial)
-        from capture_agent.dome import DomeError
-
         try:
             dome.all_off()
         except DomeError:

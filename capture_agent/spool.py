@@ -12,7 +12,8 @@ row is inserted right after the rename, and ``Spool.recover()`` (run on every op
 folder whose row was lost in a crash and deletes leftover ``.partial`` folders, except those a
 capture in another process is still writing (it holds an ``flock`` on the folder's ``.lock``).
 
-Session states (``SessionState``), in order::
+Session states in the spool (``SpoolState``; not the server's ``services.db.models.SessionState``),
+in order::
 
     spooled -> created -> uploaded -> committed -> verified [-> deleted]
                                    \\-> rejected (the server refused it; needs an operator)
@@ -75,7 +76,7 @@ CREATE INDEX IF NOT EXISTS ix_sessions_state ON sessions(state);
 """
 
 
-class SessionState(str, enum.Enum):
+class SpoolState(str, enum.Enum):
     spooled = "spooled"
     created = "created"
     uploaded = "uploaded"
@@ -87,8 +88,8 @@ class SessionState(str, enum.Enum):
     @property
     def pending(self) -> bool:
         """Work left for ``agent push``."""
-        return self in (SessionState.spooled, SessionState.created, SessionState.uploaded,
-                        SessionState.committed)
+        return self in (SpoolState.spooled, SpoolState.created, SpoolState.uploaded,
+                        SpoolState.committed)
 
 
 class FrameState(str, enum.Enum):
@@ -102,7 +103,7 @@ class SpooledSession:
     local_id: str
     client_session_id: str
     folder: Path
-    state: SessionState
+    state: SpoolState
     server_id: str | None
     job_id: str | None
     job_url: str | None
@@ -214,7 +215,7 @@ class Spool:
             db.execute(
                 "INSERT INTO sessions (local_id, client_session_id, folder, state, created_at, updated_at) "
                 "VALUES (?, ?, ?, ?, ?, ?)",
-                (local_id, manifest["client_session_id"], str(folder), SessionState.spooled.value, now, now))
+                (local_id, manifest["client_session_id"], str(folder), SpoolState.spooled.value, now, now))
             for i, fr in enumerate(manifest["frames"]):
                 size = (folder / fr["file"]).stat().st_size
                 db.execute("INSERT INTO frames (local_id, idx, file, size, sha256) VALUES (?, ?, ?, ?, ?)",
@@ -287,7 +288,7 @@ class Spool:
         if bad:
             raise ValueError(f"cannot update {sorted(bad)}")
         if "state" in fields:
-            fields["state"] = SessionState(fields["state"]).value
+            fields["state"] = SpoolState(fields["state"]).value
         fields["updated_at"] = time.time()
         cols = ", ".join(f"{k} = ?" for k in fields)
         with self._tx() as db:
@@ -313,15 +314,15 @@ class Spool:
     def delete_local(self, local_id: str) -> None:
         """Remove a verified session's folder; the row stays as a record (state ``deleted``)."""
         s = self.session(local_id)
-        if s.state != SessionState.verified:
+        if s.state != SpoolState.verified:
             raise RuntimeError(f"session {local_id} is {s.state.value}, only verified sessions are deleted")
         shutil.rmtree(s.folder, ignore_errors=True)
-        self.update_session(local_id, state=SessionState.deleted)
+        self.update_session(local_id, state=SpoolState.deleted)
 
 
 def _session(row: sqlite3.Row) -> SpooledSession:
     return SpooledSession(row["local_id"], row["client_session_id"], Path(row["folder"]),
-                          SessionState(row["state"]), row["server_id"], row["job_id"], row["job_url"],
+                          SpoolState(row["state"]), row["server_id"], row["job_id"], row["job_url"],
                           row["attempts"], row["last_error"], row["created_at"], row["updated_at"])
 
 

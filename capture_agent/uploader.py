@@ -48,7 +48,7 @@ from urllib.parse import urljoin
 import httpx
 
 from capture_agent.config import AgentSettings
-from capture_agent.spool import FrameState, SessionState, Spool, SpooledFrame, SpooledSession
+from capture_agent.spool import FrameState, Spool, SpooledFrame, SpooledSession, SpoolState
 from services.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -173,7 +173,7 @@ class ApiClient:
 class PushResult:
     local_id: str
     client_session_id: str
-    state: SessionState
+    state: SpoolState
     server_id: str | None = None
     job_id: str | None = None
     error: str | None = None
@@ -250,7 +250,7 @@ class Uploader:
         report = PushReport()
         if self.settings.delete_after_verify:  # verified before deletion was switched on
             for s in self.spool.sessions():
-                if s.state == SessionState.verified:
+                if s.state == SpoolState.verified:
                     self.spool.delete_local(s.local_id)
         pending = self.spool.sessions(pending=True)
         totals = {s.local_id: self.spool.bytes_pending(s.local_id)[1] or 1 for s in pending}
@@ -276,32 +276,32 @@ class Uploader:
         except AuthError:
             raise
         except RejectedError as exc:
-            self.spool.update_session(local_id, state=SessionState.rejected, last_error=str(exc))
+            self.spool.update_session(local_id, state=SpoolState.rejected, last_error=str(exc))
         except (TransientUploadError, OSError) as exc:
             self.spool.note_attempt(local_id, str(exc))
         s2 = self.spool.session(local_id)
-        err = None if s2.state in (SessionState.verified, SessionState.deleted) else (s2.last_error or "not finished")
+        err = None if s2.state in (SpoolState.verified, SpoolState.deleted) else (s2.last_error or "not finished")
         return PushResult(local_id, s2.client_session_id, s2.state, s2.server_id, s2.job_id, err)
 
     # -- one session -----------------------------------------------------------------------
     def _push(self, s: SpooledSession, progress: Progress | None) -> None:
         report = progress or (lambda f, m="": None)
         manifest = json.loads((s.folder / "session.json").read_text())
-        if s.state == SessionState.spooled or s.server_id is None:
+        if s.state == SpoolState.spooled or s.server_id is None:
             self._create(s, manifest)
         else:
             self._sync(s, manifest)
         s = self.spool.session(s.local_id)
-        if s.state == SessionState.created:
+        if s.state == SpoolState.created:
             self._upload_frames(s, report)
             s = self.spool.session(s.local_id)
-        if s.state == SessionState.uploaded:
+        if s.state == SpoolState.uploaded:
             self._commit(s, manifest)
             s = self.spool.session(s.local_id)
-        if s.state == SessionState.committed:
+        if s.state == SpoolState.committed:
             self._verify(s, manifest)
             s = self.spool.session(s.local_id)
-        if s.state == SessionState.verified and self.settings.delete_after_verify:
+        if s.state == SpoolState.verified and self.settings.delete_after_verify:
             self.spool.delete_local(s.local_id)
         self.spool.update_session(s.local_id, last_error=None)
         report(1.0, f"{s.client_session_id}: {self.spool.session(s.local_id).state.value}")
@@ -314,7 +314,7 @@ class Uploader:
         if resp.status_code not in (200, 201):
             raise RejectedError(f"session create refused: {_problem(resp)}")
         server_id = str(resp.json()["id"])
-        self.spool.update_session(s.local_id, server_id=server_id, state=SessionState.created)
+        self.spool.update_session(s.local_id, server_id=server_id, state=SpoolState.created)
         log.info("session %s is %s on the server (%d)", s.client_session_id, server_id, resp.status_code)
         if resp.status_code == 200:  # it existed: some frames may be there already
             self._apply_server_frames(s.local_id, resp.json())
@@ -335,7 +335,7 @@ class Uploader:
             log.warning("server has no session %s any more; creating it again", s.server_id)
             for fr in self.spool.frames(s.local_id):
                 self.spool.update_frame(s.local_id, fr.file, upload_url=None, offset=0, state=FrameState.pending)
-            self.spool.update_session(s.local_id, state=SessionState.spooled, server_id=None)
+            self.spool.update_session(s.local_id, state=SpoolState.spooled, server_id=None)
             self._create(self.spool.session(s.local_id), manifest)
             return
         self._apply_server_frames(s.local_id, doc)
@@ -355,12 +355,12 @@ class Uploader:
         state = _server_state(doc)
         if state in ("committed", "measured", "failed", "measuring") and all_done:
             job = doc.get("measure_job_id") or doc.get("job_id") or s.job_id
-            if s.state in (SessionState.created, SessionState.uploaded):
-                self.spool.update_session(local_id, state=SessionState.committed, job_id=job)
-        elif s.state in (SessionState.uploaded, SessionState.committed) and not all_done:
-            self.spool.update_session(local_id, state=SessionState.created)
-        elif s.state == SessionState.created and all_done:
-            self.spool.update_session(local_id, state=SessionState.uploaded)
+            if s.state in (SpoolState.created, SpoolState.uploaded):
+                self.spool.update_session(local_id, state=SpoolState.committed, job_id=job)
+        elif s.state in (SpoolState.uploaded, SpoolState.committed) and not all_done:
+            self.spool.update_session(local_id, state=SpoolState.created)
+        elif s.state == SpoolState.created and all_done:
+            self.spool.update_session(local_id, state=SpoolState.uploaded)
 
     # -- frames ----------------------------------------------------------------------------
     def _upload_frames(self, s: SpooledSession, report: Progress) -> None:
@@ -378,7 +378,7 @@ class Uploader:
 
             self._upload_frame(s, fr, on_bytes)
             done[fr.file] = fr.size
-        self.spool.update_session(s.local_id, state=SessionState.uploaded)
+        self.spool.update_session(s.local_id, state=SpoolState.uploaded)
 
     def _create_upload(self, s: SpooledSession, fr: SpooledFrame) -> str | None:
         """A new tus upload for a frame; None when the server already has the frame."""
@@ -499,7 +499,7 @@ class Uploader:
                     job_id = resp.json().get("job_id") or resp.json().get("id")
                 except ValueError:
                     pass
-            self.spool.update_session(s.local_id, state=SessionState.committed, job_id=job_id,
+            self.spool.update_session(s.local_id, state=SpoolState.committed, job_id=job_id,
                                       job_url=self.api.url(loc) if loc else None)
             return
         if resp.status_code in (409, 422, 400):
@@ -507,7 +507,7 @@ class Uploader:
             doc = self._get_session(s.server_id)  # type: ignore[arg-type]
             if doc is not None:
                 self._apply_server_frames(s.local_id, doc)
-                if self.spool.session(s.local_id).state in (SessionState.committed, SessionState.created):
+                if self.spool.session(s.local_id).state in (SpoolState.committed, SpoolState.created):
                     return
             raise RejectedError(f"commit refused: {_problem(resp)}")
         raise RejectedError(f"commit refused: {_problem(resp)}")
@@ -525,9 +525,9 @@ class Uploader:
             self._apply_server_frames(s.local_id, doc)
             raise TransientUploadError(f"server lacks {len(missing)} frame(s) after commit: {missing[:3]}")
         if state == "open":
-            self.spool.update_session(s.local_id, state=SessionState.uploaded)
+            self.spool.update_session(s.local_id, state=SpoolState.uploaded)
             raise TransientUploadError("server shows the session open after the commit")
-        self.spool.update_session(s.local_id, state=SessionState.verified)
+        self.spool.update_session(s.local_id, state=SpoolState.verified)
 
 
 class _Gone(Exception):

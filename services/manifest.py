@@ -11,7 +11,11 @@ Beyond SPEC section 4, ``camera`` may carry ``intrinsics``: ``{"fx", "fy", "cx",
 pixels, the pinhole K of the frames' pixel grid (docs/measurement.md, section 1); with it the
 displacement is integrated with a perspective camera.
 
-The API, the capture agent and ``process-patch`` share this one validator.
+The field names, bounds and enumerations are those of the pydantic models in
+``services.manifest_models`` (which the API publishes as the request body's schema); this module
+checks them with messages that name the field, adds the rules JSON Schema cannot say (unit
+vectors, safe file names, olat lights that exist in the rig, cross-field requirements) and
+normalizes. The API, the capture agent and ``process-patch`` share this one validator.
 """
 
 from __future__ import annotations
@@ -24,29 +28,42 @@ from typing import Any
 
 from services import regions
 from services.errors import InvalidInput
+from services.manifest_models import (
+    CONDITIONS,
+    INTRINSICS_KEYS,
+    MAX_CLIENT_SESSION_ID,
+    MAX_FILE_NAME,
+    MAX_IMAGE_SIDE,
+    MAX_RIG_ID,
+    MAX_SOLID_ANGLE_SR,
+    MAX_SUBJECT_ID,
+    PIXEL_SIZE_RANGE_UM,
+    POLARIZATIONS,
+    RIG_KINDS,
+    SCHEMA,
+    SHA256_PATTERN,
+)
 from services.regions import REGIONS
 
-SCHEMA = "microgeo.capture/1"
+# The enumerations are re-exported for callers of this module; their home is
+# services.manifest_models.
+__all__ = [
+    "CONDITIONS",
+    "INTRINSICS_KEYS",
+    "POLARIZATIONS",
+    "REGIONS",
+    "RIG_KINDS",
+    "SCHEMA",
+    "ManifestError",
+    "check_file_name",
+    "example_manifest",
+    "manifest_size_limit",
+    "normalize_region",
+    "validate_manifest",
+]
 
-
-RIG_KINDS = ("dome12", "led-sphere", "olat")
-GRADIENT_CONDITIONS = (
-    "gradient_x",
-    "gradient_y",
-    "gradient_z",
-    "gradient_x_inv",
-    "gradient_y_inv",
-    "gradient_z_inv",
-)
-CONDITIONS = ("full_on", *GRADIENT_CONDITIONS, "point", "olat")
-POLARIZATIONS = ("parallel", "cross", "none")
-
-MAX_CLIENT_SESSION_ID = 200
-MAX_SUBJECT_ID = 100
-MAX_FILE_NAME = 255
-PIXEL_SIZE_RANGE_UM = (0.1, 1000.0)
 _UNIT_TOLERANCE = 1e-2  # calibrated directions are written with a few decimals
-_HEX64 = re.compile(r"^[0-9a-fA-F]{64}$")
+_HEX64 = re.compile(SHA256_PATTERN)
 
 
 class ManifestError(InvalidInput):
@@ -206,7 +223,7 @@ def _check_rig(c: _Checker, rig: Any, out: dict) -> set:
     rig = c.obj(rig, "rig")
     if rig is None:
         return set()
-    c.text(rig.get("id"), "rig.id", max_len=200)
+    c.text(rig.get("id"), "rig.id", max_len=MAX_RIG_ID)
     kind = rig.get("kind")
     if kind not in RIG_KINDS:
         c.err("rig.kind", f"{kind!r} is not a known rig kind (known: {', '.join(RIG_KINDS)})")
@@ -246,7 +263,7 @@ def _check_rig(c: _Checker, rig: Any, out: dict) -> set:
                 light.get("solid_angle_sr"),
                 f"{f}.solid_angle_sr",
                 positive=True,
-                maximum=4 * math.pi,
+                maximum=MAX_SOLID_ANGLE_SR,
                 minimum=0.0,
             )
         if "intensity" in light:
@@ -269,8 +286,8 @@ def _check_camera(c: _Checker, cam: Any, out: dict) -> None:
     c.number(
         cam.get("pixel_size_um"), "camera.pixel_size_um", positive=True, minimum=lo, maximum=hi
     )
-    c.integer(cam.get("width"), "camera.width", minimum=1, maximum=1 << 17)
-    c.integer(cam.get("height"), "camera.height", minimum=1, maximum=1 << 17)
+    c.integer(cam.get("width"), "camera.width", minimum=1, maximum=MAX_IMAGE_SIDE)
+    c.integer(cam.get("height"), "camera.height", minimum=1, maximum=MAX_IMAGE_SIDE)
     black = c.number(cam.get("black_level", 0.0), "camera.black_level")
     white = c.number(cam.get("white_level", 1.0), "camera.white_level")
     if black is not None and white is not None and not black < white:
@@ -282,10 +299,6 @@ def _check_camera(c: _Checker, cam: Any, out: dict) -> None:
         out["camera"]["view"] = view
     if "intrinsics" in cam:
         _check_intrinsics(c, cam["intrinsics"], out)
-
-
-#: Keys of ``camera.intrinsics`` (an extension of SPEC section 4, docs/measurement.md).
-INTRINSICS_KEYS = ("fx", "fy", "cx", "cy")
 
 
 def _check_intrinsics(c: _Checker, k: Any, out: dict) -> None:

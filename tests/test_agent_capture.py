@@ -10,6 +10,7 @@ import pytest
 
 from capture_agent import protocol as P
 from capture_agent.camera import CameraError, SimulatedCamera
+from capture_agent.channels import channel_layout, classify_pattern
 from capture_agent.dome import (
     Dome,
     DomeDisconnectedError,
@@ -18,15 +19,9 @@ from capture_agent.dome import (
     DomeProtocolError,
     DomeTimeoutError,
 )
-from capture_agent.sequences import (
-    build_sequence,
-    capture_session,
-    channel_layout,
-    classify_pattern,
-    shot_pattern,
-)
+from capture_agent.sequences import build_sequence, capture_session, shot_pattern
 from capture_agent.simdome import SimulatedDomeBackend
-from capture_agent.spool import SessionState, Spool
+from capture_agent.spool import Spool, SpoolState
 from services.rigs import load_rig, rig_from_dict
 
 
@@ -101,7 +96,7 @@ def test_capture_dome12_session_is_valid(tmp_path, dome12):
     camera = SimulatedCamera(dome, dome12, size=64, region="forehead", seed=3)
     with Spool(tmp_path / "agent") as spool:
         s = capture_session(dome, camera, dome12, spool, subject="S1", region="forehead", station="rig-a")
-        assert s.state == SessionState.spooled and s.client_session_id.startswith("rig-a/")
+        assert s.state == SpoolState.spooled and s.client_session_id.startswith("rig-a/")
         manifest = json.loads((s.folder / "session.json").read_text())
         validate_manifest(manifest)
         sess = load_session(s.folder)  # sha256, sizes, not saturated, not black

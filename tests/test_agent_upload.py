@@ -21,7 +21,7 @@ import pytest
 
 from capture_agent.agent import Agent
 from capture_agent.config import AgentSettings
-from capture_agent.spool import FrameState, SessionState, Spool
+from capture_agent.spool import FrameState, Spool, SpoolState
 from capture_agent.uploader import RetryPolicy, Uploader
 
 REPO = Path(__file__).resolve().parents[1]
@@ -307,7 +307,7 @@ def test_agent_killed_mid_frame_and_restarted(workspace, api_server, capture_tok
     # Restart (in this process, straight to the server): resumes the interrupted frame's upload.
     with Agent(_settings(home, api_server, capture_token)) as agent:
         (s,) = agent.spool.sessions()
-        assert s.state == SessionState.created
+        assert s.state == SpoolState.created
         report = agent.push()
         assert report.ok, report
         (r,) = report.results
@@ -362,7 +362,7 @@ def test_spool_recovers_orphans_and_partials(tmp_path, template):
     (home / "incoming" / "x.partial" / "full_on_par.exr").write_bytes(b"half")
     with Spool(home) as spool:
         (s,) = spool.sessions()
-        assert s.state == SessionState.spooled and len(spool.frames(s.local_id)) == 16
+        assert s.state == SpoolState.spooled and len(spool.frames(s.local_id)) == 16
         assert not (home / "incoming" / "x.partial").exists()
     with Spool(home) as spool:  # reopening adopts nothing twice
         assert len(spool.sessions()) == 1
@@ -403,7 +403,7 @@ def test_capture_simulated_then_push_is_measured(workspace, api_server, worker, 
     assert ": verified (server " in capsys.readouterr().out
     with Agent(AgentSettings()) as agent:
         (s,) = agent.sessions()
-        assert s.state == SessionState.verified and s.job_id
+        assert s.state == SpoolState.verified and s.job_id
         assert folder.is_dir()  # delete_after_verify is off by default
         assert agent.push().results == []  # nothing left to do
     assert_exactly_once(workspace, api_server, capture_token, s.server_id, folder)
@@ -412,7 +412,7 @@ def test_capture_simulated_then_push_is_measured(workspace, api_server, worker, 
     other = _home_named(tmp_path, "other", copy, subject="someone-else")
     with Agent(_settings(other, api_server, capture_token)) as agent:
         (r3,) = agent.push().results
-        assert r3.state == SessionState.rejected and "client_session_id" in r3.error
+        assert r3.state == SpoolState.rejected and "client_session_id" in r3.error
         assert agent.spool.sessions(pending=True) == []
         assert (other / "sessions" / copy.name).is_dir()  # a rejected session is kept
 
@@ -430,13 +430,13 @@ def test_capture_simulated_then_push_is_measured(workspace, api_server, worker, 
         stop.set()
         t.join(10)
         (r4,) = reports[0].results
-        assert r4.state == SessionState.verified and (r4.server_id, r4.job_id) == (s.server_id, s.job_id)
+        assert r4.state == SpoolState.verified and (r4.server_id, r4.job_id) == (s.server_id, s.job_id)
 
     # Deletion, once configured, of what the server has verified.
     monkeypatch.setenv("MICROGEO_AGENT_DELETE_AFTER_VERIFY", "1")
     with Agent(AgentSettings()) as agent:
         agent.push()
-        assert agent.spool.session(s.local_id).state == SessionState.deleted
+        assert agent.spool.session(s.local_id).state == SpoolState.deleted
         assert not folder.exists()
 
     job = wait_job(workspace, s.job_id, timeout=240)

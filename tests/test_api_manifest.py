@@ -234,3 +234,12 @@ def test_validate_manifest_refuses_deep_nesting():
         node = node[0]
     with pytest.raises(ManifestError, match="nested deeper than"):
         validate_manifest(_with("extra", deep))
+
+
+def test_the_models_accept_what_the_validator_accepts():
+    """services.manifest_models (the API's schema) and the validator describe one manifest."""
+    from services.manifest_models import Manifest
+
+    sphere = _with("rig", {"id": "sphere-1", "kind": "led-sphere"})
+    for m in (example_manifest(4), sphere):
+        Manifest.model_validate(validate_manifest(m))

@@ -13,7 +13,8 @@ from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.schemas import ExemplarDetail, ExemplarOut, ExemplarPage
 from services.db.models import Artifact, Exemplar
-from services.manifest import REGIONS, normalize_region
+from services.manifest import normalize_region
+from services.regions import REGIONS
 
 router = APIRouter(prefix="/exemplars", tags=["exemplars"])
 

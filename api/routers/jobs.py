@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from datetime import UTC, datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 from fastapi.responses import PlainTextResponse
 from sqlalchemy import select
-from sqlalchemy.orm import Session
 
 from api.deps import DB, AnyToken, Enqueue, JobForToken, StaffToken, visible_jobs
+from api.job_views import job_out, job_outs, send_or_fail
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.schemas import JobOut, JobPage
@@ -19,33 +17,6 @@ from services.db.models import Job, JobState
 from workers.dispatch import request_cancel, reset_for_retry
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
-
-
-def job_out(db: Session, job: Job) -> JobOut:
-    children = list(
-        db.scalars(select(Job.id).where(Job.parent_id == job.id).order_by(Job.created_at, Job.id))
-    )
-    data = {c: getattr(job, c) for c in JobOut.model_fields if c != "children"}
-    return JobOut.model_validate({**data, "children": children})
-
-
-def send_or_fail(db: Session, job: Job, enqueue: Callable[[str, str], None]) -> None:
-    """Send a committed job to its queue; if the queue is unreachable the job is marked failed
-    (so that ``retry`` sends it again) and the request answers 503."""
-    try:
-        enqueue(job.id, job.kind)
-    except Exception as exc:
-        job.state = JobState.failed
-        job.error = f"the queue did not take the job: {type(exc).__name__}: {exc}"
-        job.message = "queue unreachable"
-        job.finished_at = datetime.now(UTC)
-        db.commit()
-        raise Problem(
-            503,
-            f"job {job.id} is recorded but the queue is unreachable; retry it later with "
-            f"POST /v1/jobs/{job.id}/retry",
-            job_id=job.id,
-        ) from exc
 
 
 @router.get("", response_model=JobPage, responses=problems(400))
@@ -77,24 +48,7 @@ def list_jobs(
     if parent:
         stmt = stmt.where(Job.parent_id == parent)
     rows, next_cursor = paginate(db, stmt, Job, limit=limit, cursor=cursor)
-    children: dict[str, list[str]] = {r.id: [] for r in rows}
-    if rows:
-        for cid, pid in db.execute(
-            select(Job.id, Job.parent_id)
-            .where(Job.parent_id.in_(list(children)))
-            .order_by(Job.created_at, Job.id)
-        ):
-            children[pid].append(cid)
-    items = [
-        JobOut.model_validate(
-            {
-                **{c: getattr(r, c) for c in JobOut.model_fields if c != "children"},
-                "children": children[r.id],
-            }
-        )
-        for r in rows
-    ]
-    return JobPage(items=items, next_cursor=next_cursor)
+    return JobPage(items=job_outs(db, rows), next_cursor=next_cursor)
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=problems(404))

@@ -24,7 +24,7 @@ from api.schemas import ScanOut, ScanPage, Text
 from services.db.models import Artifact, FaceScan, Subject
 from services.errors import ImageFileError
 from services.imageio import read_image, read_mask_png
-from services.manifest import REGIONS
+from services.regions import REGIONS
 
 router = APIRouter(prefix="/scans", tags=["scans"])
 

@@ -21,9 +21,9 @@ from api.deps import (
     Store,
     visible_sessions,
 )
+from api.job_views import job_out, send_or_fail
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
-from api.routers.jobs import job_out, send_or_fail
 from api.schemas import FrameOut, JobOut, SessionDetail, SessionOut, SessionPage, UploadBrief
 from services.db.models import (
     CaptureSession,
@@ -34,7 +34,8 @@ from services.db.models import (
     Upload,
     UploadState,
 )
-from services.manifest import REGIONS, normalize_region, validate_manifest
+from services.manifest import normalize_region, validate_manifest
+from services.regions import REGIONS
 from services.storage import key_for
 from workers.dispatch import create_job
 

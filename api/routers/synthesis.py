@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from api.deps import DB, Enqueue, StaffToken
+from api.job_views import job_out, send_or_fail
 from api.problems import Problem, problems
-from api.routers.jobs import job_out, send_or_fail
 from api.schemas import JobOut, RenderRequest, SynthesisRequest
 from services.db.models import Exemplar, FaceScan, Job, JobState
 from workers.dispatch import create_job
