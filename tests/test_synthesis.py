@@ -10,7 +10,7 @@ import pytest
 
 from services import metrics
 from services.skin import generate_skin
-from services.synthesis import analogies as an
+from services import synthesis as an
 from services.synthesis import pca, pyramid
 
 B_PITCH, EX_PITCH = 60.0, 7.0

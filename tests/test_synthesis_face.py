@@ -92,7 +92,7 @@ def test_face_keeps_scan_outside_and_meso_inside(result, inputs):
     assert np.all(n[..., 2] > 0)
     # Far outside the regions: the scan upsampled, no exemplar source.
     assert np.all(src[0:8, 0:8] == -1)
-    from services.synthesis.pyramid import resample
+    from services.resampling import resample
 
     up = resample(
         inputs["disp"], src_pitch=B_PITCH, dst_pitch=B_PITCH / 4, dst_box=(0, 256, 0, 256)

@@ -1,12 +1,144 @@
 """Microstructure synthesis (SPEC section 6): constrained Image Analogies, NumPy and OpenCL.
 
-- ``analogies``: the formulation, exemplar and scan preparation, the NumPy reference solver;
-- ``cl``: the same solver in OpenCL kernels (``kernels/*.cl``) and the device choice;
-- ``pyramid``, ``pca``: filters, resampling, level plan, PCA-reduced neighbourhoods;
+Graham et al. 2013 (section 5) after Hertzmann et al. 2001; see ``analogies`` for the
+formulation. Modules, lowest first (each imports only those before it):
+
+- ``pyramid``: the level plan (pitches, windows, passes); ``params``: ``SynthesisParams`` and
+  the shared constants; ``rng``: the counter-based hash; ``pca``: PCA-reduced neighbourhoods;
+  the band filter and the resampler are ``services.bands`` and ``services.resampling``;
+- ``guide``: the scan's band and its remapping to A's spectrum and histogram;
+- ``exemplar``: the prepared exemplar (A', A, features, k-coherence sets), its persistence;
+- ``passes``: what one correction pass does; ``cl``: the OpenCL solver, projection and vote
+  (kernels in ``kernels/*.cl``, device from ``services.opencl``);
+- ``target``: the scan's features per level; ``matching``: source maps and the NumPy
+  correction pass; ``bandmatch``: variance matching of the output band;
+- ``analogies``: levels, domains, backends, the seam vote, ``synthesize``;
 - ``tiles``: tile plan, per-tile synthesis and streamed stitching for 16K maps;
-- ``face``: the face workflow (regions, exemplars, merged outputs, report).
+- ``face``: the face workflow (inputs, plan, tiles, composition, finish, report);
+- ``jobs``: the face cut into units of work for a queue.
+
+This package exports the public names of the solver (``analogies`` and the modules below it).
 """
 
-from services.synthesis.analogies import SynthesisParams, prepare_exemplar, synthesize
+from services.synthesis.analogies import (
+    SynthesisResult,
+    crop_coords,
+    level_domains,
+    make_solver,
+    render_band,
+    render_band_on,
+    resolve_backend,
+    scan_lowpass_up,
+    solve_levels,
+    synthesize,
+)
+from services.synthesis.bandmatch import (
+    apply_subband_gains,
+    band_gain,
+    exemplar_subband_std,
+    subband_cov,
+    subband_gains,
+    subband_stats,
+    subband_std_of,
+    subbands,
+)
+from services.synthesis.exemplar import (
+    ExemplarLevel,
+    ExemplarPyramid,
+    load_pyramid,
+    prepare_exemplar,
+    save_pyramid,
+)
+from services.synthesis.guide import (
+    GuideMap,
+    fit_guide_filter,
+    guide_edges,
+    guide_filter,
+    scan_band,
+)
+from services.synthesis.matching import (
+    OFFS5,
+    OFFS8,
+    NumpySolver,
+    correct_subpass_numpy,
+    init_coords,
+    target_features,
+    upsample_coords,
+)
+from services.synthesis.params import (
+    BAND_MARGIN_PX,
+    BAND_MATCHES,
+    BAND_SIGMAS_PX,
+    GUIDE_BINS,
+    GUIDE_MARGIN_PX,
+    GUIDE_QUANTILES,
+    GUIDE_REMAPS,
+    GUIDE_SIGMAS_PX,
+    SUBPASSES,
+    SynthesisParams,
+    with_params,
+)
+from services.synthesis.passes import PassConfig, pass_config
+from services.synthesis.pyramid import LevelPlan, plan_levels
+from services.synthesis.rng import hash_u32, pass_key
+from services.synthesis.target import TargetLevel, b_crop_box, b_margin, params_pca, target_level
 
-__all__ = ["SynthesisParams", "prepare_exemplar", "synthesize"]
+__all__ = [
+    "BAND_MARGIN_PX",
+    "BAND_MATCHES",
+    "BAND_SIGMAS_PX",
+    "GUIDE_BINS",
+    "GUIDE_MARGIN_PX",
+    "GUIDE_QUANTILES",
+    "GUIDE_REMAPS",
+    "GUIDE_SIGMAS_PX",
+    "OFFS5",
+    "OFFS8",
+    "SUBPASSES",
+    "ExemplarLevel",
+    "ExemplarPyramid",
+    "GuideMap",
+    "LevelPlan",
+    "NumpySolver",
+    "PassConfig",
+    "SynthesisParams",
+    "SynthesisResult",
+    "TargetLevel",
+    "apply_subband_gains",
+    "b_crop_box",
+    "b_margin",
+    "band_gain",
+    "correct_subpass_numpy",
+    "crop_coords",
+    "exemplar_subband_std",
+    "fit_guide_filter",
+    "guide_edges",
+    "guide_filter",
+    "hash_u32",
+    "init_coords",
+    "level_domains",
+    "load_pyramid",
+    "make_solver",
+    "params_pca",
+    "pass_config",
+    "pass_key",
+    "plan_levels",
+    "prepare_exemplar",
+    "render_band",
+    "render_band_on",
+    "resolve_backend",
+    "save_pyramid",
+    "scan_band",
+    "scan_lowpass_up",
+    "solve_levels",
+    "subband_cov",
+    "subband_gains",
+    "subband_stats",
+    "subband_std_of",
+    "subbands",
+    "synthesize",
+    "target_features",
+    "target_level",
+    "upsample_coords",
+    "with_params",
+]

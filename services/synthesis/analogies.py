@@ -49,10 +49,12 @@ Modules
 -------
 ``params`` (``SynthesisParams``, the shared constants), ``rng`` (the counter-based hash),
 ``guide`` (the guide's remapping), ``exemplar`` (the prepared exemplar, its persistence),
-``target`` (the scan's band and features), ``matching`` (source maps, the NumPy correction
-pass), ``bandmatch`` (variance matching of the output band); this module holds the driver:
-levels and domains, the backend, the seam vote and ``synthesize``. Every name stays importable
-from here.
+``target`` (the scan's features), ``passes`` (what one correction pass does), ``matching``
+(source maps, the NumPy correction pass), ``bandmatch`` (variance matching of the output band),
+``cl`` (the OpenCL twin of the solver); the filters and resampling are ``services.bands`` and
+``services.resampling``. This module holds the driver: levels and domains, the backend, the
+seam vote and ``synthesize``. The package (``services.synthesis``) exports the public names of
+them all.
 """
 
 from __future__ import annotations
@@ -62,126 +64,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services import opencl
+from services.bands import gaussian_lowpass, sigma_for_cutoff
+from services.resampling import resample
+from services.synthesis import cl
 from services.synthesis.bandmatch import (
     apply_subband_gains,
     band_gain,
     exemplar_subband_std,
-    subband_cov,
     subband_gains,
     subband_stats,
-    subband_std_of,
-    subbands,
 )
-from services.synthesis.exemplar import (
-    ExemplarLevel,
-    ExemplarPyramid,
-    _blas1,
-    _exemplar_level_shape,
-    load_pyramid,
-    prepare_exemplar,
-    save_pyramid,
-)
-from services.synthesis.guide import (
-    GuideMap,
-    _increasing,
-    fit_guide_filter,
-    guide_edges,
-)
-from services.synthesis.matching import (
-    OFFS5,
-    OFFS8,
-    NumpySolver,
-    PassConfig,
-    _candidates,
-    _clamp_valid,
-    _class_pixels,
-    correct_subpass_numpy,
-    init_coords,
-    pass_config,
-    target_features,
-    upsample_coords,
-)
-from services.synthesis.params import (
-    BAND_MARGIN_PX,
-    BAND_MATCHES,
-    BAND_SIGMAS_PX,
-    GUIDE_BINS,
-    GUIDE_MARGIN_PX,
-    GUIDE_QUANTILES,
-    GUIDE_REMAPS,
-    GUIDE_SIGMAS_PX,
-    SUBPASSES,
-    SynthesisParams,
-    with_params,
-)
-from services.synthesis.pyramid import LevelPlan, gaussian_lowpass, resample, sigma_for_cutoff
-from services.synthesis.rng import (
-    _M32,
-    _mix,
-    _mix_int,
-    hash_u32,
-    pass_key,
-)
-from services.synthesis.target import (
-    TargetLevel,
-    b_crop_box,
-    b_margin,
-    params_pca,
-    scan_band,
-    target_level,
-)
+from services.synthesis.exemplar import ExemplarPyramid, prepare_exemplar
+from services.synthesis.guide import GuideMap
+from services.synthesis.matching import NumpySolver, init_coords, upsample_coords
+from services.synthesis.params import SynthesisParams
+from services.synthesis.pyramid import LevelPlan, with_single_blas
+from services.synthesis.target import target_level
 
 __all__ = [
-    "BAND_MARGIN_PX",
-    "BAND_MATCHES",
-    "BAND_SIGMAS_PX",
-    "GUIDE_BINS",
-    "GUIDE_MARGIN_PX",
-    "GUIDE_QUANTILES",
-    "GUIDE_REMAPS",
-    "GUIDE_SIGMAS_PX",
-    "OFFS5",
-    "OFFS8",
-    "SUBPASSES",
-    "_M32",
-    "ExemplarLevel",
-    "ExemplarPyramid",
-    "GuideMap",
-    "NumpySolver",
-    "PassConfig",
-    "SynthesisParams",
-    "TargetLevel",
-    "_candidates",
-    "_clamp_valid",
-    "_class_pixels",
-    "_exemplar_level_shape",
-    "_increasing",
-    "_mix",
-    "_mix_int",
-    "b_crop_box",
-    "b_margin",
-    "correct_subpass_numpy",
-    "fit_guide_filter",
-    "guide_edges",
-    "hash_u32",
-    "init_coords",
+    "SynthesisResult",
+    "crop_coords",
     "level_domains",
-    "load_pyramid",
-    "params_pca",
-    "pass_config",
-    "pass_key",
-    "prepare_exemplar",
-    "save_pyramid",
-    "scan_band",
+    "make_solver",
+    "render_band",
+    "render_band_on",
+    "resolve_backend",
+    "scan_lowpass_up",
     "solve_levels",
-    "subband_cov",
-    "subband_std_of",
-    "subbands",
     "synthesize",
-    "target_features",
-    "target_level",
-    "upsample_coords",
-    "with_params",
 ]
 
 
@@ -231,12 +142,10 @@ def _level_box(box_out, out_shape, L, l):
 def make_solver(backend, pyr, level, target, coords):
     if backend == "numpy":
         return NumpySolver(pyr, level, target, coords)
-    from services.synthesis import cl
-
     return cl.ClSolver(pyr, level, target, coords)
 
 
-@_blas1
+@with_single_blas
 def solve_levels(
     meso_b: np.ndarray,
     pyr: ExemplarPyramid,
@@ -323,8 +232,6 @@ def resolve_backend(backend: str) -> str:
     if backend not in ("auto", "numpy", "opencl"):
         raise ValueError(f"backend must be auto, numpy or opencl, got {backend!r}")
     if backend == "auto":
-        from services import opencl
-
         return "opencl" if opencl.available() else "numpy"
     return backend
 
@@ -392,8 +299,6 @@ def render_band(
 def render_band_on(backend: str):
     """``render_band`` of a backend (the OpenCL one sums in float32)."""
     if backend == "opencl":
-        from services.synthesis import cl
-
         return cl.render_band
     return render_band
 

@@ -13,9 +13,20 @@ import math
 
 import numpy as np
 
+from services.bands import gaussian_lowpass, gaussian_mix
 from services.synthesis.exemplar import ExemplarPyramid
 from services.synthesis.params import BAND_MARGIN_PX, BAND_SIGMAS_PX
-from services.synthesis.pyramid import gaussian_lowpass, gaussian_mix
+
+__all__ = [
+    "apply_subband_gains",
+    "band_gain",
+    "exemplar_subband_std",
+    "subband_cov",
+    "subband_gains",
+    "subband_stats",
+    "subband_std_of",
+    "subbands",
+]
 
 
 def band_gain(band: np.ndarray, pyr: ExemplarPyramid, *, std: float | None = None) -> float:

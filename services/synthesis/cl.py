@@ -3,19 +3,26 @@
 The device is the process's one choice (``services.opencl``). Kernels live in ``kernels/*.cl``
 and are built once per context and set of compile-time constants.
 
-The kernels run exactly the algorithm of ``analogies.NumpySolver`` (same candidates, same
-order, same hash-based random numbers); only floating-point summation order differs.
+The kernels run exactly the algorithm of ``matching.NumpySolver`` (same candidates, same
+order, same hash-based random numbers, the same ``passes.pass_config``); only floating-point
+summation order differs. ``pyopencl`` is imported inside the functions that use it: it takes
+seconds to import, and the NumPy path never needs it.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
+import weakref
 from pathlib import Path
 
 import numpy as np
 
 from services.opencl import get_context
+from services.synthesis.params import SUBPASSES
+from services.synthesis.passes import pass_config
+from services.synthesis.rng import pass_key
 
 log = logging.getLogger(__name__)
 
@@ -75,8 +82,6 @@ def _pad_blocks(a: np.ndarray, blocks: int, vw: int) -> np.ndarray:
 
 def _level_buffers(lev):
     """Device copies of one exemplar level (kept while the level lives)."""
-    import weakref
-
     import pyopencl as cl
 
     ctx, _, _ = get_context()
@@ -111,7 +116,7 @@ def _level_buffers(lev):
 
 
 class ClSolver:
-    """One level of synthesis in OpenCL; the same interface as ``analogies.NumpySolver``.
+    """One level of synthesis in OpenCL; the same interface as ``matching.NumpySolver``.
 
     The source map stays on the device between passes; ``coords()`` reads it back.
     """
@@ -123,9 +128,7 @@ class ClSolver:
     def __init__(self, pyr, level: int, target, coords: np.ndarray, context=None) -> None:
         import pyopencl as cl
 
-        from services.synthesis.analogies import SUBPASSES, pass_config, pass_key
-
-        self._cl, self._subpasses, self._cfg, self._key = cl, SUBPASSES, pass_config, pass_key
+        self._cl = cl
         self.pyr, self.level, self.target = pyr, level, target
         self.lev = lev = pyr.levels[level]
         self.ctx, self.queue, self.device = get_context()
@@ -155,36 +158,23 @@ class ClSolver:
         lev = self.lev
         prg = self._programs.get(jump2)
         if prg is None:
-            identity = int(identity_filters(lev))
-            vw, dpb, dab = layout(lev)
-            defines = dict(
-                N=lev.n,
-                R=lev.r,
-                VW=vw,
-                HW=vw // 2,
-                DPB=dpb,
-                DAB=dab,
-                K=max(0, lev.kset.shape[2]),
-                JUMP2=jump2,
-                IDENTITY=identity,
-            )
-            prg = self._programs[jump2] = kernel("analogies", "correct", defines)
+            prg = self._programs[jump2] = kernel("analogies", "correct", _defines(lev, jump2))
         return prg
 
     def run_pass(self, pass_: int) -> None:
         cl = self._cl
-        cfg = self._cfg(self.pyr, self.level, pass_, self.target.shape)
+        cfg = pass_config(self.pyr, self.level, pass_, self.target.shape)
         knl = self._kernel(int(cfg.jump > 1))
         he, we = self.lev.shape
         oy, ox = self.target.origin
-        for sub, (cy, cx) in enumerate(self._subpasses):
+        for sub, (cy, cx) in enumerate(SUBPASSES):
             cy0, cx0 = (cy - oy) % 2, (cx - ox) % 2
             ny, nx = max(0, -(-(self.h - cy0) // 2)), max(0, -(-(self.w - cx0) // 2))
             if ny == 0 or nx == 0:
                 continue
             cl.enqueue_copy(self.queue, self.s_b, self.s_a, byte_count=self._nbytes)
             cl.enqueue_copy(self.queue, self.b_b, self.b_a, byte_count=self._bbytes)
-            key = self._key(cfg.seed, cfg.level, cfg.pass_, sub)
+            key = pass_key(cfg.seed, cfg.level, cfg.pass_, sub)
             ls = self.local_size
             gsize = (nx, ny) if ls is None else (-(-nx // ls[0]) * ls[0], -(-ny // ls[1]) * ls[1])
             knl(
@@ -243,7 +233,7 @@ def project_target(lev, big: np.ndarray) -> np.ndarray:
     """The A/B features of the scan's band over a domain, in the kernels' padded layout.
 
     ``big`` is the band over the domain plus ``lev.r`` on each side; returns (h, w, DAB * VW)
-    float32 (``analogies.target_level`` computes the same with ``pca.project``).
+    float32 (``target.target_level`` computes the same with ``pca.project``).
     """
     import pyopencl as cl
 
@@ -270,8 +260,6 @@ def render_band(
     coords: np.ndarray, origin, box, values: np.ndarray, *, sigma: float = 1.0, lev=None
 ) -> np.ndarray:
     """``analogies.render_band`` on the device (float32 sums; same votes)."""
-    import math
-
     import pyopencl as cl
 
     ctx, queue, _ = get_context()

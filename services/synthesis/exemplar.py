@@ -13,7 +13,6 @@ shared by the tile tasks of a job.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 from dataclasses import dataclass, field
@@ -21,6 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from services import metrics
+from services.bands import gaussian_lowpass, sigma_for_cutoff
+from services.files import atomic_savez
+from services.resampling import resample
 from services.synthesis import pca as _pca
 from services.synthesis.guide import (
     GuideMap,
@@ -28,16 +31,18 @@ from services.synthesis.guide import (
     fit_guide_filter,
     guide_edges,
     guide_filter,
+    scan_band,
 )
 from services.synthesis.params import GUIDE_QUANTILES, SynthesisParams
-from services.synthesis.pyramid import (
-    LevelPlan,
-    gaussian_lowpass,
-    resample,
-    sigma_for_cutoff,
-    single_blas,
-)
-from services.synthesis.target import scan_band
+from services.synthesis.pyramid import LevelPlan, with_single_blas
+
+__all__ = [
+    "ExemplarLevel",
+    "ExemplarPyramid",
+    "load_pyramid",
+    "prepare_exemplar",
+    "save_pyramid",
+]
 
 
 @dataclass(eq=False)
@@ -92,8 +97,6 @@ class ExemplarPyramid:
         """The guide remapping of ``SynthesisParams.guide_remap = "spectrum"`` for the scan
         (or a crop) ``meso_b`` over ``mask`` (its pixels of the region): the filter fitted on
         the largest square inside the region, the quantiles over all of it."""
-        from services import metrics
-
         band = scan_band(meso_b, self.b_pitch_um, self.cutoff_um)
         sel = np.asarray(mask, bool) if mask is not None and np.any(mask) else None
         coef = (1.0, 0.0, 0.0)
@@ -150,16 +153,7 @@ def _exemplar_level_shape(
     return max(1, int(shape[0] * f)), max(1, int(shape[1] * f))
 
 
-def _blas1(fn):
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        with single_blas():
-            return fn(*args, **kwargs)
-
-    return wrapper
-
-
-@_blas1
+@with_single_blas
 def prepare_exemplar(
     displacement: np.ndarray,
     pitch_um: float,
@@ -263,8 +257,6 @@ def prepare_exemplar(
     a_q = np.quantile(a_in.astype(np.float64), np.linspace(0.0, 1.0, GUIDE_QUANTILES))
     a_psd = None
     if min(a_in.shape) >= 8:
-        from services import metrics
-
         _, a_psd = metrics.radial_power_spectrum(
             a_in, pixel_size_um=b_pitch_um, bin_edges=guide_edges(b_pitch_um, cutoff)
         )
@@ -327,8 +319,6 @@ def save_pyramid(pyr: ExemplarPyramid, path: str | os.PathLike) -> Path:
         ],
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    from services.files import atomic_savez
-
     return atomic_savez(path, **arrays)
 
 

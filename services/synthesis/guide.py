@@ -1,5 +1,7 @@
 """The guide B of the A/B term: the scan's band remapped to A's spectrum and histogram.
 
+``scan_band`` is the scan's band, B - lowpass(B) at the cut-off (Graham et al. 2013, section 5).
+
 Hertzmann et al. 2001 (section 3.4) remap luminance by mean and standard deviation; here the
 scan's band is brought to A's radial spectrum by a short linear filter ``c0 + c1 G_0.6 +
 c2 G_1.2`` fitted to ``sqrt(S_A / S_B)`` over ``GUIDE_BINS`` bins (``fit_guide_filter``,
@@ -14,8 +16,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.bands import gaussian_lowpass, gaussian_mix, sigma_for_cutoff
 from services.synthesis.params import GUIDE_BINS, GUIDE_SIGMAS_PX
-from services.synthesis.pyramid import gaussian_mix
+
+__all__ = [
+    "GuideMap",
+    "fit_guide_filter",
+    "guide_edges",
+    "guide_filter",
+    "scan_band",
+]
+
+
+def scan_band(
+    meso_b: np.ndarray,
+    b_pitch_um: float,
+    cutoff_um: float,
+    *,
+    b_origin: tuple[int, int] = (0, 0),
+    b_full_shape: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """The scan's high-pass band B - lowpass(B) at its own pitch (float32)."""
+    b = np.asarray(meso_b, dtype=np.float32)
+    return b - gaussian_lowpass(b, sigma_for_cutoff(cutoff_um, b_pitch_um))
 
 
 def guide_filter(band: np.ndarray, coef) -> np.ndarray:

@@ -20,7 +20,6 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from services.synthesis.analogies import SynthesisParams
 from services.synthesis.face import (
     finish_face,
     item_path,
@@ -30,8 +29,18 @@ from services.synthesis.face import (
     validate_inputs,
     write_plan,
 )
+from services.synthesis.params import SynthesisParams
 
-_PARAM_KEYS = ("alpha", "kappa", "scale", "seed", "cutoff_um")
+__all__ = [
+    "exemplar_displacements",
+    "item_files",
+    "load_plan",
+    "prepare",
+    "run_tile",
+    "stitch",
+    "stitch_files",
+    "summary",
+]
 
 
 def prepare(
@@ -46,10 +55,11 @@ def prepare(
 
     ``scan`` holds local paths ``displacement`` (EXR), ``mask`` (PNG) and optionally
     ``specular_albedo``; ``exemplars`` maps a region to an exemplar folder. Bad input raises
-    ``InvalidInput`` before any work.
+    ``InvalidInput`` before any work. ``params`` holds ``SynthesisParams`` fields
+    (``SynthesisParams.from_mapping``: other keys and None values are ignored) and ``tile``.
     """
     params = dict(params or {})
-    prm = SynthesisParams(**{k: params[k] for k in _PARAM_KEYS if k in params})
+    prm = SynthesisParams.from_mapping(params)
     inputs = validate_inputs(
         scan["displacement"],
         scan["mask"],
@@ -102,8 +112,13 @@ def _relative_inputs(tmp: Path, work: Path) -> None:
 def item_files(plan: dict[str, Any], index: int) -> list[str]:
     """The plan folder's files that ``run_tile(index)`` reads."""
     comp = plan["components"][plan["items"][index]["component"]]
-    return ["plan.json", "meso.npy", f"exemplar_{comp['exemplar']}.npz",
-            f"coarse_{comp['index']}.npz", f"weight_{comp['index']}.npy"]
+    return [
+        "plan.json",
+        "meso.npy",
+        f"exemplar_{comp['exemplar']}.npz",
+        f"coarse_{comp['index']}.npz",
+        f"weight_{comp['index']}.npy",
+    ]
 
 
 def stitch_files(plan: dict[str, Any]) -> list[str]:

@@ -6,20 +6,28 @@ corrects the four 2x2 colour classes in turn (``SUBPASSES``), every pixel choosi
 BestCoherenceMatch candidates (Ashikhmin 2001; jump-flood distances at the coarsest level)
 and BestApproximateMatch candidates (its match, k-coherence candidates of Tong et al. 2002,
 PatchMatch random search of Barnes et al. 2009), and keeping the coherent winner when
-``d_coh <= d_app (1 + 2^(l - L) kappa)`` (Hertzmann et al. 2001, section 3.2, ``pass_config``).
+``d_coh <= d_app (1 + 2^(l - L) kappa)`` (Hertzmann et al. 2001, section 3.2, ``passes``).
 """
 
 from __future__ import annotations
-
-import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from services.synthesis.exemplar import ExemplarLevel, ExemplarPyramid
 from services.synthesis.params import SUBPASSES
+from services.synthesis.passes import PassConfig, pass_config
 from services.synthesis.rng import hash_u32, pass_key
 from services.synthesis.target import TargetLevel
+
+__all__ = [
+    "OFFS5",
+    "OFFS8",
+    "NumpySolver",
+    "correct_subpass_numpy",
+    "init_coords",
+    "target_features",
+    "upsample_coords",
+]
 
 OFFS8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 OFFS5 = ((0, 0), (-1, 0), (0, -1), (0, 1), (1, 0))
@@ -75,43 +83,6 @@ def upsample_coords(
 
 # --------------------------------------------------------------------------------------------
 # The correction pass (NumPy reference)
-
-
-@dataclass
-class PassConfig:
-    """What one correction pass of one level does (shared by both backends)."""
-
-    level: int
-    n_levels: int
-    pass_: int
-    jump: int
-    coh_factor: float
-    rs_radius: int
-    rs_samples: int
-    seed: int
-    k: int
-    pca: bool
-
-
-def pass_config(
-    pyr: ExemplarPyramid, level: int, pass_: int, domain_shape: tuple[int, int]
-) -> PassConfig:
-    """Jump-flood distance, random-search radius and coherence factor of one pass."""
-    prm = pyr.params
-    lev = pyr.levels[level]
-    L = pyr.plan.n_levels
-    he, we = lev.shape
-    if level == 0:
-        j0 = 1 << max(0, int(math.floor(math.log2(max(1, max(domain_shape) // 4)))))
-        jump = max(1, j0 >> pass_)
-        rs_radius = max(he, we)
-        rs_samples = max(1, int(math.ceil(math.log2(max(he, we)))))
-    else:
-        jump = 1
-        rs_samples = prm.random_samples
-        rs_radius = 1 << (rs_samples + 1) if rs_samples else 0
-    coh = 1.0 + 2.0 ** ((level + 1) - L) * prm.kappa
-    return PassConfig(level, L, pass_, jump, coh, rs_radius, rs_samples, prm.seed, prm.k, prm.pca)
 
 
 class NumpySolver:

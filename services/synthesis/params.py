@@ -13,7 +13,9 @@ octave sub-bands of the output's variance matching (``bandmatch``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 from services.synthesis.pyramid import LevelPlan, plan_levels
 
@@ -98,6 +100,14 @@ class SynthesisParams:
             raise ValueError(f"cutoff_um must be positive, got {self.cutoff_um}")
         if self.k < 0 or self.random_samples < 0 or min(self.passes) < 1:
             raise ValueError("k and random_samples must be >= 0 and passes >= 1")
+
+    @classmethod
+    def from_mapping(cls, mapping: Mapping[str, Any] | None) -> SynthesisParams:
+        """Parameters from a job's or request's parameter dict: its keys that are fields of
+        ``SynthesisParams`` and whose values are not None (other keys, such as ``tile``, are
+        ignored); the fields it leaves out keep their defaults."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in (mapping or {}).items() if k in names and v is not None})
 
     def cutoff_for(self, b_pitch_um: float) -> float:
         if self.cutoff_um is not None:

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 __all__ = [
     "Basis",
@@ -136,8 +138,6 @@ def project(image: np.ndarray, basis: Basis) -> np.ndarray:
     Border pixels see a replicated edge; synthesis only samples exemplar pixels whose window
     lies inside the image.
     """
-    import cv2
-
     img = np.ascontiguousarray(image, dtype=np.float32)
     h, w = img.shape
     out = np.empty((h, w, basis.dims), np.float32)
@@ -176,8 +176,6 @@ def k_coherence(
     -------
     (H, W, k, 2) int32 (row, col); pixels outside the valid area copy their nearest valid one.
     """
-    from scipy.spatial import cKDTree
-
     h, w, d = features.shape
     ys = np.arange(radius, h - radius)
     xs = np.arange(radius, w - radius)

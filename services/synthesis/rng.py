@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["hash_u32", "pass_key"]
+
 _M32 = 0xFFFFFFFF
 
 

@@ -1,27 +1,28 @@
 """The target B: the scan's high-passed band and its A/B features at one level over a domain.
 
-B is the scan's mesostructure high-passed at the cut-off (Graham et al. 2013, section 5),
-remapped by the guide (``guide``), resampled to the level's pitch in global pixel coordinates
-and projected on the A basis: the A/B term of the distance ``d(p, q)`` (Hertzmann et al. 2001,
-section 3.1). ``b_margin`` / ``b_crop_box``: the scan crop a tile needs so its features equal
-the whole scan's.
+B is the scan's mesostructure high-passed at the cut-off (``guide.scan_band``; Graham et al.
+2013, section 5), remapped by the guide (``guide``), resampled to the level's pitch in global
+pixel coordinates (``services.resampling``) and projected on the A basis: the A/B term of the
+distance ``d(p, q)`` (Hertzmann et al. 2001, section 3.1). ``b_margin`` / ``b_crop_box``: the
+scan crop a tile needs so its features equal the whole scan's.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from services.bands import sigma_for_cutoff
+from services.resampling import resample, source_span
+from services.synthesis import cl
 from services.synthesis import pca as _pca
-from services.synthesis.guide import GuideMap
+from services.synthesis.exemplar import ExemplarPyramid
+from services.synthesis.guide import GuideMap, scan_band
 from services.synthesis.params import GUIDE_MARGIN_PX
-from services.synthesis.pyramid import gaussian_lowpass, resample, sigma_for_cutoff, source_span
 
-if TYPE_CHECKING:
-    from services.synthesis.exemplar import ExemplarPyramid
+__all__ = ["TargetLevel", "b_crop_box", "b_margin", "params_pca", "target_level"]
 
 
 @dataclass
@@ -33,19 +34,6 @@ class TargetLevel:
     fb: np.ndarray  # (h, w, da) float32
     band: np.ndarray  # (h, w) float32, B high-passed at this level's pitch
     fb_padded: np.ndarray | None = None  # the same in the kernels' layout, when made on the device
-
-
-def scan_band(
-    meso_b: np.ndarray,
-    b_pitch_um: float,
-    cutoff_um: float,
-    *,
-    b_origin: tuple[int, int] = (0, 0),
-    b_full_shape: tuple[int, int] | None = None,
-) -> np.ndarray:
-    """The scan's high-pass band B - lowpass(B) at its own pitch (float32)."""
-    b = np.asarray(meso_b, dtype=np.float32)
-    return b - gaussian_lowpass(b, sigma_for_cutoff(cutoff_um, b_pitch_um))
 
 
 def b_margin(b_pitch_um: float, cutoff_um: float) -> int:
@@ -114,8 +102,6 @@ def target_level(
     if lev.basis_a is None:
         fb = np.zeros((y1 - y0, x1 - x0, 0), np.float32)
     elif backend == "opencl" and params_pca(pyr):
-        from services.synthesis import cl
-
         padded = cl.project_target(lev, big)
         fb = padded[..., : lev.da]
     else:

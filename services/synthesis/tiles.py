@@ -16,6 +16,9 @@ Seams do not show because tiles are not synthesized independently:
 3. Tiles also overlap their neighbours by ``overlap`` pixels and are cross-faded there
    (``ramp``): where tiles agree, as they do, the blend changes nothing; on workers whose
    floating point differs (a GPU beside a CPU) it keeps any disagreement from forming a step.
+
+About 600 lines in one module: the tile plan, the coarse solution, one tile and the stitch
+share their box arithmetic and the tile file format.
 """
 
 from __future__ import annotations
@@ -30,18 +33,20 @@ from typing import Any
 
 import numpy as np
 
+from services.exr_tiles import TiledExrWriter, read_region
+from services.files import atomic_savez
 from services.synthesis.analogies import (
-    BAND_MARGIN_PX,
-    ExemplarPyramid,
-    GuideMap,
-    b_crop_box,
     crop_coords,
     level_domains,
     render_band_on,
     resolve_backend,
     solve_levels,
-    subband_stats,
 )
+from services.synthesis.bandmatch import subband_stats
+from services.synthesis.exemplar import ExemplarPyramid
+from services.synthesis.guide import GuideMap
+from services.synthesis.params import BAND_MARGIN_PX
+from services.synthesis.target import b_crop_box
 
 __all__ = [
     "CoarseSolution",
@@ -159,7 +164,7 @@ class CoarseSolution:
     guide: GuideMap | None = None  # the guide's remapping (instead of the gain), shared too
 
     def save(self, path: str | os.PathLike) -> Path:
-        return _atomic_npz(
+        return atomic_savez(
             path,
             coords=self.coords.astype(np.int32),
             origin=np.array(self.origin),
@@ -178,12 +183,6 @@ class CoarseSolution:
             )
 
 
-def _atomic_npz(path, **arrays) -> Path:
-    from services.files import atomic_savez
-
-    return atomic_savez(path, **arrays)
-
-
 def _meso_crop(meso, b_box):
     """A crop of the scan (an array, an ``.npy`` path memory-mapped, or an EXR read by region)."""
     y0, y1, x0, x1 = b_box
@@ -192,8 +191,6 @@ def _meso_crop(meso, b_box):
     p = Path(meso)
     if p.suffix == ".npy":
         return np.asarray(np.load(p, mmap_mode="r")[y0:y1, x0:x1], dtype=np.float32)
-    from services.exr_tiles import read_region
-
     return read_region(p, y0, y1, x0, x1)
 
 
@@ -336,7 +333,7 @@ def synthesize_tile(
     synthesized high-pass, um, seam-voted by ``render_band``, before variance matching),
     ``coords`` (h, w, 2) int32 (source map at the output pitch), ``albedo`` when the exemplar
     has one, ``stats`` (count, sum, sum of squares of the core's band) for the region's
-    variance matching and ``substats`` (``analogies.subband_stats`` of the core) for its
+    variance matching and ``substats`` (``bandmatch.subband_stats`` of the core) for its
     per-sub-band variance matching. ``params`` is accepted for symmetry with the
     queue task; the parameters are the pyramid's own.
     """
@@ -383,7 +380,7 @@ def synthesize_tile(
         )
     )
     out["stats"] = np.array([wc.sum(), (wc * core).sum(), (wc * core * core).sum()])
-    # The same per octave sub-band (``analogies.subband_stats``), taken over the outer box so
+    # The same per octave sub-band (``bandmatch.subband_stats``), taken over the outer box so
     # the core (the overlap inside it) sees no border: the region's sub-band gains.
     out["substats"] = subband_stats(out["band"], wc, core=tuple(int(v) for v in c))
     return out
@@ -399,7 +396,7 @@ def save_tile(path: str | os.PathLike, arrays: dict[str, np.ndarray], **meta: An
         )
     if "albedo" in packed:
         packed["albedo"] = packed["albedo"].astype(np.float16)
-    return _atomic_npz(path, **packed, **extra)
+    return atomic_savez(path, **packed, **extra)
 
 
 def load_tile(path: str | os.PathLike) -> dict[str, Any]:
@@ -512,7 +509,7 @@ def stitch_tiles(
     outputs : ``{name: {"nchannels", "kind", ...TiledExrWriter options}}``; default one
         displacement map.
     band_filters : ``{group: filter}``: a linear filter (reading at most ``BAND_MARGIN_PX -
-        1`` pixels around a pixel, ``analogies.apply_subband_gains``) applied to the group's
+        1`` pixels around a pixel, ``bandmatch.apply_subband_gains``) applied to the group's
         blended band before ``compose``. The band is blended over the grid tile grown by
         ``BAND_MARGIN_PX`` (within the map), filtered and cropped, so the result is the filter
         of the whole map's band.
@@ -525,8 +522,6 @@ def stitch_tiles(
     -----
     Memory: one grid tile of each map plus the tile results that touch it (a small LRU cache).
     """
-    from services.exr_tiles import TiledExrWriter
-
     if tile % 64:
         raise ValueError(f"tile must be a multiple of 64, got {tile}")
     out_dir = Path(out_dir)

@@ -1,0 +1,220 @@
+"""The plan of a face synthesis and its work folder (SPEC section 6).
+
+``plan_face`` splits the region mask into connected components (``_components``: a box and
+a feathered weight each, from a distance transform of the mask), prepares each exemplar once
+(``exemplar.prepare_exemplar``), solves every component's coarse levels
+(``tiles.solve_coarse``) and lists the work items (component x output tile). Everything goes
+into the work folder: ``plan.json`` (``load_plan`` / ``write_plan``), ``meso.npy``,
+``weight_<i>.npy``, ``exemplar_<region>.npz``, ``coarse_<i>.npz`` and, once made, the items'
+results (``item_path``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from services.files import atomic_write_json, sha256_file
+from services.regions import LABEL_REGIONS
+from services.synthesis import tiles as _tiles
+from services.synthesis.analogies import resolve_backend
+from services.synthesis.bandmatch import exemplar_subband_std
+from services.synthesis.exemplar import prepare_exemplar, save_pyramid
+from services.synthesis.face.inputs import FaceInputs
+
+__all__ = ["item_path", "load_plan", "plan_face", "write_json", "write_plan"]
+
+
+def _components(mask: np.ndarray, labels: dict[int, str], feather_px: float) -> list[dict]:
+    comps = []
+    margin = int(math.ceil(feather_px / 2)) + 3
+    h, w = mask.shape
+    for lab in sorted(labels):
+        sel = (mask == lab).astype(np.uint8)
+        n, cc, stats, _ = cv2.connectedComponentsWithStats(sel, connectivity=8)
+        for k in range(1, n):
+            x, y, ww, hh, area = (int(v) for v in stats[k])
+            box = (
+                max(0, y - margin),
+                min(h, y + hh + margin),
+                max(0, x - margin),
+                min(w, x + ww + margin),
+            )
+            inside = cc[box[0] : box[1], box[2] : box[3]] == k
+            d_in = cv2.distanceTransform(inside.astype(np.uint8), cv2.DIST_L2, 5)
+            d_out = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 5)
+            sd = np.where(inside, d_in - 0.5, -(d_out - 0.5))
+            wgt = np.clip(0.5 + sd / max(feather_px, 1e-6), 0.0, 1.0).astype(np.float32)
+            comps.append(
+                {
+                    "label": lab,
+                    "region": LABEL_REGIONS[lab],
+                    "exemplar": labels[lab],
+                    "b_box": box,
+                    "area_px": area,
+                    "weight": wgt,
+                }
+            )
+    return comps
+
+
+def plan_face(
+    inputs: FaceInputs,
+    work_dir: str | os.PathLike,
+    *,
+    tile: int = 1024,
+    overlap: int = 16,
+    feather_um: float | None = None,
+    tile_levels: int = 1,
+    backend: str = "auto",
+    progress=None,
+) -> dict[str, Any]:
+    """Prepare a face synthesis in ``work_dir``: exemplars, coarse levels, the work items.
+
+    Returns the plan (also ``work_dir/plan.json``); ``plan["items"]`` lists the work items for
+    ``run_face_tile``.
+    """
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    prm = inputs.params
+    scale = prm.scale
+    pb = inputs.meso_pitch_um
+    feather_px = (feather_um if feather_um is not None else 4.0 * pb) / pb
+    t0 = time.perf_counter()
+    np.save(work / "meso.npy", inputs.meso)
+    comps = _components(inputs.mask, inputs.labels, feather_px)
+    out_shape = inputs.out_shape
+    for i, c in enumerate(comps):
+        y0, y1, x0, x1 = c["b_box"]
+        c["index"] = i
+        c["out_box"] = (
+            int(y0 * scale),
+            min(out_shape[0], int(math.ceil(y1 * scale))),
+            int(x0 * scale),
+            min(out_shape[1], int(math.ceil(x1 * scale))),
+        )
+        np.save(work / f"weight_{i}.npy", c.pop("weight"))
+    if inputs.specular_albedo is not None:
+        np.save(work / "scan_specular.npy", inputs.specular_albedo.astype(np.float32))
+    timings = {"plan_inputs_s": time.perf_counter() - t0}
+    backend = resolve_backend(backend)
+    exemplars = {}
+    items = []
+    t_prep = t_coarse = 0.0
+    names = sorted({c["exemplar"] for c in comps})
+    for ei, name in enumerate(names):
+        src = inputs.exemplars[name]
+        t = time.perf_counter()
+        disp, alb = src.load()
+        pyr = prepare_exemplar(disp, src.pitch_um, b_pitch_um=pb, params=prm, specular_albedo=alb)
+        save_pyramid(pyr, work / f"exemplar_{name}.npz")
+        exemplars[name] = {
+            "path": str(src.path),
+            "displacement": str(src.displacement),
+            "specular_albedo": str(src.specular_albedo) if src.specular_albedo else None,
+            "pitch_um": src.pitch_um,
+            "shape": list(src.shape),
+            "sha256": sha256_file(src.displacement),
+            "hp_std_um": pyr.hp_std,
+            "subband_std_um": [float(v) for v in exemplar_subband_std(pyr)],
+            "mean_albedo": None if alb is None else float(np.mean(alb)),
+            "pca_explained": [lev.basis_p.explained for lev in pyr.levels],
+        }
+        t_prep += time.perf_counter() - t
+        for c in comps:
+            if c["exemplar"] != name:
+                continue
+            t = time.perf_counter()
+            co = _tiles.solve_coarse(
+                inputs.meso,
+                inputs.meso.shape,
+                pyr,
+                c["out_box"],
+                out_shape,
+                tile_levels=tile_levels,
+                overlap=overlap,
+                backend=backend,
+                region_mask=inputs.mask == c["label"],
+            )
+            c["guide_gain"] = co.gain
+            c["guide_filter"] = list(co.guide.coef) if co.guide is not None else None
+            co.save(work / f"coarse_{c['index']}.npz")
+            t_coarse += time.perf_counter() - t
+            for tl in _tiles.plan_tiles(out_shape, tile, overlap, within=c["out_box"]):
+                items.append(
+                    {
+                        "index": len(items),
+                        "component": c["index"],
+                        "box": list(tl.box),
+                        "outer": list(tl.outer),
+                        "row": tl.row,
+                        "col": tl.col,
+                    }
+                )
+            if progress is not None:
+                progress((ei + 1) / len(names), f"prepared {name}")
+        del pyr
+    timings.update(prepare_exemplars_s=t_prep, coarse_levels_s=t_coarse)
+    plan = {
+        "schema": "microgeo.synthesis-plan/1",
+        "out_shape": list(out_shape),
+        "out_pitch_um": inputs.out_pitch_um,
+        "meso_shape": list(inputs.meso.shape),
+        "meso_pitch_um": pb,
+        "meso_source": inputs.meso_source,
+        "meso_sha256": sha256_file(inputs.meso_source) if inputs.meso_source else None,
+        "params": dataclasses.asdict(prm),
+        "cutoff_um": prm.cutoff_for(pb),
+        "tile": tile,
+        "overlap": overlap,
+        "tile_levels": tile_levels,
+        "feather_px_scan": feather_px,
+        "backend": backend,
+        "components": [
+            {k: (list(v) if isinstance(v, tuple) else v) for k, v in c.items()} for c in comps
+        ],
+        "exemplars": exemplars,
+        "items": items,
+        "timings": timings,
+        "has_scan_specular": inputs.specular_albedo is not None,
+        "extra": inputs.extra,
+    }
+    write_json(work / "plan.json", plan)
+    return plan
+
+
+def write_json(path: Path, obj) -> None:
+    """Write ``obj`` as JSON atomically (NumPy scalars and arrays, paths as plain values)."""
+    atomic_write_json(path, obj, default=_json_default)
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+
+
+def load_plan(work_dir) -> dict[str, Any]:
+    return json.loads((Path(work_dir) / "plan.json").read_text())
+
+
+def write_plan(work_dir, plan: dict[str, Any]) -> None:
+    """Replace ``work_dir/plan.json`` atomically."""
+    write_json(Path(work_dir) / "plan.json", plan)
+
+
+def item_path(work_dir, index: int) -> Path:
+    """Where work item ``index``'s result goes in the work folder."""
+    return Path(work_dir) / "tiles" / f"item_{index:05d}.npz"
