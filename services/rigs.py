@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from services.manifest_models import GRADIENT_CONDITIONS, RIG_KINDS  # SPEC section 4: defined once
+
 __all__ = [
     "BUNDLED",
     "GRADIENT_CONDITIONS",
@@ -47,11 +49,8 @@ __all__ = [
     "rig_from_dict",
 ]
 
-RIG_KINDS = ("dome12", "led-sphere", "olat")
 RIG_DIR = Path(__file__).resolve().parent / "rigs"
 BUNDLED = ("dome12", "led-sphere")
-GRADIENT_CONDITIONS = ("gradient_x", "gradient_y", "gradient_z",
-                       "gradient_x_inv", "gradient_y_inv", "gradient_z_inv")
 _UNIT_TOL = 1e-2
 
 

@@ -152,7 +152,7 @@ def test_normals_from_height_convention():
 
 
 def test_fast_specular_matches_brdf_module():
-    from services.simulate import _lobes_key, _spec_cos
+    from services.simulate.optics import _lobes_key, _spec_cos
 
     rng = np.random.default_rng(0)
     n = rng.normal(size=(64, 3)) * [0.4, 0.4, 1.0]

@@ -1,5 +1,5 @@
 // Point-light shading of a displacement tile, fused with the factor x factor box average.
-// The arithmetic of services/render.py:_shade_numpy (the reference), one work item per
+// The arithmetic of services/render/shade.py:_shade_numpy (the reference), one work item per
 // output pixel. Built with -DN_MU, -DMAX_LOBES, -DSET_STRIDE and, per configuration (so the
 // loops unroll and the branches fold, which lets PoCL vectorize across work items):
 // -DNLOBES (lobes used), -DNCH (output channels), -DFACTOR, -DDMODE (0: blurred heights,
