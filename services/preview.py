@@ -353,15 +353,16 @@ def read_reduced(path: str | os.PathLike, max_side: int) -> np.ndarray:
 def rms_slope(displacement: Any, *, pixel_size_um: float | None = None, tile: int = 2048) -> float:
     """RMS surface slope ``sqrt(mean(p^2 + q^2))`` of a displacement map (array or EXR path),
     read tile by tile; the quantity the specular lobe's m is compared with (SPEC section 8)."""
-    from services.render import _Displacement, _slopes
+    from services.render.inputs import Displacement
+    from services.surfaces import central_slopes
 
-    disp = _Displacement(displacement, pixel_size_um)
+    disp = Displacement(displacement, pixel_size_um)
     h, w = disp.shape
     total = 0.0
     for y in range(0, h, tile):
         for x in range(0, w, tile):
             y1, x1 = min(h, y + tile), min(w, x + tile)
-            p, q = _slopes(disp.block(y, y1, x, x1, 1), 1, disp.dx)
+            p, q = central_slopes(disp.block(y, y1, x, x1, 1), 1, disp.dx)
             total += float(np.sum(p.astype(np.float64) ** 2 + q.astype(np.float64) ** 2))
     return math.sqrt(total / (h * w))
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.metrics.accuracy import angular_error_deg as _metric_angle
+
 LUMA = np.array([0.2989, 0.5870, 0.1140])  # Rec. 601, as MATLAB's rgb2gray
 _EPS = 1e-12
 
@@ -44,11 +46,14 @@ def normalize(v: np.ndarray, axis: int = -1) -> np.ndarray:
 
 
 def angular_error_deg(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """Angle in degrees between two normal maps (H, W, 3); only ``mask`` pixels if given."""
+    """Angle in degrees between two normal maps (H, W, 3); only ``mask`` pixels if given.
+
+    The photometry's convention for zero vectors (``normalize``: they count as +z) applied to
+    both maps, then the one angle formula of the project (``services.metrics.angular_error_deg``,
+    atan2 of the cross and dot products, accurate near 0 degrees).
+    """
     a = normalize(np.asarray(a, dtype=np.float64))
     b = normalize(np.asarray(b, dtype=np.float64))
     if a.shape != b.shape:
         raise ValueError(f"a and b must have the same shape, got {a.shape} and {b.shape}")
-    cos = np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)
-    err = np.degrees(np.arccos(cos))
-    return err[mask] if mask is not None else err
+    return _metric_angle(a, b, mask)

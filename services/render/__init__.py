@@ -52,7 +52,6 @@ References
 from services.render.cl import opencl_available
 from services.render.entry import render, render_downsampled
 from services.render.geometry import normals_from_displacement
-from services.render.inputs import _Displacement  # noqa: F401 - used by services.preview
 from services.render.lobes import _albedo_table, specular_directional_albedo  # noqa: F401
 from services.render.setup import (
     DEFAULT_DIFFUSE_ALBEDO,
@@ -60,7 +59,6 @@ from services.render.setup import (
     DEFAULT_LIGHT,
     POLARIZATIONS,
 )
-from services.surfaces import central_slopes as _slopes  # noqa: F401 - used by services.preview
 
 __all__ = [
     "DEFAULT_DIFFUSE_ALBEDO",

@@ -17,14 +17,14 @@ from typing import Any
 import numpy as np
 
 from services.progress import Progress, noop
-from services.render.inputs import _Displacement
+from services.render.inputs import Displacement
 from services.render.setup import DEFAULT_DIFFUSE_SIGMA_PX, DEFAULT_LIGHT, _prepare, _Setup, _setup
 from services.render.shade import _shade
 
 __all__ = ["render", "render_downsampled"]
 
 
-def _run(setup: _Setup, disp: _Displacement, factor: int, tile: int, progress: Progress | None,
+def _run(setup: _Setup, disp: Displacement, factor: int, tile: int, progress: Progress | None,
          workers: int | None) -> np.ndarray:
     H, W = setup.shape
     if H % factor or W % factor:
@@ -164,7 +164,7 @@ def render(
     >>> img.shape, img.dtype, round(float(img[4, 4]), 4)  # D(0) F(1) / 4
     ((8, 8), dtype('float32'), 0.0709)
     """
-    disp = _Displacement(displacement_um, pixel_size_um)
+    disp = Displacement(displacement_um, pixel_size_um)
     setup = _setup(disp, brdf=brdf, light=light, light_position_um=light_position_um, view=view,
                    specular_albedo=specular_albedo, diffuse_albedo=diffuse_albedo,
                    single_scatter_albedo=single_scatter_albedo, diffuse_normals=diffuse_normals,
@@ -245,7 +245,7 @@ def render_downsampled(
         disp_src = path_or_arrays
     if isinstance(factor, bool) or not isinstance(factor, (int, np.integer)) or factor < 1:
         raise ValueError(f"factor must be a positive integer, got {factor!r}")
-    disp = _Displacement(disp_src, pixel_size_um)
+    disp = Displacement(disp_src, pixel_size_um)
     setup = _setup(disp, brdf=brdf, light=light, light_position_um=light_position_um, view=view,
                    specular_albedo=specular_albedo, diffuse_albedo=diffuse_albedo,
                    single_scatter_albedo=single_scatter_albedo, diffuse_normals=diffuse_normals,

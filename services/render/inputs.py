@@ -106,7 +106,7 @@ class _Map:
         return up[y0 - sy0 * s:y1 - sy0 * s, x0 - sx0 * s:x1 - sx0 * s]
 
 
-class _Displacement:
+class Displacement:
     """The displacement (array, ``Image`` or file) and its pitch; blocks with a halo."""
 
     def __init__(self, data: Any, pixel_size_um: float | None) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 from services.brdf import fresnel_dielectric
 from services.render.cl import opencl_available
 from services.render.geometry import _unit3
-from services.render.inputs import _albedo, _Displacement, _Map
+from services.render.inputs import _albedo, Displacement, _Map
 from services.render.lobes import _SET_STRIDE, _lobe_set, _LobeSet
 
 __all__ = ["DEFAULT_DIFFUSE_ALBEDO", "DEFAULT_DIFFUSE_SIGMA_PX", "DEFAULT_LIGHT", "POLARIZATIONS"]
@@ -119,7 +119,7 @@ def _value_block(value: Any, box: tuple[int, int, int, int]) -> np.ndarray:
     return np.full((1, 1, 1), value, np.float32)
 
 
-def _prepare(setup: _Setup, disp: _Displacement, box: tuple[int, int, int, int]) -> _Block:
+def _prepare(setup: _Setup, disp: Displacement, box: tuple[int, int, int, int]) -> _Block:
     y0, y1, x0, x1 = box
     halo = setup.halo
     zpad = disp.block(y0, y1, x0, x1, halo)
@@ -151,7 +151,7 @@ def _sub_block(b: _Block, r0: int, r1: int, c0: int, c1: int, halo: int) -> _Blo
         part(b.spec), part(b.diff), part(b.ss))
 
 
-def _setup(disp: _Displacement, *, brdf, light, light_position_um, view, specular_albedo,
+def _setup(disp: Displacement, *, brdf, light, light_position_um, view, specular_albedo,
            diffuse_albedo, single_scatter_albedo, diffuse_normals, polarization, region_mask,
            region_brdfs, diffuse_sigma_px, backend) -> _Setup:
     full = disp.shape

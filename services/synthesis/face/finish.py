@@ -24,6 +24,7 @@ import numpy as np
 from services.errors import InvalidInput
 from services.exr_tiles import TiledExrWriter, read_region, write_udim
 from services.preview import write_previews
+from services.surfaces import central_slopes, normals_from_slopes, pad_border
 from services.synthesis import tiles as _tiles
 from services.synthesis.bandmatch import apply_subband_gains, subband_gains
 from services.synthesis.face.compose import Composer
@@ -249,10 +250,8 @@ def _normals_pass(disp_path: Path, out_path: Path, shape, pitch, tile, extra, so
             band = read_region(disp_path, ya, yb, 0, w)
             pad_top = 1 if ya == y else 0
             pad_bot = 1 if yb == y1 else 0
-            p = np.pad(band, ((pad_top, pad_bot), (1, 1)), mode="edge")
-            dzdx = (p[1:-1, 2:] - p[1:-1, :-2]) / (2 * pitch)
-            dzdy = (p[:-2, 1:-1] - p[2:, 1:-1]) / (2 * pitch)  # +y is up (towards row 0)
-            n = np.stack([-dzdx, -dzdy, np.ones_like(dzdx)], axis=2)
-            n /= np.linalg.norm(n, axis=2, keepdims=True)
+            zpad = pad_border(band, (pad_top, pad_bot, 1, 1), "edge")
+            dzdx, dzdy = central_slopes(zpad, 1, pitch, divide=True)  # +y is up (towards row 0)
+            n = normals_from_slopes(dzdx, dzdy, divide=True)
             for x in range(0, w, tile):
                 wr.write_block(y, x, n[:, x : x + tile].astype(np.float32))
