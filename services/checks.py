@@ -28,7 +28,7 @@ def check_pitch(
 ) -> float:
     """``value`` as a float: a positive, finite length in micrometres.
 
-    Anything ``float()`` takes is accepted (NumPy scalars, 0-d arrays). ``range_um=(lo, hi)``
+    Numbers are accepted (Python and NumPy scalars, 0-d arrays); strings and booleans are not. ``range_um=(lo, hi)``
     also refuses values outside ``[lo, hi]`` (an implausible pitch for a scan or an exemplar).
 
     Examples
@@ -41,6 +41,8 @@ def check_pitch(
     ValueError: pixel_size_um must be a positive, finite length in micrometres, got 0.0
     """
     try:
+        if isinstance(value, (str, bytes, bool)):  # "7" or True is a caller's bug, not a pitch
+            raise TypeError
         v = float(value)
     except (TypeError, ValueError):
         raise ValueError(

@@ -17,6 +17,8 @@ import math
 import cv2
 import numpy as np
 
+from services.checks import check_pitch
+
 __all__ = ["generate_face_mesostructure"]
 
 # Large pores visible at scan resolution: (pores per mm^2, diameter range um, depth range um).
@@ -142,8 +144,7 @@ def generate_face_mesostructure(
         raise ValueError(f"shape must be (height, width), got {shape!r}") from None
     if h < 64 or w < 64 or h * w > 16384 * 16384:
         raise ValueError(f"shape must be between 64 x 64 and 16384 x 16384 pixels, got {(h, w)}")
-    if not (isinstance(pixel_size_um, (int, float)) and math.isfinite(pixel_size_um) and pixel_size_um > 0):
-        raise ValueError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
+    check_pitch(pixel_size_um)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     px = float(pixel_size_um)
     mask = _region_mask(h, w)

@@ -26,6 +26,8 @@ import cv2
 import numpy as np
 from scipy import fft as sfft
 
+from services.checks import check_pitch
+
 __all__ = ["REGION_ALIASES", "REGION_PARAMS", "SkinParams", "canonical_region", "generate_skin"]
 
 
@@ -306,8 +308,7 @@ def generate_skin(
     ((64, 64), dtype('float32'))
     """
     h, w = _check_shape(shape)
-    if not (isinstance(pixel_size_um, (int, float)) and math.isfinite(pixel_size_um) and pixel_size_um > 0):
-        raise ValueError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
+    check_pitch(pixel_size_um)
     p = params if params is not None else REGION_PARAMS[canonical_region(region)]
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     px = float(pixel_size_um)

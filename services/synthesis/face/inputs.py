@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from services.checks import check_pitch
 from services.errors import ImageFileError, InvalidInput
 from services.exr_tiles import image_info
 from services.imageio import read_image, read_map, read_mask_png
@@ -82,16 +83,15 @@ def resolve_exemplar(path: str | os.PathLike) -> ExemplarSource:
     if info["kind"] not in (None, "displacement", "image"):
         raise ImageFileError(disp, f"is a {info['kind']} map, expected displacement")
     pitch = info["pixel_size_um"]
-    lo, hi = EXEMPLAR_PITCH_RANGE_UM
     if pitch is None:
         raise ImageFileError(
             disp, "has no microgeo:pixel_size_um (the exemplar's pixel pitch is missing)"
         )
-    if not (lo <= pitch <= hi):
-        raise ImageFileError(
-            disp, f"implausible exemplar pitch {pitch} um/px (expected {lo} to {hi})"
-        )
-    return ExemplarSource(p, disp, alb, float(pitch), (info["height"], info["width"]))
+    try:
+        pitch = check_pitch(pitch, "exemplar pitch", range_um=EXEMPLAR_PITCH_RANGE_UM)
+    except ValueError as exc:
+        raise ImageFileError(disp, str(exc)) from None
+    return ExemplarSource(p, disp, alb, pitch, (info["height"], info["width"]))
 
 
 @dataclass
@@ -136,9 +136,10 @@ def _load_meso(meso, meso_pitch_um):
         raise InvalidInput(
             "the scan's pixel pitch is missing (microgeo:pixel_size_um or --meso-pitch)"
         )
-    lo, hi = SCAN_PITCH_RANGE_UM
-    if not (np.isfinite(pitch) and lo <= pitch <= hi):
-        raise InvalidInput(f"implausible scan pitch {pitch} um/px (expected {lo} to {hi})")
+    try:
+        pitch = check_pitch(pitch, "scan pitch", range_um=SCAN_PITCH_RANGE_UM)
+    except ValueError as exc:
+        raise InvalidInput(str(exc)) from None
     bad = int(np.count_nonzero(~np.isfinite(arr)))
     if bad:
         raise InvalidInput(f"the scan contains {bad} NaN or Inf values")
