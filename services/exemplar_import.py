@@ -9,7 +9,7 @@ then stores the files in the content-addressed store and creates the ``Exemplar`
 object that this call added to the store.
 
 Artifacts are named by their path in the folder (``displacement.exr``, ``previews/x.png``), as
-``workers.jobs.exemplar_folder`` rebuilds the folder from them for a synthesis job.
+``workers.inputs.exemplar_folder`` rebuilds the folder from them for a synthesis job.
 """
 
 from __future__ import annotations

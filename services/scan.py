@@ -14,6 +14,10 @@ lee-perry-smith``) and are read in place, never copied. Everything derived from 
   tangent-space normal map).
 - ``load_lps_scan``: all of it in one dict, with the metadata for derived maps.
 
+Why one module of about 750 lines: it is the one scan at hand, read in one order (files,
+regions, mesh, displacement), in sections marked below; its hand-written GLB reader (about 130
+of those lines) is due to be replaced by a mesh library when scans arrive as mesh + maps.
+
 Texture orientation: the JPEGs of this scan are stored for OpenGL's convention, so image row
 ``= (1 - v) * height`` for the glTF texture coordinate v (checked: the mesh's nose tip, ears
 and lips land on those of the maps; the normal map's +y is towards row 0).

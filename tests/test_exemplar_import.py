@@ -56,7 +56,7 @@ def test_import_good(workspace, folder, tmp_path):
     from services.db.session import session_scope
     from services.exemplar_import import import_exemplar
     from services.synthesis.face import resolve_exemplar
-    from workers.jobs import exemplar_folder
+    from workers.inputs import exemplar_folder
 
     (folder / "notes.txt").write_text("not an exemplar file")
     rec = import_exemplar(folder, region="Cheek", subject="S1")

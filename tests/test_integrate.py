@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import services.integrate as integ
 from services.integrate import integrate_file, integrate_gradients, integrate_normals, plan
+from services.integrate import solvers as integ  # the rectangle solve, patched below
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

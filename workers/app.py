@@ -2,7 +2,8 @@
 
 Queues per kind of work (``measure``, ``synthesis``, ``render``); late acks with prefetch 1 so a
 worker that dies mid-task gives its message back; a visibility timeout above the longest task;
-hard and soft time limits. Results live in the database (the ``jobs`` table), not in Celery's
+hard and soft time limits. The queues and each task's queue come from the one table of job
+kinds (:mod:`workers.kinds`). Results live in the database (the ``jobs`` table), not in Celery's
 result backend. The embedded default broker is kombu's filesystem transport (no server); set
 ``MICROGEO_BROKER_URL=redis://...`` for many machines.
 """
@@ -13,16 +14,9 @@ from celery import Celery
 from kombu import Queue
 
 from services.settings import Settings, get_settings
+from workers.kinds import QUEUES, TASK_QUEUE
 
-QUEUES = ("measure", "synthesis", "render")
-TASK_QUEUE = {
-    "microgeo.measure": "measure",
-    "microgeo.synthesis": "synthesis",
-    "microgeo.synthesis_tile": "synthesis",
-    "microgeo.synthesis_stitch": "synthesis",
-    "microgeo.render": "render",
-    "microgeo.probe": "measure",
-}
+__all__ = ["QUEUES", "app", "broker_options", "ensure_queue_dirs", "get_app", "make_app"]
 
 
 def ensure_queue_dirs(settings: Settings) -> None:

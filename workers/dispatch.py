@@ -1,7 +1,8 @@
 """Creating, queueing, cancelling and retrying jobs: used by the API, the CLI and tasks.
 
 A job row is written and committed first; only then is its message sent (enqueue after
-commit), so a worker never sees a job id the database does not have.
+commit), so a worker never sees a job id the database does not have. Kinds, their tasks and
+queues come from :mod:`workers.kinds`.
 """
 
 from __future__ import annotations
@@ -12,16 +13,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from services.db.models import Job, JobState
-from workers.app import TASK_QUEUE
-
-KIND_TASK = {
-    "measure": "microgeo.measure",
-    "synthesis": "microgeo.synthesis",
-    "synthesis_tile": "microgeo.synthesis_tile",
-    "synthesis_stitch": "microgeo.synthesis_stitch",
-    "render": "microgeo.render",
-    "probe": "microgeo.probe",
-}
+from workers.kinds import job_kind
 
 
 def create_job(
@@ -35,11 +27,10 @@ def create_job(
     parent_id: str | None = None,
 ) -> Job:
     """Add a queued job to the session (the caller commits, then calls ``enqueue``)."""
-    if kind not in KIND_TASK:
-        raise ValueError(f"unknown job kind {kind!r}; known: {sorted(KIND_TASK)}")
+    queue = job_kind(kind).queue
     job = Job(
         kind=kind,
-        queue=TASK_QUEUE[KIND_TASK[kind]],
+        queue=queue,
         state=JobState.queued,
         params=params or {},
         owner_token_id=owner_token_id,
@@ -57,8 +48,8 @@ def enqueue(job_id: str, kind: str, *, countdown: float | None = None) -> None:
     """Send the job's message to its queue (after the job row is committed)."""
     from workers.app import get_app
 
-    task = KIND_TASK[kind]
-    get_app().send_task(task, args=[job_id], queue=TASK_QUEUE[task], countdown=countdown)
+    k = job_kind(kind)
+    get_app().send_task(k.task, args=[job_id], queue=k.queue, countdown=countdown)
 
 
 def request_cancel(db: Session, job: Job) -> Job:

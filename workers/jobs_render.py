@@ -9,34 +9,21 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from services.db.models import Artifact, Exemplar, Job
+from services.db.models import Exemplar, Job
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
 from services.progress import scaled
-from workers.artifacts import fetch, store_folder
+from workers.artifacts import store_folder
+from workers.inputs import exemplar_folder, job_outputs, scan_files
 from workers.runtime import JobContext
 
-
-def _job_outputs(ctx: JobContext, job_id: str, dest: Path) -> Path:
-    with session_scope(ctx.db_url) as db:
-        job = db.get(Job, job_id)
-        if job is None:
-            raise NotFound(f"job {job_id} no longer exists")
-        arts = [(a.name, a.key) for a in db.query(Artifact).filter(Artifact.job_id == job_id)
-                if a.kind not in ("plan", "tile")]  # intermediates kept for debugging
-    if not arts:
-        raise InvalidInput(f"job {job_id} has no outputs to render")
-    for name, key in arts:
-        if not name.startswith("previews/"):
-            fetch(ctx.store, key, dest / name)
-    return dest
+__all__ = ["render"]
 
 
 def _synthesis_context(ctx: JobContext, job_id: str, dest: Path) -> dict[str, Any]:
     """The scan's mesostructure, mask and per-region lobes of a synthesis job, for the strips."""
     from services import imageio
     from services.regions import REGION_LABELS
-    from workers.jobs_synthesis import _scan_files
 
     with session_scope(ctx.db_url) as db:
         job = db.get(Job, job_id)
@@ -48,7 +35,7 @@ def _synthesis_context(ctx: JobContext, job_id: str, dest: Path) -> dict[str, An
                 brdfs[REGION_LABELS[region]] = ex.brdf
     if not params.get("scan_id"):
         return {}
-    files = _scan_files(ctx, params["scan_id"], dest)
+    files = scan_files(ctx, params["scan_id"], dest)
     out: dict[str, Any] = {}
     if "displacement" in files:
         out["meso_displacement"] = files["displacement"]  # an EXR path carries its pitch
@@ -60,7 +47,6 @@ def _synthesis_context(ctx: JobContext, job_id: str, dest: Path) -> dict[str, An
 
 def render(ctx: JobContext) -> dict[str, Any]:
     from services.preview import folder_previews
-    from workers.jobs import exemplar_folder
 
     params = ctx.params
     light = tuple(params["light"]) if params.get("light") else None
@@ -70,7 +56,7 @@ def render(ctx: JobContext) -> dict[str, Any]:
         src = exemplar_folder(ctx, params["exemplar_id"], ctx.workdir / "input")
         owner = params["exemplar_id"]
     elif params.get("job_id"):
-        src = _job_outputs(ctx, params["job_id"], ctx.workdir / "input")
+        src = job_outputs(ctx, params["job_id"], ctx.workdir / "input")
         extra = _synthesis_context(ctx, params["job_id"], ctx.workdir / "scan")
         owner = None
     else:

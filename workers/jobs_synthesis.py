@@ -19,11 +19,12 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from services.db.models import Artifact, FaceScan, Job, JobState
+from services.db.models import Artifact, Job, JobState
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
 from services.progress import scaled
 from workers.artifacts import delete_artifacts, delete_objects, fetch, store_file, store_folder
+from workers.inputs import exemplar_folder, scan_files
 from workers.runtime import (
     FanOut,
     JobContext,
@@ -36,22 +37,6 @@ from workers.runtime import (
 TILES = FanOut(child_kind="synthesis_tile", key="tile_index", then_kind="synthesis_stitch")
 PLAN_PREFIX = "plan/"
 _PLAN_PROGRESS = 0.3  # the parent's progress when its tiles are queued; tiles take it to 0.95
-
-
-def _scan_files(ctx: JobContext, scan_id: str, dest: Path, only: tuple[str, ...] | None = None) -> dict[str, Path]:
-    with session_scope(ctx.db_url) as db:
-        scan = db.get(FaceScan, scan_id)
-        if scan is None:
-            raise NotFound(f"face scan {scan_id} no longer exists")
-        maps = dict(scan.maps)
-        keys = {name: db.get(Artifact, aid).key for name, aid in maps.items() if db.get(Artifact, aid)}
-    out = {}
-    for name, key in keys.items():
-        if only is not None and name not in only:
-            continue
-        suffix = ".png" if name == "mask" else ".exr"
-        out[name] = fetch(ctx.store, key, dest / f"{name}{suffix}")
-    return out
 
 
 def _root_params(ctx: JobContext, root: str) -> dict[str, Any]:
@@ -67,10 +52,8 @@ def _inputs(ctx: JobContext, root: str, params: dict[str, Any], *, only: tuple[s
 
     ``only``: the exemplar files to fetch (all of them by default).
     """
-    from workers.jobs import exemplar_folder
-
     base = cache_dir(ctx.settings, root)
-    scan = _scan_files(ctx, params["scan_id"], base / "scan",
+    scan = scan_files(ctx, params["scan_id"], base / "scan",
                        only=None if only is None else ("displacement", "mask", "specular_albedo"))
     exemplars = {region: exemplar_folder(ctx, ex_id, base / "exemplars" / ex_id, only=only)
                  for region, ex_id in params["exemplars"].items()}
@@ -129,8 +112,8 @@ def synthesis(ctx: JobContext) -> dict[str, Any]:
         n_items = len(plan["items"])
     else:
         inp = _inputs(ctx, root, ctx.params)
-        prepared = sj.prepare(inp["scan"], inp["exemplars"], inp["base"] / "plan",
-                              params=_params(ctx.params),
+        # prepare reads the SynthesisParams fields (SynthesisParams.from_mapping) and ``tile``
+        prepared = sj.prepare(inp["scan"], inp["exemplars"], inp["base"] / "plan", params=ctx.params,
                               progress=scaled(ctx.progress, 0.0, _PLAN_PROGRESS))
         plan_dir = inp["base"] / "plan"
         with session_scope(ctx.db_url) as db:
@@ -142,11 +125,6 @@ def synthesis(ctx: JobContext) -> dict[str, Any]:
     ctx.log(f"tiles: {counts['created']} created, {counts['requeued']} re-queued, {counts['kept']} kept")
     ctx.progress(_PLAN_PROGRESS, f"{n_items} tiles queued", force=True)
     return {"tiles": n_items, "plan": summary, "machine": ctx.settings.machine}
-
-
-def _params(p: dict[str, Any]) -> dict[str, Any]:
-    keys = ("alpha", "kappa", "seed", "scale", "cutoff_um", "tile")
-    return {k: p[k] for k in keys if k in p and p[k] is not None}
 
 
 def synthesis_tile(ctx: JobContext) -> dict[str, Any]:

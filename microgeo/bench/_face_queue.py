@@ -16,17 +16,17 @@ tile of the planner's machine.
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from datetime import datetime
 from pathlib import Path
 
 import httpx
 
+from microgeo.bench._face import face_inputs, region_figures
+from microgeo.bench._proctree import TreeSampler
 from microgeo.demo import Client
 
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -34,102 +34,6 @@ TERMINAL = ("succeeded", "failed", "cancelled")
 
 def _log(msg: str) -> None:
     print(f"[bench synthesis] {msg}", file=sys.stderr, flush=True)
-
-
-# --------------------------------------------------------------------------------------------
-# Memory of a process tree, sampled from /proc
-
-
-def _children_map() -> dict[int, list[int]]:
-    kids: dict[int, list[int]] = {}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat", "rb") as f:
-                stat = f.read().decode(errors="replace")
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        kids.setdefault(ppid, []).append(int(d))
-    return kids
-
-
-def tree(pid: int) -> list[int]:
-    """``pid`` and all its descendants."""
-    kids = _children_map()
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        out.append(p)
-        todo.extend(kids.get(p, []))
-    return out
-
-
-def _status_kib(pid: int, fields=("VmRSS", "VmHWM")) -> dict[str, int]:
-    out = {}
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                k, _, v = line.partition(":")
-                if k in fields:
-                    out[k] = int(v.split()[0])
-    except OSError:
-        pass
-    return out
-
-
-def _pss_kib(pid: int) -> int:
-    try:
-        with open(f"/proc/{pid}/smaps_rollup") as f:
-            for line in f:
-                if line.startswith("Pss:"):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return 0
-
-
-class TreeSampler(threading.Thread):
-    """Peak summed RSS and PSS of a process tree, and the largest single-process high-water mark."""
-
-    def __init__(self, pid: int, interval_s: float = 0.5):
-        super().__init__(daemon=True)
-        self.pid, self.interval = pid, interval_s
-        self.stop_event = threading.Event()
-        self.peak_rss_kib = self.peak_pss_kib = self.peak_hwm_kib = 0
-        self.peak_procs = 0
-        self.samples = 0
-
-    def run(self) -> None:
-        while not self.stop_event.is_set():
-            self.sample()
-            self.stop_event.wait(self.interval)
-
-    def sample(self) -> None:
-        pids = tree(self.pid)
-        rss = pss = 0
-        for p in pids:
-            st = _status_kib(p)
-            rss += st.get("VmRSS", 0)
-            self.peak_hwm_kib = max(self.peak_hwm_kib, st.get("VmHWM", 0))
-            pss += _pss_kib(p)
-        self.peak_rss_kib = max(self.peak_rss_kib, rss)
-        self.peak_pss_kib = max(self.peak_pss_kib, pss)
-        self.peak_procs = max(self.peak_procs, len(pids))
-        self.samples += 1
-
-    def stop(self) -> dict:
-        self.stop_event.set()
-        self.join(5)
-        gib = 2.0**20
-        return {
-            "peak_tree_rss_gib": self.peak_rss_kib / gib,
-            "peak_tree_pss_gib": self.peak_pss_kib / gib,
-            "peak_process_hwm_gib": self.peak_hwm_kib / gib,
-            "processes": self.peak_procs,
-            "samples": self.samples,
-        }
 
 
 # --------------------------------------------------------------------------------------------
@@ -300,10 +204,8 @@ def run_face_queue(
 ) -> dict:
     """The full face (or a ``size``^2 crop) through a private stack in ``out`` (its workspace is
     ``out/workspace``)."""
-    from microgeo.bench.synthesis import _face_inputs
-
     t0 = time.perf_counter()
-    meso, mask, exemplars, _ = _face_inputs(out / "inputs", quick=quick, size=size)
+    meso, mask, exemplars, _ = face_inputs(out / "inputs", quick=quick, size=size)
     res: dict = {
         "quick": quick,
         "size": size,
@@ -329,7 +231,6 @@ def run_face_queue(
 
 def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, goal_gib, timeout_s):
     from microgeo.bench._stack import Stack
-    from microgeo.bench.synthesis import _region_figures
 
     _log(
         f"queue: private stack in {home} (Redis, SQLite, local store; 1 worker, concurrency {concurrency})"
@@ -431,7 +332,7 @@ def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, go
         res["device"] = report.get("device")
         res["report_stages_s"] = report.get("timings_s")
         res["work_items"] = report.get("work_items")
-        res["regions"] = _region_figures(report)
+        res["regions"] = region_figures(report)
     store = home / "store"
     res["store_bytes"] = (
         sum(p.stat().st_size for p in store.rglob("*") if p.is_file()) if store.exists() else 0
@@ -571,10 +472,8 @@ def run_face_cluster(
 ) -> dict:
     """The face (or a ``size``^2 crop) once per N in ``workers``, each on a fresh ``Cluster`` of N
     worker machines in ``out/cluster-<N>``; the inputs are made once."""
-    from microgeo.bench.synthesis import _face_inputs
-
     t0 = time.perf_counter()
-    meso, mask, exemplars, _ = _face_inputs(out / "inputs", quick=quick, size=size)
+    meso, mask, exemplars, _ = face_inputs(out / "inputs", quick=quick, size=size)
     res: dict = {
         "quick": quick,
         "size": size,

@@ -302,6 +302,7 @@ def _child_write_normals(size: int, workdir: str) -> dict:
 def _child_blend(size: int, tile: int, noise_deg: float) -> dict:
     """Tiled against one direct float64 solve of the whole map (exact and noisy normals)."""
     import services.integrate as integ
+    from services.integrate.solvers import _solve_rect
 
     surf = SyntheticSurface(size, seed=1)
     n = surf.normals(0, size, 0, size, np.float64)
@@ -328,7 +329,7 @@ def _child_blend(size: int, tile: int, noise_deg: float) -> dict:
     z, _, _ = surf.window(0, size, 0, size)
     gx, gy = np.diff(z, axis=1), np.diff(z, axis=0)
     for dt in (np.float32, np.float64):
-        zz = integ._solve_rect(gx.astype(dt), gy.astype(dt), dt).astype(np.float64)
+        zz = _solve_rect(gx.astype(dt), gy.astype(dt), dt).astype(np.float64)
         e = (zz - zz.mean()) - (z - z.mean())
         out[f"single_dct_solve_{np.dtype(dt).name}_rms_um"] = float(np.sqrt(np.mean(e * e)))
     return out

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from microgeo.bench._face import face_inputs, region_figures
+
 EBSYNTH_S_PER_2048 = 160.0
 FULL_FACE_GOAL_S = 20 * 60.0
 FULL_FACE_GOAL_GIB = 6.0
@@ -363,83 +365,12 @@ def _full_face(out_dir: Path) -> dict:
     return res
 
 
-FACE_REGIONS = ("forehead", "temples", "nose", "cheeks", "chin")
-
-
-def _face_inputs(
-    work_in: Path, quick: bool = False, size: int | None = None
-) -> tuple[Path, Path, dict[str, Path], dict]:
-    """The full-face inputs: the Lee Perry-Smith mesostructure and mask, and five procedural
-    exemplar folders (2304x3456 at 7 um, seeds 100 + i, with a specular albedo).
-
-    ``quick`` (a smoke run of the plumbing, not the goals): a 256^2 crop of the scan across
-    several regions and 1024x1536 exemplars for the regions in it. ``size``: a crop of the scan
-    (the one across the most regions) for a ``size``^2 output at scale 4, with exemplars only for
-    the regions in it (full-size ones unless ``quick``)."""
-    from services import scan
-    from services.imageio import write_exr, write_mask_png
-    from services.skin import generate_skin
-
-    s = scan.load_lps_scan()
-    disp, labels = s["displacement_um"], s["region_mask"]
-    ex_shape = (1024, 1536) if quick else (2304, 3456)
-    crop = size // 4 if size else (256 if quick else None)
-    if crop:
-        from microgeo.demo import _crop_origin
-
-        y0, x0 = _crop_origin(labels, crop)
-        disp = np.ascontiguousarray(disp[y0 : y0 + crop, x0 : x0 + crop])
-        labels = np.ascontiguousarray(labels[y0 : y0 + crop, x0 : x0 + crop])
-    present = {int(v) for v in np.unique(labels)}
-    meso = write_exr(
-        work_in / "meso.exr",
-        disp,
-        kind="displacement",
-        pixel_size_um=s["pixel_size_um"],
-        units="um",
-        source=s["source"],
-        extra=s["exr_extra"],
-    )
-    mask = write_mask_png(work_in / "mask.png", labels)
-    exemplars = {}
-    for i, region in enumerate(FACE_REGIONS):
-        if crop and i + 1 not in present and not (region == "forehead" and 6 in present):
-            continue
-        ex = generate_skin(ex_shape, region=region, pixel_size_um=7.0, seed=100 + i)
-        d = work_in / f"exemplar_{region}"
-        write_exr(d / "displacement.exr", ex, kind="displacement", pixel_size_um=7.0, units="um")
-        spec = (0.06 + 0.015 * np.tanh(ex / ex.std())).astype(np.float32)
-        write_exr(
-            d / "specular_albedo.exr", spec, kind="specular_albedo", pixel_size_um=7.0, half=True
-        )
-        exemplars[region] = d
-    return meso, mask, exemplars, s
-
-
-def _region_figures(rep: dict) -> dict:
-    """Each region's measures from a face report (``report.json``)."""
-    regions = {}
-    for name, q in rep["regions"].items():
-        if "mesostructure" in q:
-            regions[name] = {
-                "lowpass_corr": q["mesostructure"]["corr"],
-                "mid_band_corr": q["mesostructure_mid_band"]["corr"],
-                "hp_std_ratio": q["microstructure"]["hp_std_ratio"],
-                "spectrum_distance": q["microstructure"]["spectrum_distance"],
-                "rms_slope_ratio": q["microstructure"]["rms_slope"]["ratio"],
-                "goals": q["goals"],
-            }
-        else:
-            regions[name] = q
-    return regions
-
-
 def _child_full_face(out_dir: str) -> None:
     from services.synthesis.face import synthesize_face
 
     out = Path(out_dir)
     t0 = time.perf_counter()
-    meso, mask, exemplars, s = _face_inputs(out / "inputs")
+    meso, mask, exemplars, s = face_inputs(out / "inputs")
     t_inputs = time.perf_counter() - t0
     marks = []
 
@@ -461,7 +392,7 @@ def _child_full_face(out_dir: str) -> None:
         "synthesis_s": t_syn,
         "stages_s": rep["timings_s"],
         "work_items": rep["work_items"],
-        "regions": _region_figures(rep),
+        "regions": region_figures(rep),
         "file_bytes": sizes,
         "device": rep["device"],
         "progress_marks": marks[-40:],

@@ -26,10 +26,10 @@ Modules, in the order the data flows through them:
 - ``arrays``: :func:`integrate_normals`, :func:`integrate_gradients` (in memory).
 - ``files``: :func:`integrate_file` (EXR to EXR, bounded memory).
 
-The public names are those of ``__all__``. ``_solve_rect`` (the rectangle solve) is also bound
-here, and ``coarse``, ``windows`` and ``driver`` look it up *on this package* at call time: the
-benchmark calls it, and patching ``services.integrate._solve_rect`` (the dtype test does)
-reaches every rectangle solve, as it did when this was one module.
+The public names are those of ``__all__``. ``coarse``, ``windows`` and ``driver`` look the
+rectangle solve up on its module at call time (``solvers._solve_rect``), so that patching
+``services.integrate.solvers._solve_rect`` (the dtype test does) reaches every rectangle solve;
+no submodule imports this package.
 
 References
 ----------
@@ -48,6 +48,5 @@ from __future__ import annotations
 from services.integrate.arrays import integrate_gradients, integrate_normals
 from services.integrate.files import integrate_file
 from services.integrate.plan import plan
-from services.integrate.solvers import _solve_rect  # noqa: F401  (see above)
 
 __all__ = ["integrate_file", "integrate_gradients", "integrate_normals", "plan"]

@@ -22,9 +22,9 @@ import math
 import numpy as np
 from scipy import ndimage
 
-# The rectangle solve is looked up on the package at call time, so that patching
-# ``services.integrate._solve_rect`` (the dtype test does) reaches every call.
-import services.integrate as _pkg  # partially initialised at import: used at call time only
+# The rectangle solve is looked up on its module at call time, so that patching
+# ``services.integrate.solvers._solve_rect`` (the dtype test does) reaches every call.
+import services.integrate.solvers as _solvers
 from services.integrate.parallel import _ordered_map
 from services.integrate.solvers import _fix_components, _solve_masked
 from services.integrate.sources import _Source
@@ -139,7 +139,7 @@ def _coarse_solve(src: _Source, s: int, progress: Progress, pool=None):
     """Block means ``Zc`` (float64), the blocks wholly inside the mask and the domain's mean."""
     gxc, gyc, counts, area = _coarse_pass(src, s, scaled(progress, 0.0, 0.9), pool)
     if counts is None:
-        Zc = _pkg._solve_rect(gxc, gyc, np.float64)
+        Zc = _solvers._solve_rect(gxc, gyc, np.float64)
         full = None
         offset = float(np.sum(Zc * area) / area.sum())
     else:

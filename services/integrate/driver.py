@@ -18,9 +18,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-# The rectangle solve is looked up on the package at call time, so that patching
-# ``services.integrate._solve_rect`` (the dtype test does) reaches every call.
-import services.integrate as _pkg  # partially initialised at import: used at call time only
+# The rectangle solve is looked up on its module at call time, so that patching
+# ``services.integrate.solvers._solve_rect`` (the dtype test does) reaches every call.
+import services.integrate.solvers as _solvers
 from services.integrate.coarse import _coarse_solve
 from services.integrate.parallel import _THREADS, _ordered_map
 from services.integrate.plan import _plan
@@ -50,7 +50,7 @@ def _run(src: _Source, sink, tile: int, progress: Progress | None) -> None:
         e = _edges(src, 0, H, 0, W)
         progress(0.2, "solving")
         if e.node is None:
-            z = _pkg._solve_rect(e.gx, e.gy, np.float64)
+            z = _solvers._solve_rect(e.gx, e.gy, np.float64)
         else:
             z = _fix_components(_solve_masked(e.gx, e.gy, e.ex, e.ey, e.node, np.float64), e.node)
         offset = float(z.mean()) if e.node is None else 0.0

@@ -2,8 +2,9 @@
 
 Each window (``tile`` on a side, overlapping its neighbours by 2 x margin) solves the
 residual steps ``g - grad(U)``, U the separable Catmull-Rom interpolation of the coarse block
-means ``Zc``, by the rectangle's DCT solve in the input's dtype (float32 stays float32: the
-residual is a small high-pass signal), or by PCG under a mask. The residual's constant (one
+means ``Zc`` (:mod:`services.resampling`, in global pixel coordinates), by the rectangle's
+DCT solve in the input's dtype (float32 stays float32: the residual is a small high-pass
+signal), or by PCG under a mask. The residual's constant (one
 per connected part of a mask) makes the window's block means equal ``Zc``; its remaining
 low-frequency departure from ``Zc`` (what the window's own boundary makes of the data's curl)
 is removed, smoothed over ``_LF_SIGMA`` = 2 blocks. Windows are then weighted by linear ramps
@@ -16,50 +17,39 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage, sparse
 
-# The rectangle solve is looked up on the package at call time, so that patching
-# ``services.integrate._solve_rect`` (the dtype test does) reaches every call.
-import services.integrate as _pkg  # partially initialised at import: used at call time only
+# The rectangle solve is looked up on its module at call time, so that patching
+# ``services.integrate.solvers._solve_rect`` (the dtype test does) reaches every call.
+import services.integrate.solvers as _solvers
 from services.integrate.coarse import _block_sizes, _block_sum
 from services.integrate.plan import _Plan
 from services.integrate.solvers import _solve_masked
 from services.integrate.sources import _Source
 from services.integrate.steps import _edges
+from services.resampling import resample_weights, source_span
 
 _LF_SIGMA = 2.0  # blocks: smoothing of the windows' low-frequency correction
-
-
-def _cubic_taps(n_out: int, start: int, s: int, n_coarse: int, origin: int = 0):
-    """Catmull-Rom taps from block centres to pixels start..start+n_out-1 (clamped).
-
-    Block k of the coarse array holds pixels (origin + k) * s ... (origin + k + 1) * s - 1.
-    Returns indices (n_out, 4) into the coarse axis and their weights (n_out, 4).
-    """
-    t = (np.arange(start, start + n_out) - (s - 1) / 2.0) / s - origin
-    i0 = np.floor(t).astype(np.int64)
-    f = t - i0
-    w = np.stack([((-f + 2) * f - 1) * f / 2, ((3 * f - 5) * f * f + 2) / 2,
-                  ((-3 * f + 4) * f + 1) * f / 2, (f - 1) * f * f / 2], axis=1)
-    idx = np.clip(i0[:, None] + np.arange(-1, 3)[None, :], 0, n_coarse - 1)
-    return idx, w
-
-
-def _taps_matrix(idx: np.ndarray, w: np.ndarray, n_coarse: int) -> sparse.csr_matrix:
-    n = idx.shape[0]
-    return sparse.csr_matrix((w.ravel(), (np.repeat(np.arange(n), 4), idx.ravel())), shape=(n, n_coarse))
 
 
 def _upsample(Zc: np.ndarray, s: int, y0, y1, x0, x1, origin=(0, 0)) -> np.ndarray:
     """Separable cubic interpolation of block values to the pixels of a window (4 taps).
 
-    Columns first on the few coarse rows involved, then rows: a sparse (4 per row) product
-    whose output is the window itself, so the full-size work is one pass.
+    Block k of ``Zc`` is pixel ``origin + k`` at pitch ``s`` (it holds pixels
+    ``(origin + k) * s ... (origin + k + 1) * s - 1``), so the interpolation is
+    :func:`services.resampling.resample_weights` from pitch ``s`` to pitch 1 in global pixel
+    coordinates: Keys' cubic (a = -0.5, Catmull-Rom) from the block centres, edge blocks
+    replicated beyond ``Zc``. Columns first on the few coarse rows involved, then rows: a
+    sparse (4 per row) product whose output is the window itself, so the full-size work is one
+    pass.
     """
-    iy, wy = _cubic_taps(y1 - y0, y0, s, Zc.shape[0], origin[0])
-    ix, wx = _cubic_taps(x1 - x0, x0, s, Zc.shape[1], origin[1])
-    ylo, yhi, xlo, xhi = int(iy.min()), int(iy.max()) + 1, int(ix.min()), int(ix.max()) + 1
+    y0, y1 = y0 - origin[0] * s, y1 - origin[0] * s
+    x0, x1 = x0 - origin[1] * s, x1 - origin[1] * s
+    ylo, yhi = source_span(y0, y1 - y0, 1.0, float(s), Zc.shape[0])
+    xlo, xhi = source_span(x0, x1 - x0, 1.0, float(s), Zc.shape[1])
+    ry = sparse.csr_matrix(resample_weights(y0, y1 - y0, 1.0, ylo, yhi - ylo, float(s), Zc.shape[0]))
+    rx = sparse.csr_matrix(resample_weights(x0, x1 - x0, 1.0, xlo, xhi - xlo, float(s), Zc.shape[1]))
     Zs = np.ascontiguousarray(Zc[ylo:yhi, xlo:xhi])
-    T = np.ascontiguousarray((_taps_matrix(ix - xlo, wx, xhi - xlo) @ Zs.T).T)  # (coarse rows, w)
-    return _taps_matrix(iy - ylo, wy, yhi - ylo) @ T
+    T = np.ascontiguousarray((rx @ Zs.T).T)  # (coarse rows, w)
+    return ry @ T
 
 
 def _ramp(n0: int, n1: int, c0: int, c1: int, m: int, n: int) -> np.ndarray:
@@ -108,7 +98,7 @@ def _window(src: _Source, Zc, full, p: _Plan, y0, y1, x0, x1, dtype) -> np.ndarr
     open_sides = (y0 > 0, y1 < H, x0 > 0, x1 < W)
     if e.node is None:
         h_u = None
-        h += _pkg._solve_rect(rgx, rgy, dtype, open_sides)
+        h += _solvers._solve_rect(rgx, rgy, dtype, open_sides)
     else:
         h_u = h.copy()
         h += _solve_masked(rgx, rgy, e.ex, e.ey, e.node, np.float64)

@@ -1,0 +1,160 @@
+"""The measurement plan: what a session allows and what was asked, decided before any pixel work.
+
+:func:`plan_measurement` picks the estimator the frames allow (SPEC section 4's conditions):
+polarized gradient illumination (``full_on`` and ``gradient_x/y/z``, parallel and cross, with
+or without the complements ``gradient_k_inv``; Ma et al. 2007) or one light at a time (at least
+three OLAT lights, each parallel and cross), and the optional point flash for the BRDF fit
+(paper section 4). What is missing is an :class:`~services.errors.InvalidInput` naming it. The
+plan also fixes the rig's forward model (its lights, the sphere's radiance, the flash's
+irradiance), motion compensation on or off, the BRDF rounds and the camera model.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from services import photometry
+from services.errors import InvalidInput
+from services.manifest import INTRINSICS_KEYS
+from services.session import Light, Session, require
+
+__all__ = ["MeasurementPlan", "check_options", "plan_measurement"]
+
+OLAT_MOTION_NOTE = ("motion compensation skipped: one-light-at-a-time frames share too little "
+                    "appearance to register reliably")
+
+
+@dataclass(frozen=True)
+class MeasurementPlan:
+    """Everything :func:`services.measure.process_session` decides before measuring."""
+
+    mode: str  #: "gradient" or "olat"
+    #: The gradient images include complements: captured (gradient sessions), or synthesized
+    #: from the OLAT frames (always, in OLAT sessions).
+    complements: bool
+    point: bool  #: a point (flash) pair is present: the BRDF is fitted
+    compensate_motion: bool  #: register the frames (asked, more than one frame, not OLAT)
+    motion_note: str | None  #: why motion compensation was asked for but skipped
+    iterations: int  #: BRDF rounds after the single-lobe round 0
+    integrable: bool  #: write the integrable projection of the specular normals
+    eta: float
+    sc_constant: float | str | None
+    single_scatter_sigma_px: float
+    lights: Sequence[Light] | None  #: the rig's lights; None: the continuous LED sphere
+    radiance: float  #: the continuous sphere's radiance (the bundled rig's), else 1
+    flash_irradiance: float  #: the flash's irradiance (frame, else bundled rig, else 1)
+    view: tuple[float, float, float]
+    unused_intrinsics: tuple[str, ...]  #: keys of ``camera.intrinsics`` beyond fx, fy, cx, cy
+
+    @property
+    def brdf_rounds(self) -> int:
+        """Rounds of (calibration, normals and albedos, BRDF fit): round 0 plus ``iterations``."""
+        return self.iterations + (1 if self.point else 0)
+
+    @property
+    def view_vector(self) -> np.ndarray:
+        return np.asarray(self.view)
+
+
+def check_options(sc_constant: float | str | None, brdf_iterations: int) -> None:
+    """Refuse bad options (``ValueError``) before the session is read."""
+    if isinstance(sc_constant, str) and sc_constant != "model":
+        raise ValueError(f"sc_constant must be a number, 'model' or None, got {sc_constant!r}")
+    if not isinstance(sc_constant, (str, type(None))) and not (
+        isinstance(sc_constant, (int, float)) and math.isfinite(sc_constant) and sc_constant >= 0
+    ):
+        raise ValueError(f"sc_constant must be a finite number >= 0, 'model' or None, got {sc_constant!r}")
+    if brdf_iterations < 1:
+        raise ValueError(f"brdf_iterations must be >= 1, got {brdf_iterations}")
+
+
+def plan_measurement(sess: Session, *, sc_constant: float | str | None, compensate_motion: bool,
+                     brdf_iterations: int, integrable: bool, eta: float,
+                     single_scatter_sigma_px: float) -> MeasurementPlan:
+    """The plan for ``sess``; raise InvalidInput for what the session lacks."""
+    frames = _frames(sess)
+    olat = frames["mode"] == "olat"
+    lights = None if (sess.rig_kind == "led-sphere" and not sess.lights) else sess.lights
+    bundled = _bundled_rig(sess)
+    radiance = float(bundled.radiance) if (bundled is not None and lights is None) else 1.0
+    flash = 1.0
+    point_frame = sess.frame("point", "parallel") if frames["point"] else None
+    if point_frame is not None:
+        if point_frame.intensity is not None:
+            flash = float(photometry.LUMA @ np.asarray(point_frame.intensity))
+        elif bundled is not None and bundled.point_light is not None:
+            flash = float(photometry.LUMA @ np.asarray(bundled.point_light.intensity))
+    extra = sorted(set(sess.manifest["camera"].get("intrinsics") or {}) - set(INTRINSICS_KEYS))
+    return MeasurementPlan(
+        mode=frames["mode"], complements=frames["complements"] or olat, point=frames["point"],
+        compensate_motion=bool(compensate_motion) and not olat and len({f.file for f in sess.frames}) > 1,
+        motion_note=OLAT_MOTION_NOTE if (compensate_motion and olat) else None,
+        iterations=int(brdf_iterations), integrable=integrable, eta=float(eta), sc_constant=sc_constant,
+        single_scatter_sigma_px=float(single_scatter_sigma_px), lights=lights, radiance=radiance,
+        flash_irradiance=flash, view=sess.view, unused_intrinsics=tuple(extra))
+
+
+def _bundled_rig(sess: Session):
+    """The bundled rig file with the session's rig id, for the flash irradiance and the
+    sphere's radiance (which ``session.json`` does not carry)."""
+    from services import rigs
+
+    for name in rigs.BUNDLED:
+        try:
+            rig = rigs.load_rig(name)
+        except ValueError:
+            continue
+        if rig.id == sess.rig_id and rig.kind == sess.rig_kind:
+            return rig
+    return None
+
+
+def _frames(sess: Session) -> dict[str, Any]:
+    """Which estimator the session's frames allow; raise InvalidInput for what is missing."""
+    pols = sess.polarizations
+    if pols == {"none"}:
+        raise InvalidInput(
+            f"session {sess.root.name}: unpolarized frames (polarization 'none'): specular and "
+            "subsurface reflection cannot be separated, so no exemplar can be measured; "
+            "process-patch needs parallel and cross frames")
+    for f in sess.frames:
+        if f.polarization == "none":
+            raise InvalidInput(f"frame {f.file}: polarization 'none' in a polarized session")
+    has_grad = any(f.condition.startswith("gradient_") or f.condition == "full_on" for f in sess.frames)
+    olat = [f for f in sess.frames if f.condition == "olat"]
+    if has_grad or not olat:
+        needed = [(c, p) for c in ("full_on", "gradient_x", "gradient_y", "gradient_z")
+                  for p in ("parallel", "cross")]
+        require(sess, needed)
+        comps = all(sess.frame(f"gradient_{k}_inv", p) is not None for k in "xyz" for p in ("parallel", "cross"))
+        partial = any(sess.frame(f"gradient_{k}_inv", p) is not None for k in "xyz" for p in ("parallel", "cross"))
+        if partial and not comps:
+            missing = [f"gradient_{k}_inv/{p}" for k in "xyz" for p in ("parallel", "cross")
+                       if sess.frame(f"gradient_{k}_inv", p) is None]
+            raise InvalidInput(f"session {sess.root.name}: missing condition: complement gradients are "
+                               f"incomplete (no {', '.join(missing)})")
+        mode = "gradient"
+    else:
+        par = {f.light for f in olat if f.polarization == "parallel"}
+        cro = {f.light for f in olat if f.polarization == "cross"}
+        if par != cro:
+            odd = sorted(par ^ cro, key=str)
+            raise InvalidInput(f"session {sess.root.name}: missing condition: olat light(s) {odd} have a "
+                               "parallel or a cross frame but not both")
+        if len(par) < 3:
+            raise InvalidInput(f"session {sess.root.name}: missing condition: {len(par)} olat lights, at "
+                               "least 3 needed")
+        comps, mode = False, "olat"
+    point = sess.frame("point", "parallel"), sess.frame("point", "cross")
+    if (point[0] is None) != (point[1] is None):
+        have = point[0] or point[1]
+        raise InvalidInput(f"frame {have.file}: missing condition: the point flash needs both a parallel "
+                           "and a cross frame")
+    if point[0] is not None and point[1] is not None and point[0].direction != point[1].direction:
+        raise InvalidInput(f"frame {point[1].file}: point direction differs from {point[0].file}'s")
+    return {"mode": mode, "complements": comps, "point": point[0] is not None}
