@@ -28,9 +28,11 @@ def keys_cubic(t: np.ndarray, a: float = -0.5) -> np.ndarray:
 
 
 def resample_weights(
-    dst0: int, n_dst: int, dst_pitch: float, src0: int, n_src: int, src_pitch: float, src_size: int
-) -> np.ndarray:
-    """1-D resampling matrix (n_dst, n_src) in global pixel coordinates.
+    dst0: int, n_dst: int, dst_pitch: float, src0: int, n_src: int, src_pitch: float, src_size: int,
+    *, sparse: bool = False,
+):
+    """1-D resampling matrix (n_dst, n_src) in global pixel coordinates (``sparse``: as a SciPy
+    CSR matrix, a few taps per row, built without the dense one).
 
     Parameters
     ----------
@@ -64,6 +66,13 @@ def resample_weights(
             f"source crop [{src0}, {src0 + n_src}) does not hold the pixels needed for "
             f"[{dst0}, {dst0 + n_dst}) at pitch {dst_pitch} from {src_pitch}"
         )
+    if sparse:
+        from scipy.sparse import csr_matrix
+
+        rows = np.repeat(np.arange(n_dst), idx.shape[1])
+        m = csr_matrix((w.ravel(), (rows, idx.ravel())), shape=(n_dst, n_src))
+        m.sum_duplicates()
+        return m
     m = np.zeros((n_dst, n_src), np.float64)
     np.add.at(m, (np.repeat(np.arange(n_dst), idx.shape[1]), idx.ravel()), w.ravel())
     return m

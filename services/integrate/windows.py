@@ -15,7 +15,7 @@ both corrections vanish and the result is exact to rounding.
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import ndimage
 
 # The rectangle solve is looked up on its module at call time, so that patching
 # ``services.integrate.solvers._solve_rect`` (the dtype test does) reaches every call.
@@ -45,8 +45,8 @@ def _upsample(Zc: np.ndarray, s: int, y0, y1, x0, x1, origin=(0, 0)) -> np.ndarr
     x0, x1 = x0 - origin[1] * s, x1 - origin[1] * s
     ylo, yhi = source_span(y0, y1 - y0, 1.0, float(s), Zc.shape[0])
     xlo, xhi = source_span(x0, x1 - x0, 1.0, float(s), Zc.shape[1])
-    ry = sparse.csr_matrix(resample_weights(y0, y1 - y0, 1.0, ylo, yhi - ylo, float(s), Zc.shape[0]))
-    rx = sparse.csr_matrix(resample_weights(x0, x1 - x0, 1.0, xlo, xhi - xlo, float(s), Zc.shape[1]))
+    ry = resample_weights(y0, y1 - y0, 1.0, ylo, yhi - ylo, float(s), Zc.shape[0], sparse=True)
+    rx = resample_weights(x0, x1 - x0, 1.0, xlo, xhi - xlo, float(s), Zc.shape[1], sparse=True)
     Zs = np.ascontiguousarray(Zc[ylo:yhi, xlo:xhi])
     T = np.ascontiguousarray((rx @ Zs.T).T)  # (coarse rows, w)
     return ry @ T
