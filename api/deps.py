@@ -74,22 +74,28 @@ Enqueue = Annotated[Callable[[str, str], None], Depends(get_enqueue)]
 _bearer = HTTPBearer(auto_error=False, description="An API token: `Authorization: Bearer mg_...`")
 
 
+#: The 401 answers (detail, WWW-Authenticate), shared with ``api.middleware.BodyGateMiddleware``
+#: which gives them before a request body is read.
+NO_TOKEN = (
+    "this route needs a bearer token (Authorization: Bearer mg_...)",
+    'Bearer realm="microgeo"',
+)
+BAD_TOKEN = ("the bearer token is unknown or revoked", 'Bearer realm="microgeo", error="invalid_token"')
+
+
+def forbidden_detail(role: Role, roles: tuple[Role, ...] | frozenset[Role]) -> str:
+    names = ", ".join(r.value for r in Role if r in roles)
+    return f"a {role.value} token may not do this (needs: {names})"
+
+
 def current_token(
     db: DB, cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 ) -> ApiToken:
     if cred is None:
-        raise Problem(
-            401,
-            "this route needs a bearer token (Authorization: Bearer mg_...)",
-            headers={"WWW-Authenticate": 'Bearer realm="microgeo"'},
-        )
+        raise Problem(401, NO_TOKEN[0], headers={"WWW-Authenticate": NO_TOKEN[1]})
     token = authenticate(db, cred.credentials)
     if token is None:
-        raise Problem(
-            401,
-            "the bearer token is unknown or revoked",
-            headers={"WWW-Authenticate": 'Bearer realm="microgeo", error="invalid_token"'},
-        )
+        raise Problem(401, BAD_TOKEN[0], headers={"WWW-Authenticate": BAD_TOKEN[1]})
     return token
 
 
@@ -98,14 +104,14 @@ CurrentToken = Annotated[ApiToken, Depends(current_token)]
 
 def require_roles(*roles: Role) -> Callable[[ApiToken], ApiToken]:
     """A dependency that lets only tokens with one of ``roles`` through (403 otherwise)."""
-    names = ", ".join(r.value for r in roles)
 
     def check(token: CurrentToken) -> ApiToken:
         if token.role not in roles:
-            raise Problem(403, f"a {token.role.value} token may not do this (needs: {names})")
+            raise Problem(403, forbidden_detail(token.role, roles))
         return token
 
     check.__name__ = f"require_{'_'.join(r.value for r in roles)}"
+    check.roles = frozenset(roles)  # type: ignore[attr-defined]  (read by the body gate)
     return check
 
 

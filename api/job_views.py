@@ -1,5 +1,6 @@
 """The job answers every router shares: a job row as ``JobOut`` (with its children) and sending
-a committed job to its queue (503 when the queue does not take it).
+a committed job to its queue (503 when the queue does not take it). A job's ``error`` and
+``message`` are answered through ``api.problems.scrub``: no server paths, no tracebacks.
 
 Routers that create or show jobs (jobs, sessions, synthesis) import these from here, never
 from one another.
@@ -13,13 +14,18 @@ from datetime import UTC, datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from api.problems import Problem
+from api.problems import Problem, scrub
 from api.schemas import JobOut
 from services.db.models import Job, JobState
 
 
 def _columns(job: Job) -> dict:
-    return {c: getattr(job, c) for c in JobOut.model_fields if c != "children"}
+    out = {c: getattr(job, c) for c in JobOut.model_fields if c != "children"}
+    # What any token may read carries no server paths or tracebacks (the row keeps them all).
+    for c in ("error", "message"):
+        if isinstance(out.get(c), str):
+            out[c] = scrub(out[c])
+    return out
 
 
 def job_out(db: Session, job: Job) -> JobOut:

@@ -9,20 +9,26 @@ the route table are in ``api.middleware``, the error handlers in ``api.problems`
 from __future__ import annotations
 
 import json
+import logging
+import sys
 from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
 from api import problems
 from api.middleware import (
     API_PREFIX,
-    LimitsMiddleware,
+    BodyGateMiddleware,
     QueryCheckMiddleware,
+    RequestIdMiddleware,
+    SecurityHeadersMiddleware,
     TusHeaderMiddleware,
     allowed_methods,
+    route_policy,
 )
 from api.problems import ProblemOut
 from api.routers import (
@@ -38,6 +44,7 @@ from api.routers import (
     webhooks,
 )
 from api.routers.health import VERSION
+from api.routing import StrictJsonRoute
 from api.schemas import Manifest
 from services.db.session import migrate
 from services.settings import Settings, get_settings
@@ -104,6 +111,18 @@ def _mount_dashboard(app: FastAPI) -> None:
     dashboard.mount(app)
 
 
+def _log_to_stderr() -> None:
+    """The ``microgeo.api`` log (problems with their request ids and full details) on stderr,
+    where ``microgeo serve`` writes uvicorn's own, unless the process configured logging."""
+    log = logging.getLogger("microgeo.api")
+    if log.handlers or logging.getLogger().handlers:
+        return
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The microgeo API around ``settings`` (default: the process-wide settings)."""
     settings = settings or get_settings()
@@ -118,33 +137,41 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=VERSION,
         description=DESCRIPTION,
         openapi_url="/openapi.json",
-        docs_url="/docs",
+        docs_url=None,  # served by api.docs_ui, from the installed package, with a CSP
         redoc_url=None,
         lifespan=lifespan,
         generate_unique_id_function=lambda route: route.name,
     )
+    app.router.route_class = StrictJsonRoute
     app.state.settings = settings
+    _log_to_stderr()
     app.state.store = open_store(
         settings.store_url, s3_endpoint_url=settings.s3_endpoint_url or None
     )
     (settings.home / "uploads").mkdir(parents=True, exist_ok=True)
     problems.install(app, allowed_methods=allowed_methods)
     app.include_router(health.router, prefix=API_PREFIX)
-    for module in (
-        tokens,
-        sessions,
-        uploads,
-        jobs,
-        artifacts,
-        exemplars,
-        scans,
-        synthesis,
-        webhooks,
-    ):
+    modules = (tokens, sessions, uploads, jobs, artifacts, exemplars, scans, synthesis, webhooks)
+    for module in modules:
         app.include_router(module.router, prefix=API_PREFIX, responses=_AUTH_PROBLEMS)
+    # What the body gate checks before a body is read, by operationId (api.middleware).
+    app.state.route_policies = {
+        route.name: route_policy(route)
+        for module in (health, *modules)
+        for route in module.router.routes
+        if isinstance(route, APIRoute)
+    }
     _mount_dashboard(app)
+    if settings.api_docs:
+        from api import docs_ui
+
+        docs_ui.mount(app)
+    # Added innermost first: a request meets RequestId, SecurityHeaders, Tus, BodyGate, Query
+    # (so that the gate's own answers carry Tus-Resumable, a request id and the headers).
     app.add_middleware(QueryCheckMiddleware)
-    app.add_middleware(LimitsMiddleware, settings=settings)
+    app.add_middleware(BodyGateMiddleware, settings=settings)
     app.add_middleware(TusHeaderMiddleware)
+    app.add_middleware(SecurityHeadersMiddleware)
+    app.add_middleware(RequestIdMiddleware)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

@@ -39,8 +39,11 @@ def decode_cursor(cursor: str) -> tuple[datetime, str]:
         ts, row_id = json.loads(raw)
         if not isinstance(row_id, str) or not isinstance(ts, str):
             raise ValueError("not a cursor")  # noqa: TRY004 (handled just below)
+        if len(row_id) > 64 or "\x00" in row_id:  # PostgreSQL text cannot hold NUL
+            raise ValueError("not a cursor")
         return _utc(datetime.fromisoformat(ts)), row_id
-    except (ValueError, TypeError, json.JSONDecodeError, UnicodeDecodeError):
+    except (ValueError, TypeError, OverflowError, json.JSONDecodeError, UnicodeDecodeError):
+        # OverflowError: a time that UTC cannot hold (0001-01-01T00:00:00+14:00).
         raise Problem(
             400, "cursor: not a cursor this API handed out", errors=[{"field": "cursor"}]
         ) from None

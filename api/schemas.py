@@ -287,12 +287,18 @@ class SynthesisRequest(BaseModel):
 
 
 def _unit3(v: list[float]) -> list[float]:
+    """A finite, non-zero direction, normalized. ``math.hypot`` scales before it squares, so
+    ``[1e308, 1e308, 1e308]`` is a direction, not an overflow to ``inf`` that normalizes to
+    the zero vector (the worker then failed on it)."""
     if not all(math.isfinite(x) for x in v):
         raise ValueError("must be finite")
-    n = math.sqrt(sum(x * x for x in v))
-    if n < 1e-6:
-        raise ValueError("must not be the zero vector")
-    return [x / n for x in v]
+    n = math.hypot(*v)
+    if not (math.isfinite(n) and n >= 1e-6):
+        raise ValueError("must not be the zero vector (length at least 1e-6)")
+    out = [x / n for x in v]
+    if not all(math.isfinite(x) for x in out) or abs(math.hypot(*out) - 1.0) > 1e-9:
+        raise ValueError("cannot be normalized")
+    return out
 
 
 class RenderRequest(BaseModel):
@@ -319,7 +325,10 @@ class WebhookCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     url: Text = Field(min_length=8, max_length=2000, pattern=r"^https?://[^\s/?#]+[^\s]*$")
     events: list[Literal[WEBHOOK_EVENTS]] = Field(  # type: ignore[valid-type]
-        list(WEBHOOK_EVENTS), min_length=1, description="which job events to deliver"
+        list(WEBHOOK_EVENTS),
+        min_length=1,
+        max_length=len(WEBHOOK_EVENTS),
+        description="which job events to deliver",
     )
     secret: Text | None = Field(
         None,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import binascii
 import hashlib
+import re
 from collections.abc import Callable
 from typing import Annotated, Any
 
@@ -26,6 +27,7 @@ CHECKSUMS: dict[str, Callable[[], Any]] = {
     "md5": hashlib.md5,
 }
 OFFSET_STREAM = "application/offset+octet-stream"
+_KEY = re.compile(r"^[!-~]{1,100}$")
 
 
 def require_tus(
@@ -58,6 +60,14 @@ def parse_metadata(header: str | None) -> dict[str, str]:
         parts = pair.strip().split(" ")
         if not parts[0] or len(parts) > 2 or parts[0] in meta:
             raise Problem(400, f"Upload-Metadata: malformed pair {pair.strip()!r}")
+        if not _KEY.match(parts[0]):
+            # tus: keys are ASCII without spaces and commas; control characters were stored
+            # and echoed back in HEAD.
+            raise Problem(
+                400,
+                "Upload-Metadata: a key must be 1 to 100 printable ASCII characters, "
+                f"got {parts[0][:100]!r}",
+            )
         value = ""
         if len(parts) == 2:
             try:
@@ -66,9 +76,9 @@ def parse_metadata(header: str | None) -> dict[str, str]:
                 raise Problem(
                     400, f"Upload-Metadata: the value of {parts[0]!r} is not base64 of UTF-8 text"
                 ) from None
-        if "\x00" in value:
+        if any(ord(c) < 32 or 0x7F <= ord(c) < 0xA0 for c in value):
             raise Problem(
-                400, f"Upload-Metadata: the value of {parts[0]!r} contains a NUL character"
+                400, f"Upload-Metadata: the value of {parts[0]!r} contains a control character"
             )
         meta[parts[0]] = value
     return meta

@@ -299,11 +299,37 @@ def write_mask_png(path: str | os.PathLike, labels: np.ndarray) -> Path:
     return write_png(path, labels.astype(np.float32) / 255.0, bits=8)
 
 
-def read_mask_png(path: str | os.PathLike) -> np.ndarray:
-    """Read an 8-bit label image as uint8 (H, W)."""
-    img = read_image(path, channels=(1, 2, 3, 4))
-    px = img.pixels if img.pixels.ndim == 2 else img.pixels[:, :, 0]
-    return np.rint(px * 255.0).astype(np.uint8)
+def read_mask_png(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.ndarray:
+    """Read an 8-bit label image as uint8 (H, W): its first channel only.
+
+    The size is checked from the header before decoding (``max_pixels``, default
+    ``MAX_DECODE_PIXELS``); an 8-bit file is decoded straight to uint8 (one byte a pixel, not
+    the four per channel of a float read), any other depth as float and rounded as before.
+    """
+    path = Path(path)
+    inp = _open(path)
+    try:
+        spec = inp.spec()
+        if spec.width <= 0 or spec.height <= 0:
+            raise ImageFileError(path, "image has no pixels")
+        if spec.nchannels not in (1, 2, 3, 4):
+            raise ImageFileError(path, f"has {spec.nchannels} channels, expected 1 or 2 or 3 or 4")
+        limit = MAX_DECODE_PIXELS if max_pixels is None else int(max_pixels)
+        if spec.width * spec.height > limit:
+            raise ImageFileError(
+                path, f"is {spec.width} x {spec.height} pixels, above the limit of {limit} pixels"
+            )
+        as_bytes = spec.format == oiio.UINT8
+        pixels = inp.read_image(0, 0, 0, 1, "uint8" if as_bytes else "float")
+        err = inp.geterror()
+        if pixels is None or err:
+            raise ImageFileError(path, f"truncated or corrupt ({(err or '').strip()})")
+    finally:
+        inp.close()
+    px = np.asarray(pixels).reshape(spec.height, spec.width)
+    if as_bytes:
+        return np.ascontiguousarray(px, dtype=np.uint8)
+    return np.rint(px.astype(np.float32) * 255.0).astype(np.uint8)
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:

@@ -51,6 +51,25 @@ class Settings(BaseSettings):
     max_frames: int = 512
     max_upload_bytes: int = 2 << 30
     max_chunk_bytes: int = 64 << 20
+    # The body of POST /v1/scans (multipart: displacement, mask, specular albedo): an 8192^2
+    # float displacement is 256 MiB uncompressed, a 3-channel half albedo 384 MiB.
+    max_scan_bytes: int = Field(default=1 << 30, ge=1)
+    # Every other request body (tokens, synthesis, renders, webhooks; routes that take none).
+    max_json_bytes: int = Field(default=1 << 20, ge=1)
+    # The most items of any one JSON array in a request body (e.g. a manifest's rig.lights);
+    # the manifest's frames are bounded by max_frames (the larger of the two applies).
+    max_list_items: int = Field(default=1024, ge=1)
+    # Width x height of each image of a scan (displacement, mask, specular albedo), checked
+    # from the file's header before any pixel is decoded.
+    max_scan_pixels: int = Field(default=8192 * 8192, ge=1)
+    # A body above large_body_bytes (or sent chunked to a route that takes large ones) is
+    # "large": one token may send at most max_large_bodies_per_token of them at once to one
+    # API process (429 with Retry-After beyond that).
+    large_body_bytes: int = Field(default=1 << 20, ge=0)
+    max_large_bodies_per_token: int = Field(default=4, ge=1)
+    # Serve the interactive API pages at /docs (Swagger UI from the swagger-ui-py package,
+    # never from a CDN); false switches them off (the OpenAPI document stays at /openapi.json).
+    api_docs: bool = True
     # Idle keep-alive connections are closed after this long: longer than clients keep theirs
     # (httpx 5 s, load balancers 60 s), or a request sent on a connection the server is just
     # closing fails with a read error (seen under 100 concurrent uploading sessions).

@@ -1,4 +1,8 @@
-"""Artifacts: metadata and content, downloadable with HTTP ranges (RFC 9110 section 14)."""
+"""Artifacts: metadata and content, downloadable with HTTP ranges (RFC 9110 section 14).
+
+Content is served ``inline`` only when it is an image; anything else (JSON reports, text,
+SVG, HTML that an import stored) as an ``attachment``.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +14,12 @@ from fastapi.responses import StreamingResponse
 
 from api.deps import ArtifactForToken, Store
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.schemas import ArtifactOut
 from services.db.models import Artifact
 from services.errors import NotFound
 
-router = APIRouter(prefix="/artifacts", tags=["artifacts"])
+router = APIRouter(prefix="/artifacts", tags=["artifacts"], route_class=StrictJsonRoute)
 
 _RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")
 _BINARY = {"*/*": {"schema": {"type": "string", "format": "binary"}}}
@@ -124,7 +129,8 @@ def get_artifact_content(
         "Accept-Ranges": "bytes",
         "ETag": etag,
         "Cache-Control": "private, max-age=31536000, immutable",  # content-addressed
-        "Content-Disposition": f'inline; filename="{_safe_filename(artifact.name)}"',
+        "Content-Disposition": f'{disposition(artifact.content_type)}; '
+        f'filename="{_safe_filename(artifact.name)}"',
     }
     if if_none_match and (
         if_none_match.strip() == "*" or etag in [t.strip() for t in if_none_match.split(",")]
@@ -146,6 +152,14 @@ def get_artifact_content(
         headers=headers,
         media_type=artifact.content_type or "application/octet-stream",
     )
+
+
+def disposition(content_type: str | None) -> str:
+    """``inline`` for images (an EXR, a PNG preview), ``attachment`` for anything else, SVG
+    included (it can hold scripts): a browser saves it rather than rendering it on the API's
+    origin. With ``X-Content-Type-Options: nosniff`` and the API's CSP on every answer."""
+    media = (content_type or "").split(";")[0].strip().lower()
+    return "inline" if media.startswith("image/") and "svg" not in media else "attachment"
 
 
 def _safe_filename(name: str) -> str:

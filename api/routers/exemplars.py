@@ -11,12 +11,13 @@ from sqlalchemy.orm import Session
 from api.deps import DB, IdPath, StaffToken
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.schemas import ExemplarDetail, ExemplarOut, ExemplarPage
 from services.db.models import Artifact, Exemplar
 from services.manifest import normalize_region
 from services.regions import REGIONS
 
-router = APIRouter(prefix="/exemplars", tags=["exemplars"])
+router = APIRouter(prefix="/exemplars", tags=["exemplars"], route_class=StrictJsonRoute)
 
 _COLUMNS = (
     "id",

@@ -10,9 +10,10 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from api.deps import DB
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.schemas import Health
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=StrictJsonRoute)
 
 try:
     VERSION = metadata.version("microgeo")

@@ -11,12 +11,13 @@ from sqlalchemy import select
 from api.deps import DB, AnyToken, Enqueue, JobForToken, StaffToken, visible_jobs
 from api.job_views import job_out, job_outs, send_or_fail
 from api.pagination import Cursor, Limit, paginate
-from api.problems import Problem, problems
+from api.problems import Problem, problems, scrub
+from api.routing import StrictJsonRoute
 from api.schemas import JobOut, JobPage
 from services.db.models import Job, JobState
 from workers.dispatch import request_cancel, reset_for_retry
 
-router = APIRouter(prefix="/jobs", tags=["jobs"])
+router = APIRouter(prefix="/jobs", tags=["jobs"], route_class=StrictJsonRoute)
 
 
 @router.get("", response_model=JobPage, responses=problems(400))
@@ -101,7 +102,7 @@ def get_job_logs(
     tail: Annotated[int | None, Query(ge=1, le=100000, description="only the last N lines")] = None,
 ) -> PlainTextResponse:
     """The job's log as plain text."""
-    text = job.log or ""
+    text = scrub(job.log or "")  # no server paths or tracebacks (the row keeps them)
     if tail is not None:
         text = "\n".join(text.splitlines()[-tail:]) + ("\n" if text else "")
     return PlainTextResponse(text, headers={"Cache-Control": "no-store"})

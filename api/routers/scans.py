@@ -2,11 +2,18 @@
 
 A scan is uploaded as one multipart request: the displacement EXR (float, one channel, with its
 pixel pitch), the region mask PNG (8-bit labels 0..6, SPEC section 3) of the same size, and
-optionally the specular albedo EXR. Every file is read and checked before anything is stored.
+optionally the specular albedo EXR. Every file is checked before anything is stored: first
+every header (each image at most ``max_scan_pixels``, the sizes equal, the pitch within the
+synthesis' plausible range ``SCAN_PITCH_RANGE_UM``), and only then are pixels decoded (the mask
+as uint8), so that a small file claiming a huge image costs no memory. A pitch given as a form
+field is written into the stored displacement's ``microgeo:pixel_size_um``, where the
+synthesis reads it.
 """
 
 from __future__ import annotations
 
+import inspect
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -20,13 +27,33 @@ from sqlalchemy.exc import IntegrityError
 from api.deps import DB, IdPath, SettingsDep, StaffToken, Store
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.schemas import ScanOut, ScanPage, Text
+from services.checks import check_pitch
 from services.db.models import Artifact, FaceScan, Subject
 from services.errors import ImageFileError
-from services.imageio import read_image, read_mask_png
+from services.exr_tiles import image_info
+from services.imageio import read_image, read_mask_png, write_exr
 from services.regions import REGIONS
+from services.settings import Settings
 
-router = APIRouter(prefix="/scans", tags=["scans"])
+router = APIRouter(prefix="/scans", tags=["scans"], route_class=StrictJsonRoute)
+
+# At most the three files and a few fields, where this FastAPI can say so (0.12x and later).
+_FORM_LIMITS: dict[str, Any] = (
+    {"form_limits": {"max_files": 3, "max_fields": 8}}
+    if "form_limits" in inspect.signature(APIRouter.post).parameters
+    else {}
+)
+_OIIO_CLAIM = re.compile(r"claimed to be (\d+)\s*x\s*(\d+)")
+
+
+def scan_pitch_range() -> tuple[float, float]:
+    """The synthesis' plausible scan pitch, um/px (imported when first needed: it brings in
+    the synthesis package, which the API does not need at start-up)."""
+    from services.synthesis.face.inputs import SCAN_PITCH_RANGE_UM
+
+    return SCAN_PITCH_RANGE_UM
 
 
 def _save(upload: UploadFile, folder: Path, name: str) -> Path:
@@ -36,19 +63,85 @@ def _save(upload: UploadFile, folder: Path, name: str) -> Path:
     return path
 
 
-def _refuse(field: str, upload: UploadFile, exc: ImageFileError) -> Problem:
+def _name(upload: UploadFile) -> str:
+    """The client's file name, for messages and the scan's metadata: printable, short."""
+    text = "".join(c for c in (upload.filename or "") if c.isprintable())[:200]
+    return text or "unnamed"
+
+
+def _too_large(field: str, upload: UploadFile, w: int, h: int, limit: int) -> Problem:
+    message = f"is {w} x {h} pixels, above the limit of {limit} pixels (max_scan_pixels)"
     return Problem(
         422,
-        f"{field} ({upload.filename or 'unnamed'}): {exc.problem}",
+        f"{field} ({_name(upload)}): {message}",
+        errors=[{"field": field, "message": message, "limit": limit}],
+    )
+
+
+def _refuse(field: str, upload: UploadFile, exc: ImageFileError, limit: int) -> Problem:
+    # OpenImageIO's own guard (limits:imagesize_MB) words its refusal for the server's admin;
+    # the user is told the image's size and this API's limit instead.
+    claim = _OIIO_CLAIM.search(exc.problem)
+    if claim:
+        return _too_large(field, upload, int(claim.group(1)), int(claim.group(2)), limit)
+    return Problem(
+        422,
+        f"{field} ({_name(upload)}): {exc.problem}",
         errors=[{"field": field, "message": exc.problem}],
     )
+
+
+def _header(field: str, upload: UploadFile, path: Path, settings: Settings) -> dict[str, Any]:
+    """The image's header, refused (422) when it cannot be read or is above max_scan_pixels."""
+    limit = settings.max_scan_pixels
+    try:
+        info = image_info(path)
+    except ImageFileError as exc:
+        raise _refuse(field, upload, exc, limit) from None
+    if info["width"] * info["height"] > limit:
+        raise _too_large(field, upload, info["width"], info["height"], limit)
+    return info
+
+
+def _same_size(field: str, info: dict[str, Any], w: int, h: int) -> None:
+    if (info["width"], info["height"]) != (w, h):
+        raise Problem(
+            422,
+            f"{field}: is {info['width']}x{info['height']}, the displacement is {w}x{h}",
+            errors=[{"field": field, "message": "size differs from the displacement"}],
+        )
+
+
+def _pitch(form_value: float | None, exr_value: float | None) -> float | None:
+    """The scan's pitch (the form field over the EXR attribute), checked against the
+    synthesis' range; None when neither gives one (read_image then names what is missing)."""
+    value, field = (
+        (form_value, "pixel_size_um") if form_value is not None else (exr_value, "displacement")
+    )
+    if value is None:
+        return None
+    name = "pixel_size_um" if field == "pixel_size_um" else "microgeo:pixel_size_um"
+    try:
+        return check_pitch(value, name, range_um=scan_pitch_range())
+    except ValueError as exc:
+        raise Problem(
+            422, f"{field}: {exc}", errors=[{"field": field, "message": str(exc)}]
+        ) from None
 
 
 @router.post(
     "",
     status_code=201,
     response_model=ScanOut,
-    responses=problems(413, descriptions={413: "the request is above max_upload_bytes"}),
+    responses=problems(
+        413,
+        429,
+        descriptions={
+            413: "the request is above max_scan_bytes",
+            429: "this token already sends max_large_bodies_per_token large bodies",
+        },
+    ),
+    **_FORM_LIMITS,
 )
 def create_scan(
     db: DB,
@@ -67,29 +160,54 @@ def create_scan(
     subject_id: Annotated[Text | None, Form(min_length=1, max_length=100)] = None,
     pixel_size_um: Annotated[
         float | None,
-        Form(gt=0, le=100000, description="pixel pitch, where the EXR does not carry it"),
+        Form(
+            gt=0,
+            le=100000,
+            description="pixel pitch in um, where the EXR does not carry it (or to replace "
+            "it); within the synthesis' plausible range for a scan (SCAN_PITCH_RANGE_UM)",
+        ),
     ] = None,
 ) -> ScanOut:
     """Upload a facial scan: displacement, region mask and optional specular albedo."""
+    limit = settings.max_scan_pixels
     tmp_root = settings.home / "tmp"
     tmp_root.mkdir(parents=True, exist_ok=True)
     folder = Path(tempfile.mkdtemp(prefix="scan-", dir=tmp_root))
     try:
+        has_spec = specular_albedo is not None and bool(
+            specular_albedo.filename or specular_albedo.size
+        )
         disp_path = _save(displacement, folder, "displacement.exr")
         mask_path = _save(mask, folder, "mask.png")
+        spec_path = _save(specular_albedo, folder, "specular_albedo.exr") if has_spec else None
+        # 1. Every header, before any pixel is decoded.
+        disp_info = _header("displacement", displacement, disp_path, settings)
+        w, h = disp_info["width"], disp_info["height"]
+        _same_size("mask", _header("mask", mask, mask_path, settings), w, h)
+        if spec_path is not None:
+            _same_size(
+                "specular_albedo",
+                _header("specular_albedo", specular_albedo, spec_path, settings),
+                w,
+                h,
+            )
+        pitch = _pitch(pixel_size_um, disp_info["pixel_size_um"])
+        # 2. The pixels.
         try:
             disp = read_image(
-                disp_path, kind="displacement", channels=1, require_pixel_size=pixel_size_um is None
+                disp_path,
+                kind="displacement",
+                channels=1,
+                require_pixel_size=pitch is None,
+                max_pixels=limit,
             )
         except ImageFileError as exc:
-            raise _refuse("displacement", displacement, exc) from None
-        pitch = float(pixel_size_um or disp.pixel_size_um)
-        h, w = disp.shape
+            raise _refuse("displacement", displacement, exc, limit) from None
         try:
-            labels = read_mask_png(mask_path)
+            labels = read_mask_png(mask_path, max_pixels=limit)
         except ImageFileError as exc:
-            raise _refuse("mask", mask, exc) from None
-        if labels.shape != (h, w):
+            raise _refuse("mask", mask, exc, limit) from None
+        if labels.shape != (h, w):  # the header said otherwise: a file that lies
             raise Problem(
                 422,
                 f"mask: is {labels.shape[1]}x{labels.shape[0]}, the displacement is {w}x{h}",
@@ -102,16 +220,18 @@ def create_scan(
                 f"mask: label {int(present.max())} is not a region (0..{len(REGIONS)})",
                 errors=[{"field": "mask", "message": "unknown label"}],
             )
+        del labels
         files: list[tuple[str, str, Path, str]] = [
             ("displacement", "displacement.exr", disp_path, "image/x-exr"),
             ("mask", "mask.png", mask_path, "image/png"),
         ]
-        if specular_albedo is not None and (specular_albedo.filename or specular_albedo.size):
-            spec_path = _save(specular_albedo, folder, "specular_albedo.exr")
+        if spec_path is not None:
             try:
-                spec = read_image(spec_path, kind="specular_albedo", channels=(1, 3))
+                spec = read_image(
+                    spec_path, kind="specular_albedo", channels=(1, 3), max_pixels=limit
+                )
             except ImageFileError as exc:
-                raise _refuse("specular_albedo", specular_albedo, exc) from None
+                raise _refuse("specular_albedo", specular_albedo, exc, limit) from None
             if spec.shape != (h, w):
                 raise Problem(
                     422,
@@ -119,7 +239,21 @@ def create_scan(
                     f"{w}x{h}",
                     errors=[{"field": "specular_albedo", "message": "size differs"}],
                 )
+            del spec
             files.append(("specular_albedo", "specular_albedo.exr", spec_path, "image/x-exr"))
+        if pitch is None:  # read_image required the attribute, so it is there
+            pitch = _pitch(None, disp.pixel_size_um)
+        if disp.pixel_size_um != pitch:
+            # The form's pitch goes into the file, where the synthesis reads it.
+            write_exr(
+                disp_path,
+                disp.pixels,
+                kind="displacement",
+                pixel_size_um=pitch,
+                units=disp.units or "um",
+                source=disp.source,
+            )
+        del disp
         # Everything is valid: store the files, then the rows.
         if subject_id and db.get(Subject, subject_id) is None:
             try:
@@ -138,7 +272,7 @@ def create_scan(
             meta={
                 "regions": regions,
                 "source_files": {
-                    k: u.filename
+                    k: _name(u)
                     for k, u in (("displacement", displacement), ("mask", mask))
                     if u.filename
                 },

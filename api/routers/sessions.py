@@ -24,6 +24,7 @@ from api.deps import (
 from api.job_views import job_out, send_or_fail
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.schemas import FrameOut, JobOut, SessionDetail, SessionOut, SessionPage, UploadBrief
 from services.db.models import (
     CaptureSession,
@@ -39,7 +40,7 @@ from services.regions import REGIONS
 from services.storage import key_for
 from workers.dispatch import create_job
 
-router = APIRouter(prefix="/sessions", tags=["sessions"])
+router = APIRouter(prefix="/sessions", tags=["sessions"], route_class=StrictJsonRoute)
 
 
 def _canonical(manifest: dict[str, Any]) -> str:

@@ -7,11 +7,12 @@ from fastapi import APIRouter, Response
 from api.deps import DB, Enqueue, StaffToken
 from api.job_views import job_out, send_or_fail
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.schemas import JobOut, RenderRequest, SynthesisRequest
 from services.db.models import Exemplar, FaceScan, Job, JobState
 from workers.dispatch import create_job
 
-router = APIRouter(tags=["synthesis"])
+router = APIRouter(tags=["synthesis"], route_class=StrictJsonRoute)
 
 _RENDERABLE_JOBS = ("synthesis", "measure")
 

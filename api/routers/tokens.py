@@ -8,11 +8,12 @@ from sqlalchemy import select
 from api.deps import DB, AdminToken, AnyToken, IdPath
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.schemas import TokenCreate, TokenCreated, TokenOut, TokenPage
 from services.db.models import ApiToken, Role
 from services.tokens import create_token, revoke
 
-router = APIRouter(tags=["tokens"])
+router = APIRouter(tags=["tokens"], route_class=StrictJsonRoute)
 
 
 @router.get("/me", response_model=TokenOut)

@@ -18,6 +18,7 @@ DELETE (termination) drops the partial bytes: the ``.part`` file or the staging 
 
 from __future__ import annotations
 
+import hashlib
 import re
 from typing import Annotated
 
@@ -26,6 +27,7 @@ from sqlalchemy import select
 
 from api.deps import DB, CaptureToken, IdPath, SettingsDep, Store, UploadForToken
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.tus import (
     CHECKSUMS,
     OFFSET_STREAM,
@@ -51,9 +53,10 @@ from api.upload_store import (
 from services.db.models import CaptureSession, Frame, Role, SessionState, Upload, UploadState
 from services.manifest import check_file_name
 
-router = APIRouter(prefix="/uploads", tags=["uploads"])
+router = APIRouter(prefix="/uploads", tags=["uploads"], route_class=StrictJsonRoute)
 
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
+_EMPTY_SHA256 = hashlib.sha256(b"").hexdigest()
 
 
 @router.options(
@@ -168,6 +171,14 @@ def create_upload(
     if frame.object_key is not None:
         raise Problem(
             409, f"frame {filename!r} of session {session.id} is already uploaded and verified"
+        )
+    if upload_length == 0 and frame.sha256 != _EMPTY_SHA256:
+        # Refused before any row is written (it used to leave a failed upload behind).
+        raise Problem(
+            460,
+            f"an empty file is not frame {filename!r} (the manifest's sha256 is {frame.sha256})",
+            sha256=_EMPTY_SHA256,
+            expected=frame.sha256,
         )
     up = Upload(
         session_id=session.id,

@@ -11,10 +11,11 @@ from sqlalchemy import select
 from api.deps import DB, AdminToken, IdPath
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
+from api.routing import StrictJsonRoute
 from api.schemas import WebhookCreate, WebhookCreated, WebhookOut, WebhookPage
 from services.db.models import Webhook
 
-router = APIRouter(prefix="/webhooks", tags=["webhooks"])
+router = APIRouter(prefix="/webhooks", tags=["webhooks"], route_class=StrictJsonRoute)
 
 
 @router.post("", status_code=201, response_model=WebhookCreated)
