@@ -38,22 +38,14 @@ from services.errors import ImageFileError, InvalidInput
 from services.files import sha256_file
 from services.imageio import read_image
 from services.manifest import INTRINSICS_KEYS
-
-SCHEMA = "microgeo.capture/1"
-RIG_KINDS = ("dome12", "led-sphere", "olat")
-POLARIZATIONS = ("parallel", "cross", "none")
-GRADIENT_AXES = ("x", "y", "z")
-CONDITIONS = (
-    "full_on",
-    "gradient_x",
-    "gradient_y",
-    "gradient_z",
-    "gradient_x_inv",
-    "gradient_y_inv",
-    "gradient_z_inv",
-    "point",
-    "olat",
+from services.manifest_models import (  # SPEC section 4, once
+    CONDITIONS,
+    POLARIZATIONS,
+    RIG_KINDS,
+    SCHEMA,
 )
+
+GRADIENT_AXES = ("x", "y", "z")
 MAX_SATURATED_FRACTION = 0.05
 MIN_SIGNAL = 2e-3
 

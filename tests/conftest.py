@@ -293,3 +293,19 @@ def wait_job(settings, job_id: str, *, timeout: float = 120.0, states=("succeede
                 return job
         time.sleep(0.1)
     raise TimeoutError(f"job {job_id} did not reach {states} in {timeout}s")
+
+
+def png_bomb(path, width: int, height: int) -> None:
+    """A valid 8-bit grey PNG of ``width`` x ``height`` zeros: a few hundred KB on disk that
+    decode to ``width * height`` bytes (the decompression bomb of the hardening tests)."""
+    import struct
+    import zlib
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+    z = zlib.compressobj(9)
+    row = bytes(width + 1)  # filter byte 0, then the pixels
+    idat = b"".join(z.compress(row) for _ in range(height)) + z.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    Path(path).write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b""))

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from tests.api_fixtures import TUS, assert_problem, bearer, make_manifest
-from tests.conftest import ApiServer
+from tests.conftest import ApiServer, png_bomb
 
 MiB = 1 << 20
 
@@ -53,21 +53,6 @@ def _delta(before: dict[str, int], after: dict[str, int]) -> dict[str, int]:
 
 def _du(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
-
-
-def _png_bomb(path: Path, width: int, height: int) -> None:
-    """A valid 8-bit grey PNG of ``width`` x ``height`` zeros: a few hundred KB on disk."""
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
-
-    z = zlib.compressobj(9)
-    row = bytes(width + 1)  # filter byte 0, then the pixels
-    idat = b"".join(z.compress(row) for _ in range(height)) + z.flush()
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    path.write_bytes(
-        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
-    )
 
 
 def _scan_files(folder: Path, size: int = 64, *, pitch: float | None = 250.0) -> tuple[Path, Path]:
@@ -382,7 +367,7 @@ def test_scan_image_bombs_are_refused_from_their_header(server, workspace, token
     mask, or as its displacement, answers 422 naming the file and the limit (max_scan_pixels,
     8192^2), and the API's peak memory does not move."""
     bomb = tmp_path / "bomb.png"
-    _png_bomb(bomb, 20000, 20000)
+    png_bomb(bomb, 20000, 20000)
     assert bomb.stat().st_size < MiB
     disp, mask = _scan_files(tmp_path / "ok")
     pid = server.proc.pid

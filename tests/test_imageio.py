@@ -8,6 +8,7 @@ import pytest
 
 from services import imageio
 from services.errors import ImageFileError
+from tests.conftest import png_bomb
 
 
 @pytest.mark.parametrize("shape", [(17, 31), (17, 31, 3)])
@@ -99,28 +100,13 @@ def test_srgb_encode_matches_standard_points():
     np.testing.assert_allclose(imageio.srgb_encode(x), [0.0, 0.04045, 0.4614, 1.0], atol=2e-4)
 
 
-def _png_bomb(path, width: int, height: int) -> None:
-    """A valid 8-bit grey PNG of ``width`` x ``height`` zeros: a few hundred KB on disk."""
-    import struct
-    import zlib
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
-
-    z = zlib.compressobj(9)
-    row = bytes(width + 1)  # filter byte 0, then the pixels
-    idat = b"".join(z.compress(row) for _ in range(height)) + z.flush()
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
-
-
 def test_read_refuses_oversized_image_from_its_header(tmp_path):
     """A 20000^2 mask of 0.4 MB is refused before a pixel is decoded (issue 12: it took the API
     from 216 MB to 4.9 GB), with the file, its size and the limit in the message."""
     import resource
 
     bomb = tmp_path / "mask.png"
-    _png_bomb(bomb, 20000, 20000)
+    png_bomb(bomb, 20000, 20000)
     assert bomb.stat().st_size < 1_000_000
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with pytest.raises(ImageFileError, match=r"mask\.png.*20000 x 20000 pixels, above the limit of 268435456"):
