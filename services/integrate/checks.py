@@ -7,21 +7,15 @@ inside), (H, W) or (H, W, 1/3/4), and must select at least one pixel.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from services.checks import check_pitch
 
 _MIN_TILE = 64
 
 
 def _check_pitch(pixel_size_um: float) -> float:
-    try:
-        pitch = float(pixel_size_um)
-    except (TypeError, ValueError):
-        raise ValueError(f"pixel_size_um must be a number, got {pixel_size_um!r}") from None
-    if not (math.isfinite(pitch) and pitch > 0):
-        raise ValueError(f"pixel_size_um must be a finite positive number, got {pixel_size_um!r}")
-    return pitch
+    return check_pitch(pixel_size_um)  # the project's one pitch check
 
 
 def _check_tile(tile: int) -> int:
