@@ -8,6 +8,8 @@ the route table are in ``api.middleware``, the error handlers in ``api.problems`
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import logging
 import sys
@@ -123,6 +125,22 @@ def _log_to_stderr() -> None:
     log.setLevel(logging.INFO)
 
 
+async def _sweep_uploads(app: FastAPI, settings: Settings) -> None:
+    """Expire idle uploads and remove this machine's leftover ``.part`` files, at the start and
+    every ``upload_sweep_interval_s`` (only this process can remove its local partial files)."""
+    from api.upload_store import sweep_uploads
+
+    log = logging.getLogger("microgeo.api")
+    while True:
+        try:
+            ids = await run_in_threadpool(sweep_uploads, settings, app.state.store)
+            if ids:
+                log.info("expired %d idle upload(s): %s", len(ids), ids)
+        except Exception:  # the sweep must never take the API down
+            log.warning("upload sweep failed", exc_info=True)
+        await asyncio.sleep(settings.upload_sweep_interval_s)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The microgeo API around ``settings`` (default: the process-wide settings)."""
     settings = settings or get_settings()
@@ -130,7 +148,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         await run_in_threadpool(migrate, settings.database_url)
-        yield
+        sweeper = asyncio.create_task(_sweep_uploads(app, settings))
+        try:
+            yield
+        finally:
+            sweeper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sweeper
 
     app = FastAPI(
         title="microgeo",

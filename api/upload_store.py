@@ -457,3 +457,84 @@ def delete_part(db: Session, settings: Settings, up: Upload) -> None:
         db.delete(up)
         db.commit()
         part.unlink(missing_ok=True)
+
+
+# --- ending uploads: replacement and expiry ---------------------------------------------------
+
+def _aware(ts: datetime | None) -> datetime | None:
+    if ts is None:
+        return None
+    return ts if ts.tzinfo else ts.replace(tzinfo=UTC)
+
+
+def remove_bytes(settings: Settings, store, upload_id: str) -> bool:
+    """Remove an upload's partial bytes (its staging objects, or its ``.part`` file where this
+    process can see it); False when a request holds the ``.part`` file (left to the next sweep)."""
+    if staged(store):
+        _drop_staged(store, upload_id)
+        lock_path(settings, upload_id).unlink(missing_ok=True)
+        return True
+    part = part_path(settings, upload_id)
+    if not part.exists():
+        return True
+    try:
+        with locked_part(part):
+            part.unlink(missing_ok=True)
+    except Problem:  # 423: a PATCH is writing; it finds the upload ended (410) at its next try
+        return False
+    return True
+
+
+def end_upload(db: Session, settings: Settings, store, up: Upload, why: str) -> None:
+    """Mark an upload in progress failed (``why`` in its ``meta.error``, committed), then remove
+    its partial bytes. HEAD and PATCH then answer 410."""
+    up.state = UploadState.failed
+    up.meta = {**(up.meta or {}), "error": why}
+    up.updated_at = datetime.now(UTC)
+    db.commit()
+    remove_bytes(settings, store, up.id)
+
+
+def replace_active_uploads(db: Session, settings: Settings, store, session_id: str, file: str) -> list[str]:
+    """End the uploads in progress of one frame (a new upload of it replaces them)."""
+    old = db.scalars(
+        select(Upload).where(
+            Upload.session_id == session_id, Upload.file == file, Upload.state == UploadState.in_progress
+        )
+    ).all()
+    for up in old:
+        end_upload(db, settings, store, up, "replaced by a newer upload of the same frame")
+    return [up.id for up in old]
+
+
+def expire_uploads(db: Session, settings: Settings, store, *, now: datetime | None = None) -> list[str]:
+    """Expire the uploads in progress that received no bytes for ``upload_idle_expiry_s``
+    (failed, ``meta.error`` says so, bytes removed), and remove the ``.part`` files this
+    process can see whose upload is no longer in progress (ended by another process, or while
+    a request held them). Returns the ids expired now."""
+    now = now or datetime.now(UTC)
+    limit = settings.upload_idle_expiry_s
+    expired = []
+    for up in db.scalars(select(Upload).where(Upload.state == UploadState.in_progress)).all():
+        last = _aware(up.updated_at) or _aware(up.created_at)
+        if last is not None and (now - last).total_seconds() > limit:
+            end_upload(db, settings, store, up, f"expired: no bytes received for {limit} s")
+            expired.append(up.id)
+    folder = settings.home / "uploads"
+    if not staged(store) and folder.is_dir():
+        for part in folder.glob("*.part"):
+            up = db.get(Upload, part.stem)
+            if up is None or up.state != UploadState.in_progress:
+                remove_bytes(settings, store, part.stem)
+    return expired
+
+
+def sweep_uploads(settings: Settings, store=None) -> list[str]:
+    """:func:`expire_uploads` in its own database session (the API's periodic task, the
+    workers' reaper)."""
+    from services.db.session import session_scope
+    from services.storage import open_store
+
+    store = store or open_store(settings.store_url, s3_endpoint_url=settings.s3_endpoint_url or None)
+    with session_scope(settings.database_url) as db:
+        return expire_uploads(db, settings, store)

@@ -8,6 +8,11 @@ then stores the files in the content-addressed store and creates the ``Exemplar`
 ``Artifact`` rows in one transaction. A refused folder leaves nothing behind: no row, and no
 object that this call added to the store.
 
+Nothing outside the folder is read: a folder holding a symbolic link (to a file or a folder,
+anywhere inside it) or anything but regular files and folders is refused, naming the entry.
+Previews (``previews/*``) must be PNG or JPEG by their content (magic bytes, whatever their
+name says); their artifacts get that content type.
+
 Artifacts are named by their path in the folder (``displacement.exr``, ``previews/x.png``), as
 ``workers.inputs.exemplar_folder`` rebuilds the folder from them for a synthesis job.
 """
@@ -36,6 +41,37 @@ JSON_FILES = {"brdf.json": "brdf", "report.json": "report"}
 DEFAULT_SUBJECT = "unknown"
 
 
+#: Preview formats by their first bytes: magic -> content type.
+PREVIEW_MAGIC = {b"\x89PNG\r\n\x1a\n": "image/png", b"\xff\xd8\xff": "image/jpeg"}
+
+
+def preview_type(path: Path) -> str | None:
+    """``image/png`` or ``image/jpeg`` from the file's first bytes; None for anything else."""
+    with open(path, "rb") as f:
+        head = f.read(8)
+    return next((t for magic, t in PREVIEW_MAGIC.items() if head.startswith(magic)), None)
+
+
+def _check_tree(root: Path) -> None:
+    """Refuse symbolic links and special files anywhere in the folder, and anything that
+    resolves outside it."""
+    import stat
+
+    base = root.resolve()
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        for name in [*dirnames, *filenames]:
+            p = Path(dirpath) / name
+            rel = p.relative_to(root).as_posix()
+            mode = os.lstat(p).st_mode
+            if stat.S_ISLNK(mode):
+                raise InvalidInput(f"exemplar folder {root}: {rel} is a symbolic link (refused: only the "
+                                   "folder's own files are imported)")
+            if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+                raise InvalidInput(f"exemplar folder {root}: {rel} is not a regular file")
+            if not p.resolve().is_relative_to(base):
+                raise InvalidInput(f"exemplar folder {root}: {rel} is outside the folder")
+
+
 def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
     """Check an exemplar folder; returns what to store. Raises ``InvalidInput`` naming the file.
 
@@ -50,6 +86,7 @@ def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
         raise InvalidInput(f"exemplar folder {root}: no such folder")
     if not root.is_dir():
         raise InvalidInput(f"exemplar folder {root}: not a folder")
+    _check_tree(root)
     disp_path = root / "displacement.exr"
     if not disp_path.is_file():
         raise InvalidInput(f"exemplar folder {root} has no displacement.exr (SPEC section 5)")
@@ -99,6 +136,9 @@ def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
     if previews.is_dir():
         for p in sorted(previews.rglob("*")):
             if p.is_file() and not p.name.startswith("."):
+                if preview_type(p) is None:
+                    raise InvalidInput(f"{p}: a preview must be a PNG or JPEG image (checked by its "
+                                       "content, not its name)")
                 files.append((p.relative_to(root).as_posix(), "preview", p))
     known = {n for n, _, _ in files}
     ignored = sorted(
@@ -184,7 +224,7 @@ def import_exemplar(
                     kind=kind,
                     key=key,
                     size=size,
-                    content_type=_content_type(path),
+                    content_type=(preview_type(path) if kind == "preview" else None) or _content_type(path),
                     exemplar_id=ex.id,
                     meta={"pixel_size_um": info["pixel_size_um"], "imported": True},
                 )

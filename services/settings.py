@@ -79,6 +79,19 @@ class Settings(BaseSettings):
     visibility_timeout_s: int = 6 * 3600
     job_lease_s: int = Field(default=120, description="a running job with no heartbeat for this long is re-queued")
     webhook_timeout_s: float = 5.0
+    # Webhook targets that may be loopback, private, link-local... addresses (refused
+    # otherwise): host names, addresses or networks in CIDR form ("127.0.0.1", "10.0.0.0/8").
+    webhook_allow_hosts: list[str] = Field(default_factory=list)
+    # Retries of a failed webhook delivery, waiting webhook_backoff_s * 2**n (at most
+    # webhook_backoff_max_s) before retry n + 1.
+    webhook_max_retries: int = Field(default=5, ge=0)
+    webhook_backoff_s: float = Field(default=10.0, ge=0)
+    webhook_backoff_max_s: float = Field(default=600.0, ge=0)
+    # Uploads with no new bytes for this long are expired (failed, their parts removed) by the
+    # API process and the workers' reaper.
+    upload_idle_expiry_s: int = Field(default=24 * 3600, ge=1)
+    # How often the API process looks for them (also once at its start).
+    upload_sweep_interval_s: float = Field(default=600.0, gt=0)
     # This machine's name in job results and benchmarks (default: the host name).
     machine: str = ""
     # Keep a synthesis' intermediate artifacts (its plan, its tiles) in the store after the

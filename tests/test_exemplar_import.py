@@ -249,3 +249,60 @@ def test_listed_by_the_api(workspace, folder, client, tokens):
         "displacement.png" in items[0]["previews"]
         or "previews/displacement.png" in items[0]["previews"]
     )
+
+
+def _symlinked_preview(d: Path) -> None:
+    (d / "previews" / "x.png").symlink_to("/etc/hostname")
+
+
+def _symlinked_folder(d: Path) -> None:
+    (d / "previews" / "etc").symlink_to("/etc", target_is_directory=True)
+
+
+def _symlinked_map(d: Path) -> None:
+    (d / "brdf.json").unlink()
+    (d / "brdf.json").symlink_to("/etc/hostname")
+
+
+def _html_preview(d: Path) -> None:
+    (d / "previews" / "x.png").write_bytes(b"<!doctype html><script>alert(1)</script>")
+
+
+def _svg_preview(d: Path) -> None:
+    (d / "previews" / "x.jpg").write_bytes(b'<svg xmlns="http://www.w3.org/2000/svg"></svg>')
+
+
+UNSAFE = [
+    (_symlinked_preview, "previews/x.png is a symbolic link"),
+    (_symlinked_folder, "previews/etc is a symbolic link"),
+    (_symlinked_map, "brdf.json is a symbolic link"),
+    (_html_preview, "x.png: a preview must be a PNG or JPEG image"),
+    (_svg_preview, "x.jpg: a preview must be a PNG or JPEG image"),
+]
+
+
+@pytest.mark.parametrize("spoil,message", UNSAFE, ids=[m for _, m in UNSAFE])
+def test_symlinks_and_non_image_previews_are_refused(workspace, folder, snapshot, spoil, message):
+    from services.exemplar_import import import_exemplar
+
+    before = snapshot()
+    spoil(folder)
+    with pytest.raises(InvalidInput) as err:
+        import_exemplar(folder, region="cheeks", subject="NEW")
+    assert message in str(err.value)
+    assert snapshot() == before
+
+
+def test_preview_content_type_comes_from_its_bytes(workspace, folder):
+    from services.db.models import Artifact
+    from services.db.session import session_scope
+    from services.exemplar_import import import_exemplar
+
+    png = (folder / "previews" / "displacement.png").read_bytes()
+    (folder / "previews" / "named.jpg").write_bytes(png)  # a PNG named .jpg
+    (folder / "previews" / "photo.png").write_bytes(b"\xff\xd8\xff\xe0" + b"\0" * 100)  # JPEG magic
+    import_exemplar(folder, region="cheeks", subject="S9")
+    with session_scope(workspace.database_url) as db:
+        types = {a.name: a.content_type for a in db.query(Artifact).filter(Artifact.kind == "preview")}
+    assert types == {"previews/displacement.png": "image/png", "previews/named.jpg": "image/png",
+                     "previews/photo.png": "image/jpeg"}

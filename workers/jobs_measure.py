@@ -13,7 +13,7 @@ from typing import Any
 
 from services.db.models import CaptureSession, Exemplar, SessionState
 from services.db.session import session_scope
-from services.errors import InvalidInput
+from services.errors import JobCancelled, TransientError
 from services.progress import scaled
 from workers.artifacts import store_folder
 from workers.inputs import session_folder
@@ -23,20 +23,28 @@ __all__ = ["measure"]
 
 
 def measure(ctx: JobContext) -> dict[str, Any]:
-    from services.measure import process_session
-
+    """Any failure but a transient one or a cancellation (MemoryError included) marks the session
+    ``failed``; the reason is the measure job's ``error`` (the session's ``measure_job_id``)."""
     session_id = ctx.params["session_id"]
+    try:
+        return _measure(ctx, session_id)
+    except (TransientError, JobCancelled):
+        raise
+    except Exception:  # MemoryError is one
+        _mark_session(ctx, session_id, SessionState.failed)
+        raise
+
+
+def _measure(ctx: JobContext, session_id: str) -> dict[str, Any]:
     with session_scope(ctx.db_url) as db:  # a retried job that already made its exemplar is done
         done = db.query(Exemplar).filter(Exemplar.job_id == ctx.job_id).first()
         if done is not None:
             return {"exemplar_id": done.id}
-    try:
-        folder, info = session_folder(ctx, session_id)
-        out = ctx.workdir / "exemplar"
-        report = process_session(folder, out, progress=scaled(ctx.progress, 0.1, 0.9))
-    except InvalidInput:
-        _mark_session(ctx, session_id, SessionState.failed)
-        raise
+    folder, info = session_folder(ctx, session_id)
+    from services.measure import process_session
+
+    out = ctx.workdir / "exemplar"
+    report = process_session(folder, out, progress=scaled(ctx.progress, 0.1, 0.9))
     ctx.progress(0.9, "storing the exemplar")
     brdf = json.loads((out / "brdf.json").read_text())
     from services.imageio import read_map

@@ -43,6 +43,8 @@ KINDS: dict[str, JobKind] = {k.name: k for k in (
 QUEUES: tuple[str, ...] = tuple(dict.fromkeys(k.queue for k in KINDS.values()))
 KIND_TASK: dict[str, str] = {name: k.task for name, k in KINDS.items()}
 TASK_QUEUE: dict[str, str] = {k.task: k.queue for k in KINDS.values()}
+# Not a job kind: a plain task (workers.webhooks), one per webhook delivery, on the render queue.
+TASK_QUEUE["microgeo.webhook_deliver"] = "render"
 
 
 def job_kind(name: str) -> JobKind:

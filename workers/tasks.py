@@ -15,6 +15,7 @@ from typing import Any
 from services import opencl
 from services.errors import TransientError
 from services.settings import get_settings
+from workers import webhooks
 from workers.app import app
 from workers.jobs_measure import measure
 from workers.jobs_probe import probe
@@ -23,7 +24,7 @@ from workers.jobs_synthesis import synthesis, synthesis_stitch, synthesis_tile
 from workers.kinds import KINDS, JobKind
 from workers.runtime import JobContext, run_job
 
-__all__ = ["BODIES", "TASKS"]
+__all__ = ["BODIES", "TASKS", "webhook_deliver"]
 
 opencl.configure(get_settings().opencl_device)  # the worker's device, from its settings
 
@@ -63,3 +64,16 @@ def _register(kind: JobKind):
 
 #: The registered Celery tasks by kind.
 TASKS = {name: _register(kind) for name, kind in KINDS.items()}
+
+
+@app.task(name=webhooks.DELIVER_TASK, bind=True, acks_late=True, max_retries=None)
+def webhook_deliver(self, webhook_id: str, event: str, body: str, job_id: str | None = None) -> str:
+    """Deliver one job event to one webhook (:func:`workers.webhooks.deliver`); a failed
+    attempt is retried ``webhook_max_retries`` times with exponential backoff."""
+    settings = get_settings()
+    retries = self.request.retries or 0
+    try:
+        return webhooks.deliver(webhook_id, event, body, settings, job_id=job_id,
+                                final=retries >= settings.webhook_max_retries)
+    except webhooks.RetryDelivery as exc:
+        raise self.retry(exc=exc, countdown=webhooks.backoff_s(retries, settings), max_retries=None) from None

@@ -48,6 +48,7 @@ from api.upload_store import (
     part_path,
     patch_part,
     patch_staged,
+    replace_active_uploads,
     staged,
 )
 from services.db.models import CaptureSession, Frame, Role, SessionState, Upload, UploadState
@@ -180,6 +181,8 @@ def create_upload(
             sha256=_EMPTY_SHA256,
             expected=frame.sha256,
         )
+    # One active upload per frame: a new one ends the old ones (their bytes removed).
+    replace_active_uploads(db, settings, store, session.id, filename)
     up = Upload(
         session_id=session.id,
         owner_token_id=token.id,

@@ -1,5 +1,9 @@
 """Webhooks (admin): URLs called when a job ends. Delivery is the workers' (signed with the
-webhook's secret, HMAC-SHA256); here they are created, listed and deleted."""
+webhook's secret, HMAC-SHA256 over ``timestamp.body``); here they are created, listed and
+deleted. A URL is refused (422 naming the reason) when it carries credentials or its host is,
+or resolves to, a loopback, private, link-local, multicast, reserved or unspecified address,
+unless the ``webhook_allow_hosts`` setting names it (:func:`services.webhook_targets.check_url`; the
+workers check again at each delivery)."""
 
 from __future__ import annotations
 
@@ -8,21 +12,29 @@ import secrets
 from fastapi import APIRouter, Response
 from sqlalchemy import select
 
-from api.deps import DB, AdminToken, IdPath
+from api.deps import DB, AdminToken, IdPath, SettingsDep
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
 from api.schemas import WebhookCreate, WebhookCreated, WebhookOut, WebhookPage
 from services.db.models import Webhook
+from services.webhook_targets import RefusedTarget, check_url
 
 router = APIRouter(prefix="/webhooks", tags=["webhooks"], route_class=StrictJsonRoute)
 
 
-@router.post("", status_code=201, response_model=WebhookCreated)
+@router.post("", status_code=201, response_model=WebhookCreated, responses=problems(422))
 def create_webhook(
-    body: WebhookCreate, db: DB, admin: AdminToken, response: Response
+    body: WebhookCreate, db: DB, admin: AdminToken, response: Response, settings: SettingsDep
 ) -> WebhookCreated:
-    """Register a URL for job events; the answer holds the signing secret (shown once)."""
+    """Register a URL for job events; the answer holds the signing secret (shown once).
+
+    Refused (422) when the URL carries credentials or its host is or resolves to a
+    non-public address (unless the ``webhook_allow_hosts`` setting names it)."""
+    try:
+        check_url(body.url, settings, require_resolution=False)
+    except RefusedTarget as exc:
+        raise Problem(422, f"url {exc}", errors=[{"field": "url", "message": str(exc)}]) from None
     secret = body.secret or secrets.token_urlsafe(32)
     hook = Webhook(
         url=body.url,

@@ -77,8 +77,10 @@ def serve(args: argparse.Namespace) -> int:
 
 
 def _reaper(interval_s: float) -> None:
-    """Re-queue jobs whose worker died, now and every ``interval_s`` (job-farm style lease), and
-    remove this machine's cached inputs of root jobs that have ended (also on idle machines)."""
+    """Re-queue jobs whose worker died, now and every ``interval_s`` (job-farm style lease),
+    remove this machine's cached inputs of root jobs that have ended (also on idle machines), and
+    expire idle uploads (their staging objects, or their ``.part`` files where this machine has
+    the API's home; an API process removes its own in any case)."""
     import time
 
     from services.settings import get_settings
@@ -90,6 +92,11 @@ def _reaper(interval_s: float) -> None:
             if ids:
                 print(f"microgeo worker: re-queued {len(ids)} job(s) whose worker was lost: {ids}", file=sys.stderr)
             sweep_caches(get_settings())
+            from api.upload_store import sweep_uploads
+
+            expired = sweep_uploads(get_settings())
+            if expired:
+                print(f"microgeo worker: expired {len(expired)} idle upload(s): {expired}", file=sys.stderr)
         except Exception as exc:  # the reaper must never take the worker down
             print(f"microgeo worker: reaper error: {exc}", file=sys.stderr)
         time.sleep(interval_s)
