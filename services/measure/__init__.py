@@ -40,14 +40,23 @@ from services.measure.layers import ANALYSER_TRANSMISSION
 from services.measure.output import EXEMPLAR_FILES, REPORT_SCHEMA
 from services.measure.pipeline import PHASES, process_session
 from services.measure.plan import MeasurementPlan, plan_measurement
-from services.measure.registration import MAX_SHIFT_PX, MIN_SHIFT_PX
+from services.measure.registration import (
+    CONSISTENCY_PX,
+    MAX_SHIFT_PX,
+    MIN_CORRELATION,
+    MIN_SHIFT_PX,
+    NOISE_FACTOR,
+)
 
 __all__ = [
     "ANALYSER_TRANSMISSION",
+    "CONSISTENCY_PX",
     "DISPLACEMENT_MEANING",
     "EXEMPLAR_FILES",
     "MAX_SHIFT_PX",
+    "MIN_CORRELATION",
     "MIN_SHIFT_PX",
+    "NOISE_FACTOR",
     "PHASES",
     "REPORT_SCHEMA",
     "MeasurementPlan",

@@ -15,7 +15,7 @@ from services.measure.plan import MeasurementPlan
 from services.progress import Progress
 from services.session import Session
 
-__all__ = ["gradient_images", "grey", "polarization_images"]
+__all__ = ["fit_mask", "gradient_images", "grey", "polarization_images"]
 
 
 def grey(img: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -72,13 +72,33 @@ def polarization_images(m, progress: Progress) -> None:
         return
     point_par, point_cross = sess.frame("point", "parallel"), sess.frame("point", "cross")
     m.s_point = grey(al[point_par.file] - al[point_cross.file], m.weights)
+    fit_mask(m)
+
+
+def fit_mask(m) -> None:
+    """The pixels the BRDF fit may use (``m.point_mask``): not clipped at the white level in the
+    flash frames (nor beside them, by the largest applied shift), and not within the largest
+    applied shift (plus the interpolation's reach) of the border, where a shifted frame holds
+    mirrored content. Recomputed when the flash frame is registered; one warning about the
+    clipped pixels."""
+    sess = m.sess
+    point_par, point_cross = sess.frame("point", "parallel"), sess.frame("point", "cross")
+    shift = float(m.motion_report.get("max_shift_px", 0.0) or 0.0)
+    h, w = sess.height, sess.width
+    bad = np.zeros((h, w), bool)
     clipped = [sess.saturated[f.file] for f in (point_par, point_cross) if f.file in sess.saturated]
     if clipped:
         import cv2
 
-        bad = np.any(clipped, axis=0).astype(np.uint8)
-        grow = 2 * (math.ceil(m.motion_report.get("max_shift_px", 0.0)) + 1) + 1
-        bad = cv2.dilate(bad, np.ones((grow, grow), np.uint8)) > 0
-        m.point_mask = ~bad
-        m.warnings.append(f"point frames: {100 * float(bad.mean()):.2f}% of pixels clipped at the white level "
-                          "(or beside them) left out of the BRDF fit")
+        grow = 2 * (math.ceil(shift) + 1) + 1
+        bad = cv2.dilate(np.any(clipped, axis=0).astype(np.uint8), np.ones((grow, grow), np.uint8)) > 0
+        note = "(or beside them) left out of the BRDF fit"
+        m.warnings[:] = [x for x in m.warnings if not (x.startswith("point frames:") and note in x)]
+        m.warnings.append(f"point frames: {100 * float(bad.mean()):.2f}% of pixels clipped at the white level {note}")
+    if shift > 0:
+        b = math.ceil(shift) + 4  # Lanczos-4 reads 4 pixels beyond the sample
+        if 2 * b < min(h, w):
+            edge = np.ones((h, w), bool)
+            edge[b:h - b, b:w - b] = False
+            bad = bad | edge
+    m.point_mask = ~bad if bad.any() else None

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from services import photometry
+from services import motion, photometry
 from services.errors import InvalidInput
 from services.manifest import INTRINSICS_KEYS
 from services.session import Light, Session, require
@@ -50,6 +50,8 @@ class MeasurementPlan:
     flash_irradiance: float  #: the flash's irradiance (frame, else bundled rig, else 1)
     view: tuple[float, float, float]
     unused_intrinsics: tuple[str, ...]  #: keys of ``camera.intrinsics`` beyond fx, fy, cx, cy
+    #: motion compensation refuses estimated shifts beyond this many pixels (any frame size)
+    max_shift_px: float = motion.MAX_SHIFT_PX
 
     @property
     def brdf_rounds(self) -> int:
@@ -61,8 +63,11 @@ class MeasurementPlan:
         return np.asarray(self.view)
 
 
-def check_options(sc_constant: float | str | None, brdf_iterations: int) -> None:
+def check_options(sc_constant: float | str | None, brdf_iterations: int, max_shift_px: float | None = None) -> None:
     """Refuse bad options (``ValueError``) before the session is read."""
+    if max_shift_px is not None and (isinstance(max_shift_px, bool) or not isinstance(max_shift_px, (int, float))
+                                     or not (math.isfinite(max_shift_px) and max_shift_px > 0)):
+        raise ValueError(f"max_shift_px must be a finite number > 0, got {max_shift_px!r}")
     if isinstance(sc_constant, str) and sc_constant != "model":
         raise ValueError(f"sc_constant must be a number, 'model' or None, got {sc_constant!r}")
     if not isinstance(sc_constant, (str, type(None))) and not (
@@ -75,8 +80,10 @@ def check_options(sc_constant: float | str | None, brdf_iterations: int) -> None
 
 def plan_measurement(sess: Session, *, sc_constant: float | str | None, compensate_motion: bool,
                      brdf_iterations: int, integrable: bool, eta: float,
-                     single_scatter_sigma_px: float) -> MeasurementPlan:
-    """The plan for ``sess``; raise InvalidInput for what the session lacks."""
+                     single_scatter_sigma_px: float, max_shift_px: float | None = None) -> MeasurementPlan:
+    """The plan for ``sess``; raise InvalidInput for what the session lacks. ``max_shift_px``:
+    the motion limit in pixels (default :data:`services.motion.MAX_SHIFT_PX`)."""
+    check_options(sc_constant, brdf_iterations, max_shift_px)
     frames = _frames(sess)
     olat = frames["mode"] == "olat"
     lights = None if (sess.rig_kind == "led-sphere" and not sess.lights) else sess.lights
@@ -96,7 +103,8 @@ def plan_measurement(sess: Session, *, sc_constant: float | str | None, compensa
         motion_note=OLAT_MOTION_NOTE if (compensate_motion and olat) else None,
         iterations=int(brdf_iterations), integrable=integrable, eta=float(eta), sc_constant=sc_constant,
         single_scatter_sigma_px=float(single_scatter_sigma_px), lights=lights, radiance=radiance,
-        flash_irradiance=flash, view=sess.view, unused_intrinsics=tuple(extra))
+        flash_irradiance=flash, view=sess.view, unused_intrinsics=tuple(extra),
+        max_shift_px=float(motion.MAX_SHIFT_PX if max_shift_px is None else max_shift_px))
 
 
 def _bundled_rig(sess: Session):
