@@ -203,6 +203,10 @@ class ArtifactOut(Out):
     content_url: str
 
 
+class ArtifactList(BaseModel):
+    items: list[ArtifactOut]
+
+
 class ExemplarOut(Out):
     id: str
     subject_id: str

@@ -162,8 +162,13 @@ def import_exemplar(
     region: str,
     subject: str | None = None,
     settings=None,
+    origin: str | None = None,
 ) -> dict[str, Any]:
     """Register the exemplar folder ``folder`` for ``region`` of ``subject``; returns its record.
+
+    ``origin`` is what the report records as the folder (``report.import.folder``): the
+    folder's resolved path by default; ``POST /v1/exemplars`` gives ``"upload"`` (its folder
+    is a temporary one).
 
     Returns ``{"id", "subject_id", "region", "pixel_size_um", "width", "height", "maps":
     {name: artifact id}, "ignored": [...]}``. Raises ``InvalidInput`` (nothing stored) for a bad
@@ -205,7 +210,14 @@ def import_exemplar(
                 db.add(Subject(id=subject_id))
                 db.flush()
             report = dict(info["report"])
-            report.setdefault("import", {"folder": str(root), "files": [n for n, *_ in stored]})
+            report.setdefault(
+                "import",
+                {
+                    "folder": origin or str(root),
+                    "files": [n for n, *_ in stored],
+                    "ignored": info["ignored"],
+                },
+            )
             ex = Exemplar(
                 subject_id=subject_id,
                 region=region_key,

@@ -12,11 +12,11 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Response
 from fastapi.responses import StreamingResponse
 
+from api.artifact_views import artifact_out
 from api.deps import ArtifactForToken, Store
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
 from api.schemas import ArtifactOut
-from services.db.models import Artifact
 from services.errors import NotFound
 
 router = APIRouter(prefix="/artifacts", tags=["artifacts"], route_class=StrictJsonRoute)
@@ -28,30 +28,6 @@ _CONTENT_HEADERS = {
     "ETag": {"schema": {"type": "string"}, "description": "the content's sha256, quoted"},
     "Content-Length": {"schema": {"type": "integer"}},
 }
-
-
-def artifact_out(art: Artifact) -> ArtifactOut:
-    return ArtifactOut.model_validate(
-        {
-            **{
-                c: getattr(art, c)
-                for c in (
-                    "id",
-                    "name",
-                    "kind",
-                    "size",
-                    "content_type",
-                    "job_id",
-                    "exemplar_id",
-                    "scan_id",
-                    "meta",
-                    "created_at",
-                )
-            },
-            "sha256": art.key.rsplit("/", 1)[-1],
-            "content_url": f"/v1/artifacts/{art.id}/content",
-        }
-    )
 
 
 def parse_range(header: str | None, size: int) -> tuple[int, int] | None:

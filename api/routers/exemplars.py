@@ -1,14 +1,26 @@
-"""Exemplars (measured skin patches, SPEC section 5): list, filter by subject and region, get."""
+"""Exemplars (measured skin patches, SPEC section 5): list, filter by subject and region, get,
+and upload an exemplar folder measured elsewhere (``POST /v1/exemplars``, multipart).
+
+An upload's files are named by their path in the folder (``displacement.exr``,
+``previews/displacement.png``); they are written into a temporary folder and registered by
+``services.exemplar_import.import_exemplar``, the very checks of ``microgeo exemplar import``
+(every map read, its size and pitch compared with the displacement's, JSON objects, previews
+PNG or JPEG by content), so that a refused upload stores nothing.
+"""
 
 from __future__ import annotations
 
-from typing import Annotated
+import inspect
+import shutil
+import tempfile
+from pathlib import Path, PurePosixPath
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from api.deps import DB, IdPath, StaffToken
+from api.deps import DB, IdPath, SettingsDep, StaffToken
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
@@ -18,6 +30,14 @@ from services.manifest import normalize_region
 from services.regions import REGIONS
 
 router = APIRouter(prefix="/exemplars", tags=["exemplars"], route_class=StrictJsonRoute)
+
+#: Files an exemplar folder may hold (SPEC section 5) and previews: at most this many parts.
+MAX_EXEMPLAR_FILES = 64
+_FORM_LIMITS: dict[str, Any] = (
+    {"form_limits": {"max_files": MAX_EXEMPLAR_FILES, "max_fields": 4}}
+    if "form_limits" in inspect.signature(APIRouter.post).parameters
+    else {}
+)
 
 _COLUMNS = (
     "id",
@@ -89,5 +109,101 @@ def get_exemplar(exemplar_id: IdPath, db: DB, token: StaffToken) -> ExemplarDeta
     e = db.get(Exemplar, exemplar_id)
     if e is None:
         raise Problem(404, f"no exemplar {exemplar_id}")
+    out = exemplar_out(e, _previews(db, [e])[e.id])
+    return ExemplarDetail(**out.model_dump(), report=e.report or {})
+
+
+def _relative(name: str | None) -> PurePosixPath:
+    """A file's path in the exemplar folder: relative, no ``..``, at most one folder deep."""
+    text = (name or "").replace("\\", "/")
+    rel = PurePosixPath(text)
+    ok = (
+        text
+        and not rel.is_absolute()
+        and all(part not in ("", ".", "..") and part.isprintable() for part in rel.parts)
+        and len(rel.parts) <= 2
+        and len(text) <= 200
+    )
+    if not ok:
+        shown = "".join(c for c in text if c.isprintable())[:100]
+        raise Problem(
+            422,
+            f"files: {shown!r} is not a file name of an exemplar folder (SPEC section 5: "
+            "displacement.exr, ..., previews/NAME)",
+            errors=[{"field": "files", "message": f"bad name {shown!r}"}],
+        )
+    return rel
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=ExemplarDetail,
+    responses=problems(413, 429),
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "multipart/form-data": {
+                    "encoding": {"files": {"contentType": "application/octet-stream"}}
+                }
+            }
+        }
+    },
+    **_FORM_LIMITS,
+)
+def create_exemplar(
+    db: DB,
+    token: StaffToken,
+    settings: SettingsDep,
+    response: Response,
+    files: Annotated[
+        list[UploadFile],
+        File(
+            description="the folder's files, each named by its path in the folder "
+            "(displacement.exr required; previews/NAME.png)"
+        ),
+    ],
+    region: Annotated[str, Form(min_length=1, max_length=40, description=", ".join(REGIONS))],
+    subject_id: Annotated[str | None, Form(min_length=1, max_length=100)] = None,
+) -> ExemplarDetail:
+    """Register an exemplar folder measured elsewhere (multipart, one part per file)."""
+    from services.errors import InvalidInput
+    from services.exemplar_import import import_exemplar
+
+    tmp_root = settings.home / "tmp"
+    tmp_root.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="exemplar-", dir=tmp_root))
+    folder = work / "upload"
+    try:
+        seen: set[str] = set()
+        for f in files:
+            rel = _relative(f.filename)
+            if rel.as_posix() in seen:
+                raise Problem(
+                    422,
+                    f"files: {rel.as_posix()} is given twice",
+                    errors=[{"field": "files", "message": f"{rel.as_posix()} twice"}],
+                )
+            seen.add(rel.as_posix())
+            path = folder.joinpath(*rel.parts)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "wb") as out:
+                shutil.copyfileobj(f.file, out, 1 << 20)
+        folder.mkdir(exist_ok=True)
+        try:
+            rec = import_exemplar(
+                folder, region=region, subject=subject_id, settings=settings, origin="upload"
+            )
+        except InvalidInput as exc:
+            # Name the files by their path in the folder, never by the server's.
+            text = str(exc).replace(f"{folder}/", "").replace(str(folder), "the upload")
+            field = "region" if text.startswith("region") else (
+                "subject_id" if text.startswith("subject") else "files"
+            )
+            raise Problem(422, text, errors=[{"field": field, "message": text}]) from None
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    e = db.get(Exemplar, rec["id"])
+    response.headers["Location"] = f"/v1/exemplars/{e.id}"
     out = exemplar_out(e, _previews(db, [e])[e.id])
     return ExemplarDetail(**out.model_dump(), report=e.report or {})

@@ -8,13 +8,14 @@ from fastapi import APIRouter, Query, Response
 from fastapi.responses import PlainTextResponse
 from sqlalchemy import select
 
+from api.artifact_views import artifact_out
 from api.deps import DB, AnyToken, Enqueue, JobForToken, StaffToken, visible_jobs
 from api.job_views import job_out, job_outs, send_or_fail
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems, scrub
 from api.routing import StrictJsonRoute
-from api.schemas import JobOut, JobPage
-from services.db.models import Job, JobState
+from api.schemas import ArtifactList, JobOut, JobPage
+from services.db.models import Artifact, Job, JobState
 from workers.dispatch import request_cancel, reset_for_retry
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], route_class=StrictJsonRoute)
@@ -56,6 +57,15 @@ def list_jobs(
 def get_job(job: JobForToken, db: DB) -> JobOut:
     """One job: state, progress, message, attempts, timings, parent, children, result."""
     return job_out(db, job)
+
+
+@router.get("/{job_id}/artifacts", response_model=ArtifactList, responses=problems(404))
+def list_job_artifacts(job: JobForToken, db: DB) -> ArtifactList:
+    """The job's own artifacts (its outputs), by name; ``microgeo download`` fetches these."""
+    rows = db.scalars(
+        select(Artifact).where(Artifact.job_id == job.id).order_by(Artifact.name, Artifact.id)
+    )
+    return ArtifactList(items=[artifact_out(a) for a in rows])
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, responses=problems(404, 409))

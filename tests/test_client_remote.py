@@ -1,0 +1,152 @@
+"""``microgeo submit|jobs|download`` against a running stack: a real ``microgeo serve`` over HTTP
+and a real Celery worker process; the CLI runs as its own process with only
+``MICROGEO_API_URL``/``MICROGEO_TOKEN`` (and an empty home of its own), as on a pipeline host."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from services import imageio
+from tests.conftest import REPO
+
+
+def _cli(api_url: str, token: str, home: Path, *args: str, timeout: float = 180):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MICROGEO_")}
+    env.update({"MICROGEO_API_URL": api_url, "MICROGEO_TOKEN": token,
+                "MICROGEO_HOME": str(home), "PYTHONUNBUFFERED": "1"})
+    return subprocess.run([sys.executable, "-m", "microgeo.cli", *args], env=env, cwd=str(REPO),
+                          capture_output=True, text=True, timeout=timeout, check=False)
+
+
+class _InProcess:
+    """The same CLI called in this process (``microgeo.cli.main``) over HTTP: the commands
+    around the headline one, without a Python start each."""
+
+    def __init__(self, capsys, monkeypatch, api_url: str, token: str) -> None:
+        self.capsys = capsys
+        monkeypatch.setenv("MICROGEO_API_URL", api_url)
+        monkeypatch.setenv("MICROGEO_TOKEN", token)
+
+    def __call__(self, *args: str) -> subprocess.CompletedProcess:
+        from microgeo.cli import main
+
+        self.capsys.readouterr()
+        rc = main(list(args))
+        out = self.capsys.readouterr()
+        return subprocess.CompletedProcess(args, rc, out.out, out.err)
+
+
+def exemplar_folder(root: Path, size: int = 128, seed: int = 5) -> Path:
+    from services.skin import generate_skin
+
+    d = root / "exemplar"
+    ex = generate_skin((size, size), region="forehead", pixel_size_um=7.0, seed=seed)
+    imageio.write_exr(d / "displacement.exr", ex, kind="displacement", pixel_size_um=7.0,
+                      units="um")
+    spec = (0.06 + 0.015 * np.tanh(ex / ex.std())).astype(np.float32)
+    imageio.write_exr(d / "specular_albedo.exr", spec, kind="specular_albedo",
+                      pixel_size_um=7.0, half=True)
+    (d / "brdf.json").write_text('{"lobes": [{"m": 0.15, "weight": 0.88}, '
+                                 '{"m": 0.05, "weight": 0.12}], "eta": 1.33}')
+    return d
+
+
+def scan_files(root: Path, size: int = 64) -> tuple[Path, Path]:
+    from services.mesostructure import generate_face_mesostructure
+
+    disp, _ = generate_face_mesostructure((size, size), pixel_size_um=60.0, seed=1)
+    d = imageio.write_exr(root / "d.exr", disp, kind="displacement", pixel_size_um=14.0,
+                          units="um")
+    m = imageio.write_mask_png(root / "m.png", np.ones((size, size), np.uint8))
+    return d, m
+
+
+def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_token, tmp_path,
+                                        capsys, monkeypatch):
+    home = tmp_path / "pipeline-host"  # the CLI's own: it never sees the server's database
+    home.mkdir()
+    cli = _InProcess(capsys, monkeypatch, api_server, staff_token)
+
+    r = cli("submit", "exemplar", str(exemplar_folder(tmp_path)), "--region", "forehead",
+            "--subject", "P9")
+    assert r.returncode == 0, r.stderr
+    ex_id = r.stdout.strip()
+    d, m = scan_files(tmp_path)
+    r = cli("submit", "scan", "--displacement", str(d), "--mask", str(m), "--name", "tiny")
+    assert r.returncode == 0, r.stderr
+    scan_id = r.stdout.strip()
+    assert "regions forehead" in r.stderr
+
+    out = tmp_path / "out"
+    r = _cli(api_server, staff_token, home, "submit", "synthesis", "--scan", scan_id,
+             "--exemplar", f"forehead={ex_id}", "--scale", "2", "--seed", "3", "--cutoff-um", "120", "--wait", "--download", str(out))
+    assert r.returncode == 0, (r.stderr, worker.log()[-3000:])
+    job_id = r.stdout.strip().splitlines()[-1]
+    assert "100%" in r.stderr and f"job {job_id} succeeded" in r.stderr  # the progress bar
+
+    staff = httpx.Client(base_url=api_server, headers={"Authorization": f"Bearer {staff_token}"})
+    arts = staff.get(f"/v1/jobs/{job_id}/artifacts").json()["items"]
+    names = {a["name"] for a in arts}
+    assert {"displacement.exr", "normals.exr", "specular_albedo.exr", "source_map.exr",
+            "report.json"} <= names
+    for a in arts:  # every artifact, byte for byte
+        got = hashlib.sha256((out / a["name"]).read_bytes()).hexdigest()
+        assert got == a["sha256"] and (out / a["name"]).stat().st_size == a["size"], a["name"]
+    img = imageio.read_map(out / "displacement.exr", "displacement")
+    assert img.shape == (128, 128) and img.pixel_size_um == pytest.approx(7.0)
+    assert not list(out.rglob("*.part"))
+
+    # jobs show / list / logs
+    r = cli("jobs", "show", job_id, "--json")
+    assert r.returncode == 0 and '"state": "succeeded"' in r.stdout
+    r = cli("jobs", "list", "--kind", "synthesis")
+    assert r.returncode == 0 and r.stdout.startswith(job_id) and "succeeded" in r.stdout
+    r = cli("jobs", "logs", job_id, "--tail", "3")
+    assert r.returncode == 0 and 1 <= len(r.stdout.splitlines()) <= 3
+
+    # Resume by range: a .part holding the first half is completed, not fetched again; a .part
+    # whose bytes are wrong fails the SHA-256 check (exit 3, removed), and a rerun fetches it.
+    target = out / "displacement.exr"
+    whole = target.read_bytes()
+    target.unlink()
+    Path(str(target) + ".part").write_bytes(whole[: len(whole) // 2])
+    r = cli("download", job_id, str(out))
+    assert r.returncode == 0, r.stderr
+    assert target.read_bytes() == whole
+    target.unlink()
+    Path(str(target) + ".part").write_bytes(b"\0" * (len(whole) // 2))
+    r = cli("download", job_id, str(out))
+    assert r.returncode == 3 and "sha256" in r.stderr and "displacement.exr" in r.stderr
+    assert not target.exists() and not Path(str(target) + ".part").exists()
+    r = cli("download", job_id, str(out))
+    assert r.returncode == 0 and target.read_bytes() == whole
+
+    # Refusals: the problem's detail, exit 2; a finished job cannot be cancelled (409).
+    r = cli("submit", "synthesis", "--scan", "nope", "--exemplar", f"forehead={ex_id}", "--wait")
+    assert r.returncode == 2 and "HTTP 422: scan_id: no scan nope" in r.stderr, r.stderr
+    r = cli("jobs", "cancel", job_id)
+    assert r.returncode == 2 and "HTTP 409" in r.stderr and "already ended" in r.stderr
+
+    # The synthesis queued a render of its result: cancel it (the worker then stops at once).
+    import json
+
+    r = cli("jobs", "list", "--kind", "render", "--json")
+    (render,) = [j for j in json.loads(r.stdout)["items"] if j["params"].get("job_id") == job_id]
+    r = cli("jobs", "cancel", render["id"], "--json")
+    if r.returncode == 0:  # queued or running: cancelled, or asked to stop at its next report
+        after = json.loads(r.stdout)
+        assert after["state"] == "cancelled" or after["cancel_requested"], after
+    else:  # it had already finished
+        assert r.returncode == 2 and "already ended" in r.stderr, r.stderr
+
+    monkeypatch.setenv("MICROGEO_TOKEN", "mg_wrong")
+    r = cli("jobs", "list")
+    assert r.returncode == 2 and "HTTP 401" in r.stderr
