@@ -137,6 +137,32 @@ def observed_mix(theta: np.ndarray, m1: float, m2: float, w: float, normal_sigma
     return (_mix(th, m1, m2, w) @ wk).reshape(theta.shape)
 
 
+def _mix_evaluator(theta: np.ndarray, normal_sigma_rad: float = 0.0) -> Callable[[float, float, float], np.ndarray]:
+    """``(m1, m2, w) -> observed_mix(theta, m1, m2, w, normal_sigma_rad)`` with everything
+    that does not depend on the lobes (the blurred half-angles, ``tan^2`` and ``1 / cos^4``)
+    computed once: the least-squares fit evaluates the model thousands of times on the same
+    angles. Two exponentials per (angle, node) and evaluation."""
+    theta = np.asarray(theta, dtype=np.float64).reshape(-1)
+    if normal_sigma_rad > 0:
+        ex, ey, wk = _blur_nodes(float(normal_sigma_rad))
+        th = np.hypot(theta[:, None] - ex, ey)
+    else:
+        th, wk = theta[:, None], None
+    c = np.cos(th)
+    ok = c > 0
+    c2 = np.where(ok, np.clip(c, 0.0, 1.0) ** 2, 1.0)
+    tan2 = (1.0 - c2) / c2
+    inv = np.where(ok, 1.0 / (math.pi * c2 * c2), 0.0)
+
+    def mix(m1: float, m2: float, w: float) -> np.ndarray:
+        a1, a2 = float(m1) ** 2, float(m2) ** 2
+        d = (w / a1) * np.exp(-tan2 / a1) + ((1.0 - w) / a2) * np.exp(-tan2 / a2)
+        d *= inv
+        return d[:, 0] if wk is None else d @ wk
+
+    return mix
+
+
 def normal_noise_sigma(normals: np.ndarray, *, border: int = 8) -> float:
     """Standard deviation per axis (radians) of the random error of a measured normal map.
 
@@ -375,8 +401,10 @@ def fit_two_lobe(
     if not (math.isfinite(sigma_n) and 0.0 <= sigma_n < 0.2):
         raise ValueError(f"normal_sigma_rad must be in [0, 0.2), got {normal_sigma_rad!r}")
 
+    mix = _mix_evaluator(theta, sigma_n)
+
     def spec_sum(p: np.ndarray) -> np.ndarray:
-        d = observed_mix(theta, p[0], p[1], p[2], sigma_n)
+        d = mix(p[0], p[1], p[2])
         out = np.bincount(which, weights=x * d, minlength=len(bins))
         if scale_ref is not None:
             lobes = [{"m": float(p[0]), "weight": float(p[2])}, {"m": float(p[1]), "weight": 1.0 - float(p[2])}]

@@ -96,6 +96,49 @@ class RigCalibration:
         out = (v00 + (v01 - v00) * tx) * (1 - ty) + (v10 + (v11 - v10) * tx) * ty
         return out.reshape((len(xy),) + table.shape[2:])
 
+    def _coefficients(self, key: str, table: np.ndarray) -> np.ndarray:
+        """(4 C, G G): per cell (by its lower corner) the bilinear coefficients of a (G, G, C)
+        table, ``v = c0 + tx c1 + ty c2 + tx ty c3``; built once per calibration, so a lookup
+        is one gather of 4 C rows."""
+        ck = f"coef:{key}"
+        if ck not in self._cache:
+            t = np.asarray(table, dtype=np.float64)
+            g = t.shape[0]
+            t = t.reshape(g, g, -1)
+            c = np.zeros((g, g, 4, t.shape[-1]))
+            v00, v01, v10, v11 = t[:-1, :-1], t[:-1, 1:], t[1:, :-1], t[1:, 1:]
+            c[:-1, :-1, 0], c[:-1, :-1, 1], c[:-1, :-1, 2] = v00, v01 - v00, v10 - v00
+            c[:-1, :-1, 3] = v11 - v01 - v10 + v00
+            self._cache[ck] = np.ascontiguousarray(c.reshape(g * g, -1).T)
+        return self._cache[ck]
+
+    def _cells(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cell index and position within the cell of normal components (P,), (P,); positions
+        beyond the tabulated disc are clamped radially onto its edge (as :meth:`_lookup`)."""
+        lim = self.axis[-1]
+        s = np.minimum(1.0, lim / np.maximum(np.hypot(x, y), _EPS))
+        n = len(self.axis)
+        step = self.axis[1] - self.axis[0]
+        fx = np.clip((x * s - self.axis[0]) / step, 0.0, n - 1.000001)
+        fy = np.clip((y * s - self.axis[0]) / step, 0.0, n - 1.000001)
+        ix, iy = fx.astype(np.intp), fy.astype(np.intp)
+        return iy * n + ix, fx - ix, fy - iy
+
+    def _interp(self, key: str, table: np.ndarray, x: np.ndarray, y: np.ndarray, *,
+                derivatives: bool = False):
+        """Bilinear values (C, P) of ``table`` at normal components ``x``, ``y`` (P,); with
+        ``derivatives`` also their exact derivatives by nx and ny (the bilinear patch's)."""
+        coef = self._coefficients(key, table)
+        c = coef.shape[0] // 4
+        idx, tx, ty = self._cells(x, y)
+        t = np.take(coef, idx, axis=1)
+        c0, c1, c2, c3 = t[:c], t[c:2 * c], t[2 * c:3 * c], t[3 * c:]
+        val = c0 + tx * c1 + ty * (c2 + tx * c3)
+        if not derivatives:
+            return val
+        step = self.axis[1] - self.axis[0]
+        return val, (c1 + ty * c3) / step, (c2 + tx * c3) / step
+
     def jacobian(self, model: str) -> np.ndarray:
         """(G, G, 4, 2): derivatives of ``tables[model]`` by the normal's nx and ny."""
         key = f"jac:{model}"
@@ -108,49 +151,53 @@ class RigCalibration:
     def forward(self, normals: np.ndarray, model: str) -> np.ndarray:
         """``(..., 4)``: full-on radiance and gradient vector of a unit albedo with ``normals``
         (bilinear in the table; tilts beyond the table are clamped to its edge)."""
-        n = np.asarray(normals, dtype=np.float64)
-        out = self._lookup(self.tables[model], n.reshape(-1, 3)[:, :2])
-        return out.reshape(n.shape[:-1] + (4,))
+        n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        out = self._interp(model, self.tables[model], n[:, 0], n[:, 1])
+        return out.T.reshape(np.shape(normals)[:-1] + (4,))
 
     def full_response(self, normals: np.ndarray, model: str) -> np.ndarray:
         """Full-on radiance of a unit albedo with the given normals."""
-        return self.forward(normals, model)[..., 0]
+        n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        out = self._interp(f"full:{model}", self.tables[model][..., :1], n[:, 0], n[:, 1])
+        return out[0].reshape(np.shape(normals)[:-1])
 
     def correct(self, normals: np.ndarray, model: str, *, iterations: int = 12) -> np.ndarray:
         """Map estimator normals to true normals by inverting the forward table.
 
-        Per pixel, Newton's method on the bilinearly interpolated table of estimates (its
-        Jacobian from finite differences), started at the estimate itself and kept within
-        :meth:`valid_tilt_deg`; pixels estimated beyond that range keep the raw estimate.
+        Per pixel, Newton's method on the bilinearly interpolated table of estimates (with the
+        bilinear patch's own derivatives), started at the estimate itself and kept within
+        :meth:`valid_tilt_deg`; each pixel stops when its step is below 1e-9 (so a pixel's
+        result depends on its own value only); pixels estimated beyond that range keep the
+        raw estimate. Cost O(H W) lookups of a 2-channel table per iteration.
         """
         n = np.asarray(normals)
         flat = n.reshape(-1, 3).astype(np.float64)
-        est, jac = self._inverse_tables(model)
+        est, _ = self._inverse_tables(model)
         lim = math.sin(math.radians(self.valid_tilt_deg(model)))
-        y = flat[:, :2]
-        inside = np.hypot(y[:, 0], y[:, 1]) <= lim
-        x = y[inside].copy()
-        target = y[inside]
+        inside = np.flatnonzero(np.hypot(flat[:, 0], flat[:, 1]) <= lim)
+        tx_, ty_ = flat[inside, 0], flat[inside, 1]
+        x, y = tx_.copy(), ty_.copy()
+        act = np.arange(len(inside))
         for _ in range(int(iterations)):
-            f = self._lookup(est, x)
-            j = self._lookup(jac, x).reshape(-1, 2, 2)
-            r = target - f
-            det = j[:, 0, 0] * j[:, 1, 1] - j[:, 0, 1] * j[:, 1, 0]
-            det = np.where(np.abs(det) < 1e-6, 1e-6, det)
-            dx = np.stack([(j[:, 1, 1] * r[:, 0] - j[:, 0, 1] * r[:, 1]) / det,
-                           (j[:, 0, 0] * r[:, 1] - j[:, 1, 0] * r[:, 0]) / det], axis=-1)
-            size = np.hypot(dx[:, 0], dx[:, 1])
-            dx *= np.minimum(1.0, 0.05 / np.maximum(size, _EPS))[:, None]
-            x += dx
-            rad = np.hypot(x[:, 0], x[:, 1])
-            x *= np.minimum(1.0, lim / np.maximum(rad, _EPS))[:, None]
-            if float(size.max(initial=0.0)) < 1e-9:
+            if act.size == 0:
                 break
+            xa, ya = x[act], y[act]
+            f, fx, fy = self._interp(f"est:{model}", est, xa, ya, derivatives=True)
+            r0, r1 = tx_[act] - f[0], ty_[act] - f[1]
+            det = fx[0] * fy[1] - fy[0] * fx[1]  # d est_i / d n_j: fx[i] = d est_i / d nx
+            det = np.where(np.abs(det) < 1e-6, 1e-6, det)
+            d0 = (fy[1] * r0 - fy[0] * r1) / det
+            d1 = (fx[0] * r1 - fx[1] * r0) / det
+            size = np.hypot(d0, d1)
+            k = np.minimum(1.0, 0.05 / np.maximum(size, _EPS))
+            xa = xa + d0 * k
+            ya = ya + d1 * k
+            kr = np.minimum(1.0, lim / np.maximum(np.hypot(xa, ya), _EPS))
+            x[act], y[act] = xa * kr, ya * kr
+            act = act[size >= 1e-9]
         out = flat.copy()
-        r2 = np.minimum(np.sum(x * x, axis=1), 1.0 - 1e-9)
-        sub = np.empty((len(x), 3))
-        sub[:, :2], sub[:, 2] = x, np.sqrt(1.0 - r2)
-        out[inside] = sub
+        r2 = np.minimum(x * x + y * y, 1.0 - 1e-9)
+        out[inside, 0], out[inside, 1], out[inside, 2] = x, y, np.sqrt(1.0 - r2)
         return normalize(out).reshape(n.shape).astype(n.dtype)
 
 
@@ -227,12 +274,71 @@ def _lobe_cos(model, normals, dirs, view, lobes, eta) -> np.ndarray:
 
 def _discrete_forward(model, normals, view, lobes, eta, samples, chunk=512):
     dirs, irr, pattern, _ = samples
+    basis = _discrete_basis(model, normals, view, eta, samples)
+    if basis is not None:
+        if model == "diffuse":
+            return basis.copy()
+        tan2, common = basis
+        d = np.zeros_like(tan2)
+        for lobe in lobes:
+            m2 = lobe["m"] ** 2
+            d += (lobe["weight"] / (math.pi * m2)) * np.exp(-tan2 / m2)
+        f = d * common
+        out = np.empty((len(normals), 4))
+        out[:, 0] = f.sum(axis=1)
+        out[:, 1:] = f @ pattern
+        return out
     out = np.zeros((len(normals), 4))
     for s in range(0, len(normals), chunk):
         f = _lobe_cos(model, normals[s : s + chunk], dirs, view, lobes, eta) * irr[None]
         out[s : s + chunk, 0] = f.sum(axis=1)
         out[s : s + chunk, 1:] = f @ pattern
     return out
+
+
+_BASIS_CACHE: dict[tuple, Any] = {}
+_BASIS_MAX_ENTRIES = 24_000_000  # normals x light samples kept (two float64 arrays: 384 MB)
+
+
+def _discrete_basis(model, normals, view, eta, samples):
+    """What a discrete rig's forward tables share across lobes, computed once per rig,
+    view, index and grid (the BRDF rounds recalibrate the same rig with new lobes): the
+    diffuse forward table, or for the specular model ``tan^2 theta_h`` and the lobe-free
+    factor ``F G / (4 n.v cos^4 theta_h)`` times each sample's irradiance, per (normal,
+    sample). None where that would exceed ``_BASIS_MAX_ENTRIES``."""
+    dirs, irr, pattern, _ = samples
+    if len(normals) * len(dirs) > _BASIS_MAX_ENTRIES:
+        return None
+    import hashlib
+
+    h = hashlib.sha1()
+    for arr in (normals, view, dirs, irr, pattern):
+        h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+    key = (model, float(eta), h.hexdigest())
+    if key not in _BASIS_CACHE:
+        if len(_BASIS_CACHE) >= 4:  # two rigs: diffuse and specular each
+            _BASIS_CACHE.pop(next(iter(_BASIS_CACHE)))
+        if model == "diffuse":
+            f = _lobe_cos(model, normals, dirs, view, (), eta) * irr[None]
+            out = np.empty((len(normals), 4))
+            out[:, 0] = f.sum(axis=1)
+            out[:, 1:] = f @ pattern
+            _BASIS_CACHE[key] = out
+        else:
+            nl = normals @ dirs.T
+            hv = normalize(dirs + view)
+            vh = np.maximum(hv @ view, _EPS)
+            fres = brdf.fresnel_dielectric(vh, eta)
+            nh = normals @ hv.T
+            nv = (normals @ view)[:, None]
+            ok = (nl > 0) & (nv > 0) & (nh > 0)
+            nh_c = np.where(ok, nh, 1.0)
+            c2 = nh_c * nh_c
+            tan2 = (1.0 - c2) / c2
+            g = np.minimum(1.0, 2.0 * nh_c * np.minimum(nv, np.maximum(nl, 0.0)) / vh)
+            common = np.where(ok, fres * g / (4.0 * np.where(ok, nv, 1.0) * c2 * c2), 0.0) * irr[None]
+            _BASIS_CACHE[key] = (tan2, common)
+    return _BASIS_CACHE[key]
 
 
 def _sphere_forward(model, normals, view, lobes, eta, n_u=24, n_phi=48):

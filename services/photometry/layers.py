@@ -27,57 +27,68 @@ class SpecularLayers:
     iterations: int
 
 
-def _solve3(m: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Batched 3 x 3 solve by Cramer's rule: m (P, 3, 3), r (P, 3) -> (P, 3); 0 where
-    singular."""
-    c0, c1, c2 = m[:, :, 0], m[:, :, 1], m[:, :, 2]
-    x12 = np.cross(c1, c2)
-    det = np.sum(c0 * x12, axis=1)
-    ok = np.abs(det) > 1e-300
-    det = np.where(ok, det, 1.0)
-    out = np.stack([np.sum(r * x12, 1), np.sum(c0 * np.cross(r, c2), 1),
-                    np.sum(c0 * np.cross(c1, r), 1)], axis=1) / det[:, None]
-    return np.where(ok[:, None] & np.isfinite(out), out, 0.0)
-
-
 def _layered_newton(cal: RigCalibration, g: np.ndarray, b: np.ndarray, n0: np.ndarray,
                     iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """Solve ``a F_s,g(n) + b F_d,g(n) = g`` for (nx, ny, a) per pixel by damped Newton.
 
-    g (P, 3), b (P,), n0 (P, 3) -> n (P, 3), a (P,). Tables are bilinear, their Jacobians
-    from finite differences; steps in n are limited to 0.05 and n kept inside the table.
+    g (P, 3), b (P,), n0 (P, 3) -> n (P, 3), a (P,). The tables are bilinear and the Jacobian
+    is the bilinear patch's own; steps in n are limited to 0.05 and n kept inside the table.
+    Each pixel stops when its step in n is below 1e-8, so its result depends on its own data
+    only (the same for any block of pixels). The 3 x 3 systems are solved by Cramer's rule
+    on per-component arrays (0 where singular). Cost: one 6-channel lookup per pixel and
+    iteration, 3 to 5 iterations from a warm start.
     """
     key = "newton"
     if key not in cal._cache:
-        js, jd = cal.jacobian("specular"), cal.jacobian("diffuse")
-        g_ = js.shape[0]
-        cal._cache[key] = np.ascontiguousarray(np.concatenate([
-            cal.tables["specular"][..., 1:], cal.tables["diffuse"][..., 1:],
-            js[..., 1:, :].reshape(g_, g_, 6), jd[..., 1:, :].reshape(g_, g_, 6)], axis=-1))
+        cal._cache[key] = np.ascontiguousarray(np.concatenate(
+            [cal.tables["specular"][..., 1:], cal.tables["diffuse"][..., 1:]], axis=-1))
     table = cal._cache[key]
     lim = math.sin(math.radians(cal.max_tilt_deg)) * 0.999
-    x = n0[:, :2].astype(np.float64).copy()
-    t = cal._lookup(table, x)
-    a = np.linalg.norm(g - b[:, None] * t[:, 3:6], axis=1) / np.maximum(np.linalg.norm(t[:, 0:3], axis=1), _EPS)
-    jac = np.empty((len(x), 3, 3))
+    x = n0[:, 0].astype(np.float64)
+    y = n0[:, 1].astype(np.float64)
+    g = np.asarray(g, dtype=np.float64)
+    g0, g1, g2 = g[:, 0], g[:, 1], g[:, 2]
+    b = np.asarray(b, dtype=np.float64)
+    t = cal._interp(key, table, x, y)
+    a = np.sqrt((g0 - b * t[3]) ** 2 + (g1 - b * t[4]) ** 2 + (g2 - b * t[5]) ** 2) / np.maximum(
+        np.sqrt(t[0] ** 2 + t[1] ** 2 + t[2] ** 2), _EPS)
+    act = np.arange(len(x))
     for _ in range(int(iterations)):
-        t = cal._lookup(table, x)
-        r = a[:, None] * t[:, 0:3] + b[:, None] * t[:, 3:6] - g
-        jac[:, :, :2] = (a[:, None, None] * t[:, 6:12].reshape(-1, 3, 2)
-                         + b[:, None, None] * t[:, 12:18].reshape(-1, 3, 2))
-        jac[:, :, 2] = t[:, 0:3]
-        step = _solve3(jac, -r)
-        size = np.hypot(step[:, 0], step[:, 1])
-        step *= np.minimum(1.0, 0.05 / np.maximum(size, _EPS))[:, None]
-        x += step[:, :2]
-        a += step[:, 2]
-        rad = np.hypot(x[:, 0], x[:, 1])
-        x *= np.minimum(1.0, lim / np.maximum(rad, _EPS))[:, None]
-        if float(size.max(initial=0.0)) < 1e-8:
+        if act.size == 0:
             break
+        xa, ya, aa, ba = x[act], y[act], a[act], b[act]
+        t, tx, ty = cal._interp(key, table, xa, ya, derivatives=True)
+        # residual r = a F_s,g + b F_d,g - g; Jacobian columns: d/dnx, d/dny, d/da
+        r = aa * t[0:3] + ba * t[3:6]
+        r[0] -= g0[act]
+        r[1] -= g1[act]
+        r[2] -= g2[act]
+        u = aa * tx[0:3] + ba * tx[3:6]
+        v = aa * ty[0:3] + ba * ty[3:6]
+        s = t[0:3]
+        vxs = np.stack([v[1] * s[2] - v[2] * s[1], v[2] * s[0] - v[0] * s[2], v[0] * s[1] - v[1] * s[0]])
+        det = u[0] * vxs[0] + u[1] * vxs[1] + u[2] * vxs[2]
+        ok = np.abs(det) > 1e-300
+        det = np.where(ok, det, 1.0)
+        rxs = np.stack([r[1] * s[2] - r[2] * s[1], r[2] * s[0] - r[0] * s[2], r[0] * s[1] - r[1] * s[0]])
+        # step = J^-1 (-r): Cramer with columns (u, v, s)
+        d0 = -(r[0] * vxs[0] + r[1] * vxs[1] + r[2] * vxs[2]) / det
+        d1 = -(u[0] * rxs[0] + u[1] * rxs[1] + u[2] * rxs[2]) / det
+        vxr = np.stack([v[1] * r[2] - v[2] * r[1], v[2] * r[0] - v[0] * r[2], v[0] * r[1] - v[1] * r[0]])
+        d2 = -(u[0] * vxr[0] + u[1] * vxr[1] + u[2] * vxr[2]) / det
+        good = ok & np.isfinite(d0) & np.isfinite(d1) & np.isfinite(d2)
+        d0, d1, d2 = np.where(good, d0, 0.0), np.where(good, d1, 0.0), np.where(good, d2, 0.0)
+        size = np.hypot(d0, d1)
+        k = np.minimum(1.0, 0.05 / np.maximum(size, _EPS))
+        xa = xa + d0 * k
+        ya = ya + d1 * k
+        a[act] = aa + d2 * k
+        kr = np.minimum(1.0, lim / np.maximum(np.hypot(xa, ya), _EPS))
+        x[act], y[act] = xa * kr, ya * kr
+        act = act[size >= 1e-8]
     n = np.empty((len(x), 3))
-    n[:, :2] = x
-    n[:, 2] = np.sqrt(np.maximum(1.0 - np.sum(x * x, axis=1), 1e-12))
+    n[:, 0], n[:, 1] = x, y
+    n[:, 2] = np.sqrt(np.maximum(1.0 - x * x - y * y, 1e-12))
     return n, a
 
 
