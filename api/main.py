@@ -81,6 +81,7 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
                 }
         for op in path_item.values():
             if "requestBody" in op:
+                _body_example(op["requestBody"], schemas)
                 op["responses"].setdefault("413", problems.problems(413)[413])
                 op["responses"].setdefault(
                     "400",
@@ -92,6 +93,42 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
             schemas.pop(unused, None)
     app.openapi_schema = doc
     return doc
+
+
+#: Examples of the multipart bodies (their fields; the files are binary parts).
+_MULTIPART_EXAMPLES = {
+    "Body_create_scan": {"name": "lps-4k", "subject_id": "LPS", "pixel_size_um": 60.0},
+    "Body_create_exemplar": {"region": "forehead", "subject_id": "S1"},
+}
+
+
+def _body_example(body: dict[str, Any], schemas: dict[str, Any]) -> None:
+    """Every request body carries an example: a JSON body its model's first example (the
+    manifest SPEC section 4's), a multipart body its fields' (files declared binary, sent as
+    ``application/octet-stream`` parts)."""
+    for media, content in body.get("content", {}).items():
+        ref = content.get("schema", {}).get("$ref", "")
+        name = ref.rsplit("/", 1)[-1]
+        schema = schemas.get(name, {})
+        if "example" in content:
+            continue
+        if media == "application/json":
+            if name == "Manifest":
+                from services.manifest import example_manifest
+
+                content["example"] = example_manifest(2)
+            elif schema.get("examples"):
+                content["example"] = schema["examples"][0]
+        elif media == "multipart/form-data":
+            files = [
+                k for k, v in schema.get("properties", {}).items()
+                if "binary" in json.dumps(v)
+            ]
+            content.setdefault("encoding", {}).update(
+                {k: {"contentType": "application/octet-stream"} for k in files}
+            )
+            if name in _MULTIPART_EXAMPLES:
+                content["example"] = _MULTIPART_EXAMPLES[name]
 
 
 _AUTH_PROBLEMS = problems.problems(
@@ -125,9 +162,18 @@ def _log_to_stderr() -> None:
     log.setLevel(logging.INFO)
 
 
+def _sweep_keys(settings: Settings) -> int:
+    from api.idempotency import sweep_idempotency_keys
+    from services.db.session import session_scope
+
+    with session_scope(settings.database_url) as db:
+        return sweep_idempotency_keys(db)
+
+
 async def _sweep_uploads(app: FastAPI, settings: Settings) -> None:
     """Expire idle uploads and remove this machine's leftover ``.part`` files, at the start and
-    every ``upload_sweep_interval_s`` (only this process can remove its local partial files)."""
+    every ``upload_sweep_interval_s`` (only this process can remove its local partial files);
+    delete idempotency keys past their 24 h."""
     from api.upload_store import sweep_uploads
 
     log = logging.getLogger("microgeo.api")
@@ -136,6 +182,9 @@ async def _sweep_uploads(app: FastAPI, settings: Settings) -> None:
             ids = await run_in_threadpool(sweep_uploads, settings, app.state.store)
             if ids:
                 log.info("expired %d idle upload(s): %s", len(ids), ids)
+            keys = await run_in_threadpool(_sweep_keys, settings)
+            if keys:
+                log.info("deleted %d idempotency key(s) past their 24 h", keys)
         except Exception:  # the sweep must never take the API down
             log.warning("upload sweep failed", exc_info=True)
         await asyncio.sleep(settings.upload_sweep_interval_s)

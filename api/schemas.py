@@ -76,7 +76,9 @@ class Health(BaseModel):
 
 
 class TokenCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"examples": [{"role": "pipeline", "name": "farm-a"}]}
+    )
     role: Role
     name: Text = Field("", max_length=200)
 
@@ -250,7 +252,21 @@ class ScanPage(Page[ScanOut]):
 
 
 class SynthesisRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "scan_id": "4f0c9d3e6b2a4e7f9a1b2c3d4e5f6a7b",
+                    "exemplars": {"forehead": "9a1b2c3d4e5f6a7b4f0c9d3e6b2a4e7f"},
+                    "alpha": 0.5,
+                    "kappa": 1.0,
+                    "seed": 0,
+                    "scale": 4,
+                }
+            ]
+        },
+    )
     scan_id: Text = Field(min_length=1, max_length=64)
     exemplars: dict[Text, Text] = Field(
         min_length=1,
@@ -306,7 +322,18 @@ def _unit3(v: list[float]) -> list[float]:
 
 
 class RenderRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "job_id": "4f0c9d3e6b2a4e7f9a1b2c3d4e5f6a7b",
+                    "light": [0.3, 0.3, 0.9],
+                    "polarization": "parallel",
+                }
+            ]
+        },
+    )
     exemplar_id: Text | None = Field(None, min_length=1, max_length=64)
     job_id: Text | None = Field(
         None, min_length=1, max_length=64, description="a synthesis or measure job"
@@ -326,7 +353,14 @@ WEBHOOK_EVENTS = ("job.succeeded", "job.failed", "job.cancelled")
 
 
 class WebhookCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"url": "https://farm.example.com/microgeo", "events": ["job.succeeded", "job.failed"]}
+            ]
+        },
+    )
     url: Text = Field(min_length=8, max_length=2000, pattern=r"^https?://[^\s/?#]+[^\s]*$")
     events: list[Literal[WEBHOOK_EVENTS]] = Field(  # type: ignore[valid-type]
         list(WEBHOOK_EVENTS),

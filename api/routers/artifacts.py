@@ -22,7 +22,11 @@ from services.errors import NotFound
 router = APIRouter(prefix="/artifacts", tags=["artifacts"], route_class=StrictJsonRoute)
 
 _RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")
-_BINARY = {"*/*": {"schema": {"type": "string", "format": "binary"}}}
+#: The media types artifacts are served with (``Artifact.content_type``): maps, previews, and
+#: anything else as bytes. Declared one by one, not ``*/*``, so that client generators keep
+#: the response (as a file) instead of dropping it.
+CONTENT_TYPES = ("application/octet-stream", "image/x-exr", "image/png", "image/jpeg")
+_BINARY = {t: {"schema": {"type": "string", "format": "binary"}} for t in CONTENT_TYPES}
 _CONTENT_HEADERS = {
     "Accept-Ranges": {"schema": {"type": "string"}},
     "ETag": {"schema": {"type": "string"}, "description": "the content's sha256, quoted"},

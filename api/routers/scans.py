@@ -25,6 +25,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from api.deps import DB, IdPath, SettingsDep, StaffToken, Store
+from api.idempotency import Idempotency, IdempotencyKeyHeader
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
@@ -33,6 +34,7 @@ from services.checks import check_pitch
 from services.db.models import Artifact, FaceScan, Subject
 from services.errors import ImageFileError
 from services.exr_tiles import image_info
+from services.files import sha256_file
 from services.imageio import read_image, read_mask_png, write_exr
 from services.regions import REGIONS
 from services.settings import Settings
@@ -134,9 +136,11 @@ def _pitch(form_value: float | None, exr_value: float | None) -> float | None:
     status_code=201,
     response_model=ScanOut,
     responses=problems(
+        409,
         413,
         429,
         descriptions={
+            409: "the Idempotency-Key was used with another request, or is in progress",
             413: "the request is above max_scan_bytes",
             429: "this token already sends max_large_bodies_per_token large bodies",
         },
@@ -167,12 +171,13 @@ def create_scan(
             "it); within the synthesis' plausible range for a scan (SCAN_PITCH_RANGE_UM)",
         ),
     ] = None,
+    idempotency_key: IdempotencyKeyHeader = None,
 ) -> ScanOut:
     """Upload a facial scan: displacement, region mask and optional specular albedo."""
-    limit = settings.max_scan_pixels
     tmp_root = settings.home / "tmp"
     tmp_root.mkdir(parents=True, exist_ok=True)
     folder = Path(tempfile.mkdtemp(prefix="scan-", dir=tmp_root))
+    idem = None
     try:
         has_spec = specular_albedo is not None and bool(
             specular_albedo.filename or specular_albedo.size
@@ -180,127 +185,167 @@ def create_scan(
         disp_path = _save(displacement, folder, "displacement.exr")
         mask_path = _save(mask, folder, "mask.png")
         spec_path = _save(specular_albedo, folder, "specular_albedo.exr") if has_spec else None
-        # 1. Every header, before any pixel is decoded.
-        disp_info = _header("displacement", displacement, disp_path, settings)
-        w, h = disp_info["width"], disp_info["height"]
-        _same_size("mask", _header("mask", mask, mask_path, settings), w, h)
-        if spec_path is not None:
-            _same_size(
-                "specular_albedo",
-                _header("specular_albedo", specular_albedo, spec_path, settings),
-                w,
-                h,
-            )
-        pitch = _pitch(pixel_size_um, disp_info["pixel_size_um"])
-        # 2. The pixels.
-        try:
-            disp = read_image(
-                disp_path,
-                kind="displacement",
-                channels=1,
-                require_pixel_size=pitch is None,
-                max_pixels=limit,
-            )
-        except ImageFileError as exc:
-            raise _refuse("displacement", displacement, exc, limit) from None
-        try:
-            labels = read_mask_png(mask_path, max_pixels=limit)
-        except ImageFileError as exc:
-            raise _refuse("mask", mask, exc, limit) from None
-        if labels.shape != (h, w):  # the header said otherwise: a file that lies
-            raise Problem(
-                422,
-                f"mask: is {labels.shape[1]}x{labels.shape[0]}, the displacement is {w}x{h}",
-                errors=[{"field": "mask", "message": "size differs from the displacement"}],
-            )
-        present = np.unique(labels)
-        if present.max() > len(REGIONS):
-            raise Problem(
-                422,
-                f"mask: label {int(present.max())} is not a region (0..{len(REGIONS)})",
-                errors=[{"field": "mask", "message": "unknown label"}],
-            )
-        del labels
-        files: list[tuple[str, str, Path, str]] = [
-            ("displacement", "displacement.exr", disp_path, "image/x-exr"),
-            ("mask", "mask.png", mask_path, "image/png"),
-        ]
-        if spec_path is not None:
-            try:
-                spec = read_image(
-                    spec_path, kind="specular_albedo", channels=(1, 3), max_pixels=limit
-                )
-            except ImageFileError as exc:
-                raise _refuse("specular_albedo", specular_albedo, exc, limit) from None
-            if spec.shape != (h, w):
-                raise Problem(
-                    422,
-                    f"specular_albedo: is {spec.shape[1]}x{spec.shape[0]}, the displacement is "
-                    f"{w}x{h}",
-                    errors=[{"field": "specular_albedo", "message": "size differs"}],
-                )
-            del spec
-            files.append(("specular_albedo", "specular_albedo.exr", spec_path, "image/x-exr"))
-        if pitch is None:  # read_image required the attribute, so it is there
-            pitch = _pitch(None, disp.pixel_size_um)
-        if disp.pixel_size_um != pitch:
-            # The form's pitch goes into the file, where the synthesis reads it.
-            write_exr(
-                disp_path,
-                disp.pixels,
-                kind="displacement",
-                pixel_size_um=pitch,
-                units=disp.units or "um",
-                source=disp.source,
-            )
-        del disp
-        # Everything is valid: store the files, then the rows.
-        if subject_id and db.get(Subject, subject_id) is None:
-            try:
-                with db.begin_nested():
-                    db.add(Subject(id=subject_id))
-            except IntegrityError:
-                pass
-        regions = [REGIONS[int(v) - 1] for v in present if v > 0]
-        scan = FaceScan(
-            name=name,
-            subject_id=subject_id,
-            pixel_size_um=pitch,
-            width=w,
-            height=h,
-            maps={},
-            meta={
-                "regions": regions,
-                "source_files": {
-                    k: _name(u)
-                    for k, u in (("displacement", displacement), ("mask", mask))
-                    if u.filename
-                },
+        content = {
+            "name": name,
+            "subject_id": subject_id,
+            "pixel_size_um": pixel_size_um,
+            "files": {
+                k: sha256_file(p)
+                for k, p in (("displacement", disp_path), ("mask", mask_path),
+                             ("specular_albedo", spec_path))
+                if p is not None
             },
-        )
-        db.add(scan)
-        db.flush()
-        maps: dict[str, Any] = {}
-        for kind, fname, path, ctype in files:
-            key, size = store.put_file(path)
-            art = Artifact(
-                name=fname,
-                kind=kind,
-                key=key,
-                size=size,
-                content_type=ctype,
-                scan_id=scan.id,
-                meta={"pixel_size_um": pitch},
+        }
+        idem = Idempotency(db, token, "create_scan", idempotency_key, content)
+        if (replay := idem.begin()) is not None:
+            scan = db.get(FaceScan, replay[1])
+            if scan is None:
+                raise Problem(409, f"the scan this Idempotency-Key made ({replay[1]}) no "
+                              "longer exists")
+            response.status_code = replay[0]
+            response.headers["Idempotent-Replayed"] = "true"
+            idem = None
+        else:
+            scan = _store_scan(
+                db, settings, store, idem, displacement, mask, specular_albedo, name,
+                subject_id, pixel_size_um, disp_path, mask_path, spec_path,
             )
-            db.add(art)
-            db.flush()
-            maps[kind] = art.id
-        scan.maps = maps
-        db.commit()
+    except BaseException:
+        if idem is not None:
+            idem.abort()
+        raise
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     response.headers["Location"] = f"/v1/scans/{scan.id}"
     return ScanOut.model_validate(scan)
+
+
+def _store_scan(
+    db, settings: Settings, store, idem: Idempotency, displacement: UploadFile,
+    mask: UploadFile, specular_albedo: UploadFile | None, name: str, subject_id: str | None,
+    pixel_size_um: float | None, disp_path: Path, mask_path: Path, spec_path: Path | None,
+) -> FaceScan:
+    """Check every file (headers first, then pixels), then store the files and the rows."""
+    limit = settings.max_scan_pixels
+    # 1. Every header, before any pixel is decoded.
+    disp_info = _header("displacement", displacement, disp_path, settings)
+    w, h = disp_info["width"], disp_info["height"]
+    _same_size("mask", _header("mask", mask, mask_path, settings), w, h)
+    if spec_path is not None:
+        _same_size(
+            "specular_albedo",
+            _header("specular_albedo", specular_albedo, spec_path, settings),
+            w,
+            h,
+        )
+    pitch = _pitch(pixel_size_um, disp_info["pixel_size_um"])
+    # 2. The pixels.
+    try:
+        disp = read_image(
+            disp_path,
+            kind="displacement",
+            channels=1,
+            require_pixel_size=pitch is None,
+            max_pixels=limit,
+        )
+    except ImageFileError as exc:
+        raise _refuse("displacement", displacement, exc, limit) from None
+    try:
+        labels = read_mask_png(mask_path, max_pixels=limit)
+    except ImageFileError as exc:
+        raise _refuse("mask", mask, exc, limit) from None
+    if labels.shape != (h, w):  # the header said otherwise: a file that lies
+        raise Problem(
+            422,
+            f"mask: is {labels.shape[1]}x{labels.shape[0]}, the displacement is {w}x{h}",
+            errors=[{"field": "mask", "message": "size differs from the displacement"}],
+        )
+    present = np.unique(labels)
+    if present.max() > len(REGIONS):
+        raise Problem(
+            422,
+            f"mask: label {int(present.max())} is not a region (0..{len(REGIONS)})",
+            errors=[{"field": "mask", "message": "unknown label"}],
+        )
+    del labels
+    files: list[tuple[str, str, Path, str]] = [
+        ("displacement", "displacement.exr", disp_path, "image/x-exr"),
+        ("mask", "mask.png", mask_path, "image/png"),
+    ]
+    if spec_path is not None:
+        try:
+            spec = read_image(
+                spec_path, kind="specular_albedo", channels=(1, 3), max_pixels=limit
+            )
+        except ImageFileError as exc:
+            raise _refuse("specular_albedo", specular_albedo, exc, limit) from None
+        if spec.shape != (h, w):
+            raise Problem(
+                422,
+                f"specular_albedo: is {spec.shape[1]}x{spec.shape[0]}, the displacement is "
+                f"{w}x{h}",
+                errors=[{"field": "specular_albedo", "message": "size differs"}],
+            )
+        del spec
+        files.append(("specular_albedo", "specular_albedo.exr", spec_path, "image/x-exr"))
+    if pitch is None:  # read_image required the attribute, so it is there
+        pitch = _pitch(None, disp.pixel_size_um)
+    if disp.pixel_size_um != pitch:
+        # The form's pitch goes into the file, where the synthesis reads it.
+        write_exr(
+            disp_path,
+            disp.pixels,
+            kind="displacement",
+            pixel_size_um=pitch,
+            units=disp.units or "um",
+            source=disp.source,
+        )
+    del disp
+    # Everything is valid: store the files, then the rows.
+    if subject_id and db.get(Subject, subject_id) is None:
+        try:
+            with db.begin_nested():
+                db.add(Subject(id=subject_id))
+        except IntegrityError:
+            pass
+    regions = [REGIONS[int(v) - 1] for v in present if v > 0]
+    scan = FaceScan(
+        name=name,
+        subject_id=subject_id,
+        pixel_size_um=pitch,
+        width=w,
+        height=h,
+        maps={},
+        meta={
+            "regions": regions,
+            "source_files": {
+                k: _name(u)
+                for k, u in (("displacement", displacement), ("mask", mask))
+                if u.filename
+            },
+        },
+    )
+    db.add(scan)
+    db.flush()
+    maps: dict[str, Any] = {}
+    for kind, fname, path, ctype in files:
+        key, size = store.put_file(path)
+        art = Artifact(
+            name=fname,
+            kind=kind,
+            key=key,
+            size=size,
+            content_type=ctype,
+            scan_id=scan.id,
+            meta={"pixel_size_um": pitch},
+        )
+        db.add(art)
+        db.flush()
+        maps[kind] = art.id
+    scan.maps = maps
+    idem.finish(201, scan.id)
+    db.commit()
+    return scan
 
 
 @router.get("", response_model=ScanPage, responses=problems(400))

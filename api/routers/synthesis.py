@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from api.deps import DB, Enqueue, StaffToken
+from api.idempotency import Idempotency, IdempotencyKeyHeader
 from api.job_views import job_out, send_or_fail
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
@@ -17,11 +18,43 @@ router = APIRouter(tags=["synthesis"], route_class=StrictJsonRoute)
 _RENDERABLE_JOBS = ("synthesis", "measure")
 
 
-@router.post("/synthesis", status_code=202, response_model=JobOut, responses=problems(503))
+def _replayed(db, replay: tuple[int, str], response: Response) -> JobOut:
+    status, job_id = replay
+    job = db.get(Job, job_id)
+    if job is None:  # deleted since: the key no longer names anything
+        raise Problem(409, f"the job this Idempotency-Key made ({job_id}) no longer exists")
+    response.status_code = status
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    response.headers["Idempotent-Replayed"] = "true"
+    return job_out(db, job)
+
+
+@router.post(
+    "/synthesis", status_code=202, response_model=JobOut, responses=problems(409, 503)
+)
 def create_synthesis(
-    body: SynthesisRequest, db: DB, token: StaffToken, enqueue: Enqueue, response: Response
+    body: SynthesisRequest,
+    db: DB,
+    token: StaffToken,
+    enqueue: Enqueue,
+    response: Response,
+    idempotency_key: IdempotencyKeyHeader = None,
 ) -> JobOut:
     """Queue the synthesis of a scan's microgeometry from one exemplar per region."""
+    idem = Idempotency(db, token, "create_synthesis", idempotency_key, body.model_dump(mode="json"))
+    if (replay := idem.begin()) is not None:
+        return _replayed(db, replay, response)
+    try:
+        job = _synthesis_job(body, db, token, idem)
+    except BaseException:
+        idem.abort()
+        raise
+    send_or_fail(db, job, enqueue)
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return job_out(db, job)
+
+
+def _synthesis_job(body: SynthesisRequest, db, token, idem: Idempotency) -> Job:
     errors = []
     scan = db.get(FaceScan, body.scan_id)
     if scan is None:
@@ -57,17 +90,35 @@ def create_synthesis(
     job = create_job(
         db, kind="synthesis", params=params, owner_token_id=token.id, subject_id=scan.subject_id
     )
+    idem.finish(202, job.id)
     db.commit()
+    return job
+
+
+@router.post("/renders", status_code=202, response_model=JobOut, responses=problems(409, 503))
+def create_render(
+    body: RenderRequest,
+    db: DB,
+    token: StaffToken,
+    enqueue: Enqueue,
+    response: Response,
+    idempotency_key: IdempotencyKeyHeader = None,
+) -> JobOut:
+    """Queue a render of an exemplar or of a synthesis job's result under one light."""
+    idem = Idempotency(db, token, "create_render", idempotency_key, body.model_dump(mode="json"))
+    if (replay := idem.begin()) is not None:
+        return _replayed(db, replay, response)
+    try:
+        job = _render_job(body, db, token, idem)
+    except BaseException:
+        idem.abort()
+        raise
     send_or_fail(db, job, enqueue)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return job_out(db, job)
 
 
-@router.post("/renders", status_code=202, response_model=JobOut, responses=problems(503))
-def create_render(
-    body: RenderRequest, db: DB, token: StaffToken, enqueue: Enqueue, response: Response
-) -> JobOut:
-    """Queue a render of an exemplar or of a synthesis job's result under one light."""
+def _render_job(body: RenderRequest, db, token, idem: Idempotency) -> Job:
     if (body.exemplar_id is None) == (body.job_id is None):
         raise Problem(
             422,
@@ -104,7 +155,6 @@ def create_render(
     job = create_job(
         db, kind="render", params=params, owner_token_id=token.id, subject_id=subject_id
     )
+    idem.finish(202, job.id)
     db.commit()
-    send_or_fail(db, job, enqueue)
-    response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return job_out(db, job)
+    return job

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import enum
 import uuid
-from datetime import datetime, timezone
-from typing import Any
+from datetime import UTC, datetime
+from typing import Any, ClassVar
 
 from sqlalchemy import (
     JSON,
@@ -28,7 +28,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 
 def utcnow() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 def new_id() -> str:
@@ -36,7 +36,7 @@ def new_id() -> str:
 
 
 class Base(DeclarativeBase):
-    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
+    type_annotation_map: ClassVar[dict] = {dict[str, Any]: JSON, list[Any]: JSON}
 
 
 class Role(str, enum.Enum):
@@ -118,7 +118,7 @@ class CaptureSession(Base):
     exemplar_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     created_at: Mapped[datetime] = _ts()
     committed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
-    frames: Mapped[list["Frame"]] = relationship(back_populates="session", order_by="Frame.index", cascade="all, delete-orphan")
+    frames: Mapped[list[Frame]] = relationship(back_populates="session", order_by="Frame.index", cascade="all, delete-orphan")
 
 
 class Frame(Base):
@@ -243,3 +243,23 @@ class Webhook(Base):
     owner_token_id: Mapped[str | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
     created_at: Mapped[datetime] = _ts()
     last_status: Mapped[str | None] = mapped_column(String(200), nullable=True)
+
+
+class IdempotencyKey(Base):
+    """An ``Idempotency-Key`` of a POST (scans, synthesis, renders), per token and operation.
+
+    ``status`` is None while the first request runs; then its answer's status and the id of
+    what it made (``resource_id``), replayed for the same key and body until ``expires_at``.
+    """
+
+    __tablename__ = "idempotency_keys"
+    __table_args__ = (UniqueConstraint("token_id", "operation", "key", name="uq_idempotency_key"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    token_id: Mapped[str] = mapped_column(ForeignKey("api_tokens.id", ondelete="CASCADE"), index=True)
+    operation: Mapped[str] = mapped_column(String(64))
+    key: Mapped[str] = mapped_column(String(255))
+    fingerprint: Mapped[str] = mapped_column(String(64))  # sha256 of the request's content
+    status: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    resource_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    created_at: Mapped[datetime] = _ts()
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), index=True)
