@@ -57,14 +57,27 @@ def _jobs(cluster, root):
         return rows
 
 
-def _wait(pred, timeout, what):
+def _wait(pred, timeout, what, dump=None):
     t0 = time.time()
     while time.time() - t0 < timeout:
         got = pred()
         if got:
             return got
         time.sleep(0.2)
-    raise TimeoutError(what)
+    raise TimeoutError(f"{what}\n{dump() if dump else ''}")
+
+
+def _dump(cluster, root):
+    """The face's jobs and the tail of each started worker's log, for a failure message."""
+    rows = [(j.kind, (j.params or {}).get("tile_index"), j.state.value, j.attempts, j.worker, j.message)
+            for j in _jobs(cluster, root)]
+    logs = []
+    for i in (1, 2, 3):
+        try:
+            logs.append(f"--- w{i}\n{cluster.worker_log(i)[-3000:]}")
+        except FileNotFoundError:
+            pass
+    return "\n".join([repr(rows), *logs])
 
 
 def _s3(cluster):
@@ -113,7 +126,7 @@ def test_synthesis_across_three_machines_with_a_kill_and_a_retry(tmp_path):
             running = [t for t in tiles if t.state == JobState.running]
             return (tiles, running[0]) if done and running and len(done) + 1 < len(tiles) else None
 
-        tiles, victim = _wait(w1_mid_tile, 300, "w1 never got into its tiles")
+        tiles, victim = _wait(w1_mid_tile, 300, "w1 never got into its tiles", dump=lambda: _dump(c, root))
         assert len(tiles) >= 4
         # The store loses the exemplar's displacement map (an operator's clean-up gone wrong).
         with _db(c) as db:
@@ -127,7 +140,7 @@ def test_synthesis_across_three_machines_with_a_kill_and_a_retry(tmp_path):
         c.start_worker(3)
 
         parent = _wait(lambda: next((j for j in _jobs(c, root) if j.id == root and j.state.finished), None),
-                       400, "the face never ended")
+                       400, "the face never ended", dump=lambda: _dump(c, root))
         jobs = _jobs(c, root)
         tiles = [j for j in jobs if j.kind == "synthesis_tile"]
         stitch = [j for j in jobs if j.kind == "synthesis_stitch"]

@@ -23,6 +23,11 @@ def _submit(settings, **params) -> str:
     return jid
 
 
+def _state(settings, jid) -> JobState:
+    with session_scope(settings.database_url) as db:
+        return db.get(Job, jid).state
+
+
 def _wait_running(settings, jid, timeout=60, min_progress=0.0):
     t0 = time.time()
     while time.time() - t0 < timeout:
@@ -135,3 +140,72 @@ def test_redis_broker_runs_jobs_and_survives_killed_child(workspace, redis_url, 
         assert marker.read_text().splitlines() == [f"{jid} attempt 2"]
     finally:
         w.stop()
+
+
+def test_queued_jobs_whose_message_was_lost_are_sent_again_once(workspace, tmp_path):
+    """A job committed as queued whose message never reached the broker (a crash between the
+    commit and the send, a worker killed holding it reserved, a broker restarted empty) is sent
+    again by the reaper once its lease has passed and its queue is empty; never while the queue
+    holds messages, so a backlog is not doubled. Each such job then runs exactly once."""
+    from datetime import datetime, timedelta, timezone
+
+    from workers.dispatch import queue_depth
+    from workers.runtime import resend_stranded
+
+    marker = tmp_path / "marker.txt"
+    lost = []
+    with session_scope(workspace.database_url) as db:
+        for _ in range(2):
+            job = create_job(db, kind="probe", params={"marker_file": str(marker)})
+            job.heartbeat_at = datetime.now(timezone.utc) - timedelta(seconds=workspace.job_lease_s + 5)
+            lost.append(job.id)
+        fresh = create_job(db, kind="probe", params={"marker_file": str(marker)}).id  # sent just now
+    enqueue(fresh, "probe")
+    # The probe's queue holds the fresh job's message, and only that queue does.
+    assert (queue_depth("measure"), queue_depth("synthesis"), queue_depth("render")) == (1, 0, 0)
+    assert resend_stranded(workspace) == []  # a queue with a backlog: nothing is sent
+    with session_scope(workspace.database_url) as db:
+        db.get(Job, fresh).heartbeat_at = datetime.now(timezone.utc) - timedelta(seconds=1)
+
+    w = WorkerProcess(workspace, concurrency=1)
+    try:
+        assert wait_job(workspace, fresh, timeout=60).state == JobState.succeeded
+        # Now the queue is empty: the two lost jobs are sent again (by this call or by the
+        # worker's own reaper), once each: a second call right after sends nothing.
+        resent: set[str] = set()
+        t0 = time.time()
+        while not all(_state(workspace, j).finished for j in lost):
+            assert time.time() - t0 < 60, ("the stranded jobs were never run", w.log()[-2000:])
+            resent |= set(resend_stranded(workspace))
+            assert resend_stranded(workspace) == []
+            time.sleep(0.2)
+        assert resent <= set(lost)
+        for jid in lost:
+            job = wait_job(workspace, jid, timeout=60)
+            assert job.state == JobState.succeeded and job.attempts == 1, (job.state, w.log()[-2000:])
+        assert sorted(marker.read_text().splitlines()) == sorted(f"{j} attempt 1" for j in [*lost, fresh])
+    finally:
+        w.stop()
+
+
+def test_each_kind_reaches_its_own_queue_only_on_redis(workspace, redis_url, monkeypatch):
+    """A message goes to its kind's queue and no other: a machine that serves only ``measure``
+    never receives synthesis work (each queue has its own exchange and binding)."""
+    import redis
+
+    from services.settings import get_settings, reset_settings
+    from workers.dispatch import queue_depth
+    from workers.kinds import KINDS
+
+    monkeypatch.setenv("MICROGEO_BROKER_URL", redis_url)
+    reset_settings()
+    settings = get_settings()
+    redis.Redis.from_url(redis_url).flushdb()
+    sent = {}
+    for kind in ("probe", "synthesis_tile", "render"):
+        enqueue(f"no-such-job-{kind}", kind)
+        sent[KINDS[kind].queue] = sent.get(KINDS[kind].queue, 0) + 1
+    assert settings.broker_url == redis_url
+    assert {q: queue_depth(q) for q in ("measure", "synthesis", "render")} == {
+        "measure": sent.get("measure", 0), "synthesis": sent.get("synthesis", 0), "render": sent.get("render", 0)}
+    assert sent == {"measure": 1, "synthesis": 1, "render": 1}

@@ -11,7 +11,7 @@ result backend. The embedded default broker is kombu's filesystem transport (no 
 from __future__ import annotations
 
 from celery import Celery
-from kombu import Queue
+from kombu import Exchange, Queue
 
 from services.settings import Settings, get_settings
 from workers.kinds import QUEUES, TASK_QUEUE
@@ -46,7 +46,10 @@ def make_app(settings: Settings | None = None) -> Celery:
     app.conf.update(
         broker_transport_options=broker_options(settings),
         broker_connection_retry_on_startup=True,
-        task_queues=[Queue(q) for q in QUEUES],
+        # One direct exchange per queue, bound by the queue's own name. A bare ``Queue(q)`` takes
+        # Celery's default exchange and routing key (the default queue's name) for every queue,
+        # so each message went to all three queues: a measure-only machine ran synthesis jobs.
+        task_queues=[Queue(q, Exchange(f"microgeo.{q}", type="direct"), routing_key=q) for q in QUEUES],
         task_default_queue="measure",
         task_routes={name: {"queue": q} for name, q in TASK_QUEUE.items()},
         task_acks_late=True,

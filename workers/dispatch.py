@@ -38,6 +38,7 @@ def create_job(
         session_id=session_id,
         parent_id=parent_id,
         message="queued",
+        heartbeat_at=datetime.now(timezone.utc),  # while queued: when its message was last sent
     )
     db.add(job)
     db.flush()
@@ -80,4 +81,16 @@ def reset_for_retry(db: Session, job: Job) -> Job:
     job.finished_at = None
     job.started_at = None
     job.worker = None
+    job.heartbeat_at = datetime.now(timezone.utc)
     return job
+
+
+def queue_depth(queue: str) -> int | None:
+    """Messages waiting in ``queue`` on the broker (not those a worker holds); None if unknown."""
+    from workers.app import get_app
+
+    try:
+        with get_app().connection_for_write() as conn:
+            return int(conn.default_channel.queue_declare(queue=queue, passive=True).message_count)
+    except Exception:  # noqa: BLE001 - an unreachable broker: the caller does nothing this round
+        return None

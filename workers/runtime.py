@@ -199,8 +199,13 @@ def _finish(job_id: str, settings: Settings, *, state: JobState, result: dict | 
             job.log = (job.log or "") + "\n".join(log) + "\n"
 
 
-def run_job(job_id: str, body: Callable[[JobContext], dict[str, Any]], *, settings: Settings | None = None) -> str:
-    """Run one job to its end state; returns that state's name (or 'skipped')."""
+def run_job(job_id: str, body: Callable[[JobContext], dict[str, Any]], *, settings: Settings | None = None,
+            can_retry: bool = True) -> str:
+    """Run one job to its end state; returns that state's name (or 'skipped').
+
+    A :class:`TransientError` puts the job back in the queue and is raised again for Celery's
+    retry while ``can_retry``; on the last attempt it fails the job like any other error (a job
+    must never be left queued with no message to run it)."""
     settings = settings or get_settings()
     claimed = _claim(job_id, settings)
     if claimed is None:
@@ -230,7 +235,7 @@ def run_job(job_id: str, body: Callable[[JobContext], dict[str, Any]], *, settin
     except Exception as exc:
         from services.errors import TransientError
 
-        if isinstance(exc, TransientError):
+        if isinstance(exc, TransientError) and can_retry:
             # Back to queued so a retry (Celery autoretry) can claim it again.
             with session_scope(settings.database_url) as db:
                 job = db.get(Job, job_id)
@@ -326,6 +331,35 @@ def requeue_stale(settings: Settings | None = None) -> list[str]:
     for jid, kind in stale:
         enqueue(jid, kind)
     return [j for j, _ in stale]
+
+
+def resend_stranded(settings: Settings | None = None) -> list[str]:
+    """Send again the messages of queued jobs that no message will run. Returns their ids.
+
+    A job's message can be lost while its row says queued: a worker killed while it held the
+    message reserved or waiting for a retry's countdown (Redis gives such a message back only
+    after the visibility timeout), a broker restarted without persistence, a crash between a
+    commit and its send. The database is the record: a job queued for longer than the lease
+    (``heartbeat_at`` is when its message was last sent) while its queue on the broker is empty
+    is sent again. A duplicate is harmless (skipped at claim); with a backlog nothing is sent,
+    so the queue never floods.
+    """
+    from workers.dispatch import enqueue, queue_depth
+
+    settings = settings or get_settings()
+    cutoff = _now().timestamp() - settings.job_lease_s
+    sent: list[tuple[str, str]] = []
+    with session_scope(settings.database_url) as db:
+        waiting = db.execute(select(Job).where(Job.state == JobState.queued)).scalars().all()
+        old = [j for j in waiting if (_aware(j.heartbeat_at) or _aware(j.created_at)).timestamp() < cutoff]
+        empty = {q: queue_depth(q) == 0 for q in {j.queue for j in old}}
+        for job in old:
+            if empty[job.queue] and not job.cancel_requested:
+                job.heartbeat_at = _now()
+                sent.append((job.id, job.kind))
+    for jid, kind in sent:
+        enqueue(jid, kind)
+    return [j for j, _ in sent]
 
 
 

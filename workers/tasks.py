@@ -55,7 +55,7 @@ def _register(kind: JobKind):
     body = BODIES[kind.name]
 
     def task(self, job_id: str) -> str:
-        return run_job(job_id, body)
+        return run_job(job_id, body, can_retry=(self.request.retries or 0) < (self.max_retries or 0))
 
     task.__name__ = task.__qualname__ = kind.name
     task.__doc__ = kind.doc

@@ -77,20 +77,24 @@ def serve(args: argparse.Namespace) -> int:
 
 
 def _reaper(interval_s: float) -> None:
-    """Re-queue jobs whose worker died, now and every ``interval_s`` (job-farm style lease),
+    """Re-queue jobs whose worker died and send again queued jobs whose message was lost, now
+    and every ``interval_s`` (job-farm style lease),
     remove this machine's cached inputs of root jobs that have ended (also on idle machines), and
     expire idle uploads (their staging objects, or their ``.part`` files where this machine has
     the API's home; an API process removes its own in any case)."""
     import time
 
     from services.settings import get_settings
-    from workers.runtime import requeue_stale, sweep_caches
+    from workers.runtime import requeue_stale, resend_stranded, sweep_caches
 
     while True:
         try:
             ids = requeue_stale()
             if ids:
                 print(f"microgeo worker: re-queued {len(ids)} job(s) whose worker was lost: {ids}", file=sys.stderr)
+            ids = resend_stranded()
+            if ids:
+                print(f"microgeo worker: sent again {len(ids)} queued job(s) with no message: {ids}", file=sys.stderr)
             sweep_caches(get_settings())
             from api.upload_store import sweep_uploads
 
