@@ -38,7 +38,7 @@ def sigma_for_cutoff(cutoff_um: float, pixel_size_um: float) -> float:
 
 def gauss_kernel(sigma: float) -> np.ndarray:
     """Normalized 1-D Gaussian taps (float64) over ``[-ceil(4 sigma), ceil(4 sigma)]``."""
-    r = max(1, int(math.ceil(4.0 * sigma)))
+    r = max(1, math.ceil(4.0 * sigma))
     x = np.arange(-r, r + 1, dtype=np.float64)
     k = np.exp(-0.5 * (x / sigma) ** 2)
     return k / k.sum()

@@ -383,3 +383,39 @@ def test_quality_report_meso_grid_and_window():
             cutoff_um=480.0,
             eval_window=(100, 100, 128, 128),
         )
+
+
+def test_gaussian_bands_sum_to_the_map():
+    h = np.random.default_rng(3).standard_normal((96, 80))
+    lo, mid, hi = M.gaussian_bands(h)
+    assert np.allclose(lo + mid + hi, h, atol=1e-12)
+    assert lo.std() < mid.std() < hi.std()  # white noise: most power in the high band
+
+
+def test_scan_band_measures_of_the_scan_itself_and_of_a_doubled_exemplar():
+    from services.skin import generate_skin
+
+    rng = np.random.default_rng(4)
+    b = generate_skin((64, 64), region="cheek", pixel_size_um=28.0, seed=5)
+    ex = rng.standard_normal((256, 256))
+    up = M._resample(b.astype(np.float64), 28.0, 7.0, (256, 256))
+    # The output: the scan upsampled plus a high band of twice the exemplar's amplitude.
+    m = M.scan_band_measures(
+        up + 2.0 * M.gaussian_bands(rng.standard_normal((256, 256)))[2],
+        b,
+        ex,
+        out_pixel_size_um=7.0,
+        meso_pixel_size_um=28.0,
+        exemplar_pixel_size_um=7.0,
+    )
+    assert m["low_corr"] > 0.9999 and m["mid_corr"] > 0.99
+    assert 1.9 < m["high_std_ratio"] < 2.15  # plus the scan's own (small) high band
+    # log10 4 = 0.602 in every bin, plus the scan's own band near the high band's edge.
+    assert 0.6 < m["spectrum_distance"] < 0.8
+    assert m["high_cutoff_um"] == pytest.approx(2 * 7.0 / M.ISO_SIGMA_PER_CUTOFF)
+    assert m["goals"] == {
+        "low_corr": True,
+        "mid_corr": True,
+        "high_std_ratio": False,
+        "spectrum_distance": False,
+    }

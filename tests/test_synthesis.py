@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from services import metrics
-from services.skin import generate_skin
 from services import synthesis as an
+from services.skin import generate_skin
 from services.synthesis import pca, pyramid
 
 B_PITCH, EX_PITCH = 60.0, 7.0
@@ -152,7 +152,7 @@ def test_alpha_one_preserves_mesostructure_worse(scan, exemplar, result):
         exemplar, EX_PITCH, b_pitch_um=B_PITCH, params=an.SynthesisParams(alpha=1.0)
     )
     res1 = an.synthesize(scan, B_PITCH, free, backend="numpy")
-    kw = dict(out_pixel_size_um=B_PITCH / 4, meso_pixel_size_um=B_PITCH, cutoff_um=3 * B_PITCH)
+    kw = {"out_pixel_size_um": B_PITCH / 4, "meso_pixel_size_um": B_PITCH, "cutoff_um": 3 * B_PITCH}
     guided = metrics.mesostructure_preservation(result.displacement, scan, **kw)
     unguided = metrics.mesostructure_preservation(res1.displacement, scan, **kw)
     assert unguided["rmse_rel"] > 1.3 * guided["rmse_rel"]
@@ -190,7 +190,7 @@ def test_prepare_exemplar_refuses_a_too_small_exemplar():
 
 
 @pytest.mark.parametrize(
-    "kw", [dict(alpha=1.5), dict(kappa=-1), dict(scale=0.5), dict(cutoff_um=-3)]
+    "kw", [{"alpha": 1.5}, {"kappa": -1}, {"scale": 0.5}, {"cutoff_um": -3}]
 )
 def test_params_are_checked(kw):
     with pytest.raises(ValueError):
@@ -254,7 +254,7 @@ def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
             out_pixel_size_um=res.pitch_um,
             meso_pixel_size_um=p,
             exemplar_pixel_size_um=EX_PITCH,
-            cutoff_um=res.pitch_um * 16,
+            cutoff_um=res.cutoff_um,  # the synthesis' own (chosen from the scan)
         )
         dist[remap] = q["microstructure"]["spectrum_distance"]
         assert q["mesostructure"]["corr"] >= 0.999
@@ -319,7 +319,7 @@ def test_subband_matching_undoes_the_temples_frequency_dependent_wash_out():
             out_pixel_size_um=res.pitch_um,
             meso_pixel_size_um=p,
             exemplar_pixel_size_um=EX_PITCH,
-            cutoff_um=res.pitch_um * 16,
+            cutoff_um=res.cutoff_um,  # the synthesis' own (chosen from the scan)
         )
         dist[match] = q["microstructure"]["spectrum_distance"]
         assert q["mesostructure"]["corr"] >= 0.999

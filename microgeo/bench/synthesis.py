@@ -2,6 +2,12 @@
 
 Sections (each a dict in the result):
 
+- ``fine_scan``: issue 14's case: a 512^2 cheek exemplar at 7 um onto a 512^2 scan at 28 um
+  whose finest band is real skin structure (another procedural cheek at 7 um, Gaussian-
+  downsampled), 4x to 2048^2 at 7 um, alpha 0.5, seed 1 (``--quick``: 128^2 scan). The four
+  measures of ``services.metrics.scan_band_measures`` (low and mid band correlation with the
+  scan, high band std and log-spectrum distance against the exemplar), wall and CPU time per
+  stage, the cut-off, the gains; and mid-band correlation against alpha (0, 0.25, 0.5, 0.75, 1).
 - ``procedural``: a procedural cheek exemplar (services.skin, 7 um/px, 24 x 16 mm) onto a scan
   band made from another procedural patch (60 um/px), 2048^2 output at 15 um/px (``--quick``:
   512^2). Quality (``services.metrics.quality_report`` on the central 1024^2), time,
@@ -42,7 +48,7 @@ from microgeo.bench._face import face_inputs, region_figures
 EBSYNTH_S_PER_2048 = 160.0
 FULL_FACE_GOAL_S = 20 * 60.0
 FULL_FACE_GOAL_GIB = 6.0
-PARTS = ("procedural", "backends", "real-scan", "full-face")
+PARTS = ("fine-scan", "procedural", "backends", "real-scan", "full-face")
 THROUGHPUT_GOAL_MPX_S = 0.3
 
 
@@ -82,8 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--only",
         default=None,
-        help="synthesis bench: comma-separated parts to run (procedural, backends, real-scan, "
-        "full-face); default all",
+        help="synthesis bench: comma-separated parts to run (fine-scan, procedural, backends, "
+        "real-scan, full-face); default all",
     )
 
 
@@ -171,7 +177,7 @@ def _run_one(b, b_pitch, ex, ex_pitch, params, backend="auto"):
     from services.synthesis.analogies import prepare_exemplar, synthesize
 
     t0, c0 = time.perf_counter(), _cpu()
-    pyr = prepare_exemplar(ex, ex_pitch, b_pitch_um=b_pitch, params=params)
+    pyr = prepare_exemplar(ex, ex_pitch, b_pitch_um=b_pitch, params=params, meso_b=b)
     t1 = time.perf_counter()
     res = synthesize(b, b_pitch, pyr, backend=backend)
     t2, c2 = time.perf_counter(), _cpu()
@@ -193,6 +199,86 @@ def _run_one(b, b_pitch, ex, ex_pitch, params, backend="auto"):
             "pitches_um": list(pyr.plan.pitches_um),
         },
     )
+
+
+FINE_EX_PITCH = 7.0
+FINE_B_PITCH = 28.0
+
+
+def fine_scan_inputs(n: int = 512, n_ex: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """Issue 14's inputs: a cheek exemplar (``n_ex``^2 at 7 um, seed 11) and a scan (``n``^2 at
+    28 um): another cheek (seed 12) made at 7 um and brought to 28 um by the synthesis'
+    Gaussian downsampling, so its finest band (down to 2 scan pixels) is skin structure, not
+    noise. Float32, no quantization."""
+    from services.skin import generate_skin
+    from services.synthesis.pyramid import resample
+
+    ex = generate_skin((n_ex, n_ex), region="cheek", pixel_size_um=FINE_EX_PITCH, seed=11)
+    r = int(FINE_B_PITCH / FINE_EX_PITCH)
+    big = generate_skin((r * n + 16,) * 2, region="cheek", pixel_size_um=FINE_EX_PITCH, seed=12)
+    b = resample(big, src_pitch=FINE_EX_PITCH, dst_pitch=FINE_B_PITCH, dst_box=(0, n, 0, n))
+    return ex, np.ascontiguousarray(b, dtype=np.float32)
+
+
+def _fine_one(b, ex, params, backend="auto") -> tuple[dict, object]:
+    from services import metrics
+    from services.synthesis.analogies import synthesize
+
+    t0, c0 = time.perf_counter(), _cpu()
+    res = synthesize(b, FINE_B_PITCH, ex, FINE_EX_PITCH, params=params, backend=backend)
+    t1, c1 = time.perf_counter(), _cpu()
+    m = metrics.scan_band_measures(
+        res.displacement,
+        b,
+        ex,
+        out_pixel_size_um=res.pitch_um,
+        meso_pixel_size_um=FINE_B_PITCH,
+        exemplar_pixel_size_um=FINE_EX_PITCH,
+    )
+    return {
+        **m,
+        "wall_s": t1 - t0,
+        "cpu_s": c1 - c0,
+        "stages_s": dict(res.timings_s),
+        "output_px": list(res.displacement.shape),
+        "cutoff_um": res.cutoff_um,
+        "cutoff": res.cutoff,
+        "band_gain": res.band_gain,
+        "subband_gains": list(res.subband_gains) if res.subband_gains else None,
+        "measures_s": time.perf_counter() - t1,
+    }, res
+
+
+def _fine_scan(quick: bool) -> dict:
+    from services.synthesis.analogies import SynthesisParams
+
+    n = 128 if quick else 512
+    _log(f"fine scan: exemplar 512^2 @ 7 um, scan {n}^2 @ 28 um -> {4 * n}^2 @ 7 um")
+    ex, b = fine_scan_inputs(n)
+    main, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1))
+    _log(
+        "fine scan: low {:.4f} mid {:.3f} high std {:.3f} spectrum {:.3f}, {:.1f} s wall, {:.1f} s CPU".format(
+            main["low_corr"],
+            main["mid_corr"],
+            main["high_std_ratio"],
+            main["spectrum_distance"],
+            main["wall_s"],
+            main["cpu_s"],
+        )
+    )
+    curve = {}
+    for a in (0.0, 0.25, 0.75, 1.0):
+        r, _ = _fine_one(b, ex, SynthesisParams(alpha=a, seed=1))
+        curve[str(a)] = {
+            k: r[k] for k in ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance")
+        }
+    curve["0.5"] = {
+        k: main[k] for k in ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance")
+    }
+    main["alpha_curve"] = {k: curve[k] for k in sorted(curve, key=float)}
+    main["scan_px"] = n
+    main["exemplar_px"] = 512
+    return main
 
 
 def _procedural(quick: bool) -> dict:
@@ -423,6 +509,8 @@ def run(args: argparse.Namespace) -> dict:
             raise ValueError(f"--only: unknown part(s) {unknown}; known: {', '.join(PARTS)}")
         if "full-face" in parts:
             args.full_face = True
+    if "fine-scan" in parts:
+        res["fine_scan"] = _fine_scan(quick)
     if "procedural" in parts:
         res.update(_procedural(quick))
     if "backends" in parts:

@@ -54,7 +54,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
-        "--cutoff-um", type=float, default=None, help="high-pass cut-off (default 8 scan pixels)"
+        "--cutoff-um",
+        type=float,
+        default=None,
+        help="high-pass cut-off in um (default: chosen from the scan's noise floor and "
+        "resolution, at least 3.77 scan pixels; report.json's cutoff)",
     )
     p.add_argument(
         "--levels", type=int, default=None, help="pyramid levels (default from the cut-off)"
@@ -101,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     from services.synthesis.face import synthesize_face, validate_inputs
 
     extra = {}
-    params = dict(cutoff_um=args.cutoff_um, levels=args.levels, pca=not args.no_pca)
+    params = {"cutoff_um": args.cutoff_um, "levels": args.levels, "pca": not args.no_pca}
     # Fail fast, before the bar and before any work (validate_inputs raises InvalidInput).
     validate_inputs(
         args.meso,

@@ -15,6 +15,8 @@ Lengths are micrometres, frequencies cycles per micrometre, slopes micrometres p
   ``relative_parameter_error``.
 - ``report``: ``quality_report`` (all of the above for one synthesized map, JSON-ready),
   ``inscribed_window`` (the largest square inside a mask region), ``GOALS``.
+- ``scanbands``: ``scan_band_measures`` (issue 14: low/mid band correlation with the scan,
+  high band std ratio and log-spectrum distance against the exemplar), ``gaussian_bands``.
 - ``resample``: the measures' own resampling between pitches.
 
 The band filter (``bands``) and the resampler (``resample``) are deliberately the measures'
@@ -50,16 +52,19 @@ from services.metrics.mesostructure import correlation, mesostructure_preservati
 from services.metrics.report import GOALS, inscribed_window, quality_report
 from services.metrics.resample import _resample  # noqa: F401 - the tests call it
 from services.metrics.reuse import source_coverage, verbatim_copies
+from services.metrics.scanbands import SCAN_BAND_GOALS, gaussian_bands, scan_band_measures
 from services.metrics.spectra import radial_power_spectrum, spectrum_distance
 from services.metrics.statistics import band_std_ratio, rms_slope, surface_stats
 
 __all__ = [
     "GOALS",
     "ISO_SIGMA_PER_CUTOFF",
+    "SCAN_BAND_GOALS",
     "angular_error_deg",
     "band_split",
     "band_std_ratio",
     "correlation",
+    "gaussian_bands",
     "height_rmse",
     "highpass",
     "inscribed_window",
@@ -70,6 +75,7 @@ __all__ = [
     "radial_power_spectrum",
     "relative_parameter_error",
     "rms_slope",
+    "scan_band_measures",
     "sigma_for_cutoff",
     "source_coverage",
     "spectrum_distance",

@@ -60,7 +60,8 @@ them all.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -122,7 +123,7 @@ def level_domains(
     for l in range(last, first - 1, -1):
         f = 2 ** (L - 1 - l)
         hl, wl = -(-out_shape[0] // f), -(-out_shape[1] // f)
-        halo = int(math.ceil(halo_scale * 4 * plan.passes[l] * max(plan.windows[l] // 2, 1)))
+        halo = math.ceil(halo_scale * 4 * plan.passes[l] * max(plan.windows[l] // 2, 1))
         y0, y1, x0, x1 = need
         dom = (max(0, y0 - halo), min(hl, y1 + halo), max(0, x0 - halo), min(wl, x1 + halo))
         doms[l] = dom
@@ -162,6 +163,7 @@ def solve_levels(
     halo_scale: float = 1.0,
     gain: float = 1.0,
     guide: GuideMap | None = None,
+    timings: dict | None = None,
 ) -> tuple[np.ndarray, tuple[int, int]]:
     """Synthesize levels ``first..last`` so the source map over ``box_out`` is exact.
 
@@ -173,6 +175,7 @@ def solve_levels(
     halo_scale : scales the halo of every level's domain (1: exact over ``box_out``).
     gain : the guide's gain (``ExemplarPyramid.guide_gain``); the same for every tile.
     guide : the guide's remapping (``ExemplarPyramid.guide_map``), instead of ``gain``.
+    timings : a dict to add ``level<l>_target_s`` and ``level<l>_solve_s`` to (seconds).
 
     Returns
     -------
@@ -196,6 +199,7 @@ def solve_levels(
     done = 0.0
     for i, l in enumerate(range(first, last + 1)):
         dom = doms[i]
+        t0 = time.perf_counter()
         tgt = target_level(
             meso_b,
             pyr.b_pitch_um,
@@ -217,6 +221,7 @@ def solve_levels(
             s0 = init_coords(pyr.levels[0], (dom[0], dom[2]), shape, seed=pyr.params.seed, level=0)
         else:
             s0 = upsample_coords(s, origin, (dom[0], dom[2]), shape, pyr.levels[l])
+        t1 = time.perf_counter()
         solver = make_solver(backend, pyr, l, tgt, s0)
         for p in range(pyr.plan.passes[l]):
             solver.run_pass(p)
@@ -224,6 +229,9 @@ def solve_levels(
             if progress is not None:
                 progress(done / total, f"level {l + 1}/{L} pass {p + 1}/{pyr.plan.passes[l]}")
         s, origin = solver.coords(), (dom[0], dom[2])
+        if timings is not None:
+            timings[f"level{l}_target_s"] = t1 - t0
+            timings[f"level{l}_solve_s"] = time.perf_counter() - t1
     return s, origin
 
 
@@ -247,6 +255,9 @@ class SynthesisResult:
     pitch_um: float
     band_gain: float = 1.0  # the variance-matching gain (the whole band's std ratio)
     subband_gains: tuple[float, ...] | None = None  # per sub-band, when those were applied
+    cutoff_um: float | None = None  # the high-pass cut-off used
+    cutoff: dict | None = None  # how it was chosen (``cutoff.CutoffChoice.as_dict``)
+    timings_s: dict = field(default_factory=dict)  # per stage, seconds
 
 
 def render_band(
@@ -379,6 +390,8 @@ def synthesize(
     b = np.asarray(meso_b, dtype=np.float32)
     if b.ndim != 2 or not np.all(np.isfinite(b)):
         raise ValueError("meso_b must be a finite (H, W) map")
+    tm: dict = {}
+    t = time.perf_counter()
     pyr = (
         exemplar
         if isinstance(exemplar, ExemplarPyramid)
@@ -388,21 +401,36 @@ def synthesize(
             b_pitch_um=b_pitch_um,
             params=params,
             specular_albedo=specular_albedo,
+            meso_b=b,
         )
     )
+    tm["prepare_s"] = time.perf_counter() - t
     out_shape = (
-        int(round(b.shape[0] * pyr.params.scale)),
-        int(round(b.shape[1] * pyr.params.scale)),
+        round(b.shape[0] * pyr.params.scale),
+        round(b.shape[1] * pyr.params.scale),
     )
     box = (0, out_shape[0], 0, out_shape[1])
+    t = time.perf_counter()
     gain, guide = pyr.guide(b) if normalize_guide else (1.0, None)
+    tm["guide_s"] = time.perf_counter() - t
     s, origin = solve_levels(
-        b, pyr, box, out_shape, backend=backend, progress=progress, gain=gain, guide=guide
+        b,
+        pyr,
+        box,
+        out_shape,
+        backend=backend,
+        progress=progress,
+        gain=gain,
+        guide=guide,
+        timings=tm,
     )
+    t = time.perf_counter()
     coords = crop_coords(s, origin, box)
     fin = pyr.levels[-1]
     render = render_band_on(resolve_backend(backend))
     band = render(s, origin, box, fin.ex, sigma=vote_sigma)
+    tm["vote_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     g = band_gain(band, pyr) if match_std else 1.0
     sg = None
     if match_std and pyr.params.band_match == "subbands":
@@ -410,8 +438,20 @@ def synthesize(
         band = apply_subband_gains(band, sg)
     else:
         band *= np.float32(g)
+    tm["gains_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     low = scan_lowpass_up(b, b_pitch_um, pyr.cutoff_um, pyr.out_pitch_um, box)
+    tm["lowpass_s"] = time.perf_counter() - t
     alb = render(s, origin, box, pyr.albedo, sigma=vote_sigma) if pyr.albedo is not None else None
     return SynthesisResult(
-        band, np.ascontiguousarray(coords), low + band, alb, pyr.out_pitch_um, g, sg
+        band,
+        np.ascontiguousarray(coords),
+        low + band,
+        alb,
+        pyr.out_pitch_um,
+        g,
+        sg,
+        pyr.cutoff_um,
+        pyr.cutoff_choice,
+        tm,
     )

@@ -143,7 +143,7 @@ class ClSolver:
         bp = np.ascontiguousarray(lev.ex[s[..., 0], s[..., 1]], np.float32)
         self.b_a = cl.Buffer(self.ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=bp)
         self.b_b = cl.Buffer(self.ctx, mf.READ_WRITE, size=bp.nbytes)
-        vw, dpb, dab = layout(lev)
+        vw, _dpb, dab = layout(lev)
         if not dab:
             fb = np.zeros(16, np.float32)
         elif getattr(target, "fb_padded", None) is not None:  # from project_target
@@ -216,17 +216,17 @@ class ClSolver:
 
 def _defines(lev, jump2: int = 0) -> dict[str, int]:
     vw, dpb, dab = layout(lev)
-    return dict(
-        N=lev.n,
-        R=lev.r,
-        VW=vw,
-        HW=vw // 2,
-        DPB=dpb,
-        DAB=dab,
-        K=max(0, lev.kset.shape[2]),
-        JUMP2=jump2,
-        IDENTITY=int(identity_filters(lev)),
-    )
+    return {
+        "N": lev.n,
+        "R": lev.r,
+        "VW": vw,
+        "HW": vw // 2,
+        "DPB": dpb,
+        "DAB": dab,
+        "K": max(0, lev.kset.shape[2]),
+        "JUMP2": jump2,
+        "IDENTITY": int(identity_filters(lev)),
+    }
 
 
 def project_target(lev, big: np.ndarray) -> np.ndarray:
@@ -238,7 +238,7 @@ def project_target(lev, big: np.ndarray) -> np.ndarray:
     import pyopencl as cl
 
     ctx, queue, _ = get_context()
-    vw, dpb, dab = layout(lev)
+    vw, _dpb, dab = layout(lev)
     r = lev.r
     h, w = big.shape[0] - 2 * r, big.shape[1] - 2 * r
     filt = _pad_blocks(lev.basis_a.filters.reshape(lev.n * lev.n, -1), dab, vw)
@@ -279,7 +279,7 @@ def render_band(
     out = np.empty((h, w) if nch == 1 else (h, w, nch), np.float32)
     ob = cl.Buffer(ctx, mf.WRITE_ONLY, size=out.nbytes)
     knl = kernel(
-        "analogies", "vote", dict(N=1, R=0, VW=8, HW=4, DPB=1, DAB=0, K=0, JUMP2=0, IDENTITY=0)
+        "analogies", "vote", {"N": 1, "R": 0, "VW": 8, "HW": 4, "DPB": 1, "DAB": 0, "K": 0, "JUMP2": 0, "IDENTITY": 0}
     )
     gs = (-(-w // 16) * 16, -(-h // 4) * 4)
     knl(

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,7 @@ from services.bands import gaussian_lowpass, sigma_for_cutoff
 from services.files import atomic_savez
 from services.resampling import resample
 from services.synthesis import pca as _pca
+from services.synthesis.cutoff import CutoffChoice, choose_cutoff
 from services.synthesis.guide import (
     GuideMap,
     _increasing,
@@ -92,6 +93,7 @@ class ExemplarPyramid:
     band_full: np.ndarray | None = field(default=None, repr=False)  # A' at the output pitch
     a_quantiles: np.ndarray | None = field(default=None, repr=False)  # A's, GUIDE_QUANTILES
     a_psd: np.ndarray | None = field(default=None, repr=False)  # A's radial PSD, guide_edges
+    cutoff_choice: dict | None = None  # cutoff.CutoffChoice.as_dict(), None: the former rule
 
     def guide_map(self, meso_b: np.ndarray, mask: np.ndarray | None = None) -> GuideMap:
         """The guide remapping of ``SynthesisParams.guide_remap = "spectrum"`` for the scan
@@ -161,6 +163,8 @@ def prepare_exemplar(
     b_pitch_um: float,
     params: SynthesisParams,
     specular_albedo: np.ndarray | None = None,
+    meso_b: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
 ) -> ExemplarPyramid:
     """Resample an exemplar to every level's pitch and compute its features.
 
@@ -172,6 +176,10 @@ def prepare_exemplar(
         resolution A is blurred to, and the default cut-off.
     specular_albedo : optional map borrowed through the source map (same shape as
         ``displacement``, (H, W) or (H, W, C)).
+    meso_b, mask : the scan (and its region labels): with ``params.cutoff_um = None`` the
+        cut-off is chosen from it (``cutoff.choose_cutoff``: its noise floor and resolution;
+        ``ExemplarPyramid.cutoff_choice``). Without it, the former rule ``max(4 scan px,
+        480 um)`` (``SynthesisParams.cutoff_for``).
 
     Notes
     -----
@@ -186,6 +194,12 @@ def prepare_exemplar(
     if not (pitch_um > 0 and b_pitch_um > 0):
         raise ValueError(f"pitches must be positive, got {pitch_um}, {b_pitch_um}")
     a1 = a1.astype(np.float32, copy=False)
+    choice = None
+    if params.cutoff_um is None and meso_b is not None:
+        choice = choose_cutoff(meso_b, b_pitch_um, mask=mask)
+        params = replace(params, cutoff_um=choice.cutoff_um)
+    elif params.cutoff_um is not None:
+        choice = CutoffChoice(params.cutoff_um, "override")
     plan = params.plan(b_pitch_um)
     cutoff = params.cutoff_for(b_pitch_um)
     hp = a1 - gaussian_lowpass(a1, sigma_for_cutoff(cutoff, pitch_um))
@@ -274,6 +288,7 @@ def prepare_exemplar(
         fin.ex,
         a_q,
         a_psd,
+        choice.as_dict() if choice is not None else None,
     )
 
 
@@ -304,6 +319,7 @@ def save_pyramid(pyr: ExemplarPyramid, path: str | os.PathLike) -> Path:
         "cutoff_um": pyr.cutoff_um,
         "hp_std": pyr.hp_std,
         "a_std": pyr.a_std,
+        "cutoff_choice": pyr.cutoff_choice,
         "plan": dataclasses.asdict(pyr.plan),
         "params": dataclasses.asdict(pyr.params),
         "levels": [
@@ -364,4 +380,5 @@ def load_pyramid(path: str | os.PathLike) -> ExemplarPyramid:
         levels[-1].ex,
         a_q,
         a_psd,
+        meta.get("cutoff_choice"),
     )

@@ -41,10 +41,10 @@ def pass_config(
     L = pyr.plan.n_levels
     he, we = lev.shape
     if level == 0:
-        j0 = 1 << max(0, int(math.floor(math.log2(max(1, max(domain_shape) // 4)))))
+        j0 = 1 << max(0, math.floor(math.log2(max(1, max(domain_shape) // 4))))
         jump = max(1, j0 >> pass_)
         rs_radius = max(he, we)
-        rs_samples = max(1, int(math.ceil(math.log2(max(he, we)))))
+        rs_samples = max(1, math.ceil(math.log2(max(he, we))))
     else:
         jump = 1
         rs_samples = prm.random_samples

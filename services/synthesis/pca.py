@@ -176,7 +176,7 @@ def k_coherence(
     -------
     (H, W, k, 2) int32 (row, col); pixels outside the valid area copy their nearest valid one.
     """
-    h, w, d = features.shape
+    h, w, _d = features.shape
     ys = np.arange(radius, h - radius)
     xs = np.arange(radius, w - radius)
     step = 1

@@ -98,7 +98,7 @@ def plan_levels(
             f"windows must be odd, >= 3 and growing, got {window_coarsest}, {window_finest}"
         )
     if levels is None:
-        levels = 1 + int(round(math.log2(max(cutoff_um / (4.0 * out_pitch_um), 1.0))))
+        levels = 1 + round(math.log2(max(cutoff_um / (4.0 * out_pitch_um), 1.0)))
         levels = min(max(levels, 2), 7)
     if levels < 1:
         raise ValueError(f"levels must be >= 1, got {levels}")
@@ -108,7 +108,7 @@ def plan_levels(
     else:
         half_steps = (window_finest - window_coarsest) // 2
         windows = tuple(
-            window_coarsest + 2 * int(round(half_steps * l / (levels - 1))) for l in range(levels)
+            window_coarsest + 2 * round(half_steps * l / (levels - 1)) for l in range(levels)
         )
     dims = tuple(min(pca_dims, w * w) if pca_dims else w for w in windows)
     pc, pm, pf = passes

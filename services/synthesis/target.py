@@ -39,7 +39,7 @@ class TargetLevel:
 def b_margin(b_pitch_um: float, cutoff_um: float) -> int:
     """Scan pixels a crop needs around its use so its low-pass equals the whole scan's."""
     # The cut-off's filter and the guide's remapping filter (GUIDE_SIGMAS_PX) after it.
-    return int(math.ceil(4.0 * sigma_for_cutoff(cutoff_um, b_pitch_um))) + 1 + GUIDE_MARGIN_PX
+    return math.ceil(4.0 * sigma_for_cutoff(cutoff_um, b_pitch_um)) + 1 + GUIDE_MARGIN_PX
 
 
 def b_crop_box(

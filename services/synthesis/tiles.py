@@ -608,4 +608,4 @@ def halo_px(pyr: ExemplarPyramid, tile_levels: int = 1) -> int:
     total = 0
     for l in range(L - tile_levels, L):
         total += 4 * plan.passes[l] * max(plan.windows[l] // 2, 1) * 2 ** (L - 1 - l)
-    return int(math.ceil(total))
+    return math.ceil(total)

@@ -47,22 +47,22 @@ class Composer:
         self.albedo_channels = 1
         self.ex_pitch = {name: e["pitch_um"] for name, e in plan["exemplars"].items()}
         self.sigma = sigma_for_cutoff(self.cut, self.pb)
-        self.preview_factor = max(1, int(math.ceil(max(plan["out_shape"]) / 2048)))
+        self.preview_factor = max(1, math.ceil(max(plan["out_shape"]) / 2048))
         self.gains = {c["index"]: 1.0 for c in self.comps}
 
     def scan_bands(self, box):
-        y0, y1, x0, x1 = box
+        _y0, _y1, _x0, _x1 = box
         bshape = self.meso.shape
         cb = b_crop_box(box, self.po, self.pb, bshape, self.cut, extra=2)
         crop = np.asarray(self.meso[cb[0] : cb[1], cb[2] : cb[3]], dtype=np.float32)
         low = gaussian_lowpass(crop, self.sigma)
-        kw = dict(
-            src_pitch=self.pb,
-            dst_pitch=self.po,
-            dst_box=box,
-            src_origin=(cb[0], cb[2]),
-            src_shape=bshape,
-        )
+        kw = {
+            "src_pitch": self.pb,
+            "dst_pitch": self.po,
+            "dst_box": box,
+            "src_origin": (cb[0], cb[2]),
+            "src_shape": bshape,
+        }
         return resample(low, **kw), resample(crop, **kw)
 
     def outside_spec(self, box):
@@ -72,13 +72,13 @@ class Composer:
         bshape = self.meso.shape
         cb = b_crop_box(box, self.po, self.pb, bshape, self.cut, extra=2)
         chans = self.spec[cb[0] : cb[1], cb[2] : cb[3]]
-        kw = dict(
-            src_pitch=self.pb,
-            dst_pitch=self.po,
-            dst_box=box,
-            src_origin=(cb[0], cb[2]),
-            src_shape=bshape,
-        )
+        kw = {
+            "src_pitch": self.pb,
+            "dst_pitch": self.po,
+            "dst_box": box,
+            "src_origin": (cb[0], cb[2]),
+            "src_shape": bshape,
+        }
         if chans.ndim == 2:
             return resample(np.asarray(chans), **kw)
         return np.mean(

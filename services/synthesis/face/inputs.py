@@ -111,7 +111,7 @@ class FaceInputs:
     @property
     def out_shape(self) -> tuple[int, int]:
         s = self.params.scale
-        return int(round(self.meso.shape[0] * s)), int(round(self.meso.shape[1] * s))
+        return round(self.meso.shape[0] * s), round(self.meso.shape[1] * s)
 
     @property
     def out_pitch_um(self) -> float:
@@ -154,9 +154,10 @@ def _load_mask(mask):
         arr = read_mask_png(p)
     else:
         arr = np.asarray(mask)
-        if arr.dtype.kind == "f":
-            if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
-                raise InvalidInput("the region mask must hold integer labels")
+        if arr.dtype.kind == "f" and (
+            not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr))
+        ):
+            raise InvalidInput("the region mask must hold integer labels")
         arr = arr.astype(np.int64)
     if arr.ndim != 2:
         raise InvalidInput(f"the region mask must be a 2-D label image, got shape {arr.shape}")
@@ -204,7 +205,7 @@ def validate_inputs(
         raise InvalidInput(
             f"mask is {m.shape[1]}x{m.shape[0]} but the scan is {arr.shape[1]}x{arr.shape[0]}"
         )
-    labels = set(int(v) for v in np.unique(m)) - {0}
+    labels = {int(v) for v in np.unique(m)} - {0}
     unknown = sorted(v for v in labels if v not in LABEL_REGIONS)
     if unknown:
         raise InvalidInput(f"mask has unknown labels {unknown} (expected 0..6, SPEC section 3)")

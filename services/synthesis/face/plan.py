@@ -27,6 +27,7 @@ from services.regions import LABEL_REGIONS
 from services.synthesis import tiles as _tiles
 from services.synthesis.analogies import resolve_backend
 from services.synthesis.bandmatch import exemplar_subband_std
+from services.synthesis.cutoff import CutoffChoice, choose_cutoff
 from services.synthesis.exemplar import prepare_exemplar, save_pyramid
 from services.synthesis.face.inputs import FaceInputs
 
@@ -35,7 +36,7 @@ __all__ = ["item_path", "load_plan", "plan_face", "write_json", "write_plan"]
 
 def _components(mask: np.ndarray, labels: dict[int, str], feather_px: float) -> list[dict]:
     comps = []
-    margin = int(math.ceil(feather_px / 2)) + 3
+    margin = math.ceil(feather_px / 2) + 3
     h, w = mask.shape
     for lab in sorted(labels):
         sel = (mask == lab).astype(np.uint8)
@@ -87,6 +88,13 @@ def plan_face(
     prm = inputs.params
     scale = prm.scale
     pb = inputs.meso_pitch_um
+    if prm.cutoff_um is None:  # chosen from the scan over its regions (issue 14)
+        choice = choose_cutoff(
+            inputs.meso, pb, mask=np.isin(inputs.mask, list(inputs.labels)) * inputs.mask
+        )
+        prm = dataclasses.replace(prm, cutoff_um=choice.cutoff_um)
+    else:
+        choice = CutoffChoice(prm.cutoff_um, "override")
     feather_px = (feather_um if feather_um is not None else 4.0 * pb) / pb
     t0 = time.perf_counter()
     np.save(work / "meso.npy", inputs.meso)
@@ -97,9 +105,9 @@ def plan_face(
         c["index"] = i
         c["out_box"] = (
             int(y0 * scale),
-            min(out_shape[0], int(math.ceil(y1 * scale))),
+            min(out_shape[0], math.ceil(y1 * scale)),
             int(x0 * scale),
-            min(out_shape[1], int(math.ceil(x1 * scale))),
+            min(out_shape[1], math.ceil(x1 * scale)),
         )
         np.save(work / f"weight_{i}.npy", c.pop("weight"))
     if inputs.specular_albedo is not None:
@@ -173,6 +181,7 @@ def plan_face(
         "meso_sha256": sha256_file(inputs.meso_source) if inputs.meso_source else None,
         "params": dataclasses.asdict(prm),
         "cutoff_um": prm.cutoff_for(pb),
+        "cutoff": choice.as_dict(),
         "tile": tile,
         "overlap": overlap,
         "tile_levels": tile_levels,

@@ -38,6 +38,9 @@ def face_report(plan: dict) -> dict[str, Any]:
         "meso_pixel_size_um": plan["meso_pitch_um"],
         "params": plan["params"],
         "cutoff_um": plan["cutoff_um"],
+        # How the cut-off was chosen (``cutoff.CutoffChoice``): the scan's noise floor and
+        # resolution, or "override" (``--cutoff-um``).
+        "cutoff": plan.get("cutoff"),
         "backend": plan["backend"],
         "device": device_words(plan["backend"]),
         "exemplars": plan["exemplars"],
@@ -87,7 +90,7 @@ def region_reports(work: Path, plan: dict, out: Path, max_side: int = 1024) -> d
         by_region.setdefault(c["region"], []).append(c)
     for region, comps in by_region.items():
         c = max(comps, key=lambda c: c["area_px"])
-        y0, y1, x0, x1 = c["b_box"]
+        y0, _y1, x0, _x1 = c["b_box"]
         wgt = np.load(work / f"weight_{c['index']}.npy")
         try:
             r, cc, hh, ww = metrics.inscribed_window(wgt >= 0.999)
@@ -102,7 +105,7 @@ def region_reports(work: Path, plan: dict, out: Path, max_side: int = 1024) -> d
         by0, bx0 = y0 + r, x0 + cc
         # The measures low-pass the scan window they are given: give them a margin of the
         # filter's support so that the band they compare is the one the synthesis used.
-        m = int(math.ceil(4 * sigma_for_cutoff(plan["cutoff_um"], pb))) + 2
+        m = math.ceil(4 * sigma_for_cutoff(plan["cutoff_um"], pb)) + 2
         ya, xa = max(0, by0 - m), max(0, bx0 - m)
         yb = min(meso.shape[0], by0 + side_b + m)
         xb = min(meso.shape[1], bx0 + side_b + m)
