@@ -9,8 +9,12 @@ COPY api ./api
 COPY workers ./workers
 COPY services ./services
 COPY capture_agent ./capture_agent
-RUN pip install --no-cache-dir .
+RUN pip install --no-cache-dir . \
+    && useradd --system --uid 10001 --home-dir /data --shell /usr/sbin/nologin microgeo \
+    && mkdir -p /data && chown microgeo:microgeo /data
 ENV MICROGEO_HOME=/data
 VOLUME /data
+# Not root: the API and the workers need nothing but their home (the volume).
+USER microgeo
 EXPOSE 8000
 CMD ["microgeo", "serve", "--host", "0.0.0.0", "--port", "8000"]

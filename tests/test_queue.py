@@ -50,6 +50,14 @@ def test_probe_job_runs_to_success_with_progress(workspace, worker, tmp_path):
     assert job.result["steps"] == 3
     assert "step 3/3" in job.message or job.message == "succeeded"
     assert marker.read_text().count(jid) == 1
+    # The log gives each stage its time (``step 1/3`` .. ``step 3/3`` are one stage: three
+    # pauses of 0.05 s), then the whole run's.
+    import re
+
+    stage = re.search(r"^\d\d:\d\d:\d\d step 3/3: (\d+\.\d+) s$", job.log, re.M)
+    total = re.search(r"^\d\d:\d\d:\d\d done in (\d+\.\d+) s \(attempt 1\)$", job.log, re.M)
+    assert stage and total, job.log
+    assert 0.15 <= float(stage.group(1)) <= float(total.group(1)), job.log
 
 
 def test_killed_worker_child_reruns_job_exactly_once(workspace, worker, tmp_path):

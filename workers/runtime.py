@@ -17,6 +17,7 @@ returns the job's result dict. The runtime
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import socket
 import threading
@@ -39,6 +40,7 @@ from services.storage import open_store
 HEARTBEAT_S = 5.0
 CHILDREN = "children"  # Job.worker of a job that waits on its child jobs
 _PROGRESS_MIN_INTERVAL_S = 0.5
+_DIGITS = re.compile(r"\d+(?:\.\d+)?")
 
 
 def worker_identity() -> str:
@@ -99,6 +101,9 @@ class JobContext:
     _log: list[str] = field(default_factory=list)
     follow_ups: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
     deferred: bool = False
+    _stage_key: str | None = None
+    _stage_last: str = ""
+    _stage_t0: float = 0.0
 
     @property
     def db_url(self) -> str:
@@ -113,8 +118,14 @@ class JobContext:
         self._log.append(f"{stamp} {line}")
 
     def progress(self, fraction: float, message: str = "", *, force: bool = False) -> None:
-        """Record progress (0..1) and stop here if the job was cancelled."""
+        """Record progress (0..1) and stop here if the job was cancelled.
+
+        Each new stage (a message that differs from the last one other than in its numbers:
+        ``tile 3/9`` and ``tile 4/9`` are one stage) ends the previous stage with a log line
+        that gives its time, so every job's log shows where its time went."""
         now = time.monotonic()
+        if message:
+            self._stage_change(message, now)
         if not force and now - self._last < _PROGRESS_MIN_INTERVAL_S and fraction < 1.0:
             return
         self._last = now
@@ -131,6 +142,21 @@ class JobContext:
             if self._log:
                 job.log = (job.log or "") + "\n".join(self._log) + "\n"
                 self._log.clear()
+
+    def _stage_change(self, message: str, now: float) -> None:
+        key = _DIGITS.sub("#", message)
+        if key == self._stage_key:
+            self._stage_last = message
+            return
+        self.end_stage(now)
+        self._stage_key, self._stage_last, self._stage_t0 = key, message, now
+
+    def end_stage(self, now: float | None = None) -> None:
+        """Log the running stage's time (called at each new stage and when the body ends)."""
+        if self._stage_key is not None:
+            now = time.monotonic() if now is None else now
+            self.log(f"{self._stage_last}: {now - self._stage_t0:.2f} s")
+            self._stage_key = None
 
     def defer_to_children(self) -> None:
         """Leave this job running when the body returns: its child jobs will finish it."""
@@ -221,6 +247,8 @@ def run_job(job_id: str, body: Callable[[JobContext], dict[str, Any]], *, settin
     state = JobState.failed
     try:
         result = body(ctx) or {}
+        ctx.end_stage()
+        ctx.log(f"{'planned' if ctx.deferred else 'done'} in {time.perf_counter() - t0:.2f} s (attempt {attempt})")
         if ctx.deferred:
             _wait_for_children(job_id, settings, result, ctx._log, time.perf_counter() - t0)
             return "waiting"
