@@ -158,7 +158,7 @@ def test_synthesis_across_three_machines_with_a_kill_and_a_retry(tmp_path):
             if t.result["machine"] != "w1":
                 assert "plan found" not in (t.log or "")
         for t in tiles:  # every tile's log times its stages and its run
-            assert re.search(r"^\d\d:\d\d:\d\d done in \d+\.\d+ s \(attempt \d\)$", t.log or "", re.M), t.log
+            assert re.search(r"^\d\d:\d\d:\d\d done in \d+\.\d+ s \(attempt \d\)$", t.log or "", re.MULTILINE), t.log
         fetched = {m: [t.result["fetch_s"] for t in tiles if t.result["machine"] == m] for m in machines}
         assert all(max(fetched[m]) > 0 for m in machines - {"w1"}), fetched  # its first tile fetched
         assert all(v == 0 for v in fetched["w1"]), fetched  # the planner had every file

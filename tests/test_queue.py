@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from datetime import UTC
 
 import pytest
 
@@ -54,8 +55,8 @@ def test_probe_job_runs_to_success_with_progress(workspace, worker, tmp_path):
     # pauses of 0.05 s), then the whole run's.
     import re
 
-    stage = re.search(r"^\d\d:\d\d:\d\d step 3/3: (\d+\.\d+) s$", job.log, re.M)
-    total = re.search(r"^\d\d:\d\d:\d\d done in (\d+\.\d+) s \(attempt 1\)$", job.log, re.M)
+    stage = re.search(r"^\d\d:\d\d:\d\d step 3/3: (\d+\.\d+) s$", job.log, re.MULTILINE)
+    total = re.search(r"^\d\d:\d\d:\d\d done in (\d+\.\d+) s \(attempt 1\)$", job.log, re.MULTILINE)
     assert stage and total, job.log
     assert 0.15 <= float(stage.group(1)) <= float(total.group(1)), job.log
 
@@ -155,7 +156,7 @@ def test_queued_jobs_whose_message_was_lost_are_sent_again_once(workspace, tmp_p
     commit and the send, a worker killed holding it reserved, a broker restarted empty) is sent
     again by the reaper once its lease has passed and its queue is empty; never while the queue
     holds messages, so a backlog is not doubled. Each such job then runs exactly once."""
-    from datetime import datetime, timedelta, timezone
+    from datetime import datetime, timedelta
 
     from workers.dispatch import queue_depth
     from workers.runtime import resend_stranded
@@ -165,7 +166,7 @@ def test_queued_jobs_whose_message_was_lost_are_sent_again_once(workspace, tmp_p
     with session_scope(workspace.database_url) as db:
         for _ in range(2):
             job = create_job(db, kind="probe", params={"marker_file": str(marker)})
-            job.heartbeat_at = datetime.now(timezone.utc) - timedelta(seconds=workspace.job_lease_s + 5)
+            job.heartbeat_at = datetime.now(UTC) - timedelta(seconds=workspace.job_lease_s + 5)
             lost.append(job.id)
         fresh = create_job(db, kind="probe", params={"marker_file": str(marker)}).id  # sent just now
     enqueue(fresh, "probe")
@@ -173,7 +174,7 @@ def test_queued_jobs_whose_message_was_lost_are_sent_again_once(workspace, tmp_p
     assert (queue_depth("measure"), queue_depth("synthesis"), queue_depth("render")) == (1, 0, 0)
     assert resend_stranded(workspace) == []  # a queue with a backlog: nothing is sent
     with session_scope(workspace.database_url) as db:
-        db.get(Job, fresh).heartbeat_at = datetime.now(timezone.utc) - timedelta(seconds=1)
+        db.get(Job, fresh).heartbeat_at = datetime.now(UTC) - timedelta(seconds=1)
 
     w = WorkerProcess(workspace, concurrency=1)
     try:

@@ -3,16 +3,11 @@
 from __future__ import annotations
 
 import hashlib
-import subprocess
-import sys
-import time
 
-import httpx
 import pytest
 
 from services.errors import NotFound
 from services.storage import LocalStore, S3Store, open_store
-from tests.conftest import free_port
 
 
 def _exercise(store, tmp_path):
@@ -86,26 +81,6 @@ def test_local_store_staged_objects(tmp_path):
 def test_open_store_refuses_unknown_scheme():
     with pytest.raises(ValueError, match="unsupported scheme"):
         open_store("ftp://x/y")
-
-
-@pytest.fixture
-def s3_endpoint(tmp_path, monkeypatch):
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(200):
-        try:
-            httpx.get(url, timeout=0.5)
-            break
-        except httpx.HTTPError:
-            time.sleep(0.05)
-    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
-    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
-    monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
-    yield url
-    proc.terminate()
-    proc.wait(10)
 
 
 def test_s3_store_over_http(tmp_path, s3_endpoint):

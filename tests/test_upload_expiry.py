@@ -4,7 +4,6 @@ removed (by the API process at its start and periodically, and by the workers' r
 from __future__ import annotations
 
 from datetime import UTC, datetime, timedelta
-from typing import ClassVar
 
 import pytest
 
@@ -118,27 +117,33 @@ def test_the_api_sweeps_at_its_start(api_app, client, tokens, session, frames, w
     assert not (workspace.home / "uploads" / f"{uid}.part").exists() and not leftover.exists()
 
 
-def test_staged_uploads_expire_their_staging_objects(workspace, tokens, monkeypatch):
-    """With an S3-like store the staging objects ``uploads/<id>/`` are deleted."""
+def test_staged_uploads_expire_their_staging_objects(workspace, tokens, s3_endpoint, tmp_path):
+    """With an S3 store (moto over HTTP) an expired upload's staging objects ``uploads/<id>/``
+    are deleted, and only those: a live upload's chunks stay."""
+    import boto3
+
     from api import upload_store
     from services.db.models import ApiToken, Upload, UploadState
     from services.db.session import session_scope
+    from services.storage import open_store
 
-    class FakeStore:
-        deleted: ClassVar[list[str]] = []
-
-        def delete_prefix(self, prefix):
-            self.deleted.append(prefix)
-            return 1
-
-    monkeypatch.setattr(upload_store, "staged", lambda store: True)
+    boto3.client("s3", endpoint_url=s3_endpoint).create_bucket(Bucket="microgeo")
+    store = open_store("s3://microgeo/staging-test", s3_endpoint_url=s3_endpoint)
     with session_scope(workspace.database_url) as db:
         owner = db.query(ApiToken).filter(ApiToken.name == "test-capture").one()
-        up = Upload(owner_token_id=owner.id, file="f.exr", length=10, offset=5, state=UploadState.in_progress,
-                    updated_at=datetime.now(UTC) - timedelta(days=2))
-        db.add(up)
+        idle = Upload(owner_token_id=owner.id, file="f.exr", length=10, offset=5, state=UploadState.in_progress,
+                      updated_at=datetime.now(UTC) - timedelta(days=2))
+        live = Upload(owner_token_id=owner.id, file="g.exr", length=10, offset=5, state=UploadState.in_progress,
+                      updated_at=datetime.now(UTC))
+        db.add_all([idle, live])
         db.flush()
-        uid = up.id
-    store = FakeStore()
+        uid, keep = idle.id, live.id
+    chunk = tmp_path / "chunk"
+    chunk.write_bytes(b"12345")
+    for u in (uid, keep):
+        store.put_staged(f"{upload_store.staging_prefix(u)}0", chunk)
+    assert len(store.list_staged(upload_store.staging_prefix(uid))) == 1
     assert upload_store.sweep_uploads(workspace, store) == [uid]
-    assert store.deleted == [f"uploads/{uid}/"] and _row(workspace, uid)[0] == "failed"
+    assert store.list_staged(upload_store.staging_prefix(uid)) == []
+    assert [k for k, _ in store.list_staged(upload_store.staging_prefix(keep))] == [f"uploads/{keep}/0"]
+    assert _row(workspace, uid)[0] == "failed" and _row(workspace, keep)[0] == "in_progress"
