@@ -126,6 +126,12 @@ class Session:
             self._cache[frame.file] = _read_frame(self, frame)
         return self._cache[frame.file]
 
+    def release(self, keep: set[str] | frozenset[str] = frozenset()) -> None:
+        """Drop the cached pixels of every frame not in ``keep`` (file names); a later
+        :meth:`pixels` reads the frame again."""
+        for name in [k for k in self._cache if k not in keep]:
+            del self._cache[name]
+
     def camera_matrix(self) -> np.ndarray | None:
         """The pinhole K ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (pixels), or None."""
         if self.intrinsics is None:
@@ -339,10 +345,11 @@ def _parse_intrinsics(value: Any) -> dict[str, float] | None:
 
 
 def _read_frame(sess: Session, frame: Frame) -> np.ndarray:
-    try:
-        img = read_image(frame.path, finite=True)
+    try:  # a frame of more pixels than the camera's is refused from its header, undecoded
+        img = read_image(frame.path, finite=True, max_pixels=sess.width * sess.height)
     except ImageFileError as exc:
-        raise _fail(f"frame {frame.file}", exc.problem) from None
+        camera = f" (the manifest's camera is {sess.width}x{sess.height})" if "above the limit" in exc.problem else ""
+        raise _fail(f"frame {frame.file}", exc.problem + camera) from None
     px = img.pixels if img.pixels.ndim == 3 else img.pixels[:, :, None]
     if px.shape[:2] != (sess.height, sess.width):
         raise _fail(

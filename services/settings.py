@@ -50,6 +50,9 @@ class Settings(BaseSettings):
     max_manifest_bytes: int = 1 << 20
     max_frames: int = 512
     max_upload_bytes: int = 2 << 30
+    # The bytes one token may have in flight: the sum of (Upload-Length - offset) over its
+    # unfinished uploads (a full-size 16-frame session of half RGB EXRs is about 0.5 GB).
+    max_upload_bytes_in_flight: int = Field(default=8 << 30, ge=0)
     max_chunk_bytes: int = 64 << 20
     # The body of POST /v1/scans (multipart: displacement, mask, specular albedo): an 8192^2
     # float displacement is 256 MiB uncompressed, a 3-channel half albedo 384 MiB.

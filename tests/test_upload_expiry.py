@@ -147,3 +147,30 @@ def test_staged_uploads_expire_their_staging_objects(workspace, tokens, s3_endpo
     assert store.list_staged(upload_store.staging_prefix(uid)) == []
     assert [k for k, _ in store.list_staged(upload_store.staging_prefix(keep))] == [f"uploads/{keep}/0"]
     assert _row(workspace, uid)[0] == "failed" and _row(workspace, keep)[0] == "in_progress"
+
+
+def test_a_token_has_a_quota_of_bytes_in_flight(client, tokens, session, frames, workspace):
+    """The bytes still to come over a token's unfinished uploads are capped: a new upload past
+    the quota is refused (413, naming the setting) and writes nothing; bytes received or an
+    upload replaced free their share."""
+    from services.db.models import Upload
+    from services.db.session import session_scope
+
+    cap = tokens["capture"]
+    f3, f2 = frames["frame_03.exr"], frames["frame_02.exr"]
+    workspace.max_upload_bytes_in_flight = len(f3) + len(f2) - 1
+    first = _create(client, cap, session["id"], "frame_03.exr", len(f3))
+    with session_scope(workspace.database_url) as db:
+        rows = db.query(Upload).count()
+    r = client.post("/v1/uploads", headers=bearer(cap, **TUS, **{
+        "Upload-Length": str(len(f2)),
+        "Upload-Metadata": tus_metadata(session_id=session["id"], filename="frame_02.exr")}))
+    assert_problem(r, 413, contains="max_upload_bytes_in_flight")
+    with session_scope(workspace.database_url) as db:
+        assert db.query(Upload).count() == rows  # nothing written
+    # A new upload of the same frame replaces the old one: the old one's bytes do not count.
+    again = _create(client, cap, session["id"], "frame_03.exr", len(f3))
+    assert _row(workspace, first.rsplit("/", 1)[1])[0] == "failed"
+    assert _patch(client, cap, again, 0, f3[:1000]).status_code == 204  # 1000 bytes in: room for f2
+    second = _create(client, cap, session["id"], "frame_02.exr", len(f2))
+    assert _row(workspace, second.rsplit("/", 1)[1])[0] == "in_progress"

@@ -23,7 +23,7 @@ import re
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Request, Response
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from api.deps import DB, CaptureToken, IdPath, SettingsDep, Store, UploadForToken
 from api.problems import Problem, problems
@@ -51,7 +51,7 @@ from api.upload_store import (
     replace_active_uploads,
     staged,
 )
-from services.db.models import CaptureSession, Frame, Role, SessionState, Upload, UploadState
+from services.db.models import ApiToken, CaptureSession, Frame, Role, SessionState, Upload, UploadState
 from services.manifest import check_file_name
 
 router = APIRouter(prefix="/uploads", tags=["uploads"], route_class=StrictJsonRoute)
@@ -108,7 +108,7 @@ def tus_options(settings: SettingsDep, token: CaptureToken) -> Response:
             descriptions={
                 400: "malformed Upload-Metadata or a file name that is not a plain name",
                 409: "the session is committed, the frame is already uploaded, or its sha256 differs",
-                413: "Upload-Length above max_upload_bytes (Tus-Max-Size)",
+                413: "Upload-Length above max_upload_bytes (Tus-Max-Size), or above the token's max_upload_bytes_in_flight",
             },
         ),
     },
@@ -180,6 +180,22 @@ def create_upload(
             f"an empty file is not frame {filename!r} (the manifest's sha256 is {frame.sha256})",
             sha256=_EMPTY_SHA256,
             expected=frame.sha256,
+        )
+    # A quota of bytes in flight per token, counted without the uploads this one replaces.
+    db.execute(select(ApiToken.id).where(ApiToken.id == token.id).with_for_update())  # serialize per token
+    in_flight = db.scalar(
+        select(func.coalesce(func.sum(Upload.length - Upload.offset), 0)).where(
+            Upload.owner_token_id == token.id,
+            Upload.state == UploadState.in_progress,
+            ~((Upload.session_id == session.id) & (Upload.file == filename)),
+        )
+    )
+    if int(in_flight) + upload_length > settings.max_upload_bytes_in_flight:
+        raise Problem(
+            413,
+            f"this token's unfinished uploads hold {int(in_flight)} bytes still to come; "
+            f"{upload_length} more is above max_upload_bytes_in_flight "
+            f"({settings.max_upload_bytes_in_flight}): finish or delete some uploads first",
         )
     # One active upload per frame: a new one ends the old ones (their bytes removed).
     replace_active_uploads(db, settings, store, session.id, filename)
