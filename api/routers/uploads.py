@@ -51,7 +51,15 @@ from api.upload_store import (
     replace_active_uploads,
     staged,
 )
-from services.db.models import ApiToken, CaptureSession, Frame, Role, SessionState, Upload, UploadState
+from services.db.models import (
+    ApiToken,
+    CaptureSession,
+    Frame,
+    Role,
+    SessionState,
+    Upload,
+    UploadState,
+)
 from services.manifest import check_file_name
 
 router = APIRouter(prefix="/uploads", tags=["uploads"], route_class=StrictJsonRoute)
