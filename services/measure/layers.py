@@ -27,8 +27,9 @@ __all__ = ["ANALYSER_TRANSMISSION", "albedos", "diffuse", "integrable", "specula
 ANALYSER_TRANSMISSION = 0.5  # an ideal linear analyser passes half of depolarized light
 
 
-def specular_layers(m, cal: photometry.RigCalibration) -> photometry.SpecularLayers:
-    """Specular normals and albedos of the current images under calibration ``cal``."""
+def specular_layers(m, cal: photometry.RigCalibration, pixels: np.ndarray | None = None) -> photometry.SpecularLayers:
+    """Specular normals and albedos of the current images under calibration ``cal``; only at
+    the flat indices ``pixels`` if given (gradient sessions; the maps are then 1-D)."""
     if m.plan.mode == "olat":
         return _olat_layers(m, cal)
     s_img, radiance = m.s_img, m.plan.radiance
@@ -37,7 +38,7 @@ def specular_layers(m, cal: photometry.RigCalibration) -> photometry.SpecularLay
     return photometry.separate_specular(
         s_img["full_on"] / radiance, [g / radiance for g in grads],
         complements=None if comps is None else [c / radiance for c in comps],
-        calibration=cal, smooth_sigma_px=m.plan.single_scatter_sigma_px)
+        calibration=cal, smooth_sigma_px=m.plan.single_scatter_sigma_px, pixels=pixels)
 
 
 def _olat_layers(m, cal) -> photometry.SpecularLayers:

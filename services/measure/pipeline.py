@@ -71,6 +71,7 @@ def process_session(
     eta: float = brdf.DEFAULT_ETA,
     single_scatter_sigma_px: float = 24.0,
     check_hashes: bool = True,
+    block_rows: int | None = None,
 ) -> dict[str, Any]:
     """Measure a capture session into an exemplar folder (SPEC section 5).
 
@@ -106,6 +107,10 @@ def process_session(
         Spatial pooling of the single-scattering estimate.
     check_hashes : bool
         Check each frame's SHA-256 against the manifest.
+    block_rows : int, optional
+        Image rows per block of the per-pixel stages (the layered model's Newton solves, the
+        per-rig correction, the table lookups); default about ``photometry.BLOCK_PIXELS``
+        pixels. Bounds their memory; the outputs are bit for bit the same for any value.
 
     Returns
     -------
@@ -118,11 +123,12 @@ def process_session(
         left in ``out_dir``.
     """
     phases = PhaseProgress(progress)
-    check_options(sc_constant, brdf_iterations)
+    check_options(sc_constant, brdf_iterations, block_rows=block_rows)
     out_dir = Path(out_dir)
     sess, plan = load(session_dir, phases, check_hashes=check_hashes, sc_constant=sc_constant,
                       compensate_motion=compensate_motion, brdf_iterations=brdf_iterations,
-                      integrable=integrable, eta=eta, single_scatter_sigma_px=single_scatter_sigma_px)
+                      integrable=integrable, eta=eta, single_scatter_sigma_px=single_scatter_sigma_px,
+                      block_rows=block_rows)
     tmp = temporary_folder(out_dir)
     try:
         frames = {f.file: sess.pixels(f) for f in sess.frames}

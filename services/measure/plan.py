@@ -52,6 +52,15 @@ class MeasurementPlan:
     unused_intrinsics: tuple[str, ...]  #: keys of ``camera.intrinsics`` beyond fx, fy, cx, cy
     #: motion compensation refuses estimated shifts beyond this many pixels (any frame size)
     max_shift_px: float = motion.MAX_SHIFT_PX
+    #: image rows per block of the per-pixel stages (None: ``photometry.BLOCK_PIXELS`` pixels);
+    #: bounds their memory, the outputs do not depend on it
+    block_rows: int | None = None
+
+    def block_pixels(self, width: int) -> int:
+        """Pixels per block of the per-pixel stages for frames ``width`` pixels wide."""
+        if self.block_rows is None:
+            return max(photometry.BLOCK_PIXELS // max(int(width), 1), 1) * max(int(width), 1)
+        return int(self.block_rows) * max(int(width), 1)
 
     @property
     def brdf_rounds(self) -> int:
@@ -63,8 +72,11 @@ class MeasurementPlan:
         return np.asarray(self.view)
 
 
-def check_options(sc_constant: float | str | None, brdf_iterations: int, max_shift_px: float | None = None) -> None:
+def check_options(sc_constant: float | str | None, brdf_iterations: int, max_shift_px: float | None = None,
+                  block_rows: int | None = None) -> None:
     """Refuse bad options (``ValueError``) before the session is read."""
+    if block_rows is not None and (isinstance(block_rows, bool) or not isinstance(block_rows, int) or block_rows < 1):
+        raise ValueError(f"block_rows must be an integer >= 1 or None, got {block_rows!r}")
     if max_shift_px is not None and (isinstance(max_shift_px, bool) or not isinstance(max_shift_px, (int, float))
                                      or not (math.isfinite(max_shift_px) and max_shift_px > 0)):
         raise ValueError(f"max_shift_px must be a finite number > 0, got {max_shift_px!r}")
@@ -80,10 +92,11 @@ def check_options(sc_constant: float | str | None, brdf_iterations: int, max_shi
 
 def plan_measurement(sess: Session, *, sc_constant: float | str | None, compensate_motion: bool,
                      brdf_iterations: int, integrable: bool, eta: float,
-                     single_scatter_sigma_px: float, max_shift_px: float | None = None) -> MeasurementPlan:
+                     single_scatter_sigma_px: float, max_shift_px: float | None = None,
+                     block_rows: int | None = None) -> MeasurementPlan:
     """The plan for ``sess``; raise InvalidInput for what the session lacks. ``max_shift_px``:
     the motion limit in pixels (default :data:`services.motion.MAX_SHIFT_PX`)."""
-    check_options(sc_constant, brdf_iterations, max_shift_px)
+    check_options(sc_constant, brdf_iterations, max_shift_px, block_rows)
     frames = _frames(sess)
     olat = frames["mode"] == "olat"
     lights = None if (sess.rig_kind == "led-sphere" and not sess.lights) else sess.lights
@@ -104,7 +117,7 @@ def plan_measurement(sess: Session, *, sc_constant: float | str | None, compensa
         iterations=int(brdf_iterations), integrable=integrable, eta=float(eta), sc_constant=sc_constant,
         single_scatter_sigma_px=float(single_scatter_sigma_px), lights=lights, radiance=radiance,
         flash_irradiance=flash, view=sess.view, unused_intrinsics=tuple(extra),
-        max_shift_px=float(motion.MAX_SHIFT_PX if max_shift_px is None else max_shift_px))
+        max_shift_px=float(motion.MAX_SHIFT_PX if max_shift_px is None else max_shift_px), block_rows=block_rows)
 
 
 def _bundled_rig(sess: Session):

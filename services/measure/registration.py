@@ -231,6 +231,16 @@ class FlashPrediction(motion.Prediction):
         return self._render(n, r(self.rho_s, f), r(self.rho_ss, f), r(self.cross, f))
 
 
+def flash_rendered(m) -> bool:
+    """Whether :func:`register_point` registers the flash to a rendering (it needs the whole
+    image's layers then): a grey session, or the flash not registered in colour."""
+    point_frame = m.sess.frame("point", "parallel")
+    if point_frame is None:
+        return False
+    entry = (m.motion_report.get("frames") or {}).get(point_frame.file, {})
+    return _pending(m, point_frame.file) or entry.get("method") == RENDERED
+
+
 def register_point(m) -> np.ndarray:
     """Register the flash's parallel frame to a rendering of it from the current normals and
     albedos (the flash sits to one side of the camera, and its highlights shift the frame's

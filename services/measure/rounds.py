@@ -11,10 +11,12 @@ are registered to renderings of themselves happens inside the rounds (it needs t
 
 from __future__ import annotations
 
+import numpy as np
+
 from services import brdf_fit, photometry
 from services.measure.images import gradient_images
 from services.measure.layers import specular_layers
-from services.measure.registration import register_by_rendering, register_point
+from services.measure.registration import flash_rendered, register_by_rendering, register_point
 from services.progress import Progress
 
 __all__ = ["brdf_rounds", "calibrate", "fit_brdf", "specular_normals"]
@@ -23,26 +25,78 @@ __all__ = ["brdf_rounds", "calibrate", "fit_brdf", "specular_normals"]
 def calibrate(m) -> None:
     """The rig's forward model with the current lobes (section 3.2)."""
     with m.timer("calibration"):
-        m.cal = photometry.calibrate_rig(m.plan.lights, view=m.plan.view_vector, lobes=m.lobes, eta=m.plan.eta)
+        m.cal = photometry.calibrate_rig(m.plan.lights, view=m.plan.view_vector, lobes=m.lobes, eta=m.plan.eta,
+                                         block_pixels=m.plan.block_pixels(m.sess.width))
 
 
-def specular_normals(m) -> None:
-    """Specular normals, ``rho_s`` and ``rho_ss`` under the current calibration (section 3.3)."""
+#: Above this many pixels the intermediate BRDF rounds solve the specular layers only on a
+#: fixed random subset of this many (the fit bins at most ``max_pixels`` = 250 000 of them).
+FIT_SUBSET_PIXELS = 500_000
+
+
+def specular_normals(m, pixels=None) -> None:
+    """Specular normals, ``rho_s`` and ``rho_ss`` under the current calibration (section 3.3),
+    on the whole image or on the flat indices ``pixels`` (``m.layer_pixels``)."""
     with m.timer("specular"):
-        m.layers = specular_layers(m, m.cal)
+        m.layers = specular_layers(m, m.cal, pixels)
+        m.layer_pixels = pixels
+
+
+def fit_subset(m):
+    """The flat indices the intermediate rounds solve (None: the whole image): a fixed
+    random subset of :data:`FIT_SUBSET_PIXELS` on large gradient sessions, where the fit's
+    own subset is a small part of the image; the whole image where a rendering of the flash
+    needs the full maps (grey sessions) or the session is small."""
+    h, w = m.sess.height, m.sess.width
+    if m.plan.mode != "gradient" or h * w <= FIT_SUBSET_PIXELS or (m.plan.compensate_motion and flash_rendered(m)):
+        return None
+    return np.sort(np.random.default_rng(0).choice(h * w, FIT_SUBSET_PIXELS, replace=False))
+
+
+def _on(a, pixels):
+    """``a`` (H, W[, C]) at the flat indices ``pixels`` as a (1, P[, C]) image (None: ``a``)."""
+    if a is None or pixels is None:
+        return a
+    a = np.asarray(a)
+    return a.reshape((-1,) + a.shape[2:])[pixels][None]
+
+
+#: Above this many pixels the normals' noise is estimated on a central crop of this many.
+NOISE_CROP_PIXELS = 2_000_000
+
+
+def _noise_normals(normals: np.ndarray) -> np.ndarray:
+    """The normals :func:`brdf_fit.normal_noise_sigma` sees: a central crop of about
+    :data:`NOISE_CROP_PIXELS` of a larger map (the estimate is a mean over the patch; the
+    crop bounds the integrable projection's memory)."""
+    h, w = normals.shape[:2]
+    if h * w <= NOISE_CROP_PIXELS:
+        return normals
+    scale = (NOISE_CROP_PIXELS / (h * w)) ** 0.5
+    ch, cw = max(int(h * scale), 64), max(int(w * scale), 64)
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    return normals[y0:y0 + ch, x0:x0 + cw]
 
 
 def fit_brdf(m, it: int) -> brdf_fit.BrdfFit | None:
-    """Round ``it``'s fit (one lobe in round 0), or None when it failed (``m.fit_error``)."""
+    """Round ``it``'s fit (one lobe in round 0), or None when it failed (``m.fit_error``). On
+    large sessions the fit sees the pixels of :func:`fit_subset` only."""
     with m.timer("brdf_fit"):
         if m.normal_noise is None:  # the normals' random error, for the errors-in-variables fit
             big_enough = min(m.layers.normals.shape[:2]) > 40
-            m.normal_noise = brdf_fit.normal_noise_sigma(m.layers.normals) if big_enough else 0.0
+            m.normal_noise = brdf_fit.normal_noise_sigma(_noise_normals(m.layers.normals)) if big_enough else 0.0
+        lay, px = m.layers, m.layer_pixels
+        if px is not None:  # the layers hold the subset's pixels
+            normals, rho_s, rho_ss = lay.normals[None], lay.specular_albedo[None], lay.single_scatter_albedo[None]
+        else:
+            px = m.fit_pixels
+            normals, rho_s, rho_ss = (_on(a, px) for a in (lay.normals, lay.specular_albedo,
+                                                            lay.single_scatter_albedo))
         try:
             return brdf_fit.fit_brdf(
-                m.s_point, m.layers.normals, m.layers.specular_albedo, light=m.sess.frame("point", "parallel").direction,
+                _on(m.s_point, px), normals, rho_s, light=m.sess.frame("point", "parallel").direction,
                 view=m.plan.view_vector, irradiance=m.plan.flash_irradiance,
-                single_scatter_albedo=m.layers.single_scatter_albedo, eta=m.plan.eta, mask=m.point_mask,
+                single_scatter_albedo=rho_ss, eta=m.plan.eta, mask=_on(m.point_mask, px),
                 albedo_response=m.response_curve, albedo_lobes=m.cal.lobes, single_lobe=(it == 0),
                 normal_noise_rad=m.normal_noise)
         except ValueError as exc:
@@ -50,9 +104,27 @@ def fit_brdf(m, it: int) -> brdf_fit.BrdfFit | None:
             return None
 
 
+def release_frames(m) -> None:
+    """Drop the colour frames the rest of the measurement does not read (the grey images of
+    phase ``images`` hold what it needs): all but the cross-polarized full-on frame (the
+    diffuse albedo) and the flash pair, in gradient sessions whose frames are not registered
+    to renderings in the rounds. At full size this frees some 1.3 GB."""
+    plan, sess = m.plan, m.sess
+    if plan.mode != "gradient" or (plan.compensate_motion and (not plan.complements or flash_rendered(m))):
+        return
+    keep = {sess.frame("full_on", "cross").file}
+    if plan.point:
+        keep |= {sess.frame("point", "parallel").file, sess.frame("point", "cross").file}
+    for d in (m.frames, m.aligned):
+        for name in [k for k in d if k not in keep]:
+            del d[name]
+    sess.release(keep)
+
+
 def brdf_rounds(m, progress: Progress) -> None:
     """Phase ``brdf``: the alternation, the choice of the best fit, the final normals."""
     plan = m.plan
+    release_frames(m)
     iterations = plan.iterations
     report = m.phases.report
     if plan.point:
@@ -63,7 +135,9 @@ def brdf_rounds(m, progress: Progress) -> None:
         base = 0.25 + 0.5 * it / (iterations + 1)
         report(base, f"normals and albedos (round {it + 1})")
         calibrate(m)
-        specular_normals(m)
+        specular_normals(m, None if it == 0 else m.fit_pixels)
+        if it == 0:
+            m.fit_pixels = fit_subset(m)
         if not plan.point:
             break
         if it == 0 and plan.compensate_motion:
@@ -98,6 +172,8 @@ def brdf_rounds(m, progress: Progress) -> None:
             m.lobes = m.fit.lobes
             calibrate(m)
             specular_normals(m)
+    if m.layer_pixels is not None:  # the loop ended on a subset round: the whole image
+        specular_normals(m)
     if m.s_point is None:
         m.warnings.append("no point (flash) frames: brdf.json holds the default lobes, not a fit")
     elif not m.fits:

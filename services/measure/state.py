@@ -44,6 +44,8 @@ class Measurement:
     lobes: list[dict[str, float]] = field(default_factory=lambda: [dict(lobe) for lobe in brdf.DEFAULT_LOBES])
     cal: photometry.RigCalibration | None = None
     layers: photometry.SpecularLayers | None = None
+    layer_pixels: np.ndarray | None = None  #: flat indices ``layers`` holds (None: the whole image)
+    fit_pixels: np.ndarray | None = None  #: flat indices the BRDF fit uses (None: the whole image)
     response_curve: Any = None
     normal_noise: float | None = None
     fit: brdf_fit.BrdfFit | None = None

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 from services.photometry._common import LUMA, angular_error_deg, normalize, to_grey
 from services.photometry.calibration import (
+    BLOCK_PIXELS,
     RigCalibration,
     calibrate_rig,
     specular_full_response,
@@ -74,6 +75,7 @@ from services.photometry.stereo import (
 )
 
 __all__ = [
+    "BLOCK_PIXELS",
     "LUMA",
     "RigCalibration",
     "SpecularLayers",

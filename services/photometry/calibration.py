@@ -22,6 +22,18 @@ from services.photometry._common import (
 
 # ----------------------------------------------------------------------- rig calibration
 
+#: Pixels per block of the per-pixel stages (lookups, Newton): bounds their temporaries
+#: (about 200 bytes per pixel); results do not depend on it.
+BLOCK_PIXELS = 1 << 18
+
+
+def pixel_blocks(count: int, block: int):
+    """Slices of ``range(count)`` of at most ``block`` items."""
+    block = max(int(block), 1)
+    for start in range(0, int(count), block):
+        yield slice(start, min(start + block, int(count)))
+
+
 
 @dataclass
 class RigCalibration:
@@ -43,6 +55,7 @@ class RigCalibration:
     lobes: list[dict[str, float]]
     eta: float
     max_tilt_deg: float
+    block_pixels: int = BLOCK_PIXELS
     _cache: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def estimate(self, model: str) -> np.ndarray:
@@ -151,34 +164,47 @@ class RigCalibration:
     def forward(self, normals: np.ndarray, model: str) -> np.ndarray:
         """``(..., 4)``: full-on radiance and gradient vector of a unit albedo with ``normals``
         (bilinear in the table; tilts beyond the table are clamped to its edge)."""
-        n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-        out = self._interp(model, self.tables[model], n[:, 0], n[:, 1])
-        return out.T.reshape(np.shape(normals)[:-1] + (4,))
+        n = np.asarray(normals).reshape(-1, 3)
+        out = np.empty((len(n), 4))
+        for sl in pixel_blocks(len(n), self.block_pixels):
+            nb = n[sl].astype(np.float64)
+            out[sl] = self._interp(model, self.tables[model], nb[:, 0], nb[:, 1]).T
+        return out.reshape(np.shape(normals)[:-1] + (4,))
 
     def full_response(self, normals: np.ndarray, model: str) -> np.ndarray:
         """Full-on radiance of a unit albedo with the given normals."""
-        n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-        out = self._interp(f"full:{model}", self.tables[model][..., :1], n[:, 0], n[:, 1])
-        return out[0].reshape(np.shape(normals)[:-1])
+        n = np.asarray(normals).reshape(-1, 3)
+        out = np.empty(len(n))
+        for sl in pixel_blocks(len(n), self.block_pixels):
+            nb = n[sl].astype(np.float64)
+            out[sl] = self._interp(f"full:{model}", self.tables[model][..., :1], nb[:, 0], nb[:, 1])[0]
+        return out.reshape(np.shape(normals)[:-1])
 
     def correct(self, normals: np.ndarray, model: str, *, iterations: int = 12) -> np.ndarray:
         """Map estimator normals to true normals by inverting the forward table.
 
         Per pixel, Newton's method on the bilinearly interpolated table of estimates (with the
         bilinear patch's own derivatives), started at the estimate itself and kept within
-        :meth:`valid_tilt_deg`; each pixel stops when its step is below 1e-9 (so a pixel's
-        result depends on its own value only); pixels estimated beyond that range keep the
-        raw estimate. Cost O(H W) lookups of a 2-channel table per iteration.
+        :meth:`valid_tilt_deg`; each pixel stops when its step is below 1e-9, so its result
+        depends on its own value only, whatever the block (``block_pixels``); pixels
+        estimated beyond that range keep the raw estimate. Cost O(H W) lookups of a
+        2-channel table per iteration.
         """
         n = np.asarray(normals)
-        flat = n.reshape(-1, 3).astype(np.float64)
+        flat = n.reshape(-1, 3)
+        out = np.empty(flat.shape, dtype=n.dtype)
+        for sl in pixel_blocks(len(flat), self.block_pixels):
+            out[sl] = self._correct_block(flat[sl].astype(np.float64), model, int(iterations))
+        return out.reshape(n.shape)
+
+    def _correct_block(self, flat: np.ndarray, model: str, iterations: int) -> np.ndarray:
         est, _ = self._inverse_tables(model)
         lim = math.sin(math.radians(self.valid_tilt_deg(model)))
         inside = np.flatnonzero(np.hypot(flat[:, 0], flat[:, 1]) <= lim)
         tx_, ty_ = flat[inside, 0], flat[inside, 1]
         x, y = tx_.copy(), ty_.copy()
         act = np.arange(len(inside))
-        for _ in range(int(iterations)):
+        for _ in range(iterations):
             if act.size == 0:
                 break
             xa, ya = x[act], y[act]
@@ -198,7 +224,7 @@ class RigCalibration:
         out = flat.copy()
         r2 = np.minimum(x * x + y * y, 1.0 - 1e-9)
         out[inside, 0], out[inside, 1], out[inside, 2] = x, y, np.sqrt(1.0 - r2)
-        return normalize(out).reshape(n.shape).astype(n.dtype)
+        return normalize(out)
 
 
 def _cap_samples(direction: np.ndarray, solid_angle: float, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -395,6 +421,7 @@ def calibrate_rig(
     grid: int = 41,
     refine: int = 4,
     samples_per_light: int = 300,
+    block_pixels: int = BLOCK_PIXELS,
 ) -> RigCalibration:
     """Per-rig forward model for gradient-illumination normals and albedos.
 
@@ -418,6 +445,9 @@ def calibrate_rig(
         The rendered table is refined ``refine`` times per axis by bicubic splines.
     samples_per_light : int
         Equal-area samples per finite source.
+    block_pixels : int
+        Pixels per block of the per-pixel lookups and Newton solves that use the calibration
+        (bounds their memory; the results do not depend on it).
 
     Returns
     -------
@@ -473,7 +503,7 @@ def calibrate_rig(
             fine_axis, fine_axis) for j in range(4)], axis=-1)
     return RigCalibration(kind=kind, view=v, axis=fine_axis, tables=tables,
                           white=np.asarray(white, dtype=np.float64), lobes=lobes, eta=float(eta),
-                          max_tilt_deg=float(max_tilt_deg))
+                          max_tilt_deg=float(max_tilt_deg), block_pixels=max(int(block_pixels), 1))
 
 
 def specular_full_response(

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.photometry._common import _EPS, LUMA, _float_dtype, normalize
-from services.photometry.calibration import RigCalibration
+from services.photometry.calibration import RigCalibration, pixel_blocks
 from services.photometry.gradients import gradient_vectors
 
 
@@ -29,6 +29,16 @@ class SpecularLayers:
 
 def _layered_newton(cal: RigCalibration, g: np.ndarray, b: np.ndarray, n0: np.ndarray,
                     iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_layered_newton_block` over blocks of ``cal.block_pixels`` pixels."""
+    n = np.empty((len(g), 3))
+    a = np.empty(len(g))
+    for sl in pixel_blocks(len(g), cal.block_pixels):
+        n[sl], a[sl] = _layered_newton_block(cal, g[sl], b[sl], n0[sl], iterations)
+    return n, a
+
+
+def _layered_newton_block(cal: RigCalibration, g: np.ndarray, b: np.ndarray, n0: np.ndarray,
+                          iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """Solve ``a F_s,g(n) + b F_d,g(n) = g`` for (nx, ny, a) per pixel by damped Newton.
 
     g (P, 3), b (P,), n0 (P, 3) -> n (P, 3), a (P,). The tables are bilinear and the Jacobian
@@ -102,6 +112,7 @@ def separate_specular(
     smooth_sigma_px: float = 24.0,
     candidates: int = 25,
     max_samples: int = 40000,
+    pixels: np.ndarray | None = None,
 ) -> SpecularLayers:
     """Specular normals and albedo with the single-scattering layer taken out.
 
@@ -121,6 +132,10 @@ def separate_specular(
         Trial single-scattering albedos (between 0 and the largest the images allow).
     max_samples : int
         The trials run on a regular subset of about this many pixels.
+    pixels : 1-D int array, optional
+        Flat indices of the pixels to solve (the single-scattering layer is still estimated
+        from the whole image); the layers' maps are then (P,) and (P, 3) in that order. Each
+        pixel's result is the same as in the whole-image solve.
 
     Returns
     -------
@@ -150,17 +165,29 @@ def separate_specular(
     import cv2
 
     v = calibration.view
-    g = gradient_vectors(full, gradients, complements=complements).astype(np.float64)
-    c = np.asarray(full, dtype=np.float64)
-    h, w = c.shape
-    n0 = calibration.correct(normalize(normalize(g) + v), "specular").reshape(-1, 3)
-    rho_ss = np.zeros_like(c)
+    full = np.asarray(full)
+    h, w = full.shape
+    comps = None if complements is None else list(complements)
+
+    def grads(sel) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient vectors (P, 3) and full-on values (P,) of the pixels ``sel`` selects from
+        each image (a slice pair or a flat index array): all per pixel, so the same values
+        as for the whole image."""
+        pick = (lambda a: np.asarray(a)[sel]) if isinstance(sel, tuple) else (
+            lambda a: np.asarray(a).reshape(-1)[sel][None])
+        gv = gradient_vectors(pick(full), [pick(a) for a in gradients],
+                              complements=None if comps is None else [pick(a) for a in comps])
+        return gv.astype(np.float64).reshape(-1, 3), pick(full).astype(np.float64).reshape(-1)
+
+    def start(gv: np.ndarray) -> np.ndarray:  # the corrected Ma estimate, per pixel
+        return calibration.correct(normalize(normalize(gv) + v), "specular").reshape(-1, 3)
+
+    rho_ss = np.zeros((h, w))
     if single_scatter:
         stride = max(1, math.ceil(math.sqrt(h * w / max(int(max_samples), 1))))
-        cs, gs = c[::stride, ::stride], g[::stride, ::stride]
-        shape = cs.shape
-        cs, gs = cs.reshape(-1), gs.reshape(-1, 3)
-        ns = n0.reshape(h, w, 3)[::stride, ::stride].reshape(-1, 3)
+        gs, cs = grads((slice(None, None, stride), slice(None, None, stride)))
+        shape = np.asarray(full)[::stride, ::stride].shape
+        ns = start(gs)
         fd_c = np.maximum(calibration.full_response(ns, "diffuse"), _EPS)
         b_hi = float(np.percentile(np.maximum(cs, 0.0) / fd_c, 99.0))
         trials = np.linspace(0.0, max(b_hi, _EPS), int(candidates))
@@ -187,13 +214,29 @@ def separate_specular(
         if stride > 1:
             rho_ss = cv2.GaussianBlur(rho_ss, (0, 0), float(stride), borderType=cv2.BORDER_REFLECT)
         rho_ss = np.maximum(rho_ss, 0.0)
-    n, _ = _layered_newton(calibration, g.reshape(-1, 3), rho_ss.reshape(-1), n0)
-    n = n.reshape(h, w, 3)
-    fs_c = calibration.full_response(n, "specular")
-    fd_c = calibration.full_response(n, "diffuse")
-    rho_s = (c - rho_ss * fd_c) / np.maximum(fs_c, _EPS)
-    dtype = _float_dtype(np.asarray(full))
-    return SpecularLayers(n.astype(dtype), rho_s.astype(dtype), rho_ss.astype(dtype), 1)
+    dtype = _float_dtype(full)
+    count = h * w if pixels is None else len(pixels)
+    n_out = np.empty((count, 3), dtype)
+    s_out = np.empty(count, dtype)
+    b_out = np.empty(count, dtype)
+    if pixels is None:  # blocks of whole rows
+        rows = max(int(calibration.block_pixels) // max(w, 1), 1)
+        blocks = [(r * w, min(r + rows, h) * w, (slice(r, min(r + rows, h)), slice(None)))
+                  for r in range(0, h, rows)]
+        flat_ss = rho_ss.reshape(-1)
+    else:
+        pixels = np.asarray(pixels, dtype=np.intp)
+        blocks = [(sl.start, sl.stop, pixels[sl]) for sl in pixel_blocks(count, calibration.block_pixels)]
+        flat_ss = rho_ss.reshape(-1)[pixels]
+    for i0, i1, sel in blocks:
+        gb, cb = grads(sel)
+        bb = flat_ss[i0:i1]
+        nb, _ = _layered_newton(calibration, gb, bb, start(gb))
+        fs_c = calibration.full_response(nb, "specular")
+        fd_c = calibration.full_response(nb, "diffuse")
+        n_out[i0:i1], s_out[i0:i1], b_out[i0:i1] = nb, (cb - bb * fd_c) / np.maximum(fs_c, _EPS), bb
+    shape3 = (h, w) if pixels is None else (count,)
+    return SpecularLayers(n_out.reshape(shape3 + (3,)), s_out.reshape(shape3), b_out.reshape(shape3), 1)
 
 
 def specular_albedo(
