@@ -177,6 +177,21 @@ class Client:
                 raise TimeoutError(f"job {job_id} is still {job['state']} after {timeout_s:g} s")
             time.sleep(poll_s)
 
+    # --- deleting (an admin or the owner; 409 while a job uses it) ------------------------
+
+    def delete_scan(self, scan_id: str) -> None:
+        self._request("DELETE", f"/v1/scans/{scan_id}")
+
+    def delete_exemplar(self, exemplar_id: str) -> None:
+        self._request("DELETE", f"/v1/exemplars/{exemplar_id}")
+
+    def delete_session(self, session_id: str) -> None:
+        self._request("DELETE", f"/v1/sessions/{session_id}")
+
+    def delete_job_outputs(self, job_id: str) -> None:
+        """A finished synthesis or render job's artifacts (the job row stays)."""
+        self._request("DELETE", f"/v1/jobs/{job_id}/outputs")
+
     # --- submitting -------------------------------------------------------------------------
 
     @staticmethod

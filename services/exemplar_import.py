@@ -163,12 +163,13 @@ def import_exemplar(
     subject: str | None = None,
     settings=None,
     origin: str | None = None,
+    owner_token_id: str | None = None,
 ) -> dict[str, Any]:
     """Register the exemplar folder ``folder`` for ``region`` of ``subject``; returns its record.
 
     ``origin`` is what the report records as the folder (``report.import.folder``): the
     folder's resolved path by default; ``POST /v1/exemplars`` gives ``"upload"`` (its folder
-    is a temporary one).
+    is a temporary one). ``owner_token_id``: the uploading token (it may delete the exemplar).
 
     Returns ``{"id", "subject_id", "region", "pixel_size_um", "width", "height", "maps":
     {name: artifact id}, "ignored": [...]}``. Raises ``InvalidInput`` (nothing stored) for a bad
@@ -226,6 +227,7 @@ def import_exemplar(
                 height=info["height"],
                 brdf=info["brdf"],
                 report=report,
+                owner_token_id=owner_token_id,
             )
             db.add(ex)
             db.flush()

@@ -54,6 +54,7 @@ class ObjectStore(Protocol):
     def put_staged(self, key: str, path: str | os.PathLike) -> int: ...
     def list_staged(self, prefix: str) -> list[tuple[str, int]]: ...
     def delete_prefix(self, prefix: str) -> int: ...
+    def list_objects(self) -> list[tuple[str, int, float]]: ...
 
 
 def _staged_key(key: str) -> str:
@@ -210,6 +211,18 @@ class LocalStore:
         shutil.rmtree(folder, ignore_errors=True)
         return n
 
+    def list_objects(self) -> list[tuple[str, int, float]]:
+        """``(key, size, mtime)`` of the content-addressed objects (``sha256/``), for the
+        garbage collector."""
+        folder = self.root / "sha256"
+        out = []
+        if folder.is_dir():
+            for p in folder.rglob("*"):
+                if p.is_file() and not p.name.startswith("."):
+                    st = p.stat()
+                    out.append((p.relative_to(self.root).as_posix(), st.st_size, st.st_mtime))
+        return sorted(out)
+
 
 class S3Store:
     """Objects in an S3-compatible bucket (AWS, MinIO, Ceph) through boto3."""
@@ -313,6 +326,20 @@ class S3Store:
                     raise TransientError(msg)
                 raise MicrogeoError(msg)
         return len(keys)
+
+    def list_objects(self) -> list[tuple[str, int, float]]:
+        """``(key, size, mtime)`` of the content-addressed objects (``sha256/``)."""
+        full = self._k("sha256/")
+        strip = len(self._k(""))
+
+        def run() -> list[tuple[str, int, float]]:
+            out = []
+            for page in self._s3.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=full):
+                out.extend((o["Key"][strip:], int(o["Size"]), o["LastModified"].timestamp())
+                           for o in page.get("Contents", []))
+            return out
+
+        return sorted(self._call(run))
 
 
 def open_store(url: str, *, s3_endpoint_url: str | None = None) -> LocalStore | S3Store:

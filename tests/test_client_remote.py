@@ -147,6 +147,32 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
     else:  # it had already finished
         assert r.returncode == 2 and "already ended" in r.stderr, r.stderr
 
+    # Retention: the outputs are kept while their render is queued or running (409), then
+    # deleted with their objects; gc then finds nothing that no row names.
+    from microgeo.client import ApiError, Client
+    from services.storage import open_store
+    from tests.conftest import wait_job
+
+    with Client(api_server, staff_token) as c:
+        if c.job(render["id"])["state"] in ("queued", "running"):
+            with pytest.raises(ApiError) as err:
+                c.delete_job_outputs(job_id)
+            assert err.value.status == 409 and render["id"] in err.value.detail
+        wait_job(workspace, render["id"], timeout=60)
+        c.delete_job_outputs(job_id)
+        assert c.job_artifacts(job_id) == []
+        assert c.job(job_id)["result"]["outputs_deleted_at"]
+    from services.db.models import Artifact
+    from services.db.session import session_scope
+
+    store_keys = {k for k, _, _ in open_store(workspace.store_url).list_objects()}
+    left = {f"sha256/{a['sha256'][:2]}/{a['sha256']}" for a in arts} & store_keys
+    with session_scope(workspace.database_url) as db:  # kept only where another row names it
+        named = {a.key: a.name for a in db.query(Artifact).filter(Artifact.key.in_(left))}
+    assert set(named) == left
+    r = cli("gc", "--dry-run", "--grace-s", "0")
+    assert r.returncode == 0 and "would remove 0 unreferenced" in r.stderr, r.stderr
+
     monkeypatch.setenv("MICROGEO_TOKEN", "mg_wrong")
     r = cli("jobs", "list")
     assert r.returncode == 2 and "HTTP 401" in r.stderr

@@ -20,7 +20,8 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from api.deps import DB, IdPath, SettingsDep, StaffToken
+from api.deletion import commit_and_remove, may_delete, refuse_in_use
+from api.deps import DB, IdPath, SettingsDep, StaffToken, Store
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
@@ -192,7 +193,8 @@ def create_exemplar(
         folder.mkdir(exist_ok=True)
         try:
             rec = import_exemplar(
-                folder, region=region, subject=subject_id, settings=settings, origin="upload"
+                folder, region=region, subject=subject_id, settings=settings, origin="upload",
+                owner_token_id=token.id,
             )
         except InvalidInput as exc:
             # Name the files by their path in the folder, never by the server's.
@@ -207,3 +209,18 @@ def create_exemplar(
     response.headers["Location"] = f"/v1/exemplars/{e.id}"
     out = exemplar_out(e, _previews(db, [e])[e.id])
     return ExemplarDetail(**out.model_dump(), report=e.report or {})
+
+
+@router.delete("/{exemplar_id}", status_code=204, responses=problems(403, 404, 409))
+def delete_exemplar(exemplar_id: IdPath, db: DB, token: StaffToken, store: Store) -> Response:
+    """Delete an exemplar and its maps (an admin, or the token that uploaded it); 409 while a
+    queued or running job reads it."""
+    from services import retention
+
+    e = db.get(Exemplar, exemplar_id)
+    if e is None:
+        raise Problem(404, f"no exemplar {exemplar_id}")
+    may_delete(token, e.owner_token_id, f"exemplar {exemplar_id}")
+    refuse_in_use(retention.users_of(db, exemplar_id=e.id), f"exemplar {exemplar_id}")
+    commit_and_remove(db, store, retention.delete_exemplar(db, e))
+    return Response(status_code=204)

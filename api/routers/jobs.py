@@ -9,7 +9,8 @@ from fastapi.responses import PlainTextResponse
 from sqlalchemy import select
 
 from api.artifact_views import artifact_out
-from api.deps import DB, AnyToken, Enqueue, JobForToken, StaffToken, visible_jobs
+from api.deletion import commit_and_remove, may_delete, refuse_in_use
+from api.deps import DB, AnyToken, Enqueue, JobForToken, StaffToken, Store, visible_jobs
 from api.job_views import job_out, job_outs, send_or_fail
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems, scrub
@@ -66,6 +67,25 @@ def list_job_artifacts(job: JobForToken, db: DB) -> ArtifactList:
         select(Artifact).where(Artifact.job_id == job.id).order_by(Artifact.name, Artifact.id)
     )
     return ArtifactList(items=[artifact_out(a) for a in rows])
+
+
+@router.delete("/{job_id}/outputs", status_code=204, responses=problems(403, 404, 409))
+def delete_job_outputs(job: JobForToken, db: DB, token: StaffToken, store: Store) -> Response:
+    """Delete a finished synthesis or render job's outputs (its artifacts and its tiles'); the
+    job stays, ``result.outputs_deleted_at`` saying when. An admin or the job's owner; 409 while
+    the job runs or a queued or running job (its render) reads them."""
+    from services import retention
+
+    may_delete(token, job.owner_token_id, f"job {job.id}'s outputs")
+    if job.kind not in retention.OUTPUT_KINDS:
+        raise Problem(409, f"job {job.id} is a {job.kind} job: only the outputs of "
+                      f"{' and '.join(retention.OUTPUT_KINDS)} jobs are deleted this way")
+    if not job.state.finished:
+        raise Problem(409, f"job {job.id} is {job.state.value}: cancel it or wait until it ends",
+                      state=job.state.value)
+    refuse_in_use(retention.users_of(db, job_id=job.id), f"job {job.id}'s output")
+    commit_and_remove(db, store, retention.delete_job_outputs(db, job))
+    return Response(status_code=204)
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, responses=problems(404, 409))

@@ -24,6 +24,7 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
+from api.deletion import commit_and_remove, may_delete, refuse_in_use
 from api.deps import DB, IdPath, SettingsDep, StaffToken, Store
 from api.idempotency import Idempotency, IdempotencyKeyHeader
 from api.pagination import Cursor, Limit, paginate
@@ -207,7 +208,7 @@ def create_scan(
             idem = None
         else:
             scan = _store_scan(
-                db, settings, store, idem, displacement, mask, specular_albedo, name,
+                db, settings, store, idem, token, displacement, mask, specular_albedo, name,
                 subject_id, pixel_size_um, disp_path, mask_path, spec_path,
             )
     except BaseException:
@@ -221,7 +222,7 @@ def create_scan(
 
 
 def _store_scan(
-    db, settings: Settings, store, idem: Idempotency, displacement: UploadFile,
+    db, settings: Settings, store, idem: Idempotency, token, displacement: UploadFile,
     mask: UploadFile, specular_albedo: UploadFile | None, name: str, subject_id: str | None,
     pixel_size_um: float | None, disp_path: Path, mask_path: Path, spec_path: Path | None,
 ) -> FaceScan:
@@ -310,6 +311,7 @@ def _store_scan(
             pass
     regions = [REGIONS[int(v) - 1] for v in present if v > 0]
     scan = FaceScan(
+        owner_token_id=token.id,
         name=name,
         subject_id=subject_id,
         pixel_size_um=pitch,
@@ -370,3 +372,18 @@ def get_scan(scan_id: IdPath, db: DB, token: StaffToken) -> ScanOut:
     if scan is None:
         raise Problem(404, f"no scan {scan_id}")
     return ScanOut.model_validate(scan)
+
+
+@router.delete("/{scan_id}", status_code=204, responses=problems(403, 404, 409))
+def delete_scan(scan_id: IdPath, db: DB, token: StaffToken, store: Store) -> Response:
+    """Delete a scan and its maps (an admin, or the token that uploaded it); 409 while a
+    queued or running job reads it."""
+    from services import retention
+
+    scan = db.get(FaceScan, scan_id)
+    if scan is None:
+        raise Problem(404, f"no scan {scan_id}")
+    may_delete(token, scan.owner_token_id, f"scan {scan_id}")
+    refuse_in_use(retention.users_of(db, scan_id=scan.id), f"scan {scan_id}")
+    commit_and_remove(db, store, retention.delete_scan(db, scan))
+    return Response(status_code=204)

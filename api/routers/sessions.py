@@ -11,6 +11,7 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from api.deletion import commit_and_remove, may_delete, refuse_in_use
 from api.deps import (
     DB,
     AnyToken,
@@ -340,3 +341,20 @@ def commit_session(
     send_or_fail(db, job, enqueue)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return job_out(db, job)
+
+
+@router.delete("/{session_id}", status_code=204, responses=problems(403, 404, 409))
+def delete_session(session: SessionForToken, db: DB, token: CaptureToken, store: Store) -> Response:
+    """Delete a capture session with its frames and uploads (an admin, or the capture token
+    that made it); an exemplar measured from it stays. 409 while its measurement is queued or
+    running, or a frame's upload is in progress."""
+    from services import retention
+
+    may_delete(token, session.owner_token_id, f"session {session.id}")
+    refuse_in_use(retention.users_of(db, session_id=session.id), f"session {session.id}")
+    uploading = retention.uploads_in_progress(db, session.id)
+    if uploading:
+        raise Problem(409, f"session {session.id} has {len(uploading)} upload(s) in progress; "
+                      "terminate them (DELETE /v1/uploads/{id}) first", uploads=uploading)
+    commit_and_remove(db, store, retention.delete_session(db, session))
+    return Response(status_code=204)

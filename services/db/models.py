@@ -171,6 +171,9 @@ class Exemplar(Base):
     report: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     session_id: Mapped[str | None] = mapped_column(ForeignKey("capture_sessions.id"), nullable=True)
     job_id: Mapped[str | None] = mapped_column(String(32), nullable=True, unique=True)
+    # The token that uploaded it (POST /v1/exemplars, import with a token); None: measured or
+    # imported on the server (only an admin deletes it).
+    owner_token_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     created_at: Mapped[datetime] = _ts()
 
 
@@ -186,6 +189,7 @@ class FaceScan(Base):
     height: Mapped[int] = mapped_column(Integer)
     maps: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)  # displacement, mask, specular_albedo
     meta: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    owner_token_id: Mapped[str | None] = mapped_column(String(32), nullable=True)  # its uploader
     created_at: Mapped[datetime] = _ts()
 
 
