@@ -78,7 +78,14 @@ from services.synthesis.bandmatch import (
 )
 from services.synthesis.exemplar import ExemplarPyramid, prepare_exemplar
 from services.synthesis.guide import GuideMap
-from services.synthesis.matching import NumpySolver, init_coords, upsample_coords
+from services.synthesis.matching import (
+    NumpySolver,
+    init_coords,
+    occurrence_penalty,
+    upsample_coords,
+    upsample_counts,
+    usage_counts,
+)
 from services.synthesis.params import SynthesisParams
 from services.synthesis.pyramid import LevelPlan, with_single_blas
 from services.synthesis.target import target_level
@@ -223,7 +230,18 @@ def solve_levels(
             s0 = upsample_coords(s, origin, (dom[0], dom[2]), shape, pyr.levels[l])
         t1 = time.perf_counter()
         solver = make_solver(backend, pyr, l, tgt, s0)
+        lam = pyr.params.occurrence
+        n_out = shape[0] * shape[1]
+        if lam > 0 and s is not None:
+            # Below the coarsest level: the usage of the whole coarser map (the same for
+            # every tile), as this level's initial map inherits it.
+            cnt = upsample_counts(usage_counts(s, pyr.levels[l - 1].shape), pyr.levels[l].shape)
+            n_up = 4 * s.shape[0] * s.shape[1]
+            solver.set_penalty(occurrence_penalty(cnt, pyr.levels[l], n_up, lam))
         for p in range(pyr.plan.passes[l]):
+            if lam > 0 and s is None:  # the coarsest level, solved whole: the current usage
+                cnt = usage_counts(solver.coords() if p else s0, pyr.levels[l].shape)
+                solver.set_penalty(occurrence_penalty(cnt, pyr.levels[l], n_out, lam))
             solver.run_pass(p)
             done += shape[0] * shape[1] * pyr.plan.windows[l] ** 2
             if progress is not None:

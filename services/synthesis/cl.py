@@ -153,18 +153,32 @@ class ClSolver:
         self.fb = cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=fb)
         self._nbytes, self._bbytes = s.nbytes, bp.nbytes
         self._programs = {}
+        self.pen = None  # the occurrence penalty's buffer (set_penalty), None: off
+        self._pen_off = cl.Buffer(self.ctx, mf.READ_ONLY, size=4)
 
-    def _kernel(self, jump2: int):
+    def set_penalty(self, pen: np.ndarray | None) -> None:
+        """The occurrence penalty per exemplar pixel of this level (None: off)."""
+        if pen is None:
+            self.pen = None
+            return
+        mf = self._cl.mem_flags
+        self.pen = self._cl.Buffer(
+            self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(pen, np.float32)
+        )
+
+    def _kernel(self, jump2: int, pen: int):
         lev = self.lev
-        prg = self._programs.get(jump2)
+        prg = self._programs.get((jump2, pen))
         if prg is None:
-            prg = self._programs[jump2] = kernel("analogies", "correct", _defines(lev, jump2))
+            prg = self._programs[(jump2, pen)] = kernel(
+                "analogies", "correct", _defines(lev, jump2, pen)
+            )
         return prg
 
     def run_pass(self, pass_: int) -> None:
         cl = self._cl
         cfg = pass_config(self.pyr, self.level, pass_, self.target.shape)
-        knl = self._kernel(int(cfg.jump > 1))
+        knl = self._kernel(int(cfg.jump > 1), int(self.pen is not None))
         he, we = self.lev.shape
         oy, ox = self.target.origin
         for sub, (cy, cx) in enumerate(SUBPASSES):
@@ -190,6 +204,7 @@ class ClSolver:
                 self.fb,
                 self.bufs["filt"],
                 self.bufs["kset"],
+                self.pen if self.pen is not None else self._pen_off,
                 np.int32(self.h),
                 np.int32(self.w),
                 np.int32(he),
@@ -214,7 +229,7 @@ class ClSolver:
         return out
 
 
-def _defines(lev, jump2: int = 0) -> dict[str, int]:
+def _defines(lev, jump2: int = 0, pen: int = 0) -> dict[str, int]:
     vw, dpb, dab = layout(lev)
     return {
         "N": lev.n,
@@ -226,6 +241,7 @@ def _defines(lev, jump2: int = 0) -> dict[str, int]:
         "K": max(0, lev.kset.shape[2]),
         "JUMP2": jump2,
         "IDENTITY": int(identity_filters(lev)),
+        "PEN": int(pen),
     }
 
 
@@ -279,7 +295,9 @@ def render_band(
     out = np.empty((h, w) if nch == 1 else (h, w, nch), np.float32)
     ob = cl.Buffer(ctx, mf.WRITE_ONLY, size=out.nbytes)
     knl = kernel(
-        "analogies", "vote", {"N": 1, "R": 0, "VW": 8, "HW": 4, "DPB": 1, "DAB": 0, "K": 0, "JUMP2": 0, "IDENTITY": 0}
+        "analogies",
+        "vote",
+        {"N": 1, "R": 0, "VW": 8, "HW": 4, "DPB": 1, "DAB": 0, "K": 0, "JUMP2": 0, "IDENTITY": 0},
     )
     gs = (-(-w // 16) * 16, -(-h // 4) * 4)
     knl(

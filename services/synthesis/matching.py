@@ -11,6 +11,7 @@ PatchMatch random search of Barnes et al. 2009), and keeping the coherent winner
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from services.synthesis.exemplar import ExemplarLevel, ExemplarPyramid
@@ -25,8 +26,10 @@ __all__ = [
     "NumpySolver",
     "correct_subpass_numpy",
     "init_coords",
+    "occurrence_penalty",
     "target_features",
     "upsample_coords",
+    "usage_counts",
 ]
 
 OFFS8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
@@ -82,6 +85,50 @@ def upsample_coords(
 
 
 # --------------------------------------------------------------------------------------------
+# The occurrence penalty
+
+
+def usage_counts(s: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """How many output pixels of the map ``s`` (h, w, 2) use each exemplar pixel, (He, We)."""
+    he, we = shape
+    idx = s[..., 0].astype(np.int64).ravel() * we + s[..., 1].ravel()
+    return np.bincount(idx, minlength=he * we).reshape(he, we).astype(np.float32)
+
+
+def occurrence_penalty(
+    counts: np.ndarray, lev: ExemplarLevel, n_out: int, weight: float
+) -> np.ndarray:
+    """The occurrence penalty of a level's exemplar pixels, (He, We) float32.
+
+    ``pen(p) = weight * max(0, u(p) / u_mean - 1)``: ``u`` the usage counts averaged over the
+    n x n window around p (a candidate is penalized when the patch it would copy is already
+    used more than a uniform use of the exemplar's valid area, ``u_mean = n_out / valid``).
+    Added to the distance of every candidate, it keeps parallel L2 matching from piling onto
+    the exemplar's flattest windows, so the output keeps the exemplar's histogram: the
+    occurrence-weighted matching of Kaspar et al. 2015 (section 4.2), the soft form of
+    Jamriska et al. 2015's uniformity constraint.
+    """
+    he, we = lev.shape
+    r = lev.r
+    valid = max(1, (he - 2 * r) * (we - 2 * r))
+    mean = max(float(n_out) / valid, 1e-12)
+    u = cv2.blur(
+        np.ascontiguousarray(counts, np.float32), (lev.n, lev.n), borderType=cv2.BORDER_CONSTANT
+    )
+    return (np.float32(weight) * np.maximum(u / np.float32(mean) - 1.0, 0.0)).astype(np.float32)
+
+
+def upsample_counts(counts: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Usage at a level from the coarser level's: ``S_l = 2 S_{l-1} + d`` gives each child
+    ``2P + d`` its parent's count (clipped to the level's exemplar, as ``upsample_coords``)."""
+    up = np.repeat(np.repeat(counts, 2, axis=0), 2, axis=1)
+    out = np.zeros(shape, np.float32)
+    h, w = min(shape[0], up.shape[0]), min(shape[1], up.shape[1])
+    out[:h, :w] = up[:h, :w]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 # The correction pass (NumPy reference)
 
 
@@ -106,12 +153,17 @@ class NumpySolver:
         self.s = np.ascontiguousarray(coords, dtype=np.int32)
         if self.s.shape != target.shape + (2,):
             raise ValueError(f"coords {self.s.shape} do not match the domain {target.shape}")
+        self.pen = None
+
+    def set_penalty(self, pen: np.ndarray | None) -> None:
+        """The occurrence penalty per exemplar pixel of this level (None: off)."""
+        self.pen = None if pen is None else np.ascontiguousarray(pen, np.float32)
 
     def run_pass(self, pass_: int) -> None:
         cfg = pass_config(self.pyr, self.level, pass_, self.target.shape)
         for sub, (cy, cx) in enumerate(SUBPASSES):
             self.s = correct_subpass_numpy(
-                self.s, self.lev, self.target, cfg, sub, cy, cx, chunk=self.chunk
+                self.s, self.lev, self.target, cfg, sub, cy, cx, chunk=self.chunk, pen=self.pen
             )
 
     def coords(self) -> np.ndarray:
@@ -186,8 +238,11 @@ def correct_subpass_numpy(
     cx: int,
     *,
     chunk: int = 32768,
+    pen: np.ndarray | None = None,
 ) -> np.ndarray:
     """One sub-pass: pixels of colour (cy, cx) (global parity) pick their best candidate.
+
+    ``pen`` (He, We): the occurrence penalty added to each candidate's distance.
 
     Reads ``s`` and returns a new map (pixels of other colours unchanged), so the result does
     not depend on the order pixels are visited in.
@@ -206,6 +261,8 @@ def correct_subpass_numpy(
         f = fex[cand[..., 0], cand[..., 1]].astype(np.float32)  # (N, C, D)
         d = f - fq[:, None, :]
         dist = np.einsum("ncd,ncd->nc", d, d)
+        if pen is not None:
+            dist = dist + pen[cand[..., 0], cand[..., 1]]
         ic = np.argmin(dist[:, :n_coh], axis=1)
         ia = n_coh + np.argmin(dist[:, n_coh:], axis=1)
         rows = np.arange(qy.size)

@@ -62,6 +62,10 @@ class SynthesisParams:
         each octave sub-band (``BAND_SIGMAS_PX``) to the exemplar band's standard deviation in
         that sub-band (``subband_gains``), so the correction of parallel L2 synthesis' wash-out
         depends on frequency; ``"std"`` one gain for the whole band (``band_gain``).
+    occurrence : weight of the occurrence penalty in the matching energy
+        (``matching.occurrence_penalty``; Kaspar et al. 2015): a candidate whose window is
+        used more than a uniform use of the exemplar pays ``occurrence * (u / u_mean - 1)``;
+        0 turns it off.
     """
 
     alpha: float = 0.5
@@ -80,6 +84,7 @@ class SynthesisParams:
     kcoh_max_points: int = 8000
     guide_remap: str = "spectrum"
     band_match: str = "subbands"
+    occurrence: float = 0.0
 
     def __post_init__(self) -> None:
         if self.band_match not in BAND_MATCHES:
@@ -98,6 +103,8 @@ class SynthesisParams:
             raise ValueError(f"scale must be >= 1, got {self.scale}")
         if self.cutoff_um is not None and not self.cutoff_um > 0:
             raise ValueError(f"cutoff_um must be positive, got {self.cutoff_um}")
+        if not self.occurrence >= 0:
+            raise ValueError(f"occurrence must be >= 0, got {self.occurrence}")
         if self.k < 0 or self.random_samples < 0 or min(self.passes) < 1:
             raise ValueError("k and random_samples must be >= 0 and passes >= 1")
 

@@ -8,6 +8,8 @@
  *   K          k-coherence candidates per neighbour
  *   JUMP2      1: a jump-flood ring besides the unit ring (coarsest level)
  *   IDENTITY   1: no PCA; filt holds the diagonal weights of the raw window (N*N floats)
+ *   PEN        1: add the occurrence penalty pen[p] (He x We floats) to every candidate's
+ *              distance (matching.occurrence_penalty; Kaspar et al. 2015)
  *
  * Exemplar features are stored as half floats (the reference rounds them the same way) and
  * decoded into VW-wide vectors. Coordinates are int2 (.x = row, .y = column). A work item is one pixel of the colour class
@@ -106,6 +108,11 @@ inline float dist(__global const uinth* restrict fex, int2 p, int We,
 }
 #define DIST(c) dist(fex, (c), We, q0, q1, qa0, qa1)
 #endif
+#if PEN
+#define PDIST(c) (DIST(c) + pen[(size_t)(c).x * We + (c).y])
+#else
+#define PDIST(c) DIST(c)
+#endif
 
 __kernel void correct(
     __global const int2* restrict S,
@@ -117,6 +124,7 @@ __kernel void correct(
     __global const floatv* restrict fb,
     __global const float* restrict filt,
     __global const int2* restrict kset,
+    __global const float* restrict pen,
     const int h, const int w, const int He, const int We,
     const int oy, const int ox, const int cy0, const int cx0,
     const uint key, const int jump, const float coh,
@@ -180,7 +188,7 @@ __kernel void correct(
     const int rx[8] = {-1, 0, 1, -1, 1, -1, 0, 1};
     const int2 s0 = S[y * w + x];
     const int2 cur = clamp_valid(s0, He, We);
-    const float dcur = DIST(cur);
+    const float dcur = PDIST(cur);
     float dc = INFINITY;
     int2 pc = (int2)(R, R);
     for (int ring = 0; ring < 1 + JUMP2; ++ring) {
@@ -189,7 +197,7 @@ __kernel void correct(
             const int yy = iclamp(y + j * ry[o], 0, h - 1);
             const int xx = iclamp(x + j * rx[o], 0, w - 1);
             const int2 c = clamp_valid(S[yy * w + xx] - (int2)(j * ry[o], j * rx[o]), He, We);
-            const float d = (c.x == cur.x && c.y == cur.y) ? dcur : DIST(c);
+            const float d = (c.x == cur.x && c.y == cur.y) ? dcur : PDIST(c);
             if (d < dc) { dc = d; pc = c; }
         }
     }
@@ -207,7 +215,7 @@ __kernel void correct(
         __global const int2* ks = kset + ((size_t)s.x * We + s.y) * K;
         for (int j = 0; j < K; ++j) {
             const int2 c = clamp_valid(ks[j] - (int2)(ky[o], kx[o]), He, We);
-            const float d = DIST(c);
+            const float d = PDIST(c);
             if (d < da) { da = d; pa = c; }
         }
     }
@@ -219,7 +227,7 @@ __kernel void correct(
         const uint m = (uint)(2 * rad + 1);
         const int2 off = (int2)((int)((hv & 0xFFFFu) % m) - rad, (int)((hv >> 16) % m) - rad);
         const int2 c = clamp_valid(s0 + off, He, We);
-        const float d = DIST(c);
+        const float d = PDIST(c);
         if (d < da) { da = d; pa = c; }
     }
 
