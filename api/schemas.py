@@ -263,6 +263,7 @@ class SynthesisRequest(BaseModel):
                     "kappa": 1.0,
                     "seed": 0,
                     "scale": 4,
+                    "deliverables": ["exr", "tx"],
                 }
             ]
         },
@@ -282,6 +283,18 @@ class SynthesisRequest(BaseModel):
         gt=0,
         le=100000,
         description="high-pass cut-off in um (default: the larger of 4 scan pixels and 480 um)",
+    )
+    deliverables: list[Literal["exr", "tx"]] = Field(
+        ["exr"],
+        max_length=2,
+        description="what to write: the EXR maps (always), and with \"tx\" a tiled, "
+        "mip-mapped texture (OpenImageIO make_texture) beside displacement, normals and "
+        "specular albedo",
+    )
+    albedo_colorspace: Literal["lin_rec709_scene", "lin_ap1_scene"] = Field(
+        "lin_rec709_scene",
+        description="oiio:ColorSpace of the albedo textures: scene-linear Rec.709 or ACEScg "
+        "(data maps are tagged data)",
     )
     tile: int | None = Field(
         None,

@@ -326,7 +326,13 @@ class Client:
                 raise DownloadError(f"artifact {art['id']}: unsafe name {art['name']!r}")
             if on_file is not None:
                 on_file(art)
-            out.append(self.download_artifact(art, root.joinpath(*rel.parts), on_bytes=on_bytes))
+            try:
+                out.append(self.download_artifact(art, root.joinpath(*rel.parts),
+                                                  on_bytes=on_bytes))
+            except ApiError as exc:
+                # Deleted since the listing (outputs deleted meanwhile): not an output any more.
+                if exc.status != 404 or any(a["id"] == art["id"] for a in self.job_artifacts(job_id)):
+                    raise
         return out
 
 

@@ -87,7 +87,8 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
 
     out = tmp_path / "out"
     r = _cli(api_server, staff_token, home, "submit", "synthesis", "--scan", scan_id,
-             "--exemplar", f"forehead={ex_id}", "--scale", "2", "--seed", "3", "--cutoff-um", "120", "--wait", "--download", str(out))
+             "--exemplar", f"forehead={ex_id}", "--scale", "2", "--seed", "3", "--cutoff-um", "120", "--deliverables", "exr,tx",
+             "--wait", "--download", str(out))
     assert r.returncode == 0, (r.stderr, worker.log()[-3000:])
     job_id = r.stdout.strip().splitlines()[-1]
     assert "100%" in r.stderr and f"job {job_id} succeeded" in r.stderr  # the progress bar
@@ -102,6 +103,16 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
         assert got == a["sha256"] and (out / a["name"]).stat().st_size == a["size"], a["name"]
     img = imageio.read_map(out / "displacement.exr", "displacement")
     assert img.shape == (128, 128) and img.pixel_size_um == pytest.approx(7.0)
+    # The .tx deliverables: tiled, mip-mapped to 1x1, tagged, level 0 the EXR's pixels.
+    from tests.test_deliverables import mip_levels
+
+    for name, cs in (("displacement", "data"), ("normals", "data"),
+                     ("specular_albedo", "lin_rec709_scene")):
+        levels, spec, level0 = mip_levels(out / f"{name}.tx")
+        assert [lv[:2] for lv in levels] == [(128 >> i, 128 >> i) for i in range(8)], name
+        assert spec["oiio:ColorSpace"] == cs and spec["tile"] == (64, 64), (name, spec)
+        exr = imageio.read_image(out / f"{name}.exr").pixels
+        assert np.array_equal(level0.reshape(exr.shape), exr), name
     assert not list(out.rglob("*.part"))
 
     # jobs show / list / logs

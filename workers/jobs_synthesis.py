@@ -162,10 +162,18 @@ def synthesis_stitch(ctx: JobContext) -> dict[str, Any]:
         raise InvalidInput(f"{len(missing)} tiles have no output (first: {missing[:5]})")
     tile_files = {i: fetch(ctx.store, k, ctx.workdir / "tiles" / f"{i:04d}.npz") for i, k in sorted(keys.items())}
     # The region reports read the exemplars' displacement maps, beside the plan folder.
-    _inputs(ctx, root, _root_params(ctx, root), only=("displacement.exr",))
+    root_params = _root_params(ctx, root)
+    _inputs(ctx, root, root_params, only=("displacement.exr",))
     fetch_s = time.perf_counter() - t0
     out = ctx.workdir / "out"
     report = sj.stitch(plan_dir, tile_files, out, progress=scaled(ctx.progress, 0.0, 0.9))
+    if "tx" in (root_params.get("deliverables") or []):
+        from services.deliverables import write_deliverables
+
+        made = write_deliverables(out, root_params["deliverables"],
+                                  albedo_colorspace=root_params.get("albedo_colorspace")
+                                  or "lin_rec709_scene")
+        ctx.log(f"deliverables: {', '.join(p.name for p in made)}")
     with session_scope(ctx.db_url) as db:
         stored = store_folder(db, ctx.store, out, job_id=root)
     complete_parent(root, ctx.settings, state=JobState.succeeded, message="stitched",

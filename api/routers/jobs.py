@@ -19,6 +19,9 @@ from api.schemas import ArtifactList, JobOut, JobPage
 from services.db.models import Artifact, Job, JobState
 from workers.dispatch import request_cancel, reset_for_retry
 
+#: Artifact kinds a synthesis makes for its own steps and deletes after its stitch.
+INTERMEDIATE_KINDS = ("plan", "tile")
+
 router = APIRouter(prefix="/jobs", tags=["jobs"], route_class=StrictJsonRoute)
 
 
@@ -61,11 +64,19 @@ def get_job(job: JobForToken, db: DB) -> JobOut:
 
 
 @router.get("/{job_id}/artifacts", response_model=ArtifactList, responses=problems(404))
-def list_job_artifacts(job: JobForToken, db: DB) -> ArtifactList:
-    """The job's own artifacts (its outputs), by name; ``microgeo download`` fetches these."""
-    rows = db.scalars(
-        select(Artifact).where(Artifact.job_id == job.id).order_by(Artifact.name, Artifact.id)
-    )
+def list_job_artifacts(
+    job: JobForToken,
+    db: DB,
+    intermediates: Annotated[
+        bool, Query(description="also the plan and tile intermediates a synthesis deletes")
+    ] = False,
+) -> ArtifactList:
+    """The job's own artifacts (its outputs), by name; ``microgeo download`` fetches these.
+    A synthesis' plan and tiles (deleted after its stitch) only with ``?intermediates=true``."""
+    stmt = select(Artifact).where(Artifact.job_id == job.id)
+    if not intermediates:
+        stmt = stmt.where(Artifact.kind.not_in(INTERMEDIATE_KINDS))
+    rows = db.scalars(stmt.order_by(Artifact.name, Artifact.id))
     return ArtifactList(items=[artifact_out(a) for a in rows])
 
 

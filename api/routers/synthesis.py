@@ -87,6 +87,9 @@ def _synthesis_job(body: SynthesisRequest, db, token, idem: Idempotency) -> Job:
         params["cutoff_um"] = body.cutoff_um
     if body.tile is not None:
         params["tile"] = body.tile
+    if "tx" in body.deliverables:
+        params["deliverables"] = sorted(set(body.deliverables) | {"exr"})
+        params["albedo_colorspace"] = body.albedo_colorspace
     job = create_job(
         db, kind="synthesis", params=params, owner_token_id=token.id, subject_id=scan.subject_id
     )

@@ -1,0 +1,117 @@
+"""Deliverables beside the EXR maps: ``.tx`` textures for renderers (OpenImageIO's
+``make_texture``, as ``maketx`` makes them), tiled and mipmapped, tagged with their colour space.
+
+A ``.tx`` here is a tiled, mip-mapped OpenEXR (``maketx:fileformatname=exr``, 64x64 tiles, ZIP,
+a box-filtered pyramid down to 1x1), so float maps stay float and every attribute of the source
+map (``microgeo:kind``, ``microgeo:pixel_size_um``, ``microgeo:source``, its fixed ``DateTime``)
+is kept: identical maps give identical bytes, so content addresses stay put. The source is read
+through OpenImageIO's image cache, never whole, so a 16K map costs tiles, not gigabytes.
+
+Colour spaces (``oiio:ColorSpace``, OpenImageIO's colour interop ids): albedo maps are
+scene-linear, ``lin_rec709_scene`` (Rec.709 primaries) or ``lin_ap1_scene`` (ACEScg) as asked;
+displacement, normals and every other data map ``data`` (raw: no colour transform), SPEC
+section 2.
+
+Example::
+
+    >>> make_tx("out/specular_albedo.exr", "out/specular_albedo.tx",  # doctest: +SKIP
+    ...         colorspace="lin_rec709_scene")
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from services.errors import InvalidInput
+
+DELIVERABLES = ("exr", "tx")
+ALBEDO_COLORSPACES = ("lin_rec709_scene", "lin_ap1_scene")
+DATA_COLORSPACE = "data"
+#: Maps that get a ``.tx`` beside them, and whether they hold colour (albedo) or data.
+TX_MAPS = {
+    "displacement.exr": False,
+    "normals.exr": False,
+    "specular_albedo.exr": True,
+    "diffuse_albedo.exr": True,
+    "single_scatter_albedo.exr": True,
+}
+TILE = 64
+
+
+def make_tx(src: str | os.PathLike, dest: str | os.PathLike, *, colorspace: str) -> Path:
+    """Write ``dest`` (a tiled, mip-mapped EXR texture) from the map ``src``.
+
+    Parameters
+    ----------
+    src : path
+        An EXR map (any channels).
+    dest : path
+        The ``.tx`` to write (through a temporary name, renamed when complete).
+    colorspace : str
+        ``oiio:ColorSpace`` of the texture: one of ``ALBEDO_COLORSPACES`` or ``"data"``.
+
+    Returns
+    -------
+    Path
+        ``dest``.
+    """
+    import OpenImageIO as oiio
+
+    if colorspace not in (*ALBEDO_COLORSPACES, DATA_COLORSPACE):
+        raise ValueError(
+            f"colorspace: {colorspace!r} is not one of {', '.join(ALBEDO_COLORSPACES)}, data"
+        )
+    dest = Path(dest)
+    tmp = dest.with_name(f".{dest.name}.part")
+    cfg = oiio.ImageSpec()
+    cfg.attribute("maketx:fileformatname", "exr")
+    cfg.attribute("maketx:filtername", "box")
+    cfg.attribute("compression", "zip")
+    cfg.attribute("tile_width", TILE)
+    cfg.attribute("tile_height", TILE)
+    cfg.attribute("oiio:ColorSpace", colorspace)
+    try:
+        if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, str(src), str(tmp), cfg):
+            raise InvalidInput(f"{Path(src).name}: make_texture failed: {oiio.geterror()}")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return dest
+
+
+def check_deliverables(values: list[str] | None) -> list[str]:
+    """The asked deliverables, checked (``exr`` is always there: the maps themselves)."""
+    out = ["exr"]
+    for v in values or []:
+        if v not in DELIVERABLES:
+            raise ValueError(f"deliverables: {v!r} is not one of {', '.join(DELIVERABLES)}")
+        if v not in out:
+            out.append(v)
+    return out
+
+
+def write_deliverables(
+    folder: str | os.PathLike,
+    deliverables: list[str] | None,
+    *,
+    albedo_colorspace: str = "lin_rec709_scene",
+) -> list[Path]:
+    """Beside each map of ``TX_MAPS`` in ``folder``, the deliverables asked for (``tx``);
+    returns the files written."""
+    asked = check_deliverables(deliverables)
+    if albedo_colorspace not in ALBEDO_COLORSPACES:
+        raise ValueError(
+            f"albedo_colorspace: {albedo_colorspace!r} is not one of {', '.join(ALBEDO_COLORSPACES)}"
+        )
+    out: list[Path] = []
+    if "tx" not in asked:
+        return out
+    root = Path(folder)
+    for name, colour in TX_MAPS.items():
+        src = root / name
+        if src.is_file():
+            cs = albedo_colorspace if colour else DATA_COLORSPACE
+            out.append(make_tx(src, src.with_suffix(".tx"), colorspace=cs))
+    return out
