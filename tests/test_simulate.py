@@ -429,6 +429,24 @@ def test_cli_generate_skin_and_simulate(tmp_path):
     assert json.loads((out2 / "session.json").read_text())["subject"]["region"] == "nose"
 
 
+def test_cli_simulate_rectangular_patch(tmp_path):
+    """``--width``/``--height`` (issue 13): a rectangular patch, its frames and ground truth
+    W x H, the manifest's camera too; not with ``--surface``."""
+    from microgeo.cli import main
+
+    out = tmp_path / "r"
+    assert main(["simulate-capture", "--region", "cheek", "--width", "40", "--height", "24", "--rig", "dome12",
+                 "--out", str(out), "--noise", "none", "--quiet"]) == 0
+    cam = json.loads((out / "session.json").read_text())["camera"]
+    assert (cam["width"], cam["height"]) == (40, 24)
+    assert read_image(out / "full_on_par.exr").pixels.shape[:2] == (24, 40)
+    assert read_image(out / "ground_truth" / "normals.exr").pixels.shape == (24, 40, 3)
+    h = tmp_path / "h.exr"
+    assert main(["generate-skin", "--region", "temple", "--size", "16", "--out", str(h)]) == 0
+    assert main(["simulate-capture", "--surface", str(h), "--width", "40", "--out", str(tmp_path / "x"),
+                 "--quiet"]) == 2
+
+
 def test_cli_bad_input_exits_2(tmp_path, capsys):
     from microgeo.cli import main
 

@@ -42,8 +42,16 @@ SLOPE_BINS = ((0, 10), (10, 20), (20, 30), (30, 90))
 GOALS = {"led-sphere/none": 0.5, "led-sphere/realistic": 1.5, "dome12/none": 2.0, "dome12/realistic": 2.0}
 
 
+FULL_SIZE = (3430, 2290)  # the paper's patch: 24 mm x 16 mm at 7 um per pixel (width, height)
+FULL_SIZE_GOALS = {"wall_s": 180.0, "peak_rss_gib": 4.0}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """No options of its own: ``--quick`` and ``--out`` come from ``microgeo bench``."""
+    """``--full-size``: the production-size sessions only (issue 13); ``--quick`` and ``--out``
+    come from ``microgeo bench``."""
+    parser.add_argument("--full-size", action="store_true",
+                        help="measure bench: full-size (3430 x 2290) dome12 and led-sphere sessions, clean and "
+                             "at realistic noise: wall, CPU, peak RSS, per-stage times, normal and BRDF errors")
 
 
 def _log(msg: str) -> None:
@@ -220,9 +228,96 @@ def bench_diligent() -> dict:
     return out
 
 
+_CHILD = """
+import json, sys, time
+from services.measure import process_session
+t0 = time.perf_counter()
+process_session(sys.argv[1], sys.argv[2], progress=None)
+print(json.dumps({"wall_s": time.perf_counter() - t0}))
+"""
+
+_SIM_CHILD = """
+import sys
+from services.simulate import simulate_session
+from services.skin import generate_skin
+w, h, rig, noise = int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5]
+simulate_session(generate_skin((h, w), region="forehead", seed=7), rig=rig, out_dir=sys.argv[1],
+                 noise=noise, seed=7, region="forehead")
+"""
+
+
+def _child(code: str, *argv: str) -> dict:
+    """Run ``code`` in a fresh interpreter; its wall, CPU (user + system) and peak RSS from
+    the kernel's accounting of that process (``wait4``)."""
+    import os
+    import subprocess
+
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-c", code, *argv], stdout=subprocess.PIPE, text=True)
+    _, status, usage = os.wait4(proc.pid, 0)
+    out = proc.stdout.read() if proc.stdout else ""
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise RuntimeError(f"child failed with exit status {proc.returncode}")
+    return {"wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
+            "peak_rss_gib": round(usage.ru_maxrss * 1024 / 2**30, 3), "stdout": out}
+
+
+def bench_full_size(work: Path) -> dict:
+    """Full-size sessions (issue 13): each simulated once (cached under ``work``), then
+    measured in a fresh process; wall, CPU, peak RSS, ``report.json``'s stage times, the
+    normals' error against the ground truth and the fitted lobes against the simulated ones."""
+    w, h = FULL_SIZE
+    out = {"size_px": [w, h], "goals": FULL_SIZE_GOALS}
+    for rig in ("dome12", "led-sphere"):
+        for noise in ("none", "realistic"):
+            key = f"{rig}/{noise}"
+            s = work / "sessions" / f"full_{rig}_{noise}"
+            row: dict = {}
+            if not (s / "session.json").is_file():
+                _log(f"full size: simulating {key} {w}x{h}")
+                sim = _child(_SIM_CHILD, str(s), str(w), str(h), rig, noise)
+                row["simulate"] = {k: v for k, v in sim.items() if k != "stdout"}
+            _log(f"full size: measuring {key}")
+            ex = work / "exemplars" / f"full_{rig}_{noise}"
+            try:
+                res = _child(_CHILD, str(s), str(ex))
+            except RuntimeError as exc:
+                row["error"] = str(exc)
+                out[key] = row
+                continue
+            report = json.loads((ex / "report.json").read_text())
+            truth = json.loads((s / "ground_truth" / "truth.json").read_text())
+            row.update({k: v for k, v in res.items() if k != "stdout"})
+            row["stages_s"] = report.get("timings")
+            row["normals"] = {k: v for k, v in _errors(s, ex).items() if k != "by_tilt_deg"}
+            fl = report["brdf"]["lobes"]
+            tl = truth.get("brdf", {}).get("lobes") or []
+            row["brdf"] = {"fitted": [{"m": lb["m"], "weight": lb["weight"]} for lb in fl], "truth": tl}
+            if len(tl) == 2:
+                got, want = (fl[0]["m"], fl[1]["m"], fl[0]["weight"]), (tl[0]["m"], tl[1]["m"], tl[0]["weight"])
+                row["brdf"]["rel_error"] = {k: round(abs(g / t - 1), 4) for k, g, t in zip(("m1", "m2", "w"), got, want)}
+            row["meets_goals"] = {"wall": row["wall_s"] <= FULL_SIZE_GOALS["wall_s"],
+                                  "peak_rss": row["peak_rss_gib"] <= FULL_SIZE_GOALS["peak_rss_gib"]}
+            out[key] = row
+            shutil.rmtree(ex, ignore_errors=True)
+    return out
+
+
 def run(args: argparse.Namespace) -> dict:
     from services.simulate import CameraModel
 
+    if getattr(args, "full_size", False):
+        import os
+
+        out_dir = getattr(args, "out", None)
+        work = Path(out_dir) / "measure" if out_dir else Path(tempfile.mkdtemp(prefix="measure-bench-"))
+        work.mkdir(parents=True, exist_ok=True)
+        try:
+            return {"full_size": bench_full_size(work), "cores": os.cpu_count()}
+        finally:
+            if not out_dir:
+                shutil.rmtree(work, ignore_errors=True)
     quick = bool(getattr(args, "quick", False))
     size = 64 if quick else 160
     result: dict = {

@@ -33,6 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--region", metavar="R", help=f"generate a skin patch of this region ({_REGIONS})")
     p.add_argument("--size", type=_positive_int, default=512, metavar="N",
                    help="side of the generated patch in pixels (with --region; default 512)")
+    p.add_argument("--width", type=_positive_int, default=None, metavar="W",
+                   help="width of the generated patch in pixels (with --region; default --size); "
+                        "the paper's rig: 3430")
+    p.add_argument("--height", type=_positive_int, default=None, metavar="H",
+                   help="height of the generated patch in pixels (with --region; default --size); "
+                        "the paper's rig: 2290")
     p.add_argument("--pixel-size", type=_positive_float, default=7.0, metavar="UM",
                    help="pitch of the generated patch in micrometres (with --region; default 7)")
     p.add_argument("--rig", default="dome12", metavar="RIG",
@@ -95,6 +101,8 @@ def simulate_capture(args: argparse.Namespace) -> int:
     from services.simulate import simulate_session
 
     rig = load_rig(args.rig)
+    if args.surface and (args.width is not None or args.height is not None):
+        raise CliError("--width/--height: only with --region (a --surface has its own size)")
     if args.surface:
         height, pitch = _load_surface(args.surface)
         region = args.session_region or "forehead"
@@ -103,7 +111,8 @@ def simulate_capture(args: argparse.Namespace) -> int:
 
         canonical_region(args.region)  # fail before any work on a bad name
         pitch = args.pixel_size
-        height = generate_skin((args.size, args.size), region=args.region, pixel_size_um=pitch, seed=args.seed)
+        shape = (args.height or args.size, args.width or args.size)
+        height = generate_skin(shape, region=args.region, pixel_size_um=pitch, seed=args.seed)
         region = args.session_region or args.region
     with cli_bar("simulate-capture", disable=args.quiet) as bar:
         path = simulate_session(height, rig=rig, out_dir=args.out, pixel_size_um=pitch, subject=args.subject,
