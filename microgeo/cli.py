@@ -13,7 +13,7 @@ import sys
 
 # Modules in microgeo.commands, each with ``register(subparsers)``.
 COMMAND_MODULES = ("core", "simulate", "measure", "integrate", "synthesize", "exemplar", "render", "agent", "bench",
-                   "demo", "remote", "gc")
+                   "demo", "remote", "gc", "scan")
 
 
 class CliError(Exception):

@@ -14,9 +14,10 @@ lee-perry-smith``) and are read in place, never copied. Everything derived from 
   tangent-space normal map).
 - ``load_lps_scan``: all of it in one dict, with the metadata for derived maps.
 
-Why one module of about 750 lines: it is the one scan at hand, read in one order (files,
-regions, mesh, displacement), in sections marked below; its hand-written GLB reader (about 130
-of those lines) is due to be replaced by a mesh library when scans arrive as mesh + maps.
+Why one module of about 650 lines: it is the one scan at hand, read in one order (files,
+regions, mesh, displacement), in sections marked below. The mesh is read with trimesh
+(``services.scan_mesh.load_mesh``); scans that arrive as mesh + maps go through
+``services.scan_mesh.import_scan``.
 
 Texture orientation: the JPEGs of this scan are stored for OpenGL's convention, so image row
 ``= (1 - v) * height`` for the glTF texture coordinate v (checked: the mesh's nose tip, ears
@@ -34,7 +35,7 @@ References
 ----------
 .. [1] "Infinite, 3D Head Scan" by Lee Perry-Smith (Infinite Realities), CC BY 3.0,
        triplegangers.com; files as in three.js examples/models/gltf/LeePerrySmith.
-.. [2] Khronos glTF 2.0 specification, sections 3.6 (accessors), 3.7.2 (meshes), 4.4 (GLB).
+.. [2] Khronos glTF 2.0 specification, section 3.7.2 (meshes) and 4.4 (GLB).
 .. [3] G. Graham et al., "Measurement-Based Synthesis of Facial Microgeometry", Eurographics
        2013, section 6 (texture space assumed area-preserving).
 """
@@ -44,7 +45,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import struct
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -219,63 +219,7 @@ def region_mask(
 
 
 # --------------------------------------------------------------------------------------------
-# The mesh (glTF 2.0 binary)
-
-_GLB_MAGIC = 0x46546C67
-_CHUNK_JSON = 0x4E4F534A
-_CHUNK_BIN = 0x004E4942
-_COMPONENTS = {
-    5120: np.int8,
-    5121: np.uint8,
-    5122: np.int16,
-    5123: np.uint16,
-    5125: np.uint32,
-    5126: np.float32,
-}
-_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
-
-
-def _accessor(doc: dict, binary: bytes, index: int, path: Path) -> np.ndarray:
-    acc = doc["accessors"][index]
-    if "sparse" in acc or "bufferView" not in acc:
-        raise ImageFileError(
-            path, f"accessor {index}: sparse or buffer-less accessors are not supported"
-        )
-    view = doc["bufferViews"][acc["bufferView"]]
-    if view.get("buffer", 0) != 0:
-        raise ImageFileError(path, "only the GLB's own binary chunk is supported as a buffer")
-    dtype = np.dtype(_COMPONENTS[acc["componentType"]]).newbyteorder("<")
-    ncomp = _NCOMP[acc["type"]]
-    count = int(acc["count"])
-    start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
-    stride = view.get("byteStride", 0) or dtype.itemsize * ncomp
-    end = start + stride * (count - 1) + dtype.itemsize * ncomp
-    if end > len(binary):
-        raise ImageFileError(path, f"accessor {index} runs past the binary chunk")
-    raw = np.frombuffer(binary, dtype=np.uint8, count=end - start, offset=start)
-    if stride == dtype.itemsize * ncomp:
-        return raw.view(dtype).reshape(count, ncomp)
-    rows = np.lib.stride_tricks.as_strided(
-        raw, shape=(count, dtype.itemsize * ncomp), strides=(stride, 1)
-    )
-    return np.ascontiguousarray(rows).view(dtype).reshape(count, ncomp)
-
-
-def _node_matrix(node: dict) -> np.ndarray:
-    if "matrix" in node:
-        return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T  # column-major
-    x, y, z, w = node.get("rotation", (0.0, 0.0, 0.0, 1.0))
-    rot = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-    m = np.eye(4)
-    m[:3, :3] = rot * np.asarray(node.get("scale", (1.0, 1.0, 1.0)), dtype=np.float64)[None, :]
-    m[:3, 3] = node.get("translation", (0.0, 0.0, 0.0))
-    return m
+# The mesh
 
 
 def read_glb(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -289,79 +233,24 @@ def read_glb(path: str | os.PathLike) -> dict[str, np.ndarray]:
     Returns
     -------
     dict
-        ``positions`` (n, 3) float64 in the scene's units, the transform of each mesh's node
-        applied (nested nodes are not composed); ``texcoords`` (n, 2) float64 glTF (u, v);
+        ``positions`` (n, 3) float64 in the scene's units, each mesh node's world transform
+        applied; ``texcoords`` (n, 2) float64 glTF (u, v) (v downwards, as the file stores it);
         ``indices`` (t, 3) int64 triangles into them, all primitives of all meshes joined.
 
     Notes
     -----
-    Parses the 12-byte header, the JSON chunk and the binary chunk (glTF 2.0 section 4.4)
-    with ``struct``, ``json`` and NumPy; triangle-list primitives only (mode 4).
+    Read with trimesh through ``services.scan_mesh.load_mesh`` (header checked first), whose
+    OpenGL-convention coordinates are flipped back to glTF's: ``v = 1 - t``.
     """
+    from services.scan_mesh import load_mesh
+
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ImageFileError(path, f"cannot read ({exc.strerror})") from None
-    if len(data) < 20:
-        raise ImageFileError(path, "too short for a GLB file")
-    magic, version, length = struct.unpack_from("<III", data, 0)
-    if magic != _GLB_MAGIC or version != 2:
-        raise ImageFileError(path, "not a glTF 2.0 binary (GLB) file")
-    doc, binary, off = None, b"", 12
-    while off + 8 <= min(length, len(data)):
-        clen, ctype = struct.unpack_from("<II", data, off)
-        chunk = data[off + 8 : off + 8 + clen]
-        if ctype == _CHUNK_JSON:
-            try:
-                doc = json.loads(chunk.decode("utf-8"))
-            except ValueError as exc:  # UnicodeDecodeError and JSONDecodeError
-                raise ImageFileError(path, f"unreadable JSON chunk ({exc})") from None
-        elif ctype == _CHUNK_BIN and not binary:
-            binary = chunk
-        off += 8 + clen
-    if doc is None:
-        raise ImageFileError(path, "no JSON chunk")
-    mesh_nodes = {n["mesh"]: _node_matrix(n) for n in doc.get("nodes", []) if "mesh" in n}
-    pos_all, uv_all, idx_all, base = [], [], [], 0
-    try:
-        for mi, mesh in enumerate(doc.get("meshes", [])):
-            mat = mesh_nodes.get(mi, np.eye(4))
-            for prim in mesh["primitives"]:
-                if prim.get("mode", 4) != 4:
-                    raise ImageFileError(path, f"mesh {mi}: only triangle lists are supported")
-                attrs = prim["attributes"]
-                if "TEXCOORD_0" not in attrs:
-                    raise ImageFileError(path, f"mesh {mi} has no texture coordinates")
-                pos = _accessor(doc, binary, attrs["POSITION"], path).astype(np.float64)
-                uv = _accessor(doc, binary, attrs["TEXCOORD_0"], path).astype(np.float64)
-                if "indices" in prim:
-                    idx = (
-                        _accessor(doc, binary, prim["indices"], path)
-                        .astype(np.int64)
-                        .reshape(-1, 3)
-                    )
-                else:
-                    idx = np.arange(pos.shape[0], dtype=np.int64).reshape(-1, 3)
-                pos = pos @ mat[:3, :3].T + mat[:3, 3]
-                pos_all.append(pos)
-                uv_all.append(uv)
-                idx_all.append(idx + base)
-                base += pos.shape[0]
-    except (KeyError, IndexError, TypeError, ValueError) as exc:
-        if isinstance(exc, ImageFileError):
-            raise
-        raise ImageFileError(path, f"malformed glTF ({exc!r})") from None
-    if not idx_all:
-        raise ImageFileError(path, "no triangle mesh")
-    positions, texcoords, indices = (
-        np.concatenate(pos_all),
-        np.concatenate(uv_all),
-        np.concatenate(idx_all),
-    )
-    if indices.max() >= positions.shape[0]:
-        raise ImageFileError(path, "triangle indices run past the vertices")
-    return {"positions": positions, "texcoords": texcoords, "indices": indices}
+    if path.suffix.lower() != ".glb":
+        raise ImageFileError(path, "not a glTF 2.0 binary (GLB) file name")
+    mesh = load_mesh(path)
+    uv = mesh["texcoords"].copy()
+    uv[:, 1] = 1.0 - uv[:, 1]
+    return {"positions": mesh["positions"], "texcoords": uv, "indices": mesh["indices"]}
 
 
 def _head_width_units(positions: np.ndarray, band: float = 0.05) -> float:

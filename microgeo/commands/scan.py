@@ -1,0 +1,134 @@
+"""``microgeo scan import MESH --normals MAP --normal-space world|tangent ... --out DIR``.
+
+A scan as it arrives (mesh with UVs + maps) into microgeo's maps (Graham et al. 2013,
+section 4; ``services.scan_mesh.import_scan``): tangent-space normals, the displacement
+integrated from them or the given one compared with them, the reconstructed mesostructure of a
+quantized displacement, albedos as scene-linear EXR, and ``report.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("scan", help="facial scans: import a mesh with its maps")
+    ssub = p.add_subparsers(dest="scan_command", metavar="SCAN_COMMAND")
+    i = ssub.add_parser(
+        "import",
+        help="import a scan from a mesh (GLB/OBJ with UVs) and its normal map",
+        description="Convert a scan's normal map to tangent space with the mesh's MikkTSpace "
+        "frames (world-space input), integrate it into a displacement or compare it with the "
+        "given displacement, reconstruct a quantized displacement's mesostructure, and write "
+        "the maps and report.json to DIR (docs/scan-import.md).",
+    )
+    i.add_argument("mesh", metavar="MESH", help="GLB, glTF or OBJ mesh with texture coordinates")
+    i.add_argument("--normals", required=True, metavar="MAP", help="normal map")
+    i.add_argument("--normal-space", required=True, choices=("world", "tangent"),
+                   help="space of the normal map's vectors")
+    i.add_argument("--displacement", metavar="MAP", help="displacement map (optional)")
+    i.add_argument("--diffuse", metavar="MAP", help="diffuse albedo map (optional)")
+    i.add_argument("--specular", metavar="MAP", help="specular albedo map (optional)")
+    i.add_argument("--uv-origin", choices=("bottom", "top"), default="bottom",
+                   help="top: the maps are flipped against the mesh format's texture convention "
+                   "(the Lee Perry-Smith files); default bottom")
+    i.add_argument("--unit-um", type=float, default=1e6,
+                   help="micrometres per mesh unit (default 1e6: glTF's metre)")
+    i.add_argument("--height-scale-um", type=float, default=None,
+                   help="micrometres per level of an integer displacement file (default: fitted "
+                   "to the integrated normals)")
+    i.add_argument("--displacement-mid", type=float, default=None,
+                   help="the displacement file's zero level (default 128 for 8-bit, 0 for float)")
+    i.add_argument("--no-reconstruct", action="store_true",
+                   help="keep a quantized displacement as it is (no fusion with the normals)")
+    i.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    i.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
+    i.set_defaults(func=run_import)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _srgb_to_linear(x):
+    import numpy as np
+
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def run_import(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from services.files import atomic_write_json, sha256_file
+    from services.imageio import write_exr, write_mask_png
+    from services.metrics._common import _json
+    from services.scan_mesh import import_scan
+
+    out = Path(args.out)
+    for name in ("mesh", "normals", "displacement", "diffuse", "specular"):
+        v = getattr(args, name)
+        if v is not None and not Path(v).is_file():
+            raise ValueError(f"{v}: no such file")
+    r = import_scan(
+        args.mesh,
+        args.normals,
+        normal_space=args.normal_space,
+        displacement_path=args.displacement,
+        diffuse_path=args.diffuse,
+        specular_path=args.specular,
+        uv_origin=args.uv_origin,
+        unit_um=args.unit_um,
+        displacement_scale_um=args.height_scale_um,
+        displacement_mid=args.displacement_mid,
+        reconstruct=not args.no_reconstruct,
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    inputs = {
+        k: f"{Path(getattr(args, k)).name} sha256:{sha256_file(getattr(args, k))}"
+        for k in ("mesh", "normals", "displacement", "diffuse", "specular")
+        if getattr(args, k) is not None
+    }
+    source = "microgeo scan import; " + "; ".join(f"{k}={v}" for k, v in inputs.items())
+    files = {}
+    pitch, dpitch = r["pixel_size_um"], r["displacement_pixel_size_um"]
+    files["normals"] = write_exr(out / "normals.exr", r["tangent_normals"], kind="normal",
+                                 pixel_size_um=pitch, source=source)
+    files["integrated_displacement"] = write_exr(
+        out / "integrated_displacement.exr", r["integrated_um"], kind="displacement",
+        pixel_size_um=pitch, units="um", source=source)
+    files["displacement"] = write_exr(out / "displacement.exr", r["mesostructure_um"],
+                                      kind="displacement", pixel_size_um=dpitch, units="um",
+                                      source=source)
+    files["mask"] = write_mask_png(out / "uv_mask.png", r["mask"].astype(np.uint8) * 255)
+    for key, kind in (("diffuse", "diffuse_albedo"), ("specular", "specular_albedo")):
+        if r[key] is not None:
+            px = r[key]
+            hdr = r["headers"][key]
+            if hdr["integer"]:  # 8/16-bit albedo files are sRGB-encoded colour
+                px = _srgb_to_linear(px / np.float32(2 ** hdr["bits"] - 1))
+            w = r["headers"][key]["width"]
+            files[key] = write_exr(out / f"{kind}.exr", px, kind=kind, half=True,
+                                   pixel_size_um=pitch * r["headers"]["normals"]["width"] / w,
+                                   source=source)
+    report = {
+        "inputs": inputs,
+        "normal_space": r["normal_space"],
+        "uv_origin": r["uv_origin"],
+        "unit_um": r["unit_um"],
+        "pixel_size_um": pitch,
+        "displacement_pixel_size_um": dpitch,
+        "triangles": r["triangles"],
+        "uv_coverage": r["uv_coverage"],
+        "height_scale_um": r["height_scale_um"],
+        "agreement": r["agreement"],
+        "quantization": r["quantization"],
+        "reconstruction": r.get("reconstruction"),
+        "timings_s": r["timings_s"],
+        "files": {k: str(Path(v).name) for k, v in files.items()},
+    }
+    atomic_write_json(out / "report.json", _json(report))
+    if args.json:
+        print(json.dumps(_json(report), indent=2))
+    else:
+        print(f"wrote {out}", file=sys.stderr)
+    return 0

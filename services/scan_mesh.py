@@ -1,0 +1,562 @@
+"""A facial scan as it arrives: a mesh with UVs and texture maps (Graham et al. 2013, section 4).
+
+The paper starts from a scan's mesh with a world-space normal map and 4K albedos, converts the
+normals to tangent space and integrates them into the mesostructure displacement. This module
+does that as plain functions:
+
+- ``load_mesh``: a GLB/glTF or OBJ mesh through trimesh (all its meshes, node transforms
+  applied), checked before parsing (file size; a GLB's header and its JSON chunk's vertex
+  count).
+- ``map_header`` / ``read_scan_map``: a map's width, height, channels and sample format read
+  from its header and checked before any pixel is decoded (``services.imageio``).
+- ``import_scan``: mesh + normal map (world or tangent space, stated) + optional displacement,
+  diffuse and specular albedo maps -> tangent-space normals, the displacement integrated from
+  them (``services.integrate``) or the given one checked against them (band correlation,
+  height scale fitted), the quantization of the given displacement
+  (``services.dequantize``) and, for a quantized one, the reconstructed mesostructure.
+
+Texture coordinates: trimesh returns OpenGL-convention coordinates (t = 0 at the bottom of
+the image) for OBJ and for glTF (whose own v runs downwards; trimesh flips it). Maps that
+follow the mesh format's convention are ``uv_origin="bottom"``. Maps flipped against it, like
+the Lee Perry-Smith JPEGs (made for three.js's ``flipY`` loading of the GLB), are
+``uv_origin="top"``.
+
+References
+----------
+.. [1] G. Graham et al., "Measurement-Based Synthesis of Facial Microgeometry", Eurographics
+       2013, section 4.
+.. [2] Khronos glTF 2.0 specification, section 4.4 (GLB header and chunks).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import OpenImageIO as oiio
+
+from services.errors import ImageFileError
+from services.progress import Progress, noop
+
+__all__ = [
+    "MAX_MAP_PIXELS",
+    "MAX_MESH_BYTES",
+    "MAX_MESH_VERTICES",
+    "band_agreement",
+    "import_scan",
+    "integrate_tangent_normals",
+    "load_mesh",
+    "map_header",
+    "mesh_pitch_um",
+    "read_scan_map",
+]
+
+#: A scan's maps are at most 16K on a side (SPEC section 6).
+MAX_MAP_PIXELS = 16384 * 16384
+MAX_MESH_BYTES = 1 << 30
+MAX_MESH_VERTICES = 20_000_000
+_GLB_MAGIC = 0x46546C67
+_CHUNK_JSON = 0x4E4F534A
+
+
+# ------------------------------------------------------------------------------------ mesh
+
+
+def _check_glb_header(path: Path, size: int, max_vertices: int) -> None:
+    with path.open("rb") as f:
+        head = f.read(20)
+        if len(head) < 20:
+            raise ImageFileError(path, "too short for a GLB file")
+        magic, version, length = struct.unpack_from("<III", head, 0)
+        if magic != _GLB_MAGIC or version != 2:
+            raise ImageFileError(path, "not a glTF 2.0 binary (GLB) file")
+        if length > size:
+            raise ImageFileError(path, f"GLB header says {length} bytes, the file has {size}")
+        clen, ctype = struct.unpack_from("<II", head, 12)
+        if ctype != _CHUNK_JSON or 20 + clen > size:
+            raise ImageFileError(path, "GLB's first chunk is not a JSON chunk inside the file")
+        try:
+            doc = json.loads(f.read(clen).decode("utf-8"))
+            count = sum(
+                int(doc["accessors"][p["attributes"]["POSITION"]]["count"])
+                for m in doc.get("meshes", [])
+                for p in m.get("primitives", [])
+                if "POSITION" in p.get("attributes", {})
+            )
+        except (ValueError, KeyError, IndexError, TypeError) as exc:
+            raise ImageFileError(path, f"malformed glTF JSON chunk ({exc!r})") from None
+    if count > max_vertices:
+        raise ImageFileError(path, f"has {count} vertices, above the limit of {max_vertices}")
+
+
+def _patched_glb(path: Path) -> bytes:
+    """The GLB's bytes with what trimesh needs to keep every textured mesh: a default material on
+    primitives without one (trimesh drops ``TEXCOORD_0`` there) and a scene of the root nodes
+    where the file has none (trimesh then places no mesh)."""
+    data = path.read_bytes()
+    clen = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20 : 20 + clen].decode("utf-8"))
+    changed = False
+    prims = [p for m in doc.get("meshes", []) for p in m.get("primitives", [])]
+    if any("material" not in p for p in prims):
+        doc.setdefault("materials", []).append({"name": "microgeo-default"})
+        for p in prims:
+            if "material" not in p:
+                p["material"] = len(doc["materials"]) - 1
+        changed = True
+    if not doc.get("scenes") and doc.get("nodes"):
+        children = {c for n in doc["nodes"] for c in n.get("children", [])}
+        doc["scenes"] = [{"nodes": [i for i in range(len(doc["nodes"])) if i not in children]}]
+        doc["scene"] = 0
+        changed = True
+    if not changed:
+        return data
+    js = json.dumps(doc).encode("utf-8")
+    js += b" " * (-len(js) % 4)
+    rest = data[20 + clen :]
+    body = struct.pack("<II", len(js), _CHUNK_JSON) + js + rest
+    return struct.pack("<III", _GLB_MAGIC, 2, 12 + len(body)) + body
+
+
+def load_mesh(
+    path: str | os.PathLike,
+    *,
+    max_bytes: int = MAX_MESH_BYTES,
+    max_vertices: int = MAX_MESH_VERTICES,
+) -> dict[str, np.ndarray]:
+    """A textured triangle mesh (GLB, glTF or OBJ) as arrays, through trimesh.
+
+    Parameters
+    ----------
+    path : path
+        ``.glb``, ``.gltf`` or ``.obj`` with texture coordinates.
+    max_bytes, max_vertices : int
+        Refused before parsing: a larger file; a GLB whose JSON chunk declares more vertices
+        (other formats: checked after loading).
+
+    Returns
+    -------
+    dict
+        ``positions`` (n, 3) float64 in the file's units, each node's world transform applied;
+        ``normals`` (n, 3) float64 unit vertex normals (the file's, else trimesh's
+        angle-weighted ones), transformed by the inverse transpose; ``texcoords`` (n, 2)
+        float64 in OpenGL's convention (t = 0 at the image bottom); ``indices`` (f, 3) int64;
+        all meshes of the scene joined.
+
+    Notes
+    -----
+    ``trimesh.load(..., process=False)`` keeps the file's vertices and order (no merging), so a
+    vertex split at a UV seam stays split. Raises ``ImageFileError`` (an ``InvalidInput``)
+    naming the file and the problem.
+    """
+    import trimesh  # heavy import, only where a mesh is read
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageFileError(path, "no such file")
+    size = path.stat().st_size
+    if size > int(max_bytes):
+        raise ImageFileError(path, f"is {size} bytes, above the limit of {int(max_bytes)}")
+    ext = path.suffix.lower()
+    if ext not in (".glb", ".gltf", ".obj"):
+        raise ImageFileError(path, f"unsupported mesh format {ext!r} (GLB, glTF or OBJ)")
+    if ext == ".glb":
+        _check_glb_header(path, size, int(max_vertices))
+    try:
+        if ext == ".glb":
+            scene = trimesh.load(
+                trimesh.util.wrap_as_stream(_patched_glb(path)), file_type="glb",
+                process=False, force="scene",
+            )
+        else:
+            scene = trimesh.load(str(path), process=False, force="scene")
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many types on malformed files
+        raise ImageFileError(path, f"not a readable {ext[1:].upper()} mesh ({exc})") from None
+    pos_all, nrm_all, uv_all, idx_all, base = [], [], [], [], 0
+    for node in scene.graph.nodes_geometry:
+        mat, name = scene.graph[node]
+        geom = scene.geometry[name]
+        if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+            continue
+        uv = getattr(geom.visual, "uv", None)
+        if uv is None or len(uv) != len(geom.vertices):
+            raise ImageFileError(path, f"mesh {name!r} has no texture coordinates")
+        mat = np.asarray(mat, np.float64)
+        pos = np.asarray(geom.vertices, np.float64) @ mat[:3, :3].T + mat[:3, 3]
+        nrm = np.asarray(geom.vertex_normals, np.float64) @ np.linalg.inv(mat[:3, :3])
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-20)
+        pos_all.append(pos)
+        nrm_all.append(nrm)
+        uv_all.append(np.asarray(uv, np.float64))
+        idx_all.append(np.asarray(geom.faces, np.int64) + base)
+        base += len(pos)
+    if not idx_all:
+        raise ImageFileError(path, "no triangle mesh")
+    if base > int(max_vertices):
+        raise ImageFileError(path, f"has {base} vertices, above the limit of {int(max_vertices)}")
+    out = {
+        "positions": np.concatenate(pos_all),
+        "normals": np.concatenate(nrm_all),
+        "texcoords": np.concatenate(uv_all),
+        "indices": np.concatenate(idx_all),
+    }
+    if not all(np.all(np.isfinite(v)) for v in out.values()):
+        raise ImageFileError(path, "non-finite vertex attributes")
+    return out
+
+
+def mesh_pitch_um(mesh: dict[str, np.ndarray], shape: tuple[int, int], *, unit_um: float) -> float:
+    """Area-preserving pixel pitch of a map of ``shape`` on the mesh (Graham et al. 2013, s. 6).
+
+    ``sqrt(sum 3-D triangle area / sum texture-space triangle area in pixels) * unit_um``.
+    """
+    p, uv, idx = mesh["positions"], mesh["texcoords"], mesh["indices"]
+    a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
+    area3 = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    t = uv[idx] * np.array([shape[1], shape[0]], np.float64)
+    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    area_t = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
+    if area_t <= 0:
+        raise ValueError("mesh covers no area in texture space")
+    return float(math.sqrt(area3 / area_t) * float(unit_um))
+
+
+# ------------------------------------------------------------------------------------ maps
+
+
+def map_header(
+    path: str | os.PathLike,
+    *,
+    channels: tuple[int, ...] | None = None,
+    max_pixels: int = MAX_MAP_PIXELS,
+) -> dict[str, Any]:
+    """A map's header, checked before any pixel is decoded.
+
+    Returns ``{"width", "height", "channels", "format", "bits", "integer", "file_format"}``;
+    raises ``ImageFileError`` for an unreadable file, more than ``max_pixels`` pixels or a
+    channel count not in ``channels``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ImageFileError(path, "no such file")
+    if path.stat().st_size == 0:
+        raise ImageFileError(path, "file is empty")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ImageFileError(path, f"not a readable image ({oiio.geterror().strip()})")
+    try:
+        spec = inp.spec()
+        fmt = inp.format_name()
+    finally:
+        inp.close()
+    w, h, nch = spec.width, spec.height, spec.nchannels
+    if w <= 0 or h <= 0:
+        raise ImageFileError(path, "image has no pixels")
+    if w * h > int(max_pixels):
+        raise ImageFileError(path, f"is {w} x {h} pixels, above the limit of {int(max_pixels)}")
+    if channels is not None and nch not in channels:
+        raise ImageFileError(
+            path, f"has {nch} channels, expected {' or '.join(map(str, channels))}"
+        )
+    base = str(spec.format).lower()
+    bits = {"uint8": 8, "uint16": 16, "half": 16, "float": 32, "uint": 32}.get(base, 0)
+    return {
+        "width": w,
+        "height": h,
+        "channels": nch,
+        "format": base,
+        "bits": bits,
+        "integer": base in ("uint8", "uint16"),
+        "file_format": fmt,
+    }
+
+
+def read_scan_map(
+    path: str | os.PathLike,
+    *,
+    channels: tuple[int, ...] | None = None,
+    max_pixels: int = MAX_MAP_PIXELS,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """A map's pixels after its header check: ``(pixels, header)``.
+
+    Integer files (8/16-bit) come back as float32 levels (0..255 or 0..65535, exact), float
+    files as stored; (H, W) for one channel, (H, W, C) otherwise.
+    """
+    from services.imageio import read_image
+
+    hdr = map_header(path, channels=channels, max_pixels=max_pixels)
+    img = read_image(path, channels=channels, max_pixels=max_pixels)
+    px = img.pixels
+    if hdr["integer"]:
+        px = np.rint(px * np.float32(2 ** hdr["bits"] - 1)).astype(np.float32)
+    return px, hdr
+
+
+def _decode_normals(px: np.ndarray, hdr: dict[str, Any]) -> np.ndarray:
+    """Integer files: n = 2 c / (2^bits - 1) - 1; float files raw. Renormalized."""
+    n = px[..., :3].astype(np.float64)
+    if hdr["integer"]:
+        n = n * (2.0 / (2 ** hdr["bits"] - 1)) - 1.0
+    norm = np.linalg.norm(n, axis=2, keepdims=True)
+    return np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), np.array([0.0, 0.0, 1.0]))
+
+
+def _flip_uv(mesh: dict[str, np.ndarray], uv_origin: str) -> dict[str, np.ndarray]:
+    if uv_origin == "bottom":
+        return mesh
+    if uv_origin != "top":
+        raise ValueError(f"uv_origin must be 'bottom' or 'top', got {uv_origin!r}")
+    uv = mesh["texcoords"].copy()
+    uv[:, 1] = 1.0 - uv[:, 1]
+    return dict(mesh, texcoords=uv)
+
+
+# ------------------------------------------------------------------------------------ integration
+
+
+def integrate_tangent_normals(
+    tangent_normals: np.ndarray,
+    frames,
+    *,
+    pixel_size_um: float,
+    erode_px: int = 1,
+    progress: Progress | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Displacement from tangent-space normals on the mesh's texture: ``(height_um, mask)``.
+
+    Parameters
+    ----------
+    tangent_normals : (H, W, 3) float, SPEC frame (``services.tangent``).
+    frames : ``services.tangent.TextureFrames`` of the same map (texel step lengths, coverage).
+    pixel_size_um : the map's pitch (``mesh_pitch_um``).
+    erode_px : texels removed at every UV island's border (their triangle is uncertain).
+
+    Notes
+    -----
+    A texel step along x rises by ``s_x * l_x`` (``s_x = -n_x / n_z`` per unit of surface
+    length, ``l_x`` the texel's 3-D length along x from the triangle's Jacobian), so the texture
+    is not assumed area-preserving here: ``services.integrate.integrate_gradients`` gets the
+    slopes ``p = s_x l_x / pitch``, ``q = s_y l_y / pitch`` and integrates each UV island
+    (connected part of the mask) with its own constant. 0 outside the mask.
+    """
+    from services.integrate import integrate_gradients
+
+    n = np.asarray(tangent_normals, np.float64)
+    mask = frames.mask & (n[..., 2] > 0.05)
+    if erode_px > 0:
+        k = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
+        mask = cv2.erode(mask.astype(np.uint8), k).astype(bool)
+    nz = np.where(mask, n[..., 2], 1.0)
+    p = np.where(mask, -n[..., 0] / nz * frames.step_um_x / pixel_size_um, 0.0)
+    q = np.where(mask, -n[..., 1] / nz * frames.step_um_y / pixel_size_um, 0.0)
+    h = integrate_gradients(p, q, pixel_size_um=pixel_size_um, mask=mask, progress=progress)
+    return h, mask
+
+
+def band_agreement(
+    a: np.ndarray,
+    b: np.ndarray,
+    mask: np.ndarray,
+    *,
+    low_sigma_px: float = 0.75,
+    high_sigma_px: float = 8.0,
+    erode_px: int = 8,
+) -> dict[str, float]:
+    """Correlation and scale of two height maps on the band both contain.
+
+    The band is a difference of Gaussians: ``G(low_sigma) - G(high_sigma)`` of each map (in
+    pixels of the maps, which share a grid), evaluated inside ``mask`` eroded by ``erode_px``
+    (the filters see past island borders). Returns ``corr``, ``scale`` (least-squares
+    ``b ~ scale * a``), ``std_a``, ``std_b``, ``pixels``.
+    """
+    m = np.asarray(mask, bool)
+    w = m.astype(np.float64)
+
+    def band(x):
+        # Normalized (masked) Gaussians: pixels outside the mask do not leak in.
+        x = np.where(m, x, 0.0).astype(np.float64)
+        out = []
+        for s in (low_sigma_px, high_sigma_px):
+            num = cv2.GaussianBlur(x, (0, 0), s, borderType=cv2.BORDER_REFLECT)
+            den = cv2.GaussianBlur(w, (0, 0), s, borderType=cv2.BORDER_REFLECT)
+            out.append(num / np.maximum(den, 1e-9))
+        return out[0] - out[1]
+
+    k = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
+    sel = cv2.erode(m.astype(np.uint8), k).astype(bool)
+    if sel.sum() < 16:
+        raise ValueError("mask leaves fewer than 16 pixels to compare")
+    ba, bb = band(a)[sel], band(b)[sel]
+    ba, bb = ba - ba.mean(), bb - bb.mean()
+    return {
+        "corr": float(ba @ bb / math.sqrt((ba @ ba) * (bb @ bb))),
+        "scale": float(ba @ bb / (ba @ ba)),
+        "std_a": float(ba.std()),
+        "std_b": float(bb.std()),
+        "pixels": int(sel.sum()),
+        "low_sigma_px": float(low_sigma_px),
+        "high_sigma_px": float(high_sigma_px),
+    }
+
+
+# ------------------------------------------------------------------------------------ import
+
+
+def import_scan(
+    mesh_path: str | os.PathLike,
+    normals_path: str | os.PathLike,
+    *,
+    normal_space: str,
+    displacement_path: str | os.PathLike | None = None,
+    diffuse_path: str | os.PathLike | None = None,
+    specular_path: str | os.PathLike | None = None,
+    uv_origin: str = "bottom",
+    unit_um: float = 1e6,
+    displacement_scale_um: float | None = None,
+    displacement_mid: float | None = None,
+    reconstruct: bool = True,
+    max_pixels: int = MAX_MAP_PIXELS,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """A scan from mesh + maps: tangent normals, displacement, albedos, checks (section 4).
+
+    Parameters
+    ----------
+    mesh_path : GLB, glTF or OBJ with texture coordinates (``load_mesh``).
+    normals_path : the normal map; 8/16-bit files encode ``n = 2 c - 1``, float files raw.
+    normal_space : ``"world"`` (the mesh's object space, converted with its MikkTSpace frames,
+        ``services.tangent``) or ``"tangent"`` (MikkTSpace tangent space, +y along +t).
+    displacement_path : optional displacement map (any size; compared at the normal map's).
+    diffuse_path, specular_path : optional albedo maps (header-checked, returned as read).
+    uv_origin : ``"bottom"`` (maps follow the mesh format's convention) or ``"top"`` (flipped
+        against it, e.g. the Lee Perry-Smith files).
+    unit_um : micrometres per mesh unit (glTF's unit is the metre: 1e6; Lee Perry-Smith at 17 cm
+        ear to ear: 47040).
+    displacement_scale_um, displacement_mid : the given displacement is ``(value - mid) *
+        scale`` micrometres. Defaults: mid = half the range for integer files (128 for 8-bit), 0
+        for float files; scale fitted to the integrated normals on their common band for integer
+        files (reported as ``height_scale_um``), 1 for float files (already micrometres).
+    reconstruct : for a quantized displacement, also return ``mesostructure_um``: the
+        displacement's low frequencies fused with the normals' high frequencies
+        (``services.dequantize.fuse_normals``, Nehab et al. 2005).
+    max_pixels : every map is refused above this, from its header.
+
+    Returns
+    -------
+    dict
+        ``tangent_normals`` (H, W, 3) float32 at the normal map's size, ``mask`` (H, W) bool
+        (covered by the mesh), ``pixel_size_um`` (at that size), ``integrated_um`` (H, W)
+        float32, ``displacement_um`` (the given one in micrometres at its own size, or the
+        integrated one), ``displacement_pixel_size_um``, ``agreement`` (``band_agreement`` of
+        the integrated against the given displacement at the normal map's size, or None),
+        ``quantization`` (``services.dequantize.estimate_quantization``, or None),
+        ``mesostructure_um`` (reconstructed, or the displacement), ``diffuse``, ``specular``
+        (arrays or None), ``headers`` and ``timings_s``.
+    """
+    from services import dequantize, tangent
+
+    prog = progress or noop
+    if normal_space not in ("world", "tangent"):
+        raise ValueError(f"normal_space must be 'world' or 'tangent', got {normal_space!r}")
+    if not (math.isfinite(float(unit_um)) and float(unit_um) > 0):
+        raise ValueError(f"unit_um must be a positive number, got {unit_um!r}")
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    # Every header first, before any pixel of any map is decoded.
+    headers = {"normals": map_header(normals_path, channels=(3, 4), max_pixels=max_pixels)}
+    for key, p, ch in (
+        ("displacement", displacement_path, (1, 2, 3, 4)),
+        ("diffuse", diffuse_path, (1, 3, 4)),
+        ("specular", specular_path, (1, 3, 4)),
+    ):
+        if p is not None:
+            headers[key] = map_header(p, channels=ch, max_pixels=max_pixels)
+    mesh = _flip_uv(load_mesh(mesh_path), uv_origin)
+    times["mesh"] = time.perf_counter() - t0
+    prog(0.05, "mesh read")
+    px, hdr = read_scan_map(normals_path, channels=(3, 4), max_pixels=max_pixels)
+    shape = (hdr["height"], hdr["width"])
+    pitch = mesh_pitch_um(mesh, shape, unit_um=unit_um)
+    t0 = time.perf_counter()
+    frames = tangent.rasterize_frames(
+        mesh["positions"], mesh["texcoords"], mesh["normals"], mesh["indices"], shape,
+        unit_um=unit_um,
+    )
+    decoded = _decode_normals(px, hdr)
+    tn = tangent.world_to_tangent(decoded, frames) if normal_space == "world" else decoded
+    tn = tn.astype(np.float32)
+    times["frames"] = time.perf_counter() - t0
+    prog(0.2, "tangent normals")
+    t0 = time.perf_counter()
+    integrated, imask = integrate_tangent_normals(
+        tn, frames, pixel_size_um=pitch, progress=lambda f, m: prog(0.2 + 0.4 * f, m)
+    )
+    times["integrate"] = time.perf_counter() - t0
+    out: dict[str, Any] = {
+        "tangent_normals": tn,
+        "mask": frames.mask,
+        "integration_mask": imask,
+        "pixel_size_um": pitch,
+        "integrated_um": integrated,
+        "displacement_um": integrated,
+        "displacement_pixel_size_um": pitch,
+        "agreement": None,
+        "quantization": None,
+        "height_scale_um": None,
+        "mesostructure_um": integrated,
+        "headers": headers,
+        "uv_origin": uv_origin,
+        "unit_um": float(unit_um),
+        "normal_space": normal_space,
+        "triangles": int(mesh["indices"].shape[0]),
+        "uv_coverage": float(frames.mask.mean()),
+    }
+    if displacement_path is not None:
+        t0 = time.perf_counter()
+        dpx, dh = read_scan_map(displacement_path, max_pixels=max_pixels)
+        raw = dpx[..., 0] if dpx.ndim == 3 else dpx
+        quant = dequantize.estimate_quantization(
+            raw, jpeg=dh["file_format"].lower() in ("jpeg", "jpg")
+        )
+        mid = displacement_mid
+        if mid is None:
+            mid = 2.0 ** (dh["bits"] - 1) if dh["integer"] else 0.0
+        levels = raw.astype(np.float64) - float(mid)
+        small = cv2.resize(levels, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+        agree = band_agreement(small, integrated, imask)
+        if displacement_scale_um is not None:
+            scale = float(displacement_scale_um)
+        else:
+            scale = agree["scale"] if dh["integer"] else 1.0
+        agree["scale_um_per_unit"] = agree.pop("scale")
+        disp = (levels * scale).astype(np.float32)
+        dpitch = pitch * shape[1] / dh["width"]
+        out.update(
+            displacement_um=disp,
+            displacement_pixel_size_um=dpitch,
+            agreement=agree,
+            quantization=dict(quant, step_um=quant["step"] * scale),
+            height_scale_um=scale,
+            mesostructure_um=disp,
+        )
+        times["displacement"] = time.perf_counter() - t0
+        prog(0.7, "displacement compared")
+        if reconstruct and quant["quantized"]:
+            t0 = time.perf_counter()
+            out["mesostructure_um"] = dequantize.fuse_normals(
+                disp, tn, frames, pixel_size_um=dpitch
+            )
+            out["reconstruction"] = {"method": "fuse_normals", "crossover_px": 16.0}
+            times["reconstruct"] = time.perf_counter() - t0
+    for key, p in (("diffuse", diffuse_path), ("specular", specular_path)):
+        out[key] = None if p is None else read_scan_map(p, max_pixels=max_pixels)[0]
+    out["timings_s"] = times
+    prog(1.0, "scan imported")
+    return out

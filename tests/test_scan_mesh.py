@@ -1,0 +1,273 @@
+"""Scan ingestion from mesh + maps (services/scan_mesh.py, services/tangent.py, microgeo scan).
+
+Small synthetic meshes (a tilted plane, a cylinder patch) with analytic frames and a known
+height field; no shared data needed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from services import scan_mesh as SM
+from services import tangent as T
+from services.errors import ImageFileError
+from services.imageio import write_exr, write_png
+
+UNIT_UM = 1e4  # 1 mesh unit = 1 cm
+RADIUS, ANGLE, LENGTH = 1.0, 1.0, 2.0
+
+
+def _rotation(a=0.4, b=-0.7, c=1.1) -> np.ndarray:
+    def rx(t):
+        return np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
+
+    def rz(t):
+        return np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+
+    return rz(c) @ rx(b) @ rz(a)
+
+
+def _grid(n: int):
+    s, t = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    uv = np.stack([s.ravel(), t.ravel()], axis=1)
+    k = np.arange(n * n).reshape(n, n)
+    a, b, c, d = k[:-1, :-1].ravel(), k[:-1, 1:].ravel(), k[1:, 1:].ravel(), k[1:, :-1].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return uv, faces
+
+
+def _cylinder(n: int = 33):
+    """A cylinder patch: s along the arc (angle ANGLE), t along the axis (+y)."""
+    uv, faces = _grid(n)
+    th = (uv[:, 0] - 0.5) * ANGLE
+    pos = np.stack([RADIUS * np.sin(th), uv[:, 1] * LENGTH, RADIUS * np.cos(th)], axis=1)
+    nrm = np.stack([np.sin(th), np.zeros_like(th), np.cos(th)], axis=1)
+    return pos, nrm, uv, faces
+
+
+def _height_px(size: int, seed: int = 3) -> np.ndarray:
+    """A height field in micrometres on the texture: a few Gaussian bumps and dents."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    h = np.zeros((size, size))
+    for _ in range(12):
+        cx, cy = rng.uniform(0.2, 0.8, 2) * size
+        w = rng.uniform(0.03, 0.08) * size
+        h += rng.uniform(-30, 30) * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * w * w))
+    return h
+
+
+def _tangent_normals(h: np.ndarray, frames: T.TextureFrames) -> np.ndarray:
+    """SPEC-frame normals of height h (um) with the frames' texel lengths: +y towards row 0."""
+    dx = np.gradient(h, axis=1) / frames.step_um_x
+    dy = -np.gradient(h, axis=0) / frames.step_um_y
+    n = np.stack([-dx, -dy, np.ones_like(h)], axis=2)
+    return (n / np.linalg.norm(n, axis=2, keepdims=True)).astype(np.float32)
+
+
+def _write_mesh(path: Path, pos, nrm, uv, faces) -> Path:
+    mesh = trimesh.Trimesh(pos, faces, vertex_normals=nrm, process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=uv))
+    mesh.export(str(path))
+    return path
+
+
+# ------------------------------------------------------------------------------ frames
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_vertex_tangents_of_a_tilted_plane(mirrored):
+    uv, faces = _grid(5)
+    rot = _rotation()
+    pos = np.stack([uv[:, 0] * 3.0, uv[:, 1] * 2.0, np.zeros(len(uv))], 1) @ rot.T
+    nrm = np.tile(rot[:, 2], (len(uv), 1))
+    tex = uv.copy()
+    if mirrored:
+        tex[:, 0] = 1.0 - tex[:, 0]
+    tang, signs, cn = T.vertex_tangents(pos, tex, nrm, faces)
+    want_t = -rot[:, 0] if mirrored else rot[:, 0]
+    np.testing.assert_allclose(tang.reshape(-1, 3), np.tile(want_t, (tang.size // 3, 1)), atol=1e-9)
+    assert np.all(signs == (-1.0 if mirrored else 1.0))
+    # The bitangent sign * N x T is dP/dt in both cases.
+    b = signs[..., None] * np.cross(cn, tang)
+    np.testing.assert_allclose(b.reshape(-1, 3), np.tile(rot[:, 1], (b.size // 3, 1)), atol=1e-9)
+
+
+def test_rasterized_frames_of_a_cylinder_match_the_analytic_ones():
+    pos, nrm, uv, faces = _cylinder()
+    fr = T.rasterize_frames(pos, uv, nrm, faces, (64, 64), unit_um=UNIT_UM)
+    assert fr.mask.mean() > 0.95
+    cols = (np.arange(64) + 0.5) / 64
+    th = (cols - 0.5) * ANGLE
+    m = fr.mask
+    want_t = np.stack([np.cos(th), 0 * th, -np.sin(th)], 1)[None].repeat(64, 0)
+    t_unit = fr.tangent / np.linalg.norm(fr.tangent, axis=2, keepdims=True).clip(1e-9)
+    assert np.abs(t_unit - want_t)[m].max() < 0.02
+    # Interpolated, not renormalized (as a shader): slightly short between vertices.
+    b = fr.bitangent[m]
+    np.testing.assert_allclose(b / np.linalg.norm(b, axis=1, keepdims=True),
+                               np.tile([0, 1, 0], (m.sum(), 1)), atol=1e-6)
+    assert 0.999 < np.linalg.norm(b, axis=1).min() <= 1.0 + 1e-6
+    # Texel lengths: the arc and the axis over 64 texels, in micrometres.
+    assert np.median(fr.step_um_x[m]) == pytest.approx(RADIUS * ANGLE / 64 * UNIT_UM, rel=2e-3)
+    assert np.median(fr.step_um_y[m]) == pytest.approx(LENGTH / 64 * UNIT_UM, rel=1e-6)
+
+
+def test_world_to_tangent_inverts_the_shader_transform():
+    pos, nrm, uv, faces = _cylinder()
+    fr = T.rasterize_frames(pos, uv, nrm, faces, (64, 64), unit_um=UNIT_UM)
+    tn = _tangent_normals(_height_px(64), fr)
+    world = T.tangent_to_world(tn, fr)
+    back = T.world_to_tangent(world, fr)
+    err = np.degrees(np.arccos(np.clip((back * tn).sum(2), -1, 1)))[fr.mask]
+    assert err.max() < 0.05
+    assert back.dtype == np.float32
+
+
+# ------------------------------------------------------------------------------ mesh files
+
+
+@pytest.mark.parametrize("ext", ["glb", "obj"])
+def test_load_mesh_keeps_vertices_and_texcoords(tmp_path, ext):
+    pos, nrm, uv, faces = _cylinder(9)
+    path = _write_mesh(tmp_path / f"c.{ext}", pos, nrm, uv, faces)
+    m = SM.load_mesh(path)
+    assert m["positions"].shape == (81, 3) and m["indices"].shape == (128, 3)
+    # Same triangles in 3-D and in texture space (vertex order may differ in OBJ).
+    np.testing.assert_allclose(m["positions"][m["indices"]], pos[faces], atol=1e-6)
+    np.testing.assert_allclose(m["texcoords"][m["indices"]], uv[faces], atol=1e-6)
+    np.testing.assert_allclose(m["normals"][m["indices"]], nrm[faces], atol=1e-5)
+
+
+def test_load_mesh_refuses_bad_files(tmp_path):
+    bad = tmp_path / "x.glb"
+    bad.write_bytes(b"glTF" + b"\0" * 30)
+    with pytest.raises(ImageFileError, match="GLB"):
+        SM.load_mesh(bad)
+    with pytest.raises(ImageFileError, match="no such file"):
+        SM.load_mesh(tmp_path / "missing.obj")
+    pos, nrm, uv, faces = _cylinder(9)
+    glb = _write_mesh(tmp_path / "c.glb", pos, nrm, uv, faces)
+    with pytest.raises(ImageFileError, match="81 vertices, above the limit of 50"):
+        SM.load_mesh(glb, max_vertices=50)
+    with pytest.raises(ImageFileError, match="bytes, above the limit"):
+        SM.load_mesh(glb, max_bytes=100)
+    plain = tmp_path / "plain.obj"
+    trimesh.Trimesh(pos, faces, process=False).export(str(plain))
+    with pytest.raises(ImageFileError, match="no texture coordinates"):
+        SM.load_mesh(plain)
+    (tmp_path / "m.stl").write_bytes(b"solid x")
+    with pytest.raises(ImageFileError, match="unsupported mesh format"):
+        SM.load_mesh(tmp_path / "m.stl")
+
+
+def test_map_header_is_checked_before_decoding(tmp_path):
+    p = write_png(tmp_path / "n.png", np.full((40, 30, 3), 0.5, np.float32))
+    h = SM.map_header(p)
+    assert (h["width"], h["height"], h["channels"], h["bits"], h["integer"]) == (30, 40, 3, 8, True)
+    with pytest.raises(ImageFileError, match="above the limit of 1000"):
+        SM.map_header(p, max_pixels=1000)
+    with pytest.raises(ImageFileError, match="has 3 channels, expected 1"):
+        SM.map_header(p, channels=(1,))
+
+
+# ------------------------------------------------------------------------------ import
+
+
+def _scan_files(tmp_path: Path, size: int = 128, flip: bool = False):
+    pos, nrm, uv, faces = _cylinder()
+    mesh = _write_mesh(tmp_path / "cyl.glb", pos, nrm, uv, faces)
+    fr = T.rasterize_frames(pos, uv, nrm, faces, (size, size), unit_um=UNIT_UM)
+    h = _height_px(size)
+    tn = _tangent_normals(h, fr)
+    world = T.tangent_to_world(tn, fr)
+    world[~fr.mask] = (0, 0, 1)
+    pitch = float(np.sqrt(fr.step_um_x * fr.step_um_y)[fr.mask].mean())
+    f = (lambda a: a[::-1].copy()) if flip else (lambda a: a)
+    files = {
+        "mesh": mesh,
+        "world": write_exr(tmp_path / "world.exr", f(world), kind="normal", pixel_size_um=pitch),
+        "tangent": write_exr(tmp_path / "tangent.exr", f(tn), kind="normal", pixel_size_um=pitch),
+        "disp": write_exr(tmp_path / "disp.exr", f(h.astype(np.float32)), kind="displacement",
+                          pixel_size_um=pitch),
+    }
+    return files, h, fr
+
+
+@pytest.mark.parametrize("space", ["world", "tangent"])
+def test_import_scan_integrates_the_normals_to_the_height(tmp_path, space):
+    files, h, _ = _scan_files(tmp_path)
+    r = SM.import_scan(files["mesh"], files[space], normal_space=space, unit_um=UNIT_UM)
+    assert r["tangent_normals"].shape == (128, 128, 3) and r["integrated_um"].dtype == np.float32
+    assert r["pixel_size_um"] == pytest.approx(np.sqrt(RADIUS * ANGLE * LENGTH) / 128 * UNIT_UM,
+                                               rel=2e-3)
+    m = r["integration_mask"]
+    z = r["integrated_um"][m]
+    want = h[m] - h[m].mean()
+    assert np.corrcoef(z, want)[0, 1] > 0.999
+    assert np.sqrt(np.mean((z - z.mean() - want) ** 2)) < 0.02 * want.std()
+    assert r["agreement"] is None and r["quantization"] is None
+
+
+def test_import_scan_reports_agreement_with_a_given_displacement(tmp_path):
+    files, h, _ = _scan_files(tmp_path, flip=True)
+    r = SM.import_scan(files["mesh"], files["world"], normal_space="world", unit_um=UNIT_UM,
+                       displacement_path=files["disp"], uv_origin="top")
+    a = r["agreement"]
+    assert a["corr"] > 0.995
+    assert a["scale_um_per_unit"] == pytest.approx(1.0, abs=0.02)
+    assert r["height_scale_um"] == 1.0  # a float file is micrometres already
+    assert r["quantization"]["quantized"] is False
+    np.testing.assert_allclose(r["mesostructure_um"], h[::-1], atol=1e-4)
+
+
+def test_import_scan_fits_the_scale_of_an_8bit_displacement(tmp_path):
+    files, h, _ = _scan_files(tmp_path)
+    grey = np.clip(np.rint(h / 2.0) + 128, 0, 255)  # 2 um a grey level
+    disp = write_png(tmp_path / "d.png", grey / 255.0)
+    r = SM.import_scan(files["mesh"], files["tangent"], normal_space="tangent", unit_um=UNIT_UM,
+                       displacement_path=disp)
+    assert r["height_scale_um"] == pytest.approx(2.0, rel=0.03)
+    q = r["quantization"]
+    assert q["quantized"] and q["step"] == 1.0 and q["step_um"] == pytest.approx(2.0, rel=0.03)
+    # The reconstruction is closer to the true surface than the 8-bit steps.
+    m = r["integration_mask"]
+    err_q = (r["displacement_um"] - (h - 0))[m]
+    err_f = (r["mesostructure_um"] - h)[m]
+    assert np.std(err_f) < 0.6 * np.std(err_q)
+
+
+def test_import_scan_refuses_a_map_too_large_from_its_header(tmp_path):
+    files, _, _ = _scan_files(tmp_path, size=64)
+    with pytest.raises(ImageFileError, match="above the limit"):
+        SM.import_scan(files["mesh"], files["tangent"], normal_space="tangent",
+                       max_pixels=64 * 63)
+    with pytest.raises(ValueError, match="normal_space"):
+        SM.import_scan(files["mesh"], files["tangent"], normal_space="object")
+
+
+def test_cli_scan_import_writes_maps_and_report(tmp_path, capsys):
+    from microgeo.cli import main
+    from services.imageio import read_map
+
+    files, h, _ = _scan_files(tmp_path, size=64)
+    out = tmp_path / "out"
+    rc = main(["scan", "import", str(files["mesh"]), "--normals", str(files["world"]),
+               "--normal-space", "world", "--displacement", str(files["disp"]),
+               "--unit-um", str(UNIT_UM), "--out", str(out), "--json"])
+    assert rc == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["agreement"]["corr"] > 0.99
+    assert json.loads((out / "report.json").read_text())["agreement"] == rep["agreement"]
+    n = read_map(out / "normals.exr", "normal")
+    assert n.pixels.shape == (64, 64, 3) and n.pixel_size_um == pytest.approx(rep["pixel_size_um"])
+    d = read_map(out / "displacement.exr", "displacement")
+    np.testing.assert_allclose(d.pixels, h, atol=1e-3)
+    rc = main(["scan", "import", str(files["mesh"]), "--normals", str(tmp_path / "none.png"),
+               "--normal-space", "world", "--out", str(out)])
+    assert rc == 2
