@@ -54,3 +54,53 @@ def test_block_pixels_of_the_calibration_give_identical_lookups_and_corrections(
     ok = np.hypot(truth[:, 0], truth[:, 1]) < 0.5
     back = small.correct(est[ok], "diffuse")
     assert np.abs(back[:, :2] - truth[ok]).max() < 1e-6
+
+
+def test_separate_specular_on_pixels_equals_the_whole_image_there(tmp_path):
+    from services.imageio import read_image
+
+    h = skin.generate_skin(40, region="nose", seed=2)
+    s = simulate.simulate_session(h, rig="dome12", out_dir=tmp_path / "s", noise="realistic", seed=2).parent
+    frames = json.loads((s / "session.json").read_text())["frames"]
+
+    def diff(cond):
+        img = {f["polarization"]: read_image(s / f["file"]).pixels for f in frames if f["condition"] == cond}
+        return (img["parallel"] - img["cross"]).mean(axis=-1)
+
+    full, grads = diff("full_on"), [diff(f"gradient_{k}") for k in "xyz"]
+    comps = [diff(f"gradient_{k}_inv") for k in "xyz"]
+    cal = P.calibrate_rig(simulate_rig_lights(), block_pixels=333)
+    whole = P.separate_specular(full, grads, complements=comps, calibration=cal)
+    idx = np.sort(np.random.default_rng(1).choice(full.size, 500, replace=False))
+    part = P.separate_specular(full, grads, complements=comps, calibration=cal, pixels=idx)
+    assert part.normals.shape == (500, 3) and part.specular_albedo.shape == (500,)
+    np.testing.assert_array_equal(part.normals, whole.normals.reshape(-1, 3)[idx])
+    np.testing.assert_array_equal(part.specular_albedo, whole.specular_albedo.reshape(-1)[idx])
+    np.testing.assert_array_equal(part.single_scatter_albedo, whole.single_scatter_albedo.reshape(-1)[idx])
+    assert float(whole.single_scatter_albedo.mean()) > 0
+
+
+def simulate_rig_lights():
+    from services.rigs import load_rig
+
+    return load_rig("dome12").lights
+
+
+def test_large_session_path_fits_on_a_subset_close_to_the_whole_image(tmp_path, monkeypatch):
+    """The rounds of a large session (here made large by lowering the thresholds) solve and
+    fit a fixed random subset; the lobes and normals stay close to the whole-image run."""
+    from services.imageio import read_image
+    from services.measure import rounds
+
+    h = skin.generate_skin(64, region="forehead", seed=9)
+    s = simulate.simulate_session(h, rig="dome12", out_dir=tmp_path / "s", noise="none", seed=9).parent
+    ref = process_session(s, tmp_path / "whole", brdf_iterations=2)
+    monkeypatch.setattr(rounds, "FIT_SUBSET_PIXELS", 2000)
+    monkeypatch.setattr(rounds, "NOISE_CROP_PIXELS", 48 * 48)
+    sub = process_session(s, tmp_path / "subset", brdf_iterations=2)
+    for a, b in zip(ref["brdf"]["lobes"], sub["brdf"]["lobes"]):
+        assert abs(a["m"] / b["m"] - 1) < 0.02 and abs(a["weight"] - b["weight"]) < 0.02, (ref["brdf"], sub["brdf"])
+    gt = read_image(s / "ground_truth" / "normals.exr").pixels
+    e_ref = float(P.angular_error_deg(read_image(tmp_path / "whole" / "normals.exr").pixels, gt).mean())
+    e_sub = float(P.angular_error_deg(read_image(tmp_path / "subset" / "normals.exr").pixels, gt).mean())
+    assert e_sub < 0.5 and abs(e_sub - e_ref) < 0.02, (e_ref, e_sub)

@@ -43,14 +43,48 @@ def specular_normals(m, pixels=None) -> None:
 
 
 def fit_subset(m):
-    """The flat indices the intermediate rounds solve (None: the whole image): a fixed
-    random subset of :data:`FIT_SUBSET_PIXELS` on large gradient sessions, where the fit's
-    own subset is a small part of the image; the whole image where a rendering of the flash
-    needs the full maps (grey sessions) or the session is small."""
-    h, w = m.sess.height, m.sess.width
-    if m.plan.mode != "gradient" or h * w <= FIT_SUBSET_PIXELS or (m.plan.compensate_motion and flash_rendered(m)):
+    """The flat indices the BRDF fit bins (None: the whole image): a fixed random subset of
+    :data:`FIT_SUBSET_PIXELS` on large gradient sessions with a flash, where the fit's own
+    subset is a small part of the image; the whole image where a rendering needs the full
+    maps (grey sessions, or no complements: registration by rendering) or the session is
+    small."""
+    h, w, plan = m.sess.height, m.sess.width, m.plan
+    if (plan.mode != "gradient" or not plan.point or h * w <= FIT_SUBSET_PIXELS
+            or (plan.compensate_motion and (not plan.complements or flash_rendered(m)))):
         return None
     return np.sort(np.random.default_rng(0).choice(h * w, FIT_SUBSET_PIXELS, replace=False))
+
+
+#: Above this many pixels the normals' noise is estimated on a central crop of this many.
+NOISE_CROP_PIXELS = 2_000_000
+
+
+def _noise_crop(h: int, w: int) -> tuple[slice, slice]:
+    """The central crop of about :data:`NOISE_CROP_PIXELS` on which
+    :func:`brdf_fit.normal_noise_sigma` estimates the normals' noise (the estimate is a mean
+    over the patch; the crop bounds the integrable projection's memory)."""
+    if h * w <= NOISE_CROP_PIXELS:
+        return slice(0, h), slice(0, w)
+    scale = (NOISE_CROP_PIXELS / (h * w)) ** 0.5
+    ch, cw = min(max(int(h * scale), 64), h), min(max(int(w * scale), 64), w)
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    return slice(y0, y0 + ch), slice(x0, x0 + cw)
+
+
+def _crop_indices(h: int, w: int) -> np.ndarray:
+    rows, cols = _noise_crop(h, w)
+    return (np.arange(rows.start, rows.stop)[:, None] * w + np.arange(cols.start, cols.stop)).reshape(-1)
+
+
+def round0_pixels(m):
+    """What round 0 solves: the fit's subset and the noise crop (None: the whole image)."""
+    if m.fit_pixels is None:
+        return None
+    h, w = m.sess.height, m.sess.width
+    rows, cols = _noise_crop(h, w)
+    if (rows.stop - rows.start) * (cols.stop - cols.start) >= h * w:
+        return None
+    return np.union1d(m.fit_pixels, _crop_indices(h, w))
 
 
 def _on(a, pixels):
@@ -61,37 +95,32 @@ def _on(a, pixels):
     return a.reshape((-1,) + a.shape[2:])[pixels][None]
 
 
-#: Above this many pixels the normals' noise is estimated on a central crop of this many.
-NOISE_CROP_PIXELS = 2_000_000
-
-
-def _noise_normals(normals: np.ndarray) -> np.ndarray:
-    """The normals :func:`brdf_fit.normal_noise_sigma` sees: a central crop of about
-    :data:`NOISE_CROP_PIXELS` of a larger map (the estimate is a mean over the patch; the
-    crop bounds the integrable projection's memory)."""
-    h, w = normals.shape[:2]
-    if h * w <= NOISE_CROP_PIXELS:
-        return normals
-    scale = (NOISE_CROP_PIXELS / (h * w)) ** 0.5
-    ch, cw = max(int(h * scale), 64), max(int(w * scale), 64)
-    y0, x0 = (h - ch) // 2, (w - cw) // 2
-    return normals[y0:y0 + ch, x0:x0 + cw]
+def _layer(m, a, pixels):
+    """A layer map ``a`` of ``m.layers`` at the flat indices ``pixels`` (a (1, P[, C]) image;
+    None: the map as it is, which then covers the whole image)."""
+    if pixels is None:
+        return a
+    if m.layer_pixels is None:
+        return _on(a, pixels)
+    return np.asarray(a)[np.searchsorted(m.layer_pixels, pixels)][None]
 
 
 def fit_brdf(m, it: int) -> brdf_fit.BrdfFit | None:
     """Round ``it``'s fit (one lobe in round 0), or None when it failed (``m.fit_error``). On
     large sessions the fit sees the pixels of :func:`fit_subset` only."""
     with m.timer("brdf_fit"):
+        lay, h, w = m.layers, m.sess.height, m.sess.width
         if m.normal_noise is None:  # the normals' random error, for the errors-in-variables fit
-            big_enough = min(m.layers.normals.shape[:2]) > 40
-            m.normal_noise = brdf_fit.normal_noise_sigma(_noise_normals(m.layers.normals)) if big_enough else 0.0
-        lay, px = m.layers, m.layer_pixels
-        if px is not None:  # the layers hold the subset's pixels
-            normals, rho_s, rho_ss = lay.normals[None], lay.specular_albedo[None], lay.single_scatter_albedo[None]
-        else:
-            px = m.fit_pixels
-            normals, rho_s, rho_ss = (_on(a, px) for a in (lay.normals, lay.specular_albedo,
-                                                            lay.single_scatter_albedo))
+            rows, cols = _noise_crop(h, w)
+            if m.layer_pixels is None:
+                crop = lay.normals[rows, cols]
+            else:
+                crop = _layer(m, lay.normals, _crop_indices(h, w))[0].reshape(
+                    rows.stop - rows.start, cols.stop - cols.start, 3)
+            m.normal_noise = brdf_fit.normal_noise_sigma(crop) if min(crop.shape[:2]) > 40 else 0.0
+        px = m.fit_pixels
+        normals, rho_s, rho_ss = (_layer(m, a, px) for a in (lay.normals, lay.specular_albedo,
+                                                             lay.single_scatter_albedo))
         try:
             return brdf_fit.fit_brdf(
                 _on(m.s_point, px), normals, rho_s, light=m.sess.frame("point", "parallel").direction,
@@ -125,6 +154,7 @@ def brdf_rounds(m, progress: Progress) -> None:
     """Phase ``brdf``: the alternation, the choice of the best fit, the final normals."""
     plan = m.plan
     release_frames(m)
+    m.fit_pixels = fit_subset(m)
     iterations = plan.iterations
     report = m.phases.report
     if plan.point:
@@ -135,9 +165,7 @@ def brdf_rounds(m, progress: Progress) -> None:
         base = 0.25 + 0.5 * it / (iterations + 1)
         report(base, f"normals and albedos (round {it + 1})")
         calibrate(m)
-        specular_normals(m, None if it == 0 else m.fit_pixels)
-        if it == 0:
-            m.fit_pixels = fit_subset(m)
+        specular_normals(m, round0_pixels(m) if it == 0 else m.fit_pixels)
         if not plan.point:
             break
         if it == 0 and plan.compensate_motion:
