@@ -15,6 +15,7 @@ import numpy as np
 
 __all__ = [
     "ISO_SIGMA_PER_CUTOFF",
+    "complement_highpass",
     "gauss_kernel",
     "gaussian_lowpass",
     "gaussian_mix",
@@ -73,3 +74,31 @@ def highpass(image: np.ndarray, *, cutoff_um: float, pixel_size_um: float) -> np
     """``image - gaussian_lowpass(image)`` with the ISO cut-off ``cutoff_um``."""
     img = np.asarray(image)
     return img - gaussian_lowpass(img, sigma_for_cutoff(cutoff_um, pixel_size_um))
+
+
+def complement_highpass(image: np.ndarray, sigma: float, k: float = 1.0) -> np.ndarray:
+    """The high-pass ``H = (1 - G^k)^(1/k)`` of the Gaussian ``G`` of ``sigma`` pixels, float32.
+
+    ``k = 1`` is ``image - gaussian_lowpass(image, sigma)`` (computed so). ``k = 2`` is the power
+    complement of ``G``: a band independent of the low band ``G b`` then adds up with it to the
+    full power at every frequency (``G^2 + H^2 = 1``), where the amplitude complement loses up
+    to 3/4 of it at the cut-off. Between them ``k`` trades the band's power near the cut-off
+    against its leakage below it (``H ~ (k a f^2)^(1/k)`` at low frequencies).
+
+    Notes
+    -----
+    For ``k != 1``: one real FFT of the image mirrored to twice its size (half-sample
+    symmetric borders, as ``gaussian_lowpass``).
+    """
+    a = np.asarray(image, np.float32)
+    if k == 1.0:
+        return a - gaussian_lowpass(a, sigma)
+    if not k > 0:
+        raise ValueError(f"k must be positive, got {k}")
+    h, w = a.shape
+    m = np.pad(a.astype(np.float64), ((0, h), (0, w)), mode="symmetric")
+    fy = np.fft.fftfreq(2 * h)[:, None]
+    fx = np.fft.rfftfreq(2 * w)[None, :]
+    g = np.exp(-2.0 * math.pi**2 * sigma**2 * (fx * fx + fy * fy))
+    hf = np.clip(1.0 - g**k, 0.0, 1.0) ** (1.0 / k)
+    return np.fft.irfft2(np.fft.rfft2(m) * hf, s=m.shape)[:h, :w].astype(np.float32)

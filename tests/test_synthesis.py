@@ -83,6 +83,23 @@ def test_highpass_cutoff_transmits_half():
     assert abs(low[4, 500:1500].std() / h[4, 500:1500].std() - 0.5) < 0.01
 
 
+@pytest.mark.parametrize(
+    "k, expected", [(1.0, 0.5), (1.5, (1 - 0.5**1.5) ** (1 / 1.5)), (2.0, 0.75**0.5)]
+)
+def test_complement_highpass_at_the_cutoff(k, expected):
+    # H = (1 - G^k)^(1/k) with G = 1/2 at the cut-off; k = 2: G^2 + H^2 = 1.
+    from services.bands import complement_highpass
+
+    x = np.arange(256) * 10.0
+    h = np.tile(np.sin(2 * np.pi * x / 160.0), (64, 1)).astype(np.float32)  # periodic
+    hp = complement_highpass(h, pyramid.sigma_for_cutoff(160.0, 10.0), k)
+    assert hp.dtype == np.float32
+    assert hp[32, 64:192].std() / h[32, 64:192].std() == pytest.approx(expected, abs=0.01)
+    if k == 1.0:
+        ref = h - pyramid.gaussian_lowpass(h, pyramid.sigma_for_cutoff(160.0, 10.0))
+        assert np.array_equal(hp, ref)
+
+
 def test_pca_distance_is_the_windows_distance_projected(exemplar):
     band = pyramid.highpass(exemplar, cutoff_um=480.0, pixel_size_um=EX_PITCH).astype(np.float32)
     b = pca.pca_basis(band, 7, 7)
@@ -189,9 +206,7 @@ def test_prepare_exemplar_refuses_a_too_small_exemplar():
         an.prepare_exemplar(tiny, EX_PITCH, b_pitch_um=B_PITCH, params=an.SynthesisParams())
 
 
-@pytest.mark.parametrize(
-    "kw", [{"alpha": 1.5}, {"kappa": -1}, {"scale": 0.5}, {"cutoff_um": -3}]
-)
+@pytest.mark.parametrize("kw", [{"alpha": 1.5}, {"kappa": -1}, {"scale": 0.5}, {"cutoff_um": -3}])
 def test_params_are_checked(kw):
     with pytest.raises(ValueError):
         an.SynthesisParams(**kw)

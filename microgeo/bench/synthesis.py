@@ -7,7 +7,8 @@ Sections (each a dict in the result):
   downsampled), 4x to 2048^2 at 7 um, alpha 0.5, seed 1 (``--quick``: 128^2 scan). The four
   measures of ``services.metrics.scan_band_measures`` (low and mid band correlation with the
   scan, high band std and log-spectrum distance against the exemplar), wall and CPU time per
-  stage, the cut-off, the gains; and mid-band correlation against alpha (0, 0.25, 0.5, 0.75, 1).
+  stage, the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
+  former cut-off (480 um); ``band_split_k`` 1.5 without and with the occurrence penalty.
 - ``procedural``: a procedural cheek exemplar (services.skin, 7 um/px, 24 x 16 mm) onto a scan
   band made from another procedural patch (60 um/px), 2048^2 output at 15 um/px (``--quick``:
   512^2). Quality (``services.metrics.quality_report`` on the central 1024^2), time,
@@ -266,16 +267,29 @@ def _fine_scan(quick: bool) -> dict:
             main["cpu_s"],
         )
     )
+    keys = ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance")
     curve = {}
     for a in (0.0, 0.25, 0.75, 1.0):
         r, _ = _fine_one(b, ex, SynthesisParams(alpha=a, seed=1))
-        curve[str(a)] = {
-            k: r[k] for k in ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance")
-        }
-    curve["0.5"] = {
-        k: main[k] for k in ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance")
-    }
+        curve[str(a)] = {k: r[k] for k in keys}
+    curve["0.5"] = {k: main[k] for k in keys}
     main["alpha_curve"] = {k: curve[k] for k in sorted(curve, key=float)}
+    # The former cut-off rule (max(4 scan px, 480 um)): the figures before issue 14.
+    r, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1, cutoff_um=480.0))
+    main["former_cutoff_480um"] = {
+        k: r[k] for k in (*keys, "wall_s", "cpu_s", "band_gain", "subband_gains")
+    }
+    # Towards the power complement (band_split_k) and with the occurrence penalty.
+    for name, kw in (
+        ("band_split_k_1.5", {"band_split_k": 1.5}),
+        ("band_split_k_1.5_occurrence_0.2", {"band_split_k": 1.5, "occurrence": 0.2}),
+    ):
+        r, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1, **kw))
+        main[name] = {
+            k: r[k]
+            for k in (*keys, "goals", "wall_s", "cpu_s", "stages_s", "band_gain", "subband_gains")
+        }
+        _log(f"fine scan {name}: " + ", ".join(f"{k} {r[k]:.4f}" for k in keys))
     main["scan_px"] = n
     main["exemplar_px"] = 512
     return main

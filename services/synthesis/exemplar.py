@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from services import metrics
-from services.bands import gaussian_lowpass, sigma_for_cutoff
+from services.bands import complement_highpass, sigma_for_cutoff
 from services.files import atomic_savez
 from services.resampling import resample
 from services.synthesis import pca as _pca
@@ -202,7 +202,9 @@ def prepare_exemplar(
         choice = CutoffChoice(params.cutoff_um, "override")
     plan = params.plan(b_pitch_um)
     cutoff = params.cutoff_for(b_pitch_um)
-    hp = a1 - gaussian_lowpass(a1, sigma_for_cutoff(cutoff, pitch_um))
+    # A': the amplitude complement of B's low-pass (k = 1) or towards its power complement
+    # (``band_split_k``; services.bands.complement_highpass).
+    hp = complement_highpass(a1, sigma_for_cutoff(cutoff, pitch_um), params.band_split_k)
     # A: the exemplar band as the scan would have recorded it (at the scan's pitch).
     a_at_b = resample(hp, src_pitch=pitch_um, dst_pitch=b_pitch_um)
     levels: list[ExemplarLevel] = []

@@ -66,6 +66,9 @@ class SynthesisParams:
         (``matching.occurrence_penalty``; Kaspar et al. 2015): a candidate whose window is
         used more than a uniform use of the exemplar pays ``occurrence * (u / u_mean - 1)``;
         0 turns it off.
+    band_split_k : the exemplar band's filter ``(1 - G^k)^(1/k)`` against B's low-pass ``G``
+        (``services.bands.complement_highpass``): 1 (default) the amplitude complement (the
+        ISO high-pass), 2 the power complement; see docs/synthesis.md for the measured trade.
     """
 
     alpha: float = 0.5
@@ -85,6 +88,7 @@ class SynthesisParams:
     guide_remap: str = "spectrum"
     band_match: str = "subbands"
     occurrence: float = 0.0
+    band_split_k: float = 1.0
 
     def __post_init__(self) -> None:
         if self.band_match not in BAND_MATCHES:
@@ -103,6 +107,8 @@ class SynthesisParams:
             raise ValueError(f"scale must be >= 1, got {self.scale}")
         if self.cutoff_um is not None and not self.cutoff_um > 0:
             raise ValueError(f"cutoff_um must be positive, got {self.cutoff_um}")
+        if not self.band_split_k > 0:
+            raise ValueError(f"band_split_k must be positive, got {self.band_split_k}")
         if not self.occurrence >= 0:
             raise ValueError(f"occurrence must be >= 0, got {self.occurrence}")
         if self.k < 0 or self.random_samples < 0 or min(self.passes) < 1:
