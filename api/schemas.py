@@ -362,7 +362,13 @@ class RenderRequest(BaseModel):
 
 # --- webhooks -------------------------------------------------------------------------------
 
-WEBHOOK_EVENTS = ("job.succeeded", "job.failed", "job.cancelled")
+WEBHOOK_EVENTS = (
+    "job.succeeded",
+    "job.failed",
+    "job.cancelled",
+    "session.measured",
+    "exemplar.created",
+)
 
 
 class WebhookCreate(BaseModel):
@@ -379,7 +385,11 @@ class WebhookCreate(BaseModel):
         list(WEBHOOK_EVENTS),
         min_length=1,
         max_length=len(WEBHOOK_EVENTS),
-        description="which job events to deliver",
+        description="which events to deliver (all by default); job events are those of root "
+        "jobs unless include_children",
+    )
+    include_children: bool = Field(
+        False, description="also the events of child jobs (a synthesis' tiles and stitch)"
     )
     secret: Text | None = Field(
         None,
@@ -393,6 +403,7 @@ class WebhookOut(Out):
     id: str
     url: str
     events: list[str]
+    include_children: bool = False
     active: bool
     created_at: UtcDatetime
     last_status: str | None = None

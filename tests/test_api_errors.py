@@ -95,7 +95,7 @@ def _bad_requests(sid: str, loc: str) -> list[tuple[str, str, str, dict, int]]:
         ("capture2", "GET", f"/v1/sessions/{sid}", {}, 404),
         ("capture", "GET", "/v1/tokens", {}, 403),
         ("capture", "GET", "/v1/exemplars", {}, 403),
-        ("pipeline", "POST", "/v1/webhooks", {"json": {"url": "https://x.example.com"}}, 403),
+        ("staff", "POST", "/v1/webhooks", {"json": {"url": "https://x.example.com"}}, 403),
         (
             "capture",
             "PATCH",

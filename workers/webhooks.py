@@ -1,5 +1,7 @@
 """Webhooks: the target policy, signing, and delivery when a job ends (``job.succeeded``,
-``job.failed``, ``job.cancelled``).
+``job.failed``, ``job.cancelled``; for a measurement also ``session.measured`` and
+``exemplar.created``). Child jobs' ends (a synthesis' tiles and stitch) reach only webhooks
+registered with ``include_children``.
 
 A job's end only *enqueues* one Celery task ``microgeo.webhook_deliver`` per webhook
 (:func:`job_finished`); the task (:mod:`workers.tasks`) calls :func:`deliver`, which
@@ -78,20 +80,44 @@ def _send(webhook_id: str, event: str, body: str, job_id: str) -> None:
 send: Callable[[str, str, str, str], None] = _send
 
 
+def job_events(job: Job) -> list[tuple[str, dict]]:
+    """The events a finished job makes: ``job.<state>``, and for a measurement that succeeded
+    ``session.measured`` and ``exemplar.created``; each with its payload."""
+    summary = job_summary(job)
+    event = f"job.{job.state.value}"
+    out = [(event, {"event": event, "job": summary})]
+    if job.kind == "measure" and job.state.value == "succeeded":
+        if job.session_id:
+            out.append(("session.measured", {"event": "session.measured", "job": summary,
+                                             "session": {"id": job.session_id}}))
+        ex_id = (job.result or {}).get("exemplar_id")
+        if ex_id:
+            out.append(("exemplar.created", {"event": "exemplar.created", "job": summary,
+                                             "exemplar": {"id": ex_id}}))
+    return out
+
+
+def _wants(hook: Webhook, event: str, job: Job) -> bool:
+    if job.parent_id is not None and not hook.include_children:
+        return False  # a synthesis' ~100 tiles and its stitch: the root's end is the event
+    if not hook.events:  # registered before events were chosen: every job event
+        return event.startswith("job.")
+    return event in hook.events or (event.startswith("job.") and "job.*" in hook.events)
+
+
 def job_finished(job_id: str, settings: Settings) -> None:
-    """Queue one delivery task per active webhook that wants this job's event (no HTTP here)."""
+    """Queue one delivery task per active webhook and event it wants (no HTTP here).
+
+    Child jobs (``parent_id`` set: tiles, the stitch) reach only the webhooks registered with
+    ``include_children``; the root job's end is the event a pipeline waits for."""
     with session_scope(settings.database_url) as db:
         job = db.get(Job, job_id)
         if job is None or not job.state.finished:
             return
-        event = f"job.{job.state.value}"
-        payload = {"event": event, "job": job_summary(job)}
-        hooks = [h.id for h in db.query(Webhook).filter(Webhook.active.is_(True)).all()
-                 if not h.events or event in h.events or "job.*" in h.events]
-    if not hooks:
-        return
-    body = json.dumps(payload, default=str)
-    for hid in hooks:
+        hooks = db.query(Webhook).filter(Webhook.active.is_(True)).all()
+        sends = [(h.id, event, json.dumps(payload, default=str))
+                 for event, payload in job_events(job) for h in hooks if _wants(h, event, job)]
+    for hid, event, body in sends:
         try:
             send(hid, event, body, job_id)
         except Exception:  # the broker being down must not fail the job's end

@@ -23,6 +23,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -247,6 +248,8 @@ class Webhook(Base):
     owner_token_id: Mapped[str | None] = mapped_column(ForeignKey("api_tokens.id"), nullable=True)
     created_at: Mapped[datetime] = _ts()
     last_status: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    # Child jobs' (synthesis tiles, the stitch) events too; by default only root jobs'.
+    include_children: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
 
 
 class IdempotencyKey(Base):
