@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from services import opencl
-from services.skin import generate_skin
 from services import synthesis as an
+from services.skin import generate_skin
 from services.synthesis import cl, pyramid
 
 B_PITCH, EX_PITCH = 60.0, 7.0
@@ -33,10 +33,10 @@ def data():
 
 
 _CONFIGS = {
-    "pca": dict(),
-    "alpha1": dict(alpha=1.0),
-    "no_kcoh": dict(k=0),
-    "no_pca": dict(pca=False, window_finest=7, levels=2),
+    "pca": {},
+    "alpha1": {"alpha": 1.0},
+    "no_kcoh": {"k": 0},
+    "no_pca": {"pca": False, "window_finest": 7, "levels": 2},
 }
 
 

@@ -66,7 +66,7 @@ def result(inputs):
 
 
 def test_face_writes_every_map_with_metadata(result):
-    out, rep = result
+    out, _rep = result
     for name, kind, nch in [
         ("displacement", "displacement", 1),
         ("normals", "normal", 3),
@@ -113,7 +113,7 @@ def test_face_upper_eyelid_falls_back_on_the_forehead_exemplar(result, inputs):
 
 def _expect(exc_match, **over):
     def run(inputs):
-        args = dict(meso=inputs["meso"], mask=inputs["mask"], exemplars=dict(inputs["exemplars"]))
+        args = {"meso": inputs["meso"], "mask": inputs["mask"], "exemplars": dict(inputs["exemplars"])}
         for k, v in over.items():
             args[k] = v(inputs) if callable(v) else v
         with pytest.raises(InvalidInput, match=exc_match):

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from services import exr_tiles
-from services.skin import generate_skin
 from services import synthesis as an
+from services.skin import generate_skin
 from services.synthesis import pyramid, tiles
 
 B_PITCH, EX_PITCH = 60.0, 7.0
