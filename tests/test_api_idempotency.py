@@ -119,3 +119,27 @@ def _ex(workspace):
     from tests.test_client_remote import exemplar_folder
 
     return exemplar_folder(workspace.home.parent, size=64)
+
+
+def test_key_in_progress_answers_409_retry_after(workspace, client, tokens):
+    """A second request while the first is still handled (its reservation without an answer)."""
+    from services.db.models import ApiToken, IdempotencyKey
+    from services.db.session import session_scope
+    from services.tokens import authenticate
+
+    req = {"exemplar_id": "x"}
+    with session_scope(workspace.database_url) as db:
+        token = authenticate(db, tokens["staff"])
+        assert isinstance(token, ApiToken)
+        from api.idempotency import fingerprint
+        from api.schemas import RenderRequest
+
+        db.add(IdempotencyKey(token_id=token.id, operation="create_render", key="busy",
+                              fingerprint=fingerprint(RenderRequest(**req).model_dump(mode="json")),
+                              expires_at=datetime.now(UTC) + timedelta(hours=1)))
+    r = client.post("/v1/renders", json=req, headers=bearer(tokens["staff"],
+                                                            **{"Idempotency-Key": "busy"}))
+    body = assert_problem(r, 409, contains="still in progress")
+    assert r.headers["retry-after"] == "2" and body["idempotency_key"] == "busy"
+    with session_scope(workspace.database_url) as db:  # the other request's row is untouched
+        assert db.query(IdempotencyKey).one().status is None
