@@ -67,11 +67,10 @@ def quantization_step(b: np.ndarray, *, max_levels: int = 65536, sample: int = 2
 
     Values of an 8-bit or 16-bit source scaled to micrometres are ``offset + k q``: at most
     ``max_levels`` distinct values whose differences are integer multiples of the smallest.
-    A random sample of ``sample`` pixels is enough (Generator seeded with 0).
+    A strided sample of about ``sample`` pixels is enough.
     """
     v = np.asarray(b, np.float64).ravel()
-    if v.size > sample:
-        v = np.random.default_rng(0).choice(v, sample, replace=False)
+    v = v[:: max(1, v.size // sample)]
     u = np.unique(v)
     if u.size < 2 or u.size > max_levels:
         return 0.0
@@ -87,15 +86,14 @@ def quantization_step(b: np.ndarray, *, max_levels: int = 65536, sample: int = 2
 
 
 def _windows(shape, mask):
+    """One window per region label: its largest inscribed square of at least _MIN_SIDE px
+    (a boolean mask is one region); the whole map without a mask or without such squares."""
     if mask is None:
         return [(0, 0, shape[0], shape[1])]
     m = np.asarray(mask)
+    labels = [True] if m.dtype == bool else [v for v in np.unique(m) if v != 0]
     wins = []
-    for lab in np.unique(m):
-        if lab == 0 and m.dtype != bool:
-            continue
-        if m.dtype == bool and not lab:
-            continue
+    for lab in labels:
         try:
             r, c, hh, ww = metrics.inscribed_window(m == lab)
         except ValueError:
