@@ -21,6 +21,7 @@ Example::
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import time
 import uuid
@@ -305,6 +306,35 @@ class Client:
                 f"{artifact['name']}: sha256 {got} differs from the artifact's {want} (removed; "
                 "download it again)"
             )
+        os.replace(part, dest)
+        return dest
+
+    def download_zip(self, job_id: str, dest: str | os.PathLike) -> Path:
+        """``GET /v1/jobs/{id}/outputs.zip`` to ``dest``; each member is checked against its
+        artifact's SHA-256 before ``dest`` appears."""
+        import zipfile
+
+        dest = Path(dest)
+        part = dest.with_name(dest.name + ".part")
+        try:
+            with self._http.stream("GET", f"/v1/jobs/{job_id}/outputs.zip", timeout=600) as r:
+                if r.status_code >= 400:
+                    r.read()
+                    raise _problem(r)
+                with open(part, "wb") as out:
+                    out.writelines(r.iter_bytes(1 << 20))
+        except httpx.HTTPError as exc:
+            raise ApiError(0, f"download of job {job_id}'s ZIP broke off: {exc}") from None
+        want = {a["name"]: a["sha256"] for a in self.job_artifacts(job_id)}
+        with zipfile.ZipFile(part) as zf:
+            for name in zf.namelist():
+                h = hashlib.sha256()
+                with zf.open(name) as f:
+                    for block in iter(lambda f=f: f.read(1 << 20), b""):
+                        h.update(block)
+                if want.get(name) != h.hexdigest():
+                    part.unlink()
+                    raise DownloadError(f"{dest.name}: {name} differs from its artifact")
         os.replace(part, dest)
         return dest
 

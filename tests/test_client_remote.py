@@ -115,6 +115,18 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
         assert np.array_equal(level0.reshape(exr.shape), exr), name
     assert not list(out.rglob("*.part"))
 
+    # One ZIP of the outputs, streamed: every member the artifact's bytes.
+    import zipfile
+
+    from microgeo.client import Client
+
+    with Client(api_server, staff_token) as c:
+        z = c.download_zip(job_id, tmp_path / "outputs.zip")
+    with zipfile.ZipFile(z) as zf:
+        assert sorted(zf.namelist()) == sorted(names)
+        for a in arts:
+            assert hashlib.sha256(zf.read(a["name"])).hexdigest() == a["sha256"], a["name"]
+
     # jobs show / list / logs
     r = cli("jobs", "show", job_id, "--json")
     assert r.returncode == 0 and '"state": "succeeded"' in r.stdout
@@ -160,7 +172,7 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
 
     # Retention: the outputs are kept while their render is queued or running (409), then
     # deleted with their objects; gc then finds nothing that no row names.
-    from microgeo.client import ApiError, Client
+    from microgeo.client import ApiError
     from services.storage import open_store
     from tests.conftest import wait_job
 

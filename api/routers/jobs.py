@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
-from fastapi.responses import PlainTextResponse
+from fastapi.responses import PlainTextResponse, StreamingResponse
 from sqlalchemy import select
 
 from api.artifact_views import artifact_out
@@ -16,6 +16,7 @@ from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems, scrub
 from api.routing import StrictJsonRoute
 from api.schemas import ArtifactList, JobOut, JobPage
+from api.zipstream import zip_artifacts
 from services.db.models import Artifact, Job, JobState
 from workers.dispatch import request_cancel, reset_for_retry
 
@@ -78,6 +79,36 @@ def list_job_artifacts(
         stmt = stmt.where(Artifact.kind.not_in(INTERMEDIATE_KINDS))
     rows = db.scalars(stmt.order_by(Artifact.name, Artifact.id))
     return ArtifactList(items=[artifact_out(a) for a in rows])
+
+
+@router.get(
+    "/{job_id}/outputs.zip",
+    response_class=Response,
+    responses={
+        200: {
+            "description": "every output of the job in one ZIP (stored, ZIP64), streamed",
+            "content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}},
+        },
+        **problems(404),
+    },
+)
+def get_job_outputs_zip(job: JobForToken, db: DB, store: Store) -> StreamingResponse:
+    """The job's outputs (as ``GET .../artifacts`` lists them) in one ZIP, made while it is
+    sent: members stored uncompressed (EXR maps are compressed already) under their names."""
+    rows = list(db.scalars(
+        select(Artifact)
+        .where(Artifact.job_id == job.id, Artifact.kind.not_in(INTERMEDIATE_KINDS))
+        .order_by(Artifact.name, Artifact.id)
+    ))
+    members = [(a.name, a.key, a.size, a.created_at) for a in rows]
+    return StreamingResponse(
+        zip_artifacts(store, members),
+        media_type="application/zip",
+        headers={
+            "Content-Disposition": f'attachment; filename="job-{job.id}.zip"',
+            "Cache-Control": "no-store",
+        },
+    )
 
 
 @router.delete("/{job_id}/outputs", status_code=204, responses=problems(403, 404, 409))
