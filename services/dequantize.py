@@ -168,8 +168,8 @@ def fuse_normals(
     with orthographic steps): at spatial frequency w the solution is ``(lam d + w^2 G)/(lam +
     w^2)`` with G the normals' integral, so d wins below the crossover and the normals above
     it. The normals' steps per displacement texel are ``s l / f`` (slope ``s = -n_xy / n_z``,
-    ``l`` the 3-D length of a normal-map texel, f the size ratio), upsampled with bicubic
-    interpolation; where no normal is usable, the displacement's own step is the target (the
+    ``l`` the 3-D length of a normal-map texel, f the size ratio), upsampled with Lanczos-4
+    interpolation (sharper than bicubic: less of the source grid shows at 16K); where no normal is usable, the displacement's own step is the target (the
     result then follows d there). One screened Poisson solve (``screened_poisson``).
     """
     d = np.asarray(displacement_um, np.float64)
@@ -185,8 +185,8 @@ def fuse_normals(
     ex = np.where(mask, -n[..., 0] / nz * frames.step_um_x, 0.0) / fx  # per displacement texel
     ey = np.where(mask, -n[..., 1] / nz * frames.step_um_y, 0.0) / fy
     if (h_n, w_n) != (hh, ww):
-        ex = cv2.resize(ex, (ww, hh), interpolation=cv2.INTER_CUBIC)
-        ey = cv2.resize(ey, (ww, hh), interpolation=cv2.INTER_CUBIC)
+        ex = cv2.resize(ex, (ww, hh), interpolation=cv2.INTER_LANCZOS4)
+        ey = cv2.resize(ey, (ww, hh), interpolation=cv2.INTER_LANCZOS4)
         valid = cv2.resize(mask.astype(np.float32), (ww, hh), interpolation=cv2.INTER_LINEAR)
         valid = valid > 0.999
     else:

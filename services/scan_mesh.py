@@ -422,6 +422,7 @@ def import_scan(
     displacement_scale_um: float | None = None,
     displacement_mid: float | None = None,
     reconstruct: bool = True,
+    crossover_px: float = 48.0,
     max_pixels: int = MAX_MAP_PIXELS,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
@@ -446,6 +447,9 @@ def import_scan(
     reconstruct : for a quantized displacement, also return ``mesostructure_um``: the
         displacement's low frequencies fused with the normals' high frequencies
         (``services.dequantize.fuse_normals``, Nehab et al. 2005).
+    crossover_px : the fusion's crossover wavelength in displacement pixels (48: on the Lee
+        Perry-Smith cheek the axis-aligned gradient energy goes from 0.293 to 0.116 in surface
+        metric, docs/scan-import.md).
     max_pixels : every map is refused above this, from its header.
 
     Returns
@@ -458,7 +462,8 @@ def import_scan(
         the integrated against the given displacement at the normal map's size, or None),
         ``quantization`` (``services.dequantize.estimate_quantization``, or None),
         ``mesostructure_um`` (reconstructed, or the displacement), ``diffuse``, ``specular``
-        (arrays or None), ``headers`` and ``timings_s``.
+        (arrays or None), ``frames`` (the ``services.tangent.TextureFrames`` used),
+        ``headers`` and ``timings_s``.
     """
     from services import dequantize, tangent
 
@@ -501,6 +506,7 @@ def import_scan(
     times["integrate"] = time.perf_counter() - t0
     out: dict[str, Any] = {
         "tangent_normals": tn,
+        "frames": frames,
         "mask": frames.mask,
         "integration_mask": imask,
         "pixel_size_um": pitch,
@@ -551,9 +557,13 @@ def import_scan(
         if reconstruct and quant["quantized"]:
             t0 = time.perf_counter()
             out["mesostructure_um"] = dequantize.fuse_normals(
-                disp, tn, frames, pixel_size_um=dpitch
+                disp, tn, frames, pixel_size_um=dpitch, crossover_px=crossover_px
             )
-            out["reconstruction"] = {"method": "fuse_normals", "crossover_px": 16.0}
+            out["reconstruction"] = {
+                "method": "fuse_normals (Nehab et al. 2005)",
+                "crossover_px": float(crossover_px),
+                "crossover_um": float(crossover_px) * dpitch,
+            }
             times["reconstruct"] = time.perf_counter() - t0
     for key, p in (("diffuse", diffuse_path), ("specular", specular_path)):
         out[key] = None if p is None else read_scan_map(p, max_pixels=max_pixels)[0]

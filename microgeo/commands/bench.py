@@ -10,7 +10,9 @@ import platform
 import sys
 import time
 
-from microgeo.bench import NAMES
+from microgeo.bench import NAMES as _NAMES
+
+NAMES = (*_NAMES, "scan")  # microgeo/bench/scan.py
 
 
 def _machine() -> dict:

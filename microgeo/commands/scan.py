@@ -44,6 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the displacement file's zero level (default 128 for 8-bit, 0 for float)")
     i.add_argument("--no-reconstruct", action="store_true",
                    help="keep a quantized displacement as it is (no fusion with the normals)")
+    i.add_argument("--crossover-px", type=float, default=48.0,
+                   help="wavelength (displacement pixels) where the reconstruction switches from "
+                   "the displacement to the normals (default 48)")
+    i.add_argument("--attribution", default=None,
+                   help="attribution kept in every output (default: the Lee Perry-Smith line for "
+                   "its mesh)")
     i.add_argument("--out", required=True, metavar="DIR", help="output folder")
     i.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     i.set_defaults(func=run_import)
@@ -81,7 +87,15 @@ def run_import(args: argparse.Namespace) -> int:
         displacement_scale_um=args.height_scale_um,
         displacement_mid=args.displacement_mid,
         reconstruct=not args.no_reconstruct,
+        crossover_px=args.crossover_px,
     )
+    attribution = args.attribution
+    if attribution is None:
+        from services import scan as lps
+
+        if Path(args.mesh).name == lps.MESH_FILE:
+            attribution = lps.ATTRIBUTION
+    extra = {"microgeo:attribution": attribution} if attribution else None
     out.mkdir(parents=True, exist_ok=True)
     inputs = {
         k: f"{Path(getattr(args, k)).name} sha256:{sha256_file(getattr(args, k))}"
@@ -92,13 +106,13 @@ def run_import(args: argparse.Namespace) -> int:
     files = {}
     pitch, dpitch = r["pixel_size_um"], r["displacement_pixel_size_um"]
     files["normals"] = write_exr(out / "normals.exr", r["tangent_normals"], kind="normal",
-                                 pixel_size_um=pitch, source=source)
+                                 pixel_size_um=pitch, source=source, extra=extra)
     files["integrated_displacement"] = write_exr(
         out / "integrated_displacement.exr", r["integrated_um"], kind="displacement",
-        pixel_size_um=pitch, units="um", source=source)
+        pixel_size_um=pitch, units="um", source=source, extra=extra)
     files["displacement"] = write_exr(out / "displacement.exr", r["mesostructure_um"],
                                       kind="displacement", pixel_size_um=dpitch, units="um",
-                                      source=source)
+                                      source=source, extra=extra)
     files["mask"] = write_mask_png(out / "uv_mask.png", r["mask"].astype(np.uint8) * 255)
     for key, kind in (("diffuse", "diffuse_albedo"), ("specular", "specular_albedo")):
         if r[key] is not None:
@@ -109,9 +123,10 @@ def run_import(args: argparse.Namespace) -> int:
             w = r["headers"][key]["width"]
             files[key] = write_exr(out / f"{kind}.exr", px, kind=kind, half=True,
                                    pixel_size_um=pitch * r["headers"]["normals"]["width"] / w,
-                                   source=source)
+                                   source=source, extra=extra)
     report = {
         "inputs": inputs,
+        "attribution": attribution,
         "normal_space": r["normal_space"],
         "uv_origin": r["uv_origin"],
         "unit_um": r["unit_um"],

@@ -35,6 +35,8 @@ def axis_energy(
     detail_sigma_px: float = 8.0,
     gradient_sigma_px: float = 1.0,
     tolerance_deg: float = 5.0,
+    aspect: float = 1.0,
+    axis: str = "both",
     mask: Any = None,
 ) -> float:
     """Fraction of the detail band's gradient energy within ``tolerance_deg`` of an axis.
@@ -50,6 +52,17 @@ def axis_energy(
         preferred direction of its own; 1 pixel keeps the steps of a terrace sharp).
     tolerance_deg : float
         Half-width of the angular window around each of the four axis directions (0..45).
+    aspect : float
+        Surface length of a pixel step along x over that along y. A scan's texture space is
+        not isotropic (the Lee Perry-Smith cheek's texels are about 1.5 times longer along x
+        than along y on the face), so an isotropic skin surface has anisotropic gradients in
+        texture space; ``aspect`` measures them per unit of surface length instead
+        (``g_x / aspect``). 1 measures in pixels.
+    axis : {"both", "x", "y"}
+        Count the gradients near both axes, or only those along x (edges running down the
+        columns: JPEG block borders, terraces' vertical runs) or only along y (horizontal edges,
+        also the forehead's horizontal wrinkles). "x" and "y" add up to "both"; each is half
+        the isotropic value on isotropic detail.
     mask : (H, W) bool, optional
         Pixels that count (gradients are computed on the whole map first).
 
@@ -81,12 +94,21 @@ def axis_energy(
     m = _mask(mask, h.shape)
     band = h - ndi.gaussian_filter(h, float(detail_sigma_px), mode="reflect")
     s = float(gradient_sigma_px)
-    gx = ndi.gaussian_filter(band, s, order=(0, 1), mode="reflect")
+    if not (np.isfinite(aspect) and aspect > 0):
+        raise ValueError(f"aspect must be a positive number, got {aspect!r}")
+    gx = ndi.gaussian_filter(band, s, order=(0, 1), mode="reflect") / float(aspect)
     gy = ndi.gaussian_filter(band, s, order=(1, 0), mode="reflect")
     e = gx * gx + gy * gy
     # Angle folded into [0, 45]: the distance of the direction to the nearest axis.
     a = np.degrees(np.arctan2(np.abs(gy), np.abs(gx)))
-    near = np.minimum(a, 90.0 - a) <= float(tolerance_deg)
+    if axis == "both":
+        near = np.minimum(a, 90.0 - a) <= float(tolerance_deg)
+    elif axis == "x":
+        near = a <= float(tolerance_deg)
+    elif axis == "y":
+        near = a >= 90.0 - float(tolerance_deg)
+    else:
+        raise ValueError(f"axis must be 'both', 'x' or 'y', got {axis!r}")
     if m is not None:
         e, near = e[m], near[m]
     total = float(e.sum())
