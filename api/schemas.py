@@ -284,12 +284,21 @@ class SynthesisRequest(BaseModel):
         le=100000,
         description="high-pass cut-off in um (default: the larger of 4 scan pixels and 480 um)",
     )
-    deliverables: list[Literal["exr", "tx"]] = Field(
+    deliverables: list[Literal["exr", "tx", "udim"]] = Field(
         ["exr"],
-        max_length=2,
-        description="what to write: the EXR maps (always), and with \"tx\" a tiled, "
-        "mip-mapped texture (OpenImageIO make_texture) beside displacement, normals and "
-        "specular albedo",
+        max_length=3,
+        description="what to write: the EXR maps (always); \"tx\": a tiled, mip-mapped "
+        "texture (OpenImageIO make_texture) beside displacement, normals and specular albedo; "
+        "\"udim\": those maps as UDIM tiles udim/<map>.<UDIM>.exr (with \"tx\", each tile's "
+        ".tx too)",
+    )
+    udim_size: int | None = Field(
+        None,
+        ge=64,
+        le=16384,
+        multiple_of=64,
+        description="UDIM tile side in output pixels (default max(1024, width / 4): 4096 for "
+        "16K); the output must be a whole number of tiles, at most 10 a row",
     )
     albedo_colorspace: Literal["lin_rec709_scene", "lin_ap1_scene"] = Field(
         "lin_rec709_scene",

@@ -1,5 +1,7 @@
 """Deliverables beside the EXR maps: ``.tx`` textures for renderers (OpenImageIO's
-``make_texture``, as ``maketx`` makes them), tiled and mipmapped, tagged with their colour space.
+``make_texture``, as ``maketx`` makes them), tiled and mipmapped, tagged with their colour space;
+UDIM tiles (``udim/<map>.<UDIM>.exr``, ``services.exr_tiles.write_udim``), each with its ``.tx``
+when both are asked.
 
 A ``.tx`` here is a tiled, mip-mapped OpenEXR (``maketx:fileformatname=exr``, 64x64 tiles, ZIP,
 a box-filtered pyramid down to 1x1), so float maps stay float and every attribute of the source
@@ -25,7 +27,9 @@ from pathlib import Path
 
 from services.errors import InvalidInput
 
-DELIVERABLES = ("exr", "tx")
+DELIVERABLES = ("exr", "tx", "udim")
+#: Maps cut into UDIM tiles with ``udim`` (as ``microgeo synthesize --udim`` cuts them).
+UDIM_MAPS = ("displacement.exr", "specular_albedo.exr", "normals.exr")
 ALBEDO_COLORSPACES = ("lin_rec709_scene", "lin_ap1_scene")
 DATA_COLORSPACE = "data"
 #: Maps that get a ``.tx`` beside them, and whether they hold colour (albedo) or data.
@@ -92,26 +96,58 @@ def check_deliverables(values: list[str] | None) -> list[str]:
     return out
 
 
+def udim_tile_size(width: int, height: int, udim_size: int | None = None) -> int:
+    """The UDIM tile side for a ``width`` x ``height`` map: ``udim_size``, or as ``microgeo
+    synthesize --udim`` picks it (``max(1024, width // 4)``: 4096 for a 16K map). Raises
+    ``ValueError`` when the map is not a whole number of tiles or needs more than 10 a row."""
+    size = udim_size or max(1024, width // 4)
+    if width % size or height % size:
+        raise ValueError(f"udim_size: a {width}x{height} map is not a whole number of "
+                         f"{size}-pixel UDIM tiles")
+    if width // size > 10:
+        raise ValueError(f"udim_size: a UDIM row holds 10 tiles, {width // size} would be needed")
+    return size
+
+
 def write_deliverables(
     folder: str | os.PathLike,
     deliverables: list[str] | None,
     *,
     albedo_colorspace: str = "lin_rec709_scene",
+    udim_size: int | None = None,
 ) -> list[Path]:
-    """Beside each map of ``TX_MAPS`` in ``folder``, the deliverables asked for (``tx``);
-    returns the files written."""
+    """Beside the maps in ``folder``, the deliverables asked for: ``tx`` beside each map of
+    ``TX_MAPS``, ``udim`` tiles of ``UDIM_MAPS`` in ``folder/udim`` (with ``tx`` each tile's
+    ``.tx`` too); returns the files written."""
+    from services.exr_tiles import image_info, write_udim
+
     asked = check_deliverables(deliverables)
     if albedo_colorspace not in ALBEDO_COLORSPACES:
         raise ValueError(
             f"albedo_colorspace: {albedo_colorspace!r} is not one of {', '.join(ALBEDO_COLORSPACES)}"
         )
-    out: list[Path] = []
-    if "tx" not in asked:
-        return out
     root = Path(folder)
-    for name, colour in TX_MAPS.items():
-        src = root / name
-        if src.is_file():
-            cs = albedo_colorspace if colour else DATA_COLORSPACE
-            out.append(make_tx(src, src.with_suffix(".tx"), colorspace=cs))
+    out: list[Path] = []
+
+    def tx(src: Path, name: str) -> None:
+        cs = albedo_colorspace if TX_MAPS.get(name) else DATA_COLORSPACE
+        out.append(make_tx(src, src.with_suffix(".tx"), colorspace=cs))
+
+    if "tx" in asked:
+        for name in TX_MAPS:
+            if (root / name).is_file():
+                tx(root / name, name)
+    if "udim" in asked:
+        for name in UDIM_MAPS:
+            src = root / name
+            if not src.is_file():
+                continue
+            info = image_info(src)
+            size = udim_tile_size(info["width"], info["height"], udim_size)
+            stem = name.removesuffix(".exr")
+            tiles = write_udim(root / "udim" / f"{stem}.<UDIM>.exr", src, udim_size=size)
+            out.extend(tiles)
+            if "tx" in asked:
+                for t in tiles:
+                    tx(t, name)
     return out

@@ -87,7 +87,8 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
 
     out = tmp_path / "out"
     r = _cli(api_server, staff_token, home, "submit", "synthesis", "--scan", scan_id,
-             "--exemplar", f"forehead={ex_id}", "--scale", "2", "--seed", "3", "--cutoff-um", "120", "--deliverables", "exr,tx",
+             "--exemplar", f"forehead={ex_id}", "--scale", "2", "--seed", "3", "--cutoff-um", "120", "--deliverables", "exr,tx,udim",
+             "--udim-size", "64",
              "--wait", "--download", str(out))
     assert r.returncode == 0, (r.stderr, worker.log()[-3000:])
     job_id = r.stdout.strip().splitlines()[-1]
@@ -113,6 +114,10 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
         assert spec["oiio:ColorSpace"] == cs and spec["tile"] == (64, 64), (name, spec)
         exr = imageio.read_image(out / f"{name}.exr").pixels
         assert np.array_equal(level0.reshape(exr.shape), exr), name
+        for n, (y, x) in ((1011, (0, 0)), (1012, (0, 64)), (1001, (64, 0)), (1002, (64, 64))):
+            tile = imageio.read_image(out / "udim" / f"{name}.{n}.exr").pixels
+            assert np.array_equal(tile, exr[y : y + 64, x : x + 64]), (name, n)
+            assert mip_levels(out / "udim" / f"{name}.{n}.tx")[1]["oiio:ColorSpace"] == cs
     assert not list(out.rglob("*.part"))
 
     # One ZIP of the outputs, streamed: every member the artifact's bytes.

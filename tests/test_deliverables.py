@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services import imageio
-from services.deliverables import make_tx, write_deliverables
+from services.deliverables import make_tx, udim_tile_size, write_deliverables
 
 
 def mip_levels(path):
@@ -69,9 +69,56 @@ def test_write_deliverables_only_when_asked(tmp_path):
     assert sorted(p.name for p in made) == ["displacement.tx", "specular_albedo.tx"]
     assert mip_levels(tmp_path / "displacement.tx")[1]["oiio:ColorSpace"] == "data"
     assert mip_levels(tmp_path / "specular_albedo.tx")[1]["oiio:ColorSpace"] == "lin_rec709_scene"
-    with pytest.raises(ValueError, match="deliverables: 'udim'"):
-        write_deliverables(tmp_path, ["udim"])
+    with pytest.raises(ValueError, match="deliverables: 'zip'"):
+        write_deliverables(tmp_path, ["zip"])
     with pytest.raises(ValueError, match="albedo_colorspace"):
         write_deliverables(tmp_path, ["tx"], albedo_colorspace="srgb")
     with pytest.raises(ValueError, match="colorspace"):
         make_tx(tmp_path / "displacement.exr", tmp_path / "x.tx", colorspace="sRGB")
+
+
+def test_udim_tiles_with_their_tx(tmp_path):
+    a = np.random.default_rng(2).random((128, 192)).astype(np.float32)
+    imageio.write_exr(tmp_path / "displacement.exr", a, kind="displacement", pixel_size_um=7.0)
+    made = write_deliverables(tmp_path, ["udim", "tx"], udim_size=64)
+    names = sorted(p.relative_to(tmp_path).as_posix() for p in made)
+    tiles = [f"udim/displacement.{n}" for n in (1001, 1002, 1003, 1011, 1012, 1013)]
+    assert names == sorted(["displacement.tx", *(t + ".exr" for t in tiles),
+                            *(t + ".tx" for t in tiles)])
+    # Row 0 of the image is the top of UV space: tile 1011 (u 0, v 1) is its top-left corner.
+    top_left = imageio.read_image(tmp_path / "udim" / "displacement.1011.exr").pixels
+    assert np.array_equal(top_left, a[:64, :64])
+    levels, attrs, _ = mip_levels(tmp_path / "udim" / "displacement.1013.tx")
+    assert levels[0][:2] == (64, 64) and len(levels) == 7 and attrs["oiio:ColorSpace"] == "data"
+
+
+def test_udim_tile_size_rules():
+    assert udim_tile_size(16384, 16384) == 4096 and udim_tile_size(4096, 4096) == 1024
+    assert udim_tile_size(128, 64, 64) == 64
+    with pytest.raises(ValueError, match="not a whole number"):
+        udim_tile_size(128, 128)
+    with pytest.raises(ValueError, match="10 tiles"):
+        udim_tile_size(64 * 11, 64, 64)
+
+
+def test_synthesis_request_checks_udim_size(client, tokens, tmp_path):
+    from services.exemplar_import import import_exemplar
+    from tests.api_fixtures import assert_problem, bearer
+    from tests.test_client_remote import exemplar_folder, scan_files
+
+    d, m = scan_files(tmp_path)  # 64^2
+    with open(d, "rb") as fd, open(m, "rb") as fm:
+        scan = client.post("/v1/scans", files={"displacement": fd, "mask": fm},
+                           data={"name": "u"}, headers=bearer(tokens["staff"])).json()
+    ex = import_exemplar(exemplar_folder(tmp_path, size=64), region="forehead")
+    req = {"scan_id": scan["id"], "exemplars": {"forehead": ex["id"]}, "scale": 2,
+           "deliverables": ["exr", "udim"]}
+    h = bearer(tokens["staff"])
+    body = assert_problem(client.post("/v1/synthesis", json=req, headers=h), 422,
+                          contains="not a whole number of 1024-pixel UDIM tiles")
+    assert body["errors"][0]["field"] == "udim_size"
+    assert_problem(client.post("/v1/synthesis", json={**req, "udim_size": 96}, headers=h), 422)
+    r = client.post("/v1/synthesis", json={**req, "udim_size": 64}, headers=h)
+    assert r.status_code == 202, r.text
+    p = r.json()["params"]
+    assert p["deliverables"] == ["exr", "udim"] and p["udim_size"] == 64

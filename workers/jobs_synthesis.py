@@ -167,12 +167,12 @@ def synthesis_stitch(ctx: JobContext) -> dict[str, Any]:
     fetch_s = time.perf_counter() - t0
     out = ctx.workdir / "out"
     report = sj.stitch(plan_dir, tile_files, out, progress=scaled(ctx.progress, 0.0, 0.9))
-    if "tx" in (root_params.get("deliverables") or []):
+    if set(root_params.get("deliverables") or []) - {"exr"}:
         from services.deliverables import write_deliverables
 
         made = write_deliverables(out, root_params["deliverables"],
                                   albedo_colorspace=root_params.get("albedo_colorspace")
-                                  or "lin_rec709_scene")
+                                  or "lin_rec709_scene", udim_size=root_params.get("udim_size"))
         ctx.log(f"deliverables: {', '.join(p.name for p in made)}")
     with session_scope(ctx.db_url) as db:
         stored = store_folder(db, ctx.store, out, job_id=root)

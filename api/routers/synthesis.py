@@ -87,9 +87,18 @@ def _synthesis_job(body: SynthesisRequest, db, token, idem: Idempotency) -> Job:
         params["cutoff_um"] = body.cutoff_um
     if body.tile is not None:
         params["tile"] = body.tile
-    if "tx" in body.deliverables:
+    if set(body.deliverables) - {"exr"}:
         params["deliverables"] = sorted(set(body.deliverables) | {"exr"})
         params["albedo_colorspace"] = body.albedo_colorspace
+    if "udim" in body.deliverables:
+        from services.deliverables import udim_tile_size
+
+        try:
+            params["udim_size"] = udim_tile_size(
+                scan.width * body.scale, scan.height * body.scale, body.udim_size
+            )
+        except ValueError as exc:
+            raise Problem(422, str(exc), errors=[{"field": "udim_size", "message": str(exc)}]) from None
     job = create_job(
         db, kind="synthesis", params=params, owner_token_id=token.id, subject_id=scan.subject_id
     )

@@ -75,7 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--scale", type=int, default=None, choices=(1, 2, 4, 8))
     c.add_argument("--cutoff-um", type=float, default=None)
     c.add_argument("--tile", type=int, default=None)
-    c.add_argument("--deliverables", default=None, help="comma-separated: exr,tx")
+    c.add_argument("--deliverables", default=None, help="comma-separated: exr,tx,udim")
+    c.add_argument("--udim-size", type=int, default=None, help="UDIM tile side in pixels")
     _waiting(c)
     _common(c)
     c.set_defaults(func=submit_synthesis)
@@ -250,7 +251,7 @@ def _exemplars(items: list[str]) -> dict[str, str]:
 
 def submit_synthesis(args: argparse.Namespace) -> int:
     body_json: dict[str, Any] = {"scan_id": args.scan, "exemplars": _exemplars(args.exemplar)}
-    for name in ("alpha", "kappa", "seed", "scale", "cutoff_um", "tile"):
+    for name in ("alpha", "kappa", "seed", "scale", "cutoff_um", "tile", "udim_size"):
         if getattr(args, name) is not None:
             body_json[name] = getattr(args, name)
     if args.deliverables:
