@@ -43,6 +43,8 @@ GC_GRACE_S = 3600.0
 #: exemplar's maps: delete the exemplar instead).
 OUTPUT_KINDS = ("synthesis", "render")
 _ACTIVE = (JobState.queued, JobState.running)
+#: Artifact kinds a synthesis makes for its own steps (its stitch deletes them).
+INTERMEDIATE_KINDS = ("plan", "tile")
 
 
 def referenced_keys(db: Session, keys: set[str] | None = None) -> set[str]:
@@ -144,6 +146,65 @@ def remove_objects(store, keys: set[str]) -> int:
         except NotFound:
             pass
     return n
+
+
+def expire(db_url: str, store, *, outputs_days: float | None = None,
+           intermediates_days: float | None = None, dry_run: bool = True,
+           now: datetime | None = None) -> dict[str, Any]:
+    """The retention policy: delete what is older than its period.
+
+    - ``outputs_days``: the outputs of ``synthesis`` and ``render`` jobs that finished that many
+      days ago (``delete_job_outputs``), unless a queued or running job reads them;
+    - ``intermediates_days``: the plan and tile artifacts left by synthesis jobs that ended
+      that many days ago without their stitch deleting them (failed, cancelled, or
+      ``MICROGEO_KEEP_INTERMEDIATES``); a retry after that plans the face again.
+
+    Returns ``{"jobs": [ids whose outputs go], "intermediates": [root ids], "artifacts": n,
+    "removed": objects removed, "dry_run"}``.
+    """
+    from datetime import timedelta
+
+    from services.db.session import session_scope
+
+    now = now or datetime.now(UTC)
+    out: dict[str, Any] = {"jobs": [], "intermediates": [], "artifacts": 0, "removed": 0,
+                           "dry_run": dry_run}
+    keys: set[str] = set()
+    with session_scope(db_url) as db:
+        finished = (JobState.succeeded, JobState.failed, JobState.cancelled)
+        if outputs_days is not None:
+            cut = now - timedelta(days=outputs_days)
+            for job in db.scalars(select(Job).where(
+                    Job.kind.in_(OUTPUT_KINDS), Job.parent_id.is_(None),
+                    Job.state.in_(finished), Job.finished_at <= cut)):
+                if (job.result or {}).get("outputs_deleted_at") or users_of(db, job_id=job.id):
+                    continue
+                n = db.query(Artifact).filter(Artifact.job_id == job.id,
+                                              Artifact.kind.not_in(INTERMEDIATE_KINDS)).count()
+                if not n:  # nothing but intermediates: those follow intermediates_days
+                    continue
+                out["jobs"].append(job.id)
+                out["artifacts"] += n
+                if not dry_run:
+                    keys |= delete_job_outputs(db, job)
+        if intermediates_days is not None:
+            cut = now - timedelta(days=intermediates_days)
+            for root in db.scalars(select(Job).where(
+                    Job.kind == "synthesis", Job.state.in_(finished), Job.finished_at <= cut)):
+                ids = [root.id, *db.scalars(select(Job.id).where(Job.parent_id == root.id))]
+                where = Artifact.job_id.in_(ids) & Artifact.kind.in_(INTERMEDIATE_KINDS)
+                n = db.query(Artifact).filter(where).count()
+                if not n:
+                    continue
+                out["intermediates"].append(root.id)
+                out["artifacts"] += n
+                if not dry_run:
+                    keys |= _drop_artifacts(db, where)
+        if not dry_run:
+            loose = orphans(db, keys)
+            db.commit()
+            out["removed"] = remove_objects(store, loose)
+    return out
 
 
 def collect_garbage(db_url: str, store, *, dry_run: bool = True, grace_s: float = GC_GRACE_S,

@@ -141,3 +141,57 @@ def test_gc_dry_run_grace_and_removal(workspace, client, tokens, tmp_path, capsy
     assert client.get(f"/v1/artifacts/{scan['maps']['displacement']}/content",
                       headers=bearer(tokens["staff"])).status_code == 200
     assert main(["gc", "--grace-s", "-1"]) == 2
+
+
+def test_gc_retention_periods(workspace, tmp_path, capsys):
+    """``--outputs-days`` / ``--intermediates-days``: what is older goes, what a queued job
+    reads and what is younger stays."""
+    from datetime import UTC, datetime, timedelta
+
+    from microgeo.cli import main
+    from services.db.models import Artifact, Job, JobState
+    from services.db.session import session_scope
+    from services.storage import open_store
+    from workers.artifacts import store_file
+
+    store = open_store(workspace.store_url)
+    old, young = datetime.now(UTC) - timedelta(days=10), datetime.now(UTC) - timedelta(days=1)
+
+    def job(db, kind, state, finished, **kw):
+        j = Job(kind=kind, queue="synthesis", state=JobState(state), finished_at=finished,
+                params=kw.pop("params", {}), **kw)
+        db.add(j)
+        db.flush()
+        return j.id
+
+    def art(db, job_id, name, kind, text):
+        f = tmp_path / f"{job_id}-{name.replace('/', '_')}"
+        f.write_text(text)
+        return store_file(db, store, f, name=name, kind=kind, job_id=job_id).key
+
+    with session_scope(workspace.database_url) as db:
+        a = job(db, "synthesis", "succeeded", old)
+        ka = art(db, a, "displacement.exr", "displacement", "a's output")
+        b = job(db, "synthesis", "failed", old)
+        kb = art(db, b, "plan/plan.json", "plan", "b's plan")
+        bt = job(db, "synthesis_tile", "succeeded", old, parent_id=b)
+        kbt = art(db, bt, "tiles/0000.npz", "tile", "b's tile")
+        c = job(db, "synthesis", "succeeded", young)
+        kc = art(db, c, "displacement.exr", "displacement", "c's output")
+        d = job(db, "render", "succeeded", old)
+        kd = art(db, d, "render.exr", "render", "d's output")
+        job(db, "render", "queued", None, params={"job_id": d})  # reads d's outputs
+    argv = ["gc", "--outputs-days", "7", "--intermediates-days", "7"]
+    assert main([*argv, "--dry-run"]) == 0
+    assert "would delete the outputs of 1 job(s) and the intermediates of 1 synthesis job(s) " \
+           "(3 artifacts)" in capsys.readouterr().err
+    assert {ka, kb, kbt, kc, kd} <= _store_keys(workspace)
+    assert main(argv) == 0
+    assert "deleted the outputs of 1 job(s)" in capsys.readouterr().err
+    keys = _store_keys(workspace)
+    assert not {ka, kb, kbt} & keys and {kc, kd} <= keys
+    with session_scope(workspace.database_url) as db:
+        assert db.query(Artifact).filter(Artifact.job_id.in_([a, b, bt])).count() == 0
+        assert db.get(Job, a).result["outputs_deleted_at"]
+        assert db.query(Artifact).filter(Artifact.job_id.in_([c, d])).count() == 2
+    assert main(["gc", "--outputs-days", "-1"]) == 2

@@ -18,10 +18,8 @@ from api.routing import StrictJsonRoute
 from api.schemas import ArtifactList, JobOut, JobPage
 from api.zipstream import zip_artifacts
 from services.db.models import Artifact, Job, JobState
+from services.retention import INTERMEDIATE_KINDS
 from workers.dispatch import request_cancel, reset_for_retry
-
-#: Artifact kinds a synthesis makes for its own steps and deletes after its stitch.
-INTERMEDIATE_KINDS = ("plan", "tile")
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], route_class=StrictJsonRoute)
 
