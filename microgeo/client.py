@@ -103,9 +103,10 @@ class Client:
                 if attempt + 1 >= attempts:
                     raise ApiError(0, f"cannot reach {self.url}: {exc}") from None
                 time.sleep(0.5 * 2**attempt)
-                for f in (kw.get("files") or {}).values():  # rewind the files to send again
+                files = kw.get("files") or {}
+                for f in files.values() if isinstance(files, dict) else (v for _, v in files):
                     if isinstance(f, tuple) and hasattr(f[1], "seek"):
-                        f[1].seek(0)
+                        f[1].seek(0)  # rewind the files to send them again
             except httpx.HTTPError as exc:
                 raise ApiError(0, f"{method} {path}: {type(exc).__name__}: {exc}") from None
         if r.status_code >= 400:

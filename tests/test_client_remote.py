@@ -8,6 +8,7 @@ import hashlib
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -156,6 +157,31 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
     assert not target.exists() and not Path(str(target) + ".part").exists()
     r = cli("download", job_id, str(out))
     assert r.returncode == 0 and target.read_bytes() == whole
+
+    # A waited-for job that does not succeed: exit 1 with its state (cancelled while waiting).
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MICROGEO_")}
+    env.update({"MICROGEO_API_URL": api_server, "MICROGEO_TOKEN": staff_token,
+                "MICROGEO_HOME": str(home)})
+    waiting = subprocess.Popen(
+        [sys.executable, "-m", "microgeo.cli", "submit", "synthesis", "--scan", scan_id,
+         "--exemplar", f"forehead={ex_id}", "--scale", "2", "--seed", "4", "--wait",
+         "--no-progress"], env=env, cwd=str(REPO), stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True)
+    try:
+        second = None
+        for _ in range(200):
+            items = staff.get("/v1/jobs", params={"kind": "synthesis"}).json()["items"]
+            second = next((j for j in items if j["params"].get("seed") == 4), None)
+            if second:
+                break
+            time.sleep(0.05)
+        assert second is not None, "the second synthesis was not submitted"
+        assert staff.post(f"/v1/jobs/{second['id']}/cancel").status_code == 200
+        out_, err_ = waiting.communicate(timeout=120)
+    finally:
+        waiting.kill()
+    assert waiting.returncode == 1, err_
+    assert f"job {second['id']} cancelled" in err_ and second["id"] not in out_
 
     # Refusals: the problem's detail, exit 2; a finished job cannot be cancelled (409).
     r = cli("submit", "synthesis", "--scan", "nope", "--exemplar", f"forehead={ex_id}", "--wait")
