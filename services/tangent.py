@@ -74,11 +74,12 @@ def vertex_tangents(
     onto the plane of the vertex normal and normalized; corners are grouped by welded vertex
     (same position, normal and texture coordinate) and orientation, and each group's tangent is
     the normalized sum of its corners' tangents weighted by the corner angle (measured in
-    the plane of the normal). Differences from the full MikkTSpace: no splitting of a
-    vertex's corners into several groups by the angle between their tangents (mikktspace does
-    it only for corners whose tangents are opposed, which the sign grouping already separates
-    on ordinary UV layouts), and triangles degenerate in texture space add no weight instead of
-    taking their neighbours' tangent. O(f).
+    the plane of the normal). Differences from the full MikkTSpace: a vertex's corners of one
+    orientation form one group even where their triangles are not connected around it
+    (mikktspace grows groups over shared edges), no further splitting of a group by the angle
+    between its corners' tangents (mikktspace's ``fThresCos`` test; ordinary UV layouts need
+    only the orientation split), and triangles degenerate in texture space add no weight
+    instead of taking their neighbours' tangent. O(f).
     """
     p = np.asarray(positions, np.float64)
     uv = np.asarray(texcoords, np.float64)

@@ -46,10 +46,11 @@ def _crop_measures(h, frames, mask, label, *, factor: int = 4) -> dict[str, floa
     side = min(CROP, hh)
     cr, cc = r0 + hh // 2, c0 + ww // 2
     sl = (slice(cr - side // 2, cr + side // 2), slice(cc - side // 2, cc + side // 2))
-    sx = cv2.resize(frames.step_um_x, (h.shape[1], h.shape[0]), interpolation=cv2.INTER_NEAREST)
-    sy = cv2.resize(frames.step_um_y, (h.shape[1], h.shape[0]), interpolation=cv2.INTER_NEAREST)
-    ok = (sx[sl] > 0) & (sy[sl] > 0)
-    aspect = float(np.median(sx[sl][ok] / sy[sl][ok])) if ok.any() else 1.0
+    f = h.shape[0] // frames.step_um_x.shape[0]  # the frames are at the normal map's size
+    sl1 = tuple(slice(v.start // f, -(-v.stop // f)) for v in sl)
+    sx, sy = frames.step_um_x[sl1], frames.step_um_y[sl1]
+    ok = (sx > 0) & (sy > 0)
+    aspect = float(np.median(sx[ok] / sy[ok])) if ok.any() else 1.0
     up = cv2.resize(np.ascontiguousarray(h[sl], np.float64), (side * factor, side * factor),
                     interpolation=cv2.INTER_CUBIC)
     return {
@@ -90,11 +91,16 @@ def lps_figures(*, crossover_px: float = 48.0, regions: tuple[int, ...] = (1, 2,
             "before": _crop_measures(before, frames, mask, label),
             "after": _crop_measures(after, frames, mask, label),
         }
-    sel = mask > 0
+    # The bands inside the face regions' bounding box (with a margin for the filters).
+    rows, cols = np.nonzero(mask)
+    box = (slice(max(rows.min() - 64, 0), rows.max() + 65),
+           slice(max(cols.min() - 64, 0), cols.max() + 65))
+    sel = mask[box] > 0
+
     def blur(x, s):
         return cv2.GaussianBlur(x, (0, 0), s, borderType=cv2.BORDER_REFLECT)
 
-    a64, b64 = before.astype(np.float64), after.astype(np.float64)
+    a64, b64 = before[box].astype(np.float64), after[box].astype(np.float64)
     lo_a, lo_b = blur(a64, 16), blur(b64, 16)
     mid_a, mid_b = blur(a64, 2) - lo_a, blur(b64, 2) - lo_b
     meso = {
