@@ -491,6 +491,8 @@ def _child_full_face(out_dir: str) -> None:
         "inputs_s": t_inputs,
         "synthesis_s": t_syn,
         "stages_s": rep["timings_s"],
+        "cutoff_um": rep["cutoff_um"],
+        "cutoff": {k: v for k, v in (rep.get("cutoff") or {}).items() if k != "bands"},
         "work_items": rep["work_items"],
         "regions": region_figures(rep),
         "file_bytes": sizes,
