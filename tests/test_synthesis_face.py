@@ -113,7 +113,11 @@ def test_face_upper_eyelid_falls_back_on_the_forehead_exemplar(result, inputs):
 
 def _expect(exc_match, **over):
     def run(inputs):
-        args = {"meso": inputs["meso"], "mask": inputs["mask"], "exemplars": dict(inputs["exemplars"])}
+        args = {
+            "meso": inputs["meso"],
+            "mask": inputs["mask"],
+            "exemplars": dict(inputs["exemplars"]),
+        }
         for k, v in over.items():
             args[k] = v(inputs) if callable(v) else v
         with pytest.raises(InvalidInput, match=exc_match):
@@ -198,3 +202,18 @@ def test_cli_synthesize_reports_bad_input_in_one_line(inputs, capsys, tmp_path):
             ]
         )
     assert exc.value.code == 2
+
+
+def test_face_report_gives_the_cutoff_chosen_from_the_scan(result):
+    # The procedural face mesostructure is float (no lattice) and smooth at its finest band,
+    # so the cut-off is the resolution cut-off, 3.77 scan pixels (issue 14).
+    out, rep = result
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk["cutoff"] == rep["cutoff"]
+    ch = rep["cutoff"]
+    assert ch["source"] == "scan" and ch["quantization_step_um"] is None
+    assert rep["cutoff_um"] == pytest.approx(ch["cutoff_um"])
+    assert (
+        ch["cutoff_um"] >= ch["resolution_cutoff_um"] == pytest.approx(3.7734 * B_PITCH, rel=1e-4)
+    )
+    assert rep["params"]["cutoff_um"] == pytest.approx(ch["cutoff_um"])
