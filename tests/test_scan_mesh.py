@@ -179,9 +179,9 @@ def test_map_header_is_checked_before_decoding(tmp_path):
 # ------------------------------------------------------------------------------ import
 
 
-def _scan_files(tmp_path: Path, size: int = 128, flip: bool = False):
+def _scan_files(tmp_path: Path, size: int = 128, flip: bool = False, ext: str = "glb"):
     pos, nrm, uv, faces = _cylinder()
-    mesh = _write_mesh(tmp_path / "cyl.glb", pos, nrm, uv, faces)
+    mesh = _write_mesh(tmp_path / f"cyl.{ext}", pos, nrm, uv, faces)
     fr = T.rasterize_frames(pos, uv, nrm, faces, (size, size), unit_um=UNIT_UM)
     h = _height_px(size)
     tn = _tangent_normals(h, fr)
@@ -199,9 +199,9 @@ def _scan_files(tmp_path: Path, size: int = 128, flip: bool = False):
     return files, h, fr
 
 
-@pytest.mark.parametrize("space", ["world", "tangent"])
-def test_import_scan_integrates_the_normals_to_the_height(tmp_path, space):
-    files, h, _ = _scan_files(tmp_path)
+@pytest.mark.parametrize(("space", "ext"), [("world", "glb"), ("tangent", "glb"), ("world", "obj")])
+def test_import_scan_integrates_the_normals_to_the_height(tmp_path, space, ext):
+    files, h, _ = _scan_files(tmp_path, ext=ext)
     r = SM.import_scan(files["mesh"], files[space], normal_space=space, unit_um=UNIT_UM)
     assert r["tangent_normals"].shape == (128, 128, 3) and r["integrated_um"].dtype == np.float32
     assert r["pixel_size_um"] == pytest.approx(np.sqrt(RADIUS * ANGLE * LENGTH) / 128 * UNIT_UM,
