@@ -176,6 +176,24 @@ def subprocess_env(settings, **extra) -> dict[str, str]:
     return env
 
 
+def stop_group(proc: subprocess.Popen, grace_s: float = 3.0) -> None:
+    """End a test's server process group: SIGTERM, then SIGKILL after ``grace_s``.
+
+    A test's teardown does not need a graceful stop (an idle Celery worker takes 2 to 8 s to
+    finish its warm shutdown, uvicorn waits for the browser's keep-alive connections); the
+    graceful paths are tested where they matter."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    except ProcessLookupError:
+        proc.wait(10)
+
+
 class WorkerProcess:
     """A real ``microgeo worker`` process, with its log in a file."""
 
@@ -207,13 +225,7 @@ class WorkerProcess:
         return [int(x) for x in out.split()]
 
     def stop(self):
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
+        stop_group(self.proc)
         self._log.close()
 
 
@@ -252,12 +264,7 @@ class ApiServer:
         raise RuntimeError("API did not become healthy")
 
     def stop(self):
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
+        stop_group(self.proc)
         self._log.close()
 
     def restart(self):

@@ -29,7 +29,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.conftest import REPO, free_port, subprocess_env, wait_job
+from tests.conftest import REPO, free_port, stop_group, subprocess_env, wait_job
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
@@ -107,13 +107,7 @@ class DashboardServer:
         raise RuntimeError("dashboard server did not become healthy")
 
     def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        stop_group(self.proc)
         self._log.close()
 
 
