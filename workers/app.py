@@ -22,7 +22,7 @@ __all__ = ["QUEUES", "app", "broker_options", "ensure_queue_dirs", "get_app", "m
 def ensure_queue_dirs(settings: Settings) -> None:
     """Make the filesystem broker's folders (before the first send or the worker's start)."""
     if settings.broker_url.startswith("filesystem"):
-        for name in ("messages", "processed"):
+        for name in ("messages", "processed", "control"):
             (settings.queue_dir / name).mkdir(parents=True, exist_ok=True)
 
 
@@ -34,6 +34,8 @@ def broker_options(settings: Settings) -> dict:
             "data_folder_in": str(folder),
             "data_folder_out": str(folder),
             "processed_folder": str(processed),
+            # the exchange-to-queue tables; kombu's default is ``control`` in the working directory
+            "control_folder": str(settings.queue_dir / "control"),
             "store_processed": False,
         }
     return {"visibility_timeout": settings.visibility_timeout_s}
