@@ -39,7 +39,7 @@ demo: setup
 	$(BIN)/microgeo demo
 
 test: setup
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q --durations=25 $(PYTEST_ARGS)
 
 bench: setup
 	$(BIN)/microgeo bench --json
