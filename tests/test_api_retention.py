@@ -195,3 +195,22 @@ def test_gc_retention_periods(workspace, tmp_path, capsys):
         assert db.get(Job, a).result["outputs_deleted_at"]
         assert db.query(Artifact).filter(Artifact.job_id.in_([c, d])).count() == 2
     assert main(["gc", "--outputs-days", "-1"]) == 2
+
+
+def test_delete_command_over_http(live_api, tokens, tmp_path, capsys, monkeypatch):
+    """``microgeo delete``: 0 when deleted, 2 with the problem's detail when refused."""
+    import httpx
+
+    from microgeo.cli import main
+
+    with httpx.Client(base_url=live_api) as c:
+        scan = _scan(c, tokens["staff"], tmp_path)
+    monkeypatch.setenv("MICROGEO_API_URL", live_api)
+    monkeypatch.setenv("MICROGEO_TOKEN", tokens["pipeline"])
+    assert main(["delete", "scan", scan["id"]]) == 2
+    assert "HTTP 403: only an admin or the token that made it" in capsys.readouterr().err
+    monkeypatch.setenv("MICROGEO_TOKEN", tokens["staff"])
+    assert main(["delete", "scan", scan["id"]]) == 0
+    assert f"scan {scan['id']} deleted" in capsys.readouterr().err
+    assert main(["delete", "scan", scan["id"]]) == 2
+    assert f"HTTP 404: no scan {scan['id']}" in capsys.readouterr().err

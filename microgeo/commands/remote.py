@@ -7,6 +7,7 @@
     microgeo submit render (--exemplar ID | --job ID) [--light X,Y,Z] [--wait] [--download DIR]
     microgeo jobs list|show|logs|cancel|retry
     microgeo download JOB DIR
+    microgeo delete scan|exemplar|session|outputs ID
 
 Exit status: 0 on success only; 1 when a waited-for job ended failed or cancelled (its error
 is printed); 2 when the request was refused (the problem's detail is printed: bad input, 404,
@@ -119,6 +120,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(c)
     c.set_defaults(func=lambda a: _run(a, lambda cl: _follow(a, cl, cl.retry(a.job))))
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+    p = sub.add_parser("delete", help="delete a scan, exemplar, session or a job's outputs "
+                       "(an admin or the owner; refused while a job uses it)")
+    p.add_argument("what", choices=("scan", "exemplar", "session", "outputs"),
+                   help="outputs: a finished synthesis or render job's outputs")
+    p.add_argument("id")
+    _common(p)
+    p.set_defaults(func=delete)
 
     p = sub.add_parser("download", help="download every artifact of a job, verified by SHA-256")
     p.add_argument("job")
@@ -313,6 +322,16 @@ def download(args: argparse.Namespace) -> int:
             print(f"microgeo download: job {job['id']} is {job['state']}; downloading what it "
                   "has", file=sys.stderr)
         _download(client, args.job, args.folder)
+        return 0
+
+    return _run(args, body)
+
+
+def delete(args: argparse.Namespace) -> int:
+    def body(client) -> int:
+        {"scan": client.delete_scan, "exemplar": client.delete_exemplar,
+         "session": client.delete_session, "outputs": client.delete_job_outputs}[args.what](args.id)
+        print(f"microgeo delete: {args.what} {args.id} deleted", file=sys.stderr)
         return 0
 
     return _run(args, body)
