@@ -1,0 +1,322 @@
+"""An exemplar checked against its photographs (Graham et al. 2013, Figs. 4 and 5).
+
+:func:`check_exemplar` renders an exemplar folder's measured maps (specular and diffuse
+normals, specular, single-scattering and diffuse albedos, ``brdf.json``) under every condition
+its capture session holds, with the forward model the measurement inverted
+(docs/measurement.md sections 3 and 4: the rig calibration of
+:func:`services.photometry.calibrate_rig` for full-on and gradient patterns, the two-lobe
+Beckmann BRDF of :mod:`services.brdf` for the flash), and reports the residual against each
+frame beside the camera's noise level. ``docs/exemplar-check.md`` has the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services import brdf, photometry, preview
+from services.imageio import read_image
+from services.measure import plan_measurement
+from services.measure.layers import ANALYSER_TRANSMISSION
+from services.session import Session, load_session
+
+__all__ = ["CHECK_SCHEMA", "check_exemplar", "frame_noise_variance", "render_frames"]
+
+CHECK_SCHEMA = "microgeo.exemplar-check/1"
+_MAPS = {"normals": 3, "diffuse_normals": 3, "specular_albedo": 1, "single_scatter_albedo": 1,
+         "diffuse_albedo": 3}
+
+
+def _read_maps(folder: Path) -> dict[str, np.ndarray]:
+    maps = {}
+    for name, ch in _MAPS.items():
+        path = folder / f"{name}.exr"
+        if not path.is_file():
+            raise ValueError(f"exemplar {folder}: no {name}.exr")
+        px = np.asarray(read_image(path).pixels, np.float64)
+        if ch == 1:
+            maps[name] = px[..., 0] if px.ndim == 3 else px
+        else:
+            maps[name] = px[..., :3] if px.ndim == 3 else np.repeat(px[..., None], 3, axis=-1)
+    for key in ("normals", "diffuse_normals"):
+        n = maps[key]
+        maps[key] = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return maps
+
+
+def _pattern(table: np.ndarray, condition: str) -> np.ndarray:
+    """A calibration table's (full-on, gradient vector) as the radiance under ``condition``:
+    ``F_c``, ``(F_c + F_g,k) / 2`` or, for the complement, ``(F_c - F_g,k) / 2``."""
+    if condition == "full_on":
+        return table[..., 0]
+    k = "xyz".index(condition[len("gradient_")])
+    sign = -1.0 if condition.endswith("_inv") else 1.0
+    return 0.5 * (table[..., 0] + sign * table[..., 1 + k])
+
+
+def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: float,
+                  weights: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Render an exemplar's maps under every frame of a gradient (or gradient + flash) session.
+
+    Parameters
+    ----------
+    maps : ``normals``, ``diffuse_normals`` (H, W, 3), ``specular_albedo``,
+        ``single_scatter_albedo`` (H, W), ``diffuse_albedo`` (H, W, 3).
+    sess : the capture session (its rig, view and flash).
+    lobes, eta : the specular BRDF (the exemplar's ``brdf.json``).
+    weights : the channel weights of the session's grey images (``photometry.channel_weights``);
+        they fix the colour of the specular layer, ``white / (white . weights)``.
+
+    Returns
+    -------
+    {frame file: (H, W, 3) float64 radiance in the frames' units}. OLAT frames are not
+    rendered (the calibration holds gradient patterns only).
+
+    Notes
+    -----
+    Per pattern P (docs/measurement.md sections 3.2 to 3.5): the polarization difference
+    ``S_P = L (rho_s A_s,P(n) + rho_ss A_d,P(n))`` and the cross frame
+    ``t L rho_d W A_d,P(n_d) / A_d,c(z)``, with ``A`` the rig calibration's tables, ``L`` the
+    sphere's radiance, ``W`` a white diffuser's full-on radiance and ``t`` = 1/2; the flash
+    ``S_p = E (rho_s f_s(n, l, v) (n.l) + rho_ss (n.l) / pi)`` and cross ``t E rho_d (n_d.l) / pi``.
+    Parallel = S + cross. The cross full-on frame is what ``diffuse_albedo`` was divided from,
+    so its residual is zero by construction. Cost: O(HW) per frame after the calibration.
+    """
+    plan = plan_measurement(sess, sc_constant="model", compensate_motion=False, brdf_iterations=1,
+                            integrable=True, eta=eta, single_scatter_sigma_px=24.0)
+    cal = photometry.calibrate_rig(plan.lights, view=plan.view, lobes=lobes, eta=eta)
+    n, nd = maps["normals"], maps["diffuse_normals"]
+    rho_s, rho_ss, rho_d = maps["specular_albedo"], maps["single_scatter_albedo"], maps["diffuse_albedo"]
+    white = np.asarray(cal.white, np.float64)
+    white = np.full(3, float(white.mean())) if white.size != 3 else white
+    w = np.full(3, 1.0 / 3.0) if weights is None else np.asarray(weights, np.float64)
+    colour = white / max(float(white @ w), 1e-12)
+    fs, fd = cal.forward(n, "specular"), cal.forward(n, "diffuse")
+    fdd = cal.forward(nd, "diffuse")
+    fd_z = float(cal.full_response(np.array([0.0, 0.0, 1.0]), "diffuse"))
+    out: dict[str, np.ndarray] = {}
+    for f in sess.frames:
+        if f.condition == "olat":
+            continue
+        if f.condition == "point":
+            l = np.asarray(f.direction, np.float64)
+            rgb = np.asarray(f.intensity or _flash_rgb(sess, plan.flash_irradiance), np.float64)
+            nl = np.maximum(n @ l, 0.0)
+            spec = rho_s * brdf.specular_two_lobe(n, l, plan.view_vector, lobes, eta=eta) * nl
+            s_img = (spec + rho_ss * nl / math.pi)[..., None] * rgb
+            cross = ANALYSER_TRANSMISSION * rho_d * (np.maximum(nd @ l, 0.0) / math.pi)[..., None] * rgb
+        else:
+            s_img = (plan.radiance * (rho_s * _pattern(fs, f.condition) + rho_ss * _pattern(fd, f.condition)))[
+                ..., None] * colour
+            cross = (plan.radiance * ANALYSER_TRANSMISSION * rho_d * white
+                     * (_pattern(fdd, f.condition) / fd_z)[..., None])
+        out[f.file] = cross + s_img if f.polarization == "parallel" else cross
+    return out
+
+
+def _flash_rgb(sess: Session, irradiance: float) -> tuple[float, float, float]:
+    return (irradiance,) * 3
+
+
+def _camera_model(sess: Session) -> dict[str, Any] | None:
+    """The noise model: the simulator's ``ground_truth/truth.json`` camera, else
+    ``full_well_e`` / ``read_noise_e`` (and ``bits``) in ``session.json``'s camera block (an
+    extension: SPEC section 4 has no noise fields), else None."""
+    truth = sess.root / "ground_truth" / "truth.json"
+    if truth.is_file():
+        cam = json.loads(truth.read_text(encoding="utf-8")).get("camera") or {}
+        if "full_well_e" in cam:
+            return {"source": "ground_truth/truth.json", "noise": cam.get("noise", "realistic"),
+                    "full_well_e": float(cam["full_well_e"]), "read_noise_e": float(cam.get("read_noise_e", 0.0)),
+                    "bits": int(cam.get("bits", 14)), "averaged_shots": int(cam.get("averaged_shots", 1))}
+    cam = sess.manifest.get("camera") or {}
+    if "full_well_e" in cam:
+        return {"source": "session.json camera", "noise": "realistic", "full_well_e": float(cam["full_well_e"]),
+                "read_noise_e": float(cam.get("read_noise_e", 0.0)), "bits": int(cam.get("bits", 14)),
+                "averaged_shots": int(cam.get("averaged_shots", 1))}
+    return None
+
+
+def frame_noise_variance(pixels: np.ndarray, *, exposure_s: float, full_well_e: float, read_noise_e: float,
+                         bits: int = 14, averaged_shots: int = 1) -> np.ndarray:
+    """Per-pixel noise variance of a loaded frame (full scale per second, as
+    :func:`services.session.load_session` returns it) under a shot + read + quantization model
+    (Hasinoff 2014; ``services.simulate.camera``): in electrons ``(e + r^2) / N`` with
+    ``e = x t FW``, plus ``q^2 / 12`` of the ``(2^bits - 1) N`` levels, over ``t^2``."""
+    fs = np.maximum(np.asarray(pixels, np.float64) * exposure_s, 0.0)  # fraction of full scale
+    shots = max(int(averaged_shots), 1)
+    var_fs = (fs * full_well_e + read_noise_e**2) / shots / full_well_e**2
+    var_fs += (1.0 / ((2**int(bits) - 1) * shots)) ** 2 / 12.0
+    return var_fs / exposure_s**2
+
+
+def _carried_variance(sess: Session, rendered: dict[str, np.ndarray],
+                      var: dict[str, np.ndarray]) -> dict[Any, np.ndarray]:
+    """Variance the albedos carry into each render from the full-on pair they were divided from.
+
+    First order: a render is ``a_S S_c + a_C C_c`` with ``a = render_k / render_c`` per layer
+    (``rho_s``, ``rho_ss`` scale the polarization difference ``S_c = P_c - C_c``, ``rho_d`` the
+    cross frame ``C_c``), so a parallel frame carries ``a_S^2 var(P_c) + (a_C - a_S)^2 var(C_c)``,
+    a cross frame ``a_C^2 var(C_c)``, a difference ``a_S^2 (var(P_c) + var(C_c))``. The full-on
+    frames themselves get none (their residual is what the albedos left, not noise)."""
+    pc, cc = sess.frame("full_on", "parallel").file, sess.frame("full_on", "cross").file
+    s_c = rendered[pc] - rendered[cc]
+    c_c = rendered[cc]
+    out: dict[Any, np.ndarray] = {}
+    for f in sess.frames:
+        if f.file not in rendered or f.condition == "full_on":
+            continue
+        cross = sess.frame(f.condition, "cross", light=f.light)
+        if cross is None or cross.file not in rendered:
+            continue
+        a_c = rendered[cross.file] / np.maximum(c_c, 1e-30)
+        if f.polarization == "cross":
+            out[f.file] = var[f.file] + a_c**2 * var[cc]
+            continue
+        a_s = (rendered[f.file] - rendered[cross.file]) / np.maximum(s_c, 1e-30)
+        out[f.file] = var[f.file] + a_s**2 * var[pc] + (a_c - a_s) ** 2 * var[cc]
+        out[("S", f.condition)] = var[f.file] + var[cross.file] + a_s**2 * (var[pc] + var[cc])
+    return out
+
+
+def _stats(resid: np.ndarray, photo: np.ndarray, var: np.ndarray | None, mask: np.ndarray,
+           expected: np.ndarray | None = None) -> dict[str, Any]:
+    r = resid[mask]
+    rms = float(np.sqrt(np.mean(r**2)))
+    sig = float(np.sqrt(np.mean(photo[mask] ** 2)))
+    mean = float(np.mean(r))
+    out = {"rms": rms, "relative_rms": rms / max(sig, 1e-30), "mean": mean,
+           # the mean in standard errors (pixels taken as independent): a tilt or scale error
+           # of the whole exemplar shows here first
+           "mean_over_standard_error": mean / max(rms / math.sqrt(max(r.size, 1)), 1e-300),
+           "signal_rms": sig}
+    if var is not None:
+        noise = float(np.sqrt(np.mean(var[mask])))
+        out["noise_rms"] = noise
+        out["ratio_to_noise"] = rms / noise if noise > 0 else None
+    if expected is not None:
+        exp = float(np.sqrt(np.mean(expected[mask])))
+        out["expected_rms"] = exp
+        out["ratio_to_expected"] = rms / exp if exp > 0 else None
+    return out
+
+
+def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLike, *,
+                   out_dir: str | os.PathLike | None = None, border_px: int = 2,
+                   maps: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Re-render an exemplar under its session's conditions and compare with the frames.
+
+    Parameters
+    ----------
+    exemplar_dir : exemplar folder (SPEC section 5) measured from ``session_dir``.
+    session_dir : the capture session (SPEC section 4).
+    out_dir : if given, ``check.json`` and per frame ``<frame>.png`` (photograph | render |
+        difference at +-4 noise RMS, or +-4 residual RMS without a noise model).
+    border_px : pixels at each border left out of the statistics (the integrable projection's
+        border, docs/measurement.md section 3.6).
+    maps : replaces the folder's maps (tests: a spoiled exemplar).
+
+    Returns
+    -------
+    dict (schema ``microgeo.exemplar-check/1``): per frame (``frames``) and per condition's
+    polarization difference (``differences``) ``rms``, ``relative_rms`` (over the frame's RMS),
+    ``mean`` (and ``mean_over_standard_error``), ``noise_rms`` and ``ratio_to_noise`` where a noise model exists (the camera's
+    declared or simulated noise, the variance predicted from each frame's own pixels), all in
+    the frames' units (full scale per second); the noise model; the lobes.
+
+    Notes
+    -----
+    Frames are compared as captured (no motion compensation): a moved session's residual
+    includes its motion. Pixels clipped at the white level are left out. With an exact model and
+    exact maps the residual's RMS equals the noise RMS; the measured maps absorb part of the
+    noise (they are fitted to these frames), so a consistent exemplar has ratios near or below 1.
+
+    References
+    ----------
+    G. Graham et al., "Measurement-Based Synthesis of Facial Microgeometry", EG 2013, Figs. 4, 5.
+    """
+    ex, root = Path(exemplar_dir), Path(session_dir)
+    sess = load_session(root)
+    maps = dict(maps) if maps is not None else _read_maps(ex)
+    b = brdf.load_brdf(ex / "brdf.json")
+    lobes, eta = b["lobes"], float(b.get("eta", brdf.DEFAULT_ETA))
+    h, w = sess.height, sess.width
+    if maps["normals"].shape[:2] != (h, w):
+        raise ValueError(f"exemplar {ex}: maps are {maps['normals'].shape[:2]}, the session's frames {(h, w)}")
+    frames = {f.file: sess.pixels(f)[..., :3].astype(np.float64) for f in sess.frames}
+    ref_p, ref_c = sess.frame("full_on", "parallel"), sess.frame("full_on", "cross")
+    weights = photometry.channel_weights(frames[ref_p.file], frames[ref_c.file]) if ref_p and ref_c else None
+    rendered = render_frames(maps, sess, lobes=lobes, eta=eta, weights=weights)
+    cam = _camera_model(sess)
+    base = np.zeros((h, w), bool)
+    bp = max(int(border_px), 0)
+    base[bp:h - bp, bp:w - bp] = True
+    report: dict[str, Any] = {"schema": CHECK_SCHEMA, "exemplar": str(ex), "session": str(root),
+                              "rig": {"id": sess.rig_id, "kind": sess.rig_kind}, "lobes": lobes, "eta": eta,
+                              "camera_noise": cam, "border_px": bp, "units": "full scale per second",
+                              "frames": [], "differences": [], "skipped": []}
+    noisy = cam is not None and cam.get("noise") != "none"
+    var: dict[str, np.ndarray] = {}
+    if noisy:
+        for f in sess.frames:
+            var[f.file] = frame_noise_variance(frames[f.file], exposure_s=f.exposure_s, full_well_e=cam["full_well_e"],
+                                               read_noise_e=cam["read_noise_e"], bits=cam["bits"],
+                                               averaged_shots=cam["averaged_shots"])
+    carried = _carried_variance(sess, rendered, var) if noisy and ref_p and ref_c else {}
+    for f in sess.frames:
+        if f.file not in rendered:
+            report["skipped"].append({"file": f.file, "reason": "olat frames are not rendered"})
+            continue
+        mask = base & ~sess.saturated.get(f.file, np.zeros((h, w), bool))
+        m3 = np.repeat(mask[..., None], 3, axis=-1)
+        resid = rendered[f.file] - frames[f.file]
+        entry = {"file": f.file, "condition": f.condition, "polarization": f.polarization}
+        entry.update(_stats(resid, frames[f.file], var.get(f.file), m3, carried.get(f.file)))
+        report["frames"].append(entry)
+        if out_dir is not None:
+            _write_panel(Path(out_dir) / f"{Path(f.file).stem}.png", frames[f.file], rendered[f.file],
+                         entry.get("noise_rms") or entry["rms"])
+    for f in sess.frames:
+        c = sess.frame(f.condition, "cross", light=f.light) if f.polarization == "parallel" else None
+        if c is None or f.file not in rendered:
+            continue
+        mask = base & ~sess.saturated.get(f.file, np.zeros((h, w), bool)) & ~sess.saturated.get(
+            c.file, np.zeros((h, w), bool))
+        m3 = np.repeat(mask[..., None], 3, axis=-1)
+        photo = frames[f.file] - frames[c.file]
+        resid = (rendered[f.file] - rendered[c.file]) - photo
+        v = var[f.file] + var[c.file] if noisy else None
+        entry = {"condition": f.condition, "parallel": f.file, "cross": c.file}
+        entry.update(_stats(resid, photo, v, m3, carried.get(("S", f.condition))))
+        report["differences"].append(entry)
+    ratios = [e["ratio_to_noise"] for e in report["frames"] if e.get("ratio_to_noise") is not None]
+    report["max_ratio_to_noise"] = max(ratios) if ratios else None
+    report["max_relative_rms"] = max(e["relative_rms"] for e in report["frames"]) if report["frames"] else None
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "check.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    return report
+
+
+def _write_panel(path: Path, photo: np.ndarray, render: np.ndarray, scale: float) -> None:
+    """photograph | render (one exposure) | difference mapped to grey +- 4 ``scale``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    import cv2
+
+    height = max(min(photo.shape[0], preview.THUMBNAIL_PX), 256)
+    left = preview.comparison_strip([("photograph", photo.astype(np.float32)),
+                                     ("render", render.astype(np.float32))], height=height)
+    d = np.clip((render - photo) / (4.0 * max(scale, 1e-30)), -1.0, 1.0).astype(np.float32)
+    width = max(1, round(d.shape[1] * height / d.shape[0]))
+    d = cv2.resize(d, (width, height), interpolation=cv2.INTER_AREA if d.shape[0] > height else cv2.INTER_NEAREST)
+    right = preview.comparison_strip([("render - photo, +-4 sigma", d)], kind="normal", height=height)
+    gap = np.zeros((left.shape[0], 4, 3), np.float32)
+    from services.imageio import write_png
+
+    write_png(path, np.concatenate([left, gap, right], axis=1))
