@@ -95,6 +95,13 @@ class Settings(BaseSettings):
     upload_idle_expiry_s: int = Field(default=24 * 3600, ge=1)
     # How often the API process looks for them (also once at its start).
     upload_sweep_interval_s: float = Field(default=600.0, gt=0)
+    # Each worker's reaper applies the retention policy and removes the store objects no row
+    # names (older than an hour) this often; 0 turns it off (``microgeo gc`` still works).
+    gc_interval_s: float = Field(default=6 * 3600.0, ge=0)
+    # Retention, in days, applied by that pass: synthesis and render outputs (none: kept), and
+    # the plan and tile artifacts a failed or cancelled face left behind.
+    retention_outputs_days: float | None = Field(default=None, ge=0)
+    retention_intermediates_days: float | None = Field(default=7.0, ge=0)
     # This machine's name in job results and benchmarks (default: the host name).
     machine: str = ""
     # Keep a synthesis' intermediate artifacts (its plan, its tiles) in the store after the

@@ -218,3 +218,33 @@ def test_each_kind_reaches_its_own_queue_only_on_redis(workspace, redis_url, mon
     assert {q: queue_depth(q) for q in ("measure", "synthesis", "render")} == {
         "measure": sent.get("measure", 0), "synthesis": sent.get("synthesis", 0), "render": sent.get("render", 0)}
     assert sent == {"measure": 1, "synthesis": 1, "render": 1}
+
+
+def test_the_reaper_removes_unreferenced_store_objects_past_the_grace(workspace):
+    """Each worker's reaper runs the garbage collector every ``gc_interval_s``: an object no row
+    names and older than the grace (an hour) goes; one a row names, or a young one, stays."""
+    from services.db.models import Artifact
+    from services.storage import open_store
+
+    store = open_store(workspace.store_url)
+    orphan, _ = store.put_bytes(b"nobody names me")
+    kept, size = store.put_bytes(b"an artifact names me")
+    young, _ = store.put_bytes(b"just stored, its row not yet committed")
+    two_hours_ago = time.time() - 7200
+    for key in (orphan, kept):
+        os.utime(store.local_path(key), (two_hours_ago, two_hours_ago))
+    with session_scope(workspace.database_url) as db:
+        job = create_job(db, kind="probe")
+        db.add(Artifact(name="x.bin", kind="output", key=kept, size=size, job_id=job.id))
+    # The reaper wakes every lease / 2 (2 s here) and collects once gc_interval_s has passed.
+    w = WorkerProcess(workspace, concurrency=1, env_extra={"MICROGEO_GC_INTERVAL_S": "1", "MICROGEO_JOB_LEASE_S": "4"})
+    try:
+        t0 = time.time()
+        while "unreferenced object(s) removed" not in w.log():
+            assert time.time() - t0 < 60, ("the garbage collector never ran", w.log()[-2000:])
+            time.sleep(0.2)
+        assert "1 unreferenced object(s) removed" in w.log(), w.log()[-2000:]
+        assert not store.exists(orphan)
+        assert store.exists(kept) and store.exists(young)
+    finally:
+        w.stop()

@@ -420,6 +420,8 @@ def spawn_children(ctx: JobContext, fan: FanOut, total: int, params: dict[str, A
     counts = {"created": 0, "requeued": 0, "kept": 0}
     with session_scope(ctx.db_url) as db:
         parent = db.execute(select(Job).where(Job.id == ctx.job_id).with_for_update()).scalar_one()
+        if parent.cancel_requested:  # asked to stop while it planned: no children, it ends cancelled
+            raise JobCancelled("cancel requested")
         children = db.query(Job).filter(Job.parent_id == ctx.job_id, Job.kind == fan.child_kind).all()
         by_key = {int(c.params.get(fan.key)): c for c in children if c.params.get(fan.key) is not None}
         done = []
@@ -499,6 +501,21 @@ def child_done(ctx: JobContext, fan: FanOut, params: dict[str, Any], *, progress
 
         enqueue(then_id, fan.then_kind)
     return then_id is not None
+
+
+def collect_store_garbage(settings: Settings) -> dict[str, Any]:
+    """The reaper's retention and garbage pass (``services.retention``): outputs and left-over
+    intermediates past their retention, then the store objects no row names, older than the
+    grace. Idempotent, so several machines may run it."""
+    from services.retention import collect_garbage, expire
+
+    store = open_store(settings.store_url, s3_endpoint_url=settings.s3_endpoint_url or None)
+    out: dict[str, Any] = {}
+    if settings.retention_outputs_days is not None or settings.retention_intermediates_days is not None:
+        out["expired"] = expire(settings.database_url, store, outputs_days=settings.retention_outputs_days,
+                                intermediates_days=settings.retention_intermediates_days, dry_run=False)
+    out["gc"] = collect_garbage(settings.database_url, store, dry_run=False)
+    return out
 
 
 def sweep_caches(settings: Settings) -> list[str]:

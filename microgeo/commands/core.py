@@ -81,12 +81,14 @@ def _reaper(interval_s: float) -> None:
     and every ``interval_s`` (job-farm style lease),
     remove this machine's cached inputs of root jobs that have ended (also on idle machines), and
     expire idle uploads (their staging objects, or their ``.part`` files where this machine has
-    the API's home; an API process removes its own in any case)."""
+    the API's home; an API process removes its own in any case); every ``gc_interval_s``, apply
+    the retention policy and remove unreferenced store objects (``collect_store_garbage``)."""
     import time
 
     from services.settings import get_settings
-    from workers.runtime import requeue_stale, resend_stranded, sweep_caches
+    from workers.runtime import collect_store_garbage, requeue_stale, resend_stranded, sweep_caches
 
+    last_gc = time.monotonic()  # the first pass one interval after start, not at every restart
     while True:
         try:
             ids = requeue_stale()
@@ -101,6 +103,14 @@ def _reaper(interval_s: float) -> None:
             expired = sweep_uploads(get_settings())
             if expired:
                 print(f"microgeo worker: expired {len(expired)} idle upload(s): {expired}", file=sys.stderr)
+            every = get_settings().gc_interval_s
+            if every and time.monotonic() - last_gc >= every:
+                last_gc = time.monotonic()
+                gc = collect_store_garbage(get_settings())
+                jobs = len((gc.get("expired") or {}).get("jobs", []))
+                print(f"microgeo worker: retention and gc: outputs of {jobs} job(s) expired, "
+                      f"{gc['gc']['removed']} unreferenced object(s) removed "
+                      f"({gc['gc']['removed_bytes']} bytes)", file=sys.stderr)
         except Exception as exc:  # the reaper must never take the worker down
             print(f"microgeo worker: reaper error: {exc}", file=sys.stderr)
         time.sleep(interval_s)
