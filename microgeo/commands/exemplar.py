@@ -38,6 +38,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     c.add_argument("--json", action="store_true", help="print the exemplar record as JSON")
     c.set_defaults(func=import_cmd)
+    k = esub.add_parser(
+        "check",
+        help="re-render an exemplar under its session's conditions; residual per frame",
+        description="Render an exemplar folder's measured maps under every condition of the "
+        "capture session it was measured from (the measurement's forward model) and report the "
+        "residual against each frame beside the camera noise (Graham et al. 2013, Figs. 4, 5; "
+        "docs/exemplar-check.md). Writes DIR/check.json and photograph | render | difference PNGs.",
+    )
+    k.add_argument("exemplar", metavar="EXEMPLAR_DIR")
+    k.add_argument("session", metavar="SESSION_DIR")
+    k.add_argument("--out", required=True, metavar="DIR", help="folder for check.json and the PNGs")
+    k.add_argument("--json", action="store_true", help="print the report as JSON")
+    k.set_defaults(func=check_cmd)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -68,4 +81,24 @@ def import_cmd(args: argparse.Namespace) -> int:
         if rec["ignored"]:
             print(f"microgeo exemplar import: ignored {', '.join(rec['ignored'])}", file=sys.stderr)
         print(rec["id"])
+    return 0
+
+
+def check_cmd(args: argparse.Namespace) -> int:
+    from microgeo.cli import CliError
+    from services.errors import InvalidInput
+    from services.measure_check import check_exemplar
+
+    try:
+        rep = check_exemplar(args.exemplar, args.session, out_dir=args.out)
+    except InvalidInput as exc:
+        raise CliError(str(exc)) from None
+    if args.json:
+        print(json.dumps(rep, indent=2))
+        return 0
+    for e in rep["frames"] + rep["differences"]:
+        name = e.get("file") or f"S {e['condition']}"
+        ratio = e.get("ratio_to_expected") or e.get("ratio_to_noise")
+        extra = f", {ratio:.2f}x noise" if ratio is not None else ""
+        print(f"{name}: rms {e['rms']:.3g} ({100 * e['relative_rms']:.2f}%){extra}")
     return 0
