@@ -40,6 +40,8 @@ REGION_BRDFS = {  # Graham et al. 2013, Table 1
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render-runs", type=int, default=None,
                         help="render bench: runs to take the median of (default 1, quick 3)")
+    parser.add_argument("--scale-claim", action="store_true",
+                        help="render bench: Table 2's scale claim instead (services/render/scale_claim.py)")
 
 
 def _log(msg: str) -> None:
@@ -137,6 +139,10 @@ def _one_run(cfg: dict) -> dict:
 
 def run(args: argparse.Namespace) -> dict:
     quick = bool(getattr(args, "quick", False))
+    if getattr(args, "scale_claim", False):
+        from services.render.scale_claim import scale_claim_regions
+
+        return scale_claim_regions(size=256 if quick else 1024)
     size = 4096 if quick else 16384
     runs = getattr(args, "render_runs", None) or (3 if quick else 1)
     out_dir = getattr(args, "out", None)
