@@ -75,8 +75,16 @@ def make_tx(src: str | os.PathLike, dest: str | os.PathLike, *, colorspace: str)
     cfg.attribute("tile_width", TILE)
     cfg.attribute("tile_height", TILE)
     cfg.attribute("oiio:ColorSpace", colorspace)
+    # The map's own tag (OpenEXR's colorInteropID, which OpenImageIO reads as oiio:ColorSpace;
+    # every map microgeo writes has one, by its kind) would win over cfg's: the source is read
+    # and retagged in memory. The values are not converted: the tag says what they already are.
+    buf = oiio.ImageBuf(str(src))
+    if not buf.read(0, 0, True):
+        raise InvalidInput(f"{Path(src).name}: {buf.geterror()}")
+    buf.specmod().erase_attribute("colorInteropID")
+    buf.specmod().attribute("oiio:ColorSpace", colorspace)
     try:
-        if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, str(src), str(tmp), cfg):
+        if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, buf, str(tmp), cfg):
             raise InvalidInput(f"{Path(src).name}: make_texture failed: {oiio.geterror()}")
         os.chmod(tmp, 0o644)
         os.replace(tmp, dest)

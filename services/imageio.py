@@ -34,6 +34,19 @@ KINDS = (
     "image",
 )
 CHANNELS = {"displacement": ("Y",), "normal": ("R", "G", "B"), "source_map": ("X", "Y")}
+#: ``oiio:ColorSpace`` of each kind: reflectances and renders are scene-linear Rec.709 (a
+#: caller may say ``lin_ap1_scene`` through ``extra``), everything else is data, which a
+#: colour-managed tool must not convert. ``image`` (camera frames) carries none.
+COLORSPACES = {
+    "specular_albedo": "lin_rec709_scene",
+    "diffuse_albedo": "lin_rec709_scene",
+    "single_scatter_albedo": "lin_rec709_scene",
+    "render": "lin_rec709_scene",
+    "displacement": "data",
+    "normal": "data",
+    "mask": "data",
+    "source_map": "data",
+}
 _LOSSLESS = {"zip", "zips", "piz", "none"}
 TILE_THRESHOLD = 4096
 TILE_SIZE = 64
@@ -81,7 +94,8 @@ def set_map_attributes(spec, *, kind: str, pixel_size_um: float | None = None, u
                        source: str | None = None, extra: dict[str, Any] | None = None) -> None:
     """The metadata block of every map microgeo writes (SPEC section 6), on an OIIO ImageSpec.
 
-    A fixed ``DateTime`` (OpenEXR's ``capDate``) keeps files byte-identical for identical
+    ``oiio:ColorSpace`` follows the kind (``COLORSPACES``). A fixed ``DateTime`` (OpenEXR's
+    ``capDate``) keeps files byte-identical for identical
     inputs, so a re-run task stores the same content address (idempotence); provenance lives in
     ``microgeo:source`` instead. ``extra`` attributes are written in sorted key order.
     """
@@ -93,6 +107,8 @@ def set_map_attributes(spec, *, kind: str, pixel_size_um: float | None = None, u
     if source:
         spec.attribute("microgeo:source", source)
     spec.attribute("DateTime", "1970:01:01 00:00:00")
+    if kind in COLORSPACES:
+        spec.attribute("oiio:ColorSpace", COLORSPACES[kind])
     for key, value in sorted((extra or {}).items()):
         spec.attribute(key, value if isinstance(value, (int, float)) else str(value))
 

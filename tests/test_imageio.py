@@ -147,3 +147,28 @@ def test_maps_are_byte_reproducible_and_world_readable(tmp_path):
         assert stat.S_IMODE(a.stat().st_mode) == 0o644
         a.unlink()
         b.unlink()
+
+
+def test_maps_carry_their_colour_space(tmp_path):
+    """Albedo maps are tagged scene-linear Rec.709 and data maps as data (``oiio:ColorSpace``),
+    read back from the file; a caller may tag ACEScg instead."""
+    import OpenImageIO as oiio
+
+    from services.imageio import write_exr
+
+    def tag(path):
+        inp = oiio.ImageInput.open(str(path))
+        try:
+            return inp.spec().getattribute("oiio:ColorSpace")
+        finally:
+            inp.close()
+
+    px = np.full((8, 8), 0.5, np.float32)
+    rgb = np.full((8, 8, 3), 0.5, np.float32)
+    assert tag(write_exr(tmp_path / "s.exr", px, kind="specular_albedo", pixel_size_um=7.0)) == "lin_rec709_scene"
+    assert tag(write_exr(tmp_path / "d.exr", rgb, kind="diffuse_albedo", pixel_size_um=7.0)) == "lin_rec709_scene"
+    assert tag(write_exr(tmp_path / "h.exr", px, kind="displacement", pixel_size_um=7.0, units="um")) == "data"
+    assert tag(write_exr(tmp_path / "n.exr", rgb, kind="normal", pixel_size_um=7.0)) == "data"
+    aces = write_exr(tmp_path / "a.exr", rgb, kind="diffuse_albedo", pixel_size_um=7.0,
+                     extra={"oiio:ColorSpace": "lin_ap1_scene"})
+    assert tag(aces) == "lin_ap1_scene"
