@@ -203,6 +203,16 @@ def _stats(resid: np.ndarray, photo: np.ndarray, var: np.ndarray | None, mask: n
         exp = float(np.sqrt(np.mean(expected[mask])))
         out["expected_rms"] = exp
         out["ratio_to_expected"] = rms / exp if exp > 0 else None
+    per_pixel = expected if expected is not None else var
+    if per_pixel is not None:
+        # pixels beyond 5 sigma of their own predicted noise: not noise (a pixel whose albedo
+        # and normal disagree, say), and what is left without them
+        out_px = np.abs(resid) > 5.0 * np.sqrt(np.maximum(per_pixel, 1e-300))
+        out_px = np.any(np.where(mask, out_px, False), axis=-1) if out_px.ndim == 3 else out_px & mask
+        keep = mask & ~(out_px[..., None] if mask.ndim == 3 else out_px)
+        out["outlier_fraction"] = float(out_px.sum() / max(np.any(mask, axis=-1).sum() if mask.ndim == 3
+                                                             else mask.sum(), 1))
+        out["rms_without_outliers"] = float(np.sqrt(np.mean(resid[keep] ** 2))) if keep.any() else None
     return out
 
 
@@ -226,8 +236,11 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     dict (schema ``microgeo.exemplar-check/1``): per frame (``frames``) and per condition's
     polarization difference (``differences``) ``rms``, ``relative_rms`` (over the frame's RMS),
     ``mean`` (and ``mean_over_standard_error``), ``noise_rms`` and ``ratio_to_noise`` where a noise model exists (the camera's
-    declared or simulated noise, the variance predicted from each frame's own pixels), all in
-    the frames' units (full scale per second); the noise model; the lobes.
+    declared or simulated noise, the variance predicted from each frame's own pixels),
+    ``expected_rms`` and ``ratio_to_expected`` (that noise plus what the albedos carry from the
+    full-on pair, :func:`_carried_variance`), ``outlier_fraction`` (pixels beyond 5 sigma) and
+    ``rms_without_outliers``, all in the frames' units (full scale per second); the noise
+    model; the lobes.
 
     Notes
     -----
