@@ -131,6 +131,9 @@ class SessionOut(Out):
     state: SessionState
     measure_job_id: str | None = None
     exemplar_id: str | None = None
+    failure: str | None = Field(
+        default=None, description="why a failed session failed: its measurement job's error"
+    )
     created_at: UtcDatetime
     committed_at: UtcDatetime | None = None
     frames_total: int

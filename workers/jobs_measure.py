@@ -23,12 +23,17 @@ __all__ = ["measure"]
 
 
 def measure(ctx: JobContext) -> dict[str, Any]:
-    """Any failure but a transient one or a cancellation (MemoryError included) marks the session
-    ``failed``; the reason is the measure job's ``error`` (the session's ``measure_job_id``)."""
+    """Any failure but a cancellation or a transient one that will be retried (MemoryError
+    included) marks the session ``failed``; the reason is the measure job's ``error`` (the
+    session's ``measure_job_id``), shown as the session's ``failure``."""
     session_id = ctx.params["session_id"]
     try:
         return _measure(ctx, session_id)
-    except (TransientError, JobCancelled):
+    except JobCancelled:
+        raise
+    except TransientError:
+        if not ctx.can_retry:  # the last attempt: the job fails, and so does its session
+            _mark_session(ctx, session_id, SessionState.failed)
         raise
     except Exception:  # MemoryError is one
         _mark_session(ctx, session_id, SessionState.failed)

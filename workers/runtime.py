@@ -101,6 +101,7 @@ class JobContext:
     _log: list[str] = field(default_factory=list)
     follow_ups: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
     deferred: bool = False
+    can_retry: bool = True  # False on the last attempt: a TransientError then fails the job
     _stage_key: str | None = None
     _stage_last: str = ""
     _stage_t0: float = 0.0
@@ -239,7 +240,8 @@ def run_job(job_id: str, body: Callable[[JobContext], dict[str, Any]], *, settin
     kind, params, attempt = claimed
     workdir = settings.work_dir / job_id
     workdir.mkdir(parents=True, exist_ok=True)
-    ctx = JobContext(job_id=job_id, kind=kind, params=params, settings=settings, attempt=attempt, workdir=workdir)
+    ctx = JobContext(job_id=job_id, kind=kind, params=params, settings=settings, attempt=attempt, workdir=workdir,
+                     can_retry=can_retry)
     stop = threading.Event()
     beat = threading.Thread(target=_heartbeat, args=(job_id, settings, stop), daemon=True)
     beat.start()

@@ -24,7 +24,7 @@ from api.deps import (
 )
 from api.job_views import job_out, send_or_fail
 from api.pagination import Cursor, Limit, paginate
-from api.problems import Problem, problems
+from api.problems import Problem, problems, scrub
 from api.routing import StrictJsonRoute
 from api.schemas import FrameOut, JobOut, SessionDetail, SessionOut, SessionPage, UploadBrief
 from services.db.models import (
@@ -76,6 +76,11 @@ def session_summaries(db: Session, sessions: list[CaptureSession]) -> list[Sessi
         for fr in db.scalars(select(Frame).where(Frame.session_id.in_(ids))):
             frames[fr.session_id].append(fr)
     latest = _latest_uploads(db, ids)
+    failed_jobs = [s.measure_job_id for s in sessions if s.state == SessionState.failed and s.measure_job_id]
+    reasons = {}
+    if failed_jobs:  # why each failed session failed: its measurement's error, as users see it
+        for job in db.scalars(select(Job).where(Job.id.in_(failed_jobs))):
+            reasons[job.id] = scrub(job.error or job.message or "")
     out = []
     for s in sessions:
         fl = frames[s.id]
@@ -84,6 +89,7 @@ def session_summaries(db: Session, sessions: list[CaptureSession]) -> list[Sessi
             SessionOut.model_validate(
                 {
                     **_columns(s),
+                    "failure": reasons.get(s.measure_job_id) if s.state == SessionState.failed else None,
                     "frames_total": len(fl),
                     "frames_uploaded": sum(1 for f in fl if f.object_key),
                     "upload_progress": sum(fractions) / len(fl) if fl else 0.0,
