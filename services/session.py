@@ -373,7 +373,10 @@ def _read_frame(sess: Session, frame: Frame) -> np.ndarray:
             f"(at most {100 * sess.max_saturated_fraction:.1f}% allowed); lower the exposure",
         )
     norm = (px.astype(np.float32) - np.float32(sess.black_level)) / np.float32(scale)
-    p995 = float(np.percentile(norm, 99.5))
+    # More than 0.5 % of the values at or above min_signal puts the 99.5th percentile there
+    # too: the exact percentile (a partition of every value) only for frames that may fail.
+    bright = np.count_nonzero(norm >= np.float32(sess.min_signal))
+    p995 = float(np.percentile(norm, 99.5)) if bright <= 0.005 * norm.size + 2 else float(sess.min_signal)
     if p995 < sess.min_signal:
         raise _fail(
             f"frame {frame.file}",

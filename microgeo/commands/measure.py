@@ -25,6 +25,7 @@ def _sc_constant(text: str) -> float | str:
 
 
 _iterations = number(int, lo=1, hi=20)
+_block_rows = number(int, lo=1, hi=1 << 20)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,6 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--brdf-iterations", type=_iterations, default=4, metavar="N",
                    help="rounds of calibration, normals and BRDF fit (default 4)")
     p.add_argument("--eta", type=float, default=1.33, help="relative index of refraction (default 1.33)")
+    p.add_argument("--block-rows", type=_block_rows, default=None, metavar="N",
+                   help="image rows per block of the per-pixel stages (default: about 262 144 pixels); "
+                        "bounds their memory, the outputs are the same for any value")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -71,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
     with cli_bar("process-patch", disable=args.quiet) as bar:
         report = process_session(session, out, progress=bar, sc_constant=args.sc_constant,
                                  compensate_motion=not args.no_motion, integrable=not args.raw_normals,
-                                 brdf_iterations=args.brdf_iterations, eta=args.eta)
+                                 brdf_iterations=args.brdf_iterations, eta=args.eta,
+                                 block_rows=args.block_rows)
     lobes = report["brdf"]["lobes"]
     fit = "fitted" if report["brdf"]["fitted"] else "default (not fitted)"
     print(f"wrote {out}: {report['width']}x{report['height']} at {report['pixel_size_um']} um/px; "
