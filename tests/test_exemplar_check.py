@@ -93,3 +93,15 @@ def test_frame_noise_variance_matches_the_simulator_camera():
     model = float(frame_noise_variance(radiance, exposure_s=exposure, full_well_e=cam.full_well_e,
                                        read_noise_e=cam.read_noise_e, bits=cam.bits).mean())
     assert abs(measured / model - 1.0) < 0.03
+
+
+def test_exemplar_check_cli_writes_the_report_and_refuses_a_missing_session(measured, tmp_path, capsys):
+    from microgeo.cli import main
+
+    ex, sess, _ = measured
+    assert main(["exemplar", "check", str(ex), str(sess), "--out", str(tmp_path / "o"), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["schema"] == "microgeo.exemplar-check/1" and len(rep["differences"]) == 8
+    assert (tmp_path / "o" / "check.json").is_file() and (tmp_path / "o" / "point_par.png").is_file()
+    assert main(["exemplar", "check", str(ex), str(tmp_path / "none"), "--out", str(tmp_path / "p")]) == 2
+    assert "no session.json" in capsys.readouterr().err
