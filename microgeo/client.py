@@ -145,6 +145,14 @@ class Client:
     def artifact(self, artifact_id: str) -> Json:
         return self._json("GET", f"/v1/artifacts/{artifact_id}")
 
+    def sessions(self, *, limit: int = 50, cursor: str | None = None, **filters: str | None) -> Json:
+        """One page of capture sessions (``subject``, ``state``, ``region``)."""
+        params = {k: v for k, v in filters.items() if v is not None}
+        params["limit"] = limit
+        if cursor:
+            params["cursor"] = cursor
+        return self._json("GET", "/v1/sessions", params=params)
+
     def scan(self, scan_id: str) -> Json:
         return self._json("GET", f"/v1/scans/{scan_id}")
 

@@ -7,7 +7,10 @@
    device) and pushes the sessions over tus; the measure jobs turn them into exemplars.
 3. A face scan: a crop of the real Lee Perry-Smith scan where ``../shared/data`` is present,
    else the project's procedural face; uploaded with its region mask.
-4. A synthesis job (tiles, stitch) and the render jobs that follow; outputs downloaded.
+4. A synthesis job (tiles, stitch) and the render jobs that follow; outputs downloaded, each
+   verified by its SHA-256.
+
+Every request goes through :class:`microgeo.client.Client`, as a pipeline's would.
 """
 
 from __future__ import annotations
@@ -19,10 +22,10 @@ import sys
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 from microgeo.bench._stack import Stack
+from microgeo.client import Client
 from microgeo.progress import cli_bar
 
 REGIONS = ("forehead", "temples", "nose", "cheeks", "chin")
@@ -31,42 +34,6 @@ REGIONS = ("forehead", "temples", "nose", "cheeks", "chin")
 
 def _say(msg: str) -> None:
     print(f"microgeo demo: {msg}", file=sys.stderr, flush=True)
-
-
-class Client:
-    def __init__(self, url: str, token: str):
-        self.http = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=120)
-
-    def get(self, path: str, **kw):
-        r = self.http.get(path, **kw)
-        r.raise_for_status()
-        return r.json()
-
-    def post(self, path: str, **kw):
-        r = self.http.post(path, **kw)
-        if r.status_code >= 400:
-            raise RuntimeError(f"POST {path}: {r.status_code} {r.text[:500]}")
-        return r.json()
-
-    def download(self, artifact_id: str, dest: Path) -> Path:
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        with self.http.stream("GET", f"/v1/artifacts/{artifact_id}/content") as r:
-            r.raise_for_status()
-            with open(dest, "wb") as f:
-                for block in r.iter_bytes():
-                    f.write(block)
-        return dest
-
-    def wait_job(self, job_id: str, desc: str, timeout: float = 3600) -> dict:
-        with cli_bar(desc) as bar:
-            t0 = time.time()
-            while time.time() - t0 < timeout:
-                job = self.get(f"/v1/jobs/{job_id}")
-                bar(float(job.get("progress") or 0.0), job.get("message") or job["state"])
-                if job["state"] in ("succeeded", "failed", "cancelled"):
-                    return job
-                time.sleep(0.5)
-        raise TimeoutError(f"job {job_id} did not finish in {timeout} s")
 
 
 def _make_scan(folder: Path, *, size: int) -> tuple[Path, Path, str]:
@@ -146,16 +113,15 @@ def run(args) -> int:
                        "--size", str(args.patch_size))
         _say("pushing sessions to the API (tus uploads), committing")
         _agent(env, "push")
-        api = Client(stack.url, staff)
+        api = Client(stack.url, staff, timeout=120)
         exemplars: dict[str, str] = {}
         with cli_bar("measure (queue: measure)") as bar:
             t0 = time.time()
             while time.time() - t0 < 1800:
-                sessions = api.get("/v1/sessions", params={"subject": "DEMO", "limit": 50})["items"]
+                sessions = api.sessions(subject="DEMO", limit=50)["items"]
                 failed = [s for s in sessions if s["state"] == "failed"]
                 if failed:
-                    job = api.get(f"/v1/jobs/{failed[0]['measure_job_id']}") if failed[0].get("measure_job_id") else {}
-                    raise RuntimeError(f"measurement of {failed[0]['region']} failed: {job.get('error')}")
+                    raise RuntimeError(f"measurement of {failed[0]['region']} failed: {failed[0].get('failure')}")
                 done = [s for s in sessions if s["state"] == "measured"]
                 bar(len(done) / len(regions), f"{len(done)}/{len(regions)} exemplars")
                 if len(done) >= len(regions):
@@ -168,37 +134,35 @@ def run(args) -> int:
         _say(f"exemplars: {json.dumps(exemplars)}")
         d_path, m_path, source = _make_scan(out / "scan", size=args.scan_size)
         _say(f"scan: {source}")
-        with open(d_path, "rb") as fd, open(m_path, "rb") as fm:
-            scan = api.post("/v1/scans", files={"displacement": ("displacement.exr", fd, "image/x-exr"),
-                                                "mask": ("mask.png", fm, "image/png")},
-                            data={"name": "demo scan", "subject_id": "DEMO"})
+        scan = api.submit_scan(d_path, m_path, name="demo scan", subject_id="DEMO")
         present = set(scan.get("meta", {}).get("regions") or scan.get("regions") or regions)
         chosen = {r: e for r, e in exemplars.items() if r in present}
-        job = api.post("/v1/synthesis", json={"scan_id": scan["id"], "exemplars": chosen, "alpha": 0.5,
-                                              "kappa": 1.0, "seed": 0, "scale": 4})
-        job = api.wait_job(job["id"], "synthesis (queue: synthesis)")
+        job = api.submit_synthesis({"scan_id": scan["id"], "exemplars": chosen, "alpha": 0.5,
+                                    "kappa": 1.0, "seed": 0, "scale": 4})
+        with cli_bar("synthesis (queue: synthesis)") as bar:
+            job = api.wait(job["id"], on_progress=bar, timeout_s=3600)
         if job["state"] != "succeeded":
             raise RuntimeError(f"synthesis {job['state']}: {job.get('error') or job.get('message')}")
         render_id = None
         t0 = time.time()
         while render_id is None and time.time() - t0 < 120:
-            jobs = api.get("/v1/jobs", params={"kind": "render", "limit": 50})["items"]
-            for j in jobs:
+            for j in api.jobs(kind="render", limit=50)["items"]:
                 if (j.get("params") or {}).get("job_id") == job["id"]:
                     render_id = j["id"]
             time.sleep(0.5)
         if render_id:
-            r = api.wait_job(render_id, "render (queue: render)")
+            with cli_bar("render (queue: render)") as bar:
+                r = api.wait(render_id, on_progress=bar, timeout_s=3600)
             if r["state"] != "succeeded":
                 _say(f"render {r['state']}: {r.get('error')}")
-        job = api.get(f"/v1/jobs/{job['id']}")
+        job = api.job(job["id"])
         results = out / "results"
         arts = (job.get("result") or {}).get("artifacts") or {}
         for name, aid in arts.items():
-            api.download(aid, results / name)
+            api.download_artifact(api.artifact(aid), results / name)
         previews = (job.get("result") or {}).get("previews") or {}
         for name, aid in previews.items():
-            api.download(aid, results / "renders" / name)
+            api.download_artifact(api.artifact(aid), results / "renders" / name)
         report = (job.get("result") or {}).get("report") or {}
         (results / "job.json").write_text(json.dumps(job, indent=2, default=str))
         _say(f"done in {time.time() - t_start:.0f} s")

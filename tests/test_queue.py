@@ -248,3 +248,33 @@ def test_the_reaper_removes_unreferenced_store_objects_past_the_grace(workspace)
         assert store.exists(kept) and store.exists(young)
     finally:
         w.stop()
+
+
+def test_the_reaper_is_its_own_process_and_ends_with_its_worker(workspace):
+    """The reaper runs in a spawned process of its own, not as a thread of the worker: Celery
+    forks pool processes from the worker, and a fork while the reaper thread held an import
+    lock left a pool process blocked for ever (the first face in CI never started). Killed
+    alone, the worker takes its reaper with it."""
+    w = WorkerProcess(workspace, concurrency=1, env_extra={"MICROGEO_JOB_LEASE_S": "4"})
+    try:
+        def cmdline(pid):
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    return f.read()
+            except FileNotFoundError:
+                return b""
+
+        reapers = [p for p in w.children() if b"multiprocessing.spawn" in cmdline(p)]
+        assert len(reapers) == 1, [cmdline(p) for p in w.children()]
+        os.kill(w.proc.pid, signal.SIGKILL)  # the worker alone, not its group
+        w.proc.wait(10)
+        t0 = time.time()
+        while b"multiprocessing.spawn" in cmdline(reapers[0]):
+            assert time.time() - t0 < 30, "the reaper outlived its worker"
+            time.sleep(0.2)
+    finally:
+        try:
+            os.killpg(w.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        w._log.close()

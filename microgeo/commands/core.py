@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -76,20 +75,25 @@ def serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reaper(interval_s: float) -> None:
+def _reaper(interval_s: float, parent_pid: int | None = None) -> None:
     """Re-queue jobs whose worker died and send again queued jobs whose message was lost, now
     and every ``interval_s`` (job-farm style lease),
     remove this machine's cached inputs of root jobs that have ended (also on idle machines), and
     expire idle uploads (their staging objects, or their ``.part`` files where this machine has
     the API's home; an API process removes its own in any case); every ``gc_interval_s``, apply
-    the retention policy and remove unreferenced store objects (``collect_store_garbage``)."""
+    the retention policy and remove unreferenced store objects (``collect_store_garbage``).
+
+    It runs in its own spawned process, not as a thread of the worker: Celery forks its pool
+    processes from the worker, and a fork while a thread holds a lock (an import's module lock:
+    the reaper's first ``import boto3``) left the pool process waiting on that lock for ever
+    (a face that never started, seen in CI). It ends when ``parent_pid`` is gone."""
     import time
 
     from services.settings import get_settings
     from workers.runtime import collect_store_garbage, requeue_stale, resend_stranded, sweep_caches
 
     last_gc = time.monotonic()  # the first pass one interval after start, not at every restart
-    while True:
+    while parent_pid is None or os.getppid() == parent_pid:
         try:
             ids = requeue_stale()
             if ids:
@@ -126,7 +130,11 @@ def worker(args: argparse.Namespace) -> int:
     unknown = sorted(set(queues) - set(QUEUES))
     if unknown:
         raise ValueError(f"--queues: unknown queue(s) {unknown}; known: {list(QUEUES)}")
-    threading.Thread(target=_reaper, args=(max(settings.job_lease_s / 2, 2.0),), daemon=True).start()
+    import multiprocessing
+
+    reaper = multiprocessing.get_context("spawn").Process(
+        target=_reaper, args=(max(settings.job_lease_s / 2, 2.0), os.getpid()), name="microgeo-reaper", daemon=True)
+    reaper.start()
     argv = ["worker", "-Q", ",".join(queues), "--loglevel", args.loglevel, "-n", f"microgeo-{os.getpid()}@%h",
             "--without-gossip", "--without-mingle"]
     if args.concurrency:
