@@ -4,7 +4,9 @@ into a folder of this machine (docs/jobs.md: jobs pass ids, never local paths).
 - :func:`session_folder`: a capture session's manifest and frames (SPEC section 4);
 - :func:`exemplar_folder`: an exemplar's folder (SPEC section 5) from its artifacts;
 - :func:`scan_files`: a face scan's maps (displacement, mask, specular albedo);
-- :func:`job_outputs`: the stored outputs of a finished job (for its render).
+- :func:`job_outputs`: the stored outputs of a finished job (for its render);
+- :func:`job_inputs`: the files a request stored as a job's inputs (a scan import's mesh and
+  maps), by artifact id.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from services.errors import InvalidInput, NotFound
 from workers.artifacts import fetch
 from workers.runtime import JobContext
 
-__all__ = ["exemplar_folder", "job_outputs", "scan_files", "session_folder"]
+__all__ = ["exemplar_folder", "job_inputs", "job_outputs", "scan_files", "session_folder"]
 
 
 def session_folder(ctx: JobContext, session_id: str) -> tuple[Path, dict[str, Any]]:
@@ -93,3 +95,16 @@ def job_outputs(ctx: JobContext, job_id: str, dest: Path) -> Path:
         if not name.startswith("previews/"):
             fetch(ctx.store, key, dest / name)
     return dest
+
+
+def job_inputs(ctx: JobContext, artifact_ids: dict[str, str], dest: Path) -> dict[str, Path]:
+    """The job's input artifacts ({field: artifact id}, each named ``inputs/<file>``) in
+    ``dest``: {field: path}, each under its stored file name."""
+    with session_scope(ctx.db_url) as db:
+        arts = {}
+        for field, aid in artifact_ids.items():
+            art = db.get(Artifact, aid)
+            if art is None or art.job_id != ctx.job_id:
+                raise NotFound(f"input {field} ({aid}) of job {ctx.job_id} no longer exists")
+            arts[field] = (art.name.rpartition("/")[2], art.key)
+    return {field: fetch(ctx.store, key, dest / name) for field, (name, key) in arts.items()}

@@ -34,6 +34,8 @@ KINDS: dict[str, JobKind] = {k.name: k for k in (
                                            "the stitch."),
     JobKind("synthesis_stitch", "synthesis", "Stitch a face's tiles into the output maps and report."),
     JobKind("render", "render", "Render previews of an exemplar or a synthesis result (issue 5)."),
+    JobKind("scan_import", "measure", "Import a face scan from its mesh and maps (issue 17): tangent-space "
+                                      "normals, the displacement integrated or fused, the scan's row."),
     JobKind("probe", "measure", "Queue health probe: its params' ``steps`` pauses of ``step_s``, reporting "
                                 "progress.\n\nUsed by the benchmarks and the tests of the queue "
                                 "(latency, kill/restart, cancellation)."),

@@ -20,6 +20,7 @@ from workers.app import app
 from workers.jobs_measure import measure
 from workers.jobs_probe import probe
 from workers.jobs_render import render
+from workers.jobs_scan import scan_import
 from workers.jobs_synthesis import synthesis, synthesis_stitch, synthesis_tile
 from workers.kinds import KINDS, JobKind
 from workers.runtime import JobContext, run_job
@@ -45,6 +46,7 @@ BODIES: dict[str, Callable[[JobContext], dict[str, Any]]] = {
     "synthesis_tile": synthesis_tile,
     "synthesis_stitch": synthesis_stitch,
     "render": render,
+    "scan_import": scan_import,
     "probe": probe,
 }
 if set(BODIES) != set(KINDS):  # pragma: no cover - a kind added to one table only

@@ -13,32 +13,37 @@ synthesis reads it.
 from __future__ import annotations
 
 import inspect
-import re
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-import numpy as np
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 
 from api.deletion import commit_and_remove, may_delete, refuse_in_use
-from api.deps import DB, IdPath, SettingsDep, StaffToken, Store
+from api.deps import DB, Enqueue, IdPath, SettingsDep, StaffToken, Store
 from api.idempotency import Idempotency, IdempotencyKeyHeader
+from api.job_views import job_out, send_or_fail
+from api.middleware import BODY_LIMITS
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
-from api.schemas import ScanOut, ScanPage, Text
-from services.checks import check_pitch
-from services.db.models import Artifact, FaceScan, Subject
+from api.schemas import JobOut, ScanOut, ScanPage, Text
+from services.db.models import Artifact, FaceScan, Job
 from services.errors import ImageFileError
-from services.exr_tiles import image_info
 from services.files import sha256_file
-from services.imageio import read_image, read_mask_png, write_exr
-from services.regions import REGIONS
+from services.scan_records import (
+    ScanFileError,
+    check_header,
+    check_mask,
+    check_scan_maps,
+    check_scan_pitch,
+    file_refusal,
+    store_face_scan,
+)
 from services.settings import Settings
+from workers.dispatch import create_job
 
 router = APIRouter(prefix="/scans", tags=["scans"], route_class=StrictJsonRoute)
 
@@ -48,15 +53,12 @@ _FORM_LIMITS: dict[str, Any] = (
     if "form_limits" in inspect.signature(APIRouter.post).parameters
     else {}
 )
-_OIIO_CLAIM = re.compile(r"claimed to be (\d+)\s*x\s*(\d+)")
-
-
-def scan_pitch_range() -> tuple[float, float]:
-    """The synthesis' plausible scan pitch, um/px (imported when first needed: it brings in
-    the synthesis package, which the API does not need at start-up)."""
-    from services.synthesis.face.inputs import SCAN_PITCH_RANGE_UM
-
-    return SCAN_PITCH_RANGE_UM
+# The import's multipart body is bounded like the scan upload's. This belongs in
+# api.middleware.BODY_LIMITS itself (not this module's file); registered here until it is.
+BODY_LIMITS.setdefault("import_scan", "max_scan_bytes")
+_IMPORT_FORM_LIMITS: dict[str, Any] = (
+    {"form_limits": {"max_files": 6, "max_fields": 12}} if _FORM_LIMITS else {}
+)
 
 
 def _save(upload: UploadFile, folder: Path, name: str) -> Path:
@@ -72,64 +74,12 @@ def _name(upload: UploadFile) -> str:
     return text or "unnamed"
 
 
-def _too_large(field: str, upload: UploadFile, w: int, h: int, limit: int) -> Problem:
-    message = f"is {w} x {h} pixels, above the limit of {limit} pixels (max_scan_pixels)"
-    return Problem(
-        422,
-        f"{field} ({_name(upload)}): {message}",
-        errors=[{"field": field, "message": message, "limit": limit}],
-    )
+def _given(upload: UploadFile | None) -> bool:
+    return upload is not None and bool(upload.filename or upload.size)
 
 
-def _refuse(field: str, upload: UploadFile, exc: ImageFileError, limit: int) -> Problem:
-    # OpenImageIO's own guard (limits:imagesize_MB) words its refusal for the server's admin;
-    # the user is told the image's size and this API's limit instead.
-    claim = _OIIO_CLAIM.search(exc.problem)
-    if claim:
-        return _too_large(field, upload, int(claim.group(1)), int(claim.group(2)), limit)
-    return Problem(
-        422,
-        f"{field} ({_name(upload)}): {exc.problem}",
-        errors=[{"field": field, "message": exc.problem}],
-    )
-
-
-def _header(field: str, upload: UploadFile, path: Path, settings: Settings) -> dict[str, Any]:
-    """The image's header, refused (422) when it cannot be read or is above max_scan_pixels."""
-    limit = settings.max_scan_pixels
-    try:
-        info = image_info(path)
-    except ImageFileError as exc:
-        raise _refuse(field, upload, exc, limit) from None
-    if info["width"] * info["height"] > limit:
-        raise _too_large(field, upload, info["width"], info["height"], limit)
-    return info
-
-
-def _same_size(field: str, info: dict[str, Any], w: int, h: int) -> None:
-    if (info["width"], info["height"]) != (w, h):
-        raise Problem(
-            422,
-            f"{field}: is {info['width']}x{info['height']}, the displacement is {w}x{h}",
-            errors=[{"field": field, "message": "size differs from the displacement"}],
-        )
-
-
-def _pitch(form_value: float | None, exr_value: float | None) -> float | None:
-    """The scan's pitch (the form field over the EXR attribute), checked against the
-    synthesis' range; None when neither gives one (read_image then names what is missing)."""
-    value, field = (
-        (form_value, "pixel_size_um") if form_value is not None else (exr_value, "displacement")
-    )
-    if value is None:
-        return None
-    name = "pixel_size_um" if field == "pixel_size_um" else "microgeo:pixel_size_um"
-    try:
-        return check_pitch(value, name, range_um=scan_pitch_range())
-    except ValueError as exc:
-        raise Problem(
-            422, f"{field}: {exc}", errors=[{"field": field, "message": str(exc)}]
-        ) from None
+def _problem(exc: ScanFileError) -> Problem:
+    return Problem(422, exc.detail, errors=[exc.error()])
 
 
 @router.post(
@@ -180,9 +130,7 @@ def create_scan(
     folder = Path(tempfile.mkdtemp(prefix="scan-", dir=tmp_root))
     idem = None
     try:
-        has_spec = specular_albedo is not None and bool(
-            specular_albedo.filename or specular_albedo.size
-        )
+        has_spec = _given(specular_albedo)
         disp_path = _save(displacement, folder, "displacement.exr")
         mask_path = _save(mask, folder, "mask.png")
         spec_path = _save(specular_albedo, folder, "specular_albedo.exr") if has_spec else None
@@ -227,127 +175,208 @@ def _store_scan(
     pixel_size_um: float | None, disp_path: Path, mask_path: Path, spec_path: Path | None,
 ) -> FaceScan:
     """Check every file (headers first, then pixels), then store the files and the rows."""
-    limit = settings.max_scan_pixels
-    # 1. Every header, before any pixel is decoded.
-    disp_info = _header("displacement", displacement, disp_path, settings)
-    w, h = disp_info["width"], disp_info["height"]
-    _same_size("mask", _header("mask", mask, mask_path, settings), w, h)
-    if spec_path is not None:
-        _same_size(
-            "specular_albedo",
-            _header("specular_albedo", specular_albedo, spec_path, settings),
-            w,
-            h,
-        )
-    pitch = _pitch(pixel_size_um, disp_info["pixel_size_um"])
-    # 2. The pixels.
+    uploads = {"displacement": displacement, "mask": mask, "specular_albedo": specular_albedo}
     try:
-        disp = read_image(
-            disp_path,
-            kind="displacement",
-            channels=1,
-            require_pixel_size=pitch is None,
-            max_pixels=limit,
+        checked = check_scan_maps(
+            disp_path, mask_path, spec_path, max_pixels=settings.max_scan_pixels,
+            pixel_size_um=pixel_size_um,
+            filenames={k: _name(u) for k, u in uploads.items() if u is not None},
         )
-    except ImageFileError as exc:
-        raise _refuse("displacement", displacement, exc, limit) from None
-    try:
-        labels = read_mask_png(mask_path, max_pixels=limit)
-    except ImageFileError as exc:
-        raise _refuse("mask", mask, exc, limit) from None
-    if labels.shape != (h, w):  # the header said otherwise: a file that lies
-        raise Problem(
-            422,
-            f"mask: is {labels.shape[1]}x{labels.shape[0]}, the displacement is {w}x{h}",
-            errors=[{"field": "mask", "message": "size differs from the displacement"}],
-        )
-    present = np.unique(labels)
-    if present.max() > len(REGIONS):
-        raise Problem(
-            422,
-            f"mask: label {int(present.max())} is not a region (0..{len(REGIONS)})",
-            errors=[{"field": "mask", "message": "unknown label"}],
-        )
-    del labels
-    files: list[tuple[str, str, Path, str]] = [
-        ("displacement", "displacement.exr", disp_path, "image/x-exr"),
-        ("mask", "mask.png", mask_path, "image/png"),
-    ]
-    if spec_path is not None:
-        try:
-            spec = read_image(
-                spec_path, kind="specular_albedo", channels=(1, 3), max_pixels=limit
-            )
-        except ImageFileError as exc:
-            raise _refuse("specular_albedo", specular_albedo, exc, limit) from None
-        if spec.shape != (h, w):
-            raise Problem(
-                422,
-                f"specular_albedo: is {spec.shape[1]}x{spec.shape[0]}, the displacement is "
-                f"{w}x{h}",
-                errors=[{"field": "specular_albedo", "message": "size differs"}],
-            )
-        del spec
-        files.append(("specular_albedo", "specular_albedo.exr", spec_path, "image/x-exr"))
-    if pitch is None:  # read_image required the attribute, so it is there
-        pitch = _pitch(None, disp.pixel_size_um)
-    if disp.pixel_size_um != pitch:
-        # The form's pitch goes into the file, where the synthesis reads it.
-        write_exr(
-            disp_path,
-            disp.pixels,
-            kind="displacement",
-            pixel_size_um=pitch,
-            units=disp.units or "um",
-            source=disp.source,
-        )
-    del disp
+    except ScanFileError as exc:
+        raise _problem(exc) from None
     # Everything is valid: store the files, then the rows.
-    if subject_id and db.get(Subject, subject_id) is None:
-        try:
-            with db.begin_nested():
-                db.add(Subject(id=subject_id))
-        except IntegrityError:
-            pass
-    regions = [REGIONS[int(v) - 1] for v in present if v > 0]
-    scan = FaceScan(
-        owner_token_id=token.id,
-        name=name,
-        subject_id=subject_id,
-        pixel_size_um=pitch,
-        width=w,
-        height=h,
-        maps={},
-        meta={
-            "regions": regions,
-            "source_files": {
-                k: _name(u)
-                for k, u in (("displacement", displacement), ("mask", mask))
-                if u.filename
-            },
-        },
+    scan = store_face_scan(
+        db, store, checked, owner_token_id=token.id, name=name, subject_id=subject_id,
+        meta={"source_files": {k: _name(u) for k, u in (("displacement", displacement),
+                                                         ("mask", mask)) if u.filename}},
     )
-    db.add(scan)
-    db.flush()
-    maps: dict[str, Any] = {}
-    for kind, fname, path, ctype in files:
-        key, size = store.put_file(path)
-        art = Artifact(
-            name=fname,
-            kind=kind,
-            key=key,
-            size=size,
-            content_type=ctype,
-            scan_id=scan.id,
-            meta={"pixel_size_um": pitch},
-        )
-        db.add(art)
-        db.flush()
-        maps[kind] = art.id
-    scan.maps = maps
     idem.finish(201, scan.id)
     db.commit()
     return scan
+
+
+_MESH_SUFFIXES = (".glb", ".gltf", ".obj")
+#: The import's files: form field -> (import_scan's name for it, channel counts; None: the mesh).
+_IMPORT_FILES: dict[str, tuple[str, tuple[int, ...] | None]] = {
+    "mesh": ("mesh", None),
+    "normals": ("normals", (3, 4)),
+    "mask": ("mask", None),
+    "displacement": ("displacement", (1, 2, 3, 4)),
+    "diffuse_albedo": ("diffuse", (1, 3, 4)),
+    "specular_albedo": ("specular", (1, 3, 4)),
+}
+
+
+def _suffix(upload: UploadFile, field: str) -> str:
+    """The client's file suffix (it tells trimesh and OpenImageIO the format), when plain."""
+    suffix = Path(_name(upload)).suffix.lower()
+    if field == "mask":
+        return ".png"
+    return suffix if 1 < len(suffix) <= 6 and suffix[1:].isalnum() else ".bin"
+
+
+@router.post(
+    "/import",
+    status_code=202,
+    response_model=JobOut,
+    responses=problems(
+        409,
+        413,
+        429,
+        503,
+        descriptions={
+            409: "the Idempotency-Key was used with another request, or is in progress",
+            413: "the request is above max_scan_bytes",
+            429: "this token already sends max_large_bodies_per_token large bodies",
+            503: "the job is recorded but the queue is unreachable",
+        },
+    ),
+    **_IMPORT_FORM_LIMITS,
+)
+def import_scan(
+    db: DB,
+    token: StaffToken,
+    settings: SettingsDep,
+    store: Store,
+    enqueue: Enqueue,
+    response: Response,
+    mesh: Annotated[UploadFile, File(description="the scan's mesh with UVs: GLB, glTF or OBJ")],
+    normals: Annotated[UploadFile, File(description="normal map (8/16-bit or float image)")],
+    normal_space: Annotated[
+        Literal["world", "tangent"],
+        Form(description="the normal map's space: world (the mesh's object space, converted "
+             "with its MikkTSpace frames) or tangent (MikkTSpace)"),
+    ],
+    mask: Annotated[
+        UploadFile,
+        File(description="region mask PNG (8-bit labels 0..6) at the displacement's size (the "
+             "given displacement's, else the normal map's)"),
+    ],
+    name: Annotated[Text, Form(min_length=1, max_length=200)],
+    displacement: Annotated[
+        UploadFile | None, File(description="displacement map (optional; fused with the normals)")
+    ] = None,
+    diffuse_albedo: Annotated[UploadFile | None, File(description="diffuse albedo map")] = None,
+    specular_albedo: Annotated[
+        UploadFile | None,
+        File(description="specular albedo map, at the displacement's size (8/16-bit: sRGB)"),
+    ] = None,
+    uv_origin: Annotated[
+        Literal["bottom", "top"],
+        Form(description="bottom: the maps follow the mesh format's convention; top: flipped "
+             "against it (the Lee Perry-Smith files)"),
+    ] = "bottom",
+    unit_um: Annotated[
+        float, Form(gt=0, le=1e9, description="micrometres per mesh unit (glTF's metre: 1e6)")
+    ] = 1e6,
+    subject_id: Annotated[Text | None, Form(min_length=1, max_length=100)] = None,
+    idempotency_key: IdempotencyKeyHeader = None,
+) -> JobOut:
+    """Import a scan from its mesh and maps: every file checked (headers first), stored, and a
+    ``scan_import`` job queued that makes the scan (docs/scan-import.md)."""
+    uploads = {
+        "mesh": mesh, "normals": normals, "mask": mask, "displacement": displacement,
+        "diffuse_albedo": diffuse_albedo, "specular_albedo": specular_albedo,
+    }
+    uploads = {k: u for k, u in uploads.items() if u is not None and _given(u)}
+    tmp_root = settings.home / "tmp"
+    tmp_root.mkdir(parents=True, exist_ok=True)
+    folder = Path(tempfile.mkdtemp(prefix="scan-import-", dir=tmp_root))
+    idem = None
+    try:
+        paths = {k: _save(u, folder, f"{k}{_suffix(u, k)}") for k, u in uploads.items()}
+        options = {"name": name, "subject_id": subject_id, "normal_space": normal_space,
+                   "uv_origin": uv_origin, "unit_um": unit_um}
+        content = {**options, "files": {k: sha256_file(p) for k, p in paths.items()}}
+        idem = Idempotency(db, token, "import_scan", idempotency_key, content)
+        if (replay := idem.begin()) is not None:
+            job = db.get(Job, replay[1])
+            if job is None:
+                raise Problem(409, f"the job this Idempotency-Key made ({replay[1]}) no "
+                              "longer exists")
+            response.status_code = replay[0]
+            response.headers["Idempotent-Replayed"] = "true"
+            idem = None
+        else:
+            try:
+                report = _check_import(paths, uploads, unit_um, settings)
+            except ScanFileError as exc:
+                raise _problem(exc) from None
+            job = create_job(db, kind="scan_import", owner_token_id=token.id,
+                             subject_id=subject_id, params={**options, "checked": report})
+            inputs = {}
+            for k, path in paths.items():
+                key, size = store.put_file(path)
+                art = Artifact(name=f"inputs/{path.name}", kind="scan_input", key=key,
+                               size=size, content_type="application/octet-stream",
+                               job_id=job.id, meta={"field": k, "filename": _name(uploads[k])})
+                db.add(art)
+                db.flush()
+                inputs[k] = art.id
+            job.params = {**job.params, "inputs": inputs}
+            idem.finish(202, job.id)
+            db.commit()
+            idem = None
+            send_or_fail(db, job, enqueue)
+    except BaseException:
+        if idem is not None:
+            idem.abort()
+        raise
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return job_out(db, job)
+
+
+def _check_import(paths: dict[str, Path], uploads: dict[str, UploadFile], unit_um: float,
+                  settings: Settings) -> dict[str, Any]:
+    """Every file of an import checked before anything is stored: each map's header
+    (``services.scan_mesh.map_header``), the mesh (``load_mesh``: a GLB's header before it is
+    parsed, texture coordinates), the resulting pitch, the mask's size and labels and the
+    specular albedo's size against the displacement the job will make. Returns what was found."""
+    from services.scan_mesh import load_mesh, map_header, mesh_pitch_um
+    from services.scan_records import scan_pitch_range
+
+    limit = settings.max_scan_pixels
+    headers: dict[str, dict[str, Any]] = {}
+    for field, (_, channels) in _IMPORT_FILES.items():
+        if channels is None or field not in paths:
+            continue
+        try:
+            headers[field] = map_header(paths[field], channels=channels, max_pixels=limit)
+        except ImageFileError as exc:
+            raise file_refusal(field, _name(uploads[field]), exc, limit) from None
+    mask_info = check_header("mask", _name(uploads["mask"]), paths["mask"], max_pixels=limit)
+    try:
+        mesh = load_mesh(paths["mesh"])
+    except ImageFileError as exc:
+        raise file_refusal("mesh", _name(uploads["mesh"]), exc, limit) from None
+    nrm = headers["normals"]
+    try:
+        pitch = mesh_pitch_um(mesh, (nrm["height"], nrm["width"]), unit_um=unit_um)
+    except ValueError as exc:
+        raise ScanFileError("mesh", f"mesh ({_name(uploads['mesh'])}): {exc}", str(exc)) from None
+    triangles = int(mesh["indices"].shape[0])
+    del mesh
+    out = headers.get("displacement", nrm)
+    w, h = out["width"], out["height"]
+    disp_pitch = pitch * nrm["width"] / w
+    lo, hi = scan_pitch_range()
+    if not lo <= disp_pitch <= hi:
+        message = (f"the scan's pitch at {unit_um:g} um per mesh unit would be "
+                   f"{disp_pitch:.4g} um/px, outside the synthesis' plausible {lo:g} to "
+                   f"{hi:g} um/px")
+        raise ScanFileError("unit_um", f"unit_um: {message}", message)
+    disp_pitch = check_scan_pitch(disp_pitch, "unit_um")
+    for field, info in (("mask", mask_info), ("specular_albedo", headers.get("specular_albedo"))):
+        if info is not None and (info["width"], info["height"]) != (w, h):
+            message = f"is {info['width']}x{info['height']}, the displacement will be {w}x{h}"
+            raise ScanFileError(field, f"{field} ({_name(uploads[field])}): {message}",
+                                "size differs from the displacement")
+    regions = check_mask(paths["mask"], w, h, filename=_name(uploads["mask"]), max_pixels=limit)
+    return {"width": w, "height": h, "pixel_size_um": disp_pitch, "regions": regions,
+            "triangles": triangles,
+            "files": {k: _name(u) for k, u in uploads.items()}}
 
 
 @router.get("", response_model=ScanPage, responses=problems(400))

@@ -1,0 +1,123 @@
+"""Scan import job body: a face scan from its mesh and maps (issue 17; docs/scan-import.md).
+
+``POST /v1/scans/import`` checks and stores the files as the job's ``inputs/`` artifacts; this
+body fetches them by id (:func:`workers.inputs.job_inputs`), runs
+:func:`services.scan_mesh.import_scan`, writes the scan's maps (the reconstructed
+mesostructure, else the given or integrated displacement; the specular albedo decoded to
+linear), and makes the ``FaceScan`` and its artifacts as ``POST /v1/scans`` does
+(:mod:`services.scan_records`). The scan's id is the job's: a retried job that made its scan is
+done. No science here.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.db.models import FaceScan, Job
+from services.db.session import session_scope
+from services.files import atomic_write_json
+from services.progress import scaled
+from services.scan_records import check_scan_maps, store_face_scan
+from workers.inputs import job_inputs
+from workers.runtime import JobContext
+
+__all__ = ["scan_import"]
+
+#: The report's figures kept in the job's result (the whole report is an artifact of the scan).
+_RESULT_KEYS = ("pixel_size_um", "agreement", "quantization", "height_scale_um",
+                "reconstruction", "uv_coverage", "triangles", "timings_s")
+
+
+def scan_import(ctx: JobContext) -> dict[str, Any]:
+    """Make the scan; result ``{"scan_id", "report"}`` (the integration's correlation with a
+    given displacement, its quantization estimate, the pitch, the timings)."""
+    p = ctx.params
+    with session_scope(ctx.db_url) as db:
+        done = db.get(FaceScan, ctx.job_id)
+        if done is not None:
+            return {"scan_id": done.id, "report": _summary((done.meta or {}).get("import", {}))}
+    files = job_inputs(ctx, p["inputs"], ctx.workdir / "inputs")
+    ctx.progress(0.05, "inputs fetched")
+    from services.imageio import write_exr
+    from services.scan_mesh import import_scan
+
+    limit = ctx.settings.max_scan_pixels
+    r = import_scan(
+        files["mesh"], files["normals"], normal_space=p["normal_space"],
+        displacement_path=files.get("displacement"), diffuse_path=files.get("diffuse_albedo"),
+        specular_path=files.get("specular_albedo"), uv_origin=p["uv_origin"],
+        unit_um=float(p["unit_um"]), max_pixels=limit,
+        progress=scaled(ctx.progress, 0.05, 0.85),
+    )
+    ctx.progress(0.85, "writing the scan's maps")
+    out = ctx.workdir / "scan"
+    out.mkdir(parents=True, exist_ok=True)
+    source = "microgeo scan_import job " + ctx.job_id
+    pitch, dpitch = r["pixel_size_um"], r["displacement_pixel_size_um"]
+    disp = write_exr(out / "displacement.exr", r["mesostructure_um"], kind="displacement",
+                     pixel_size_um=dpitch, units="um", source=source)
+    extra: list[tuple[str, str, Path]] = [
+        ("mesh", f"mesh{files['mesh'].suffix}", files["mesh"]),
+        ("normal", f"normals_source{files['normals'].suffix}", files["normals"]),
+        ("normal", "normals.exr", write_exr(out / "normals.exr", r["tangent_normals"],
+                                            kind="normal", pixel_size_um=pitch, source=source)),
+    ]
+    spec = None
+    for key, kind in (("diffuse", "diffuse_albedo"), ("specular", "specular_albedo")):
+        if r[key] is None:
+            continue
+        path = write_exr(out / f"{kind}.exr", _albedo(r[key], r["headers"][key]), kind=kind,
+                         half=True, pixel_size_um=pitch * r["headers"]["normals"]["width"]
+                         / r["headers"][key]["width"], source=source)
+        if kind == "specular_albedo":
+            spec = path
+        else:
+            extra.append((kind, f"{kind}.exr", path))
+    report = {k: r.get(k) for k in (*_RESULT_KEYS, "normal_space", "uv_origin", "unit_um",
+                                    "displacement_pixel_size_um")}
+    report["checked"] = p.get("checked")
+    report = json.loads(json.dumps(report, default=_plain))
+    extra.append(("report", "import_report.json",
+                  atomic_write_json(out / "import_report.json", report)))
+    checked = check_scan_maps(disp, files["mask"], spec, max_pixels=limit)
+    ctx.progress(0.95, "storing the scan")
+    with session_scope(ctx.db_url) as db:
+        scan = store_face_scan(
+            db, ctx.store, checked, owner_token_id=_owner(db, ctx.job_id), name=p["name"],
+            subject_id=p.get("subject_id"), scan_id=ctx.job_id, extra_files=tuple(extra),
+            meta={"source_files": (p.get("checked") or {}).get("files", {}),
+                  "import": report, "import_job_id": ctx.job_id},
+        )
+        scan_id = scan.id
+    return {"scan_id": scan_id, "report": _summary(report)}
+
+
+def _albedo(px: np.ndarray, hdr: dict[str, Any]) -> np.ndarray:
+    """An albedo map as linear values: 8/16-bit files are sRGB-encoded colour (IEC 61966-2-1);
+    an alpha channel is dropped. (The same decoding as ``microgeo scan import``.)"""
+    if px.ndim == 3 and px.shape[2] == 4:
+        px = px[..., :3]
+    if hdr["integer"]:
+        x = px / np.float32(2 ** hdr["bits"] - 1)
+        px = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+    return np.ascontiguousarray(px, dtype=np.float32)
+
+
+def _owner(db, job_id: str) -> str | None:
+    job = db.get(Job, job_id)
+    return job.owner_token_id if job is not None else None
+
+
+def _summary(report: dict[str, Any]) -> dict[str, Any]:
+    return {k: report.get(k) for k in _RESULT_KEYS if k in report}
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays as JSON values."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return str(value)
