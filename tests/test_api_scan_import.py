@@ -41,6 +41,8 @@ def scan_inputs(tmp_path):
         "disp8": write_png(tmp_path / "disp.png", np.clip(np.rint(h / 2.0) + 128, 0, 255) / 255),
         "mask": write_mask_png(tmp_path / "mask.png", labels),
         "spec8": write_png(tmp_path / "spec.png", np.full((SIZE, SIZE, 3), 0.5, np.float32)),
+        "spec_half": write_png(tmp_path / "spec_half.png",
+                               np.full((SIZE // 2, SIZE // 2), 0.5, np.float32)),
         "diffuse8": write_png(tmp_path / "col.png", np.full((SIZE, SIZE, 3), 0.7, np.float32)),
     }
     return files, h, fr
@@ -134,7 +136,8 @@ def test_import_world_space_obj_without_displacement(client, workspace, tokens, 
     files, h, fr = scan_inputs
     staff = tokens["staff"]
     r = _post(client, staff, {"mesh": files["obj"], "normals": files["world"],
-                              "mask": files["mask"], "diffuse_albedo": files["diffuse8"]},
+                              "mask": files["mask"], "diffuse_albedo": files["diffuse8"],
+                              "specular_albedo": files["spec_half"]},
               normal_space="world")
     assert r.status_code == 202, r.text
     job_id = r.json()["id"]
@@ -142,8 +145,14 @@ def test_import_world_space_obj_without_displacement(client, workspace, tokens, 
     result = client.get(f"/v1/jobs/{job_id}", headers=bearer(staff)).json()["result"]
     assert result["report"]["agreement"] is None and result["report"]["quantization"] is None
     scan = client.get(f"/v1/scans/{result['scan_id']}", headers=bearer(staff)).json()
-    assert set(scan["maps"]) == {"displacement", "mask"}
+    assert set(scan["maps"]) == {"displacement", "mask", "specular_albedo"}
     assert {"mesh.obj", "diffuse_albedo.exr"} <= set(scan["meta"]["files"])
+    # A specular albedo of half the size is resampled to the displacement's.
+    spec = read_image(_content(client, staff, scan["maps"]["specular_albedo"],
+                               tmp_path / "s.exr"))
+    assert spec.pixels.shape == (SIZE, SIZE)
+    np.testing.assert_allclose(spec.pixels, 0.214, atol=2e-3)
+    assert scan["meta"]["import"]["specular_resampled"] == {"from": [32, 32], "to": [64, 64]}
     disp = read_image(_content(client, staff, scan["maps"]["displacement"], tmp_path / "d.exr"),
                       kind="displacement", channels=1, require_pixel_size=True)
     assert disp.pixel_size_um == pytest.approx(scan["pixel_size_um"])

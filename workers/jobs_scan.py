@@ -67,12 +67,20 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
                                             kind="normal", pixel_size_um=pitch, source=source)),
     ]
     spec = None
+    resampled = None
     for key, kind in (("diffuse", "diffuse_albedo"), ("specular", "specular_albedo")):
         if r[key] is None:
             continue
-        path = write_exr(out / f"{kind}.exr", _albedo(r[key], r["headers"][key]), kind=kind,
-                         half=True, pixel_size_um=pitch * r["headers"]["normals"]["width"]
-                         / r["headers"][key]["width"], source=source)
+        px = _albedo(r[key], r["headers"][key])
+        apitch = pitch * r["headers"]["normals"]["width"] / r["headers"][key]["width"]
+        if kind == "specular_albedo" and px.shape[:2] != r["mesostructure_um"].shape:
+            # A scan's maps share one size (POST /v1/scans); the Lee Perry-Smith specular map
+            # is 1K beside a 4K displacement.
+            resampled = {"from": list(px.shape[:2]), "to": list(r["mesostructure_um"].shape)}
+            px = _resample(px, apitch, dpitch, r["mesostructure_um"].shape)
+            apitch = dpitch
+        path = write_exr(out / f"{kind}.exr", px, kind=kind, half=True, pixel_size_um=apitch,
+                         source=source)
         if kind == "specular_albedo":
             spec = path
         else:
@@ -80,6 +88,7 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
     report = {k: r.get(k) for k in (*_RESULT_KEYS, "normal_space", "uv_origin", "unit_um",
                                     "displacement_pixel_size_um")}
     report["checked"] = p.get("checked")
+    report["specular_resampled"] = resampled
     report = json.loads(json.dumps(report, default=_plain))
     extra.append(("report", "import_report.json",
                   atomic_write_json(out / "import_report.json", report)))
@@ -105,6 +114,19 @@ def _albedo(px: np.ndarray, hdr: dict[str, Any]) -> np.ndarray:
         x = px / np.float32(2 ** hdr["bits"] - 1)
         px = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
     return np.ascontiguousarray(px, dtype=np.float32)
+
+
+def _resample(px: np.ndarray, src_pitch: float, dst_pitch: float,
+              shape: tuple[int, int]) -> np.ndarray:
+    """An albedo map at ``shape`` (``services.resampling.resample`` per channel, clipped at 0:
+    the cubic taps overshoot)."""
+    from services.resampling import resample
+
+    box = (0, shape[0], 0, shape[1])
+    chans = px[..., None] if px.ndim == 2 else px
+    out = np.stack([resample(chans[..., c], src_pitch=src_pitch, dst_pitch=dst_pitch,
+                             dst_box=box) for c in range(chans.shape[2])], axis=2)
+    return np.maximum(out if px.ndim == 3 else out[..., 0], 0).astype(np.float32)
 
 
 def _owner(db, job_id: str) -> str | None:

@@ -259,7 +259,8 @@ def import_scan(
     diffuse_albedo: Annotated[UploadFile | None, File(description="diffuse albedo map")] = None,
     specular_albedo: Annotated[
         UploadFile | None,
-        File(description="specular albedo map, at the displacement's size (8/16-bit: sRGB)"),
+        File(description="specular albedo map (8/16-bit: sRGB), resampled to the "
+             "displacement's size"),
     ] = None,
     uv_origin: Annotated[
         Literal["bottom", "top"],
@@ -332,8 +333,9 @@ def _check_import(paths: dict[str, Path], uploads: dict[str, UploadFile], unit_u
                   settings: Settings) -> dict[str, Any]:
     """Every file of an import checked before anything is stored: each map's header
     (``services.scan_mesh.map_header``), the mesh (``load_mesh``: a GLB's header before it is
-    parsed, texture coordinates), the resulting pitch, the mask's size and labels and the
-    specular albedo's size against the displacement the job will make. Returns what was found."""
+    parsed, texture coordinates), the resulting pitch, the mask's size and labels against the
+    displacement the job will make (a specular albedo of another size is resampled to it by the
+    job). Returns what was found."""
     from services.scan_mesh import load_mesh, map_header, mesh_pitch_um
     from services.scan_records import scan_pitch_range
 
@@ -368,11 +370,10 @@ def _check_import(paths: dict[str, Path], uploads: dict[str, UploadFile], unit_u
                    f"{hi:g} um/px")
         raise ScanFileError("unit_um", f"unit_um: {message}", message)
     disp_pitch = check_scan_pitch(disp_pitch, "unit_um")
-    for field, info in (("mask", mask_info), ("specular_albedo", headers.get("specular_albedo"))):
-        if info is not None and (info["width"], info["height"]) != (w, h):
-            message = f"is {info['width']}x{info['height']}, the displacement will be {w}x{h}"
-            raise ScanFileError(field, f"{field} ({_name(uploads[field])}): {message}",
-                                "size differs from the displacement")
+    if (mask_info["width"], mask_info["height"]) != (w, h):  # labels are not resampled
+        message = f"is {mask_info['width']}x{mask_info['height']}, the displacement will be {w}x{h}"
+        raise ScanFileError("mask", f"mask ({_name(uploads['mask'])}): {message}",
+                            "size differs from the displacement")
     regions = check_mask(paths["mask"], w, h, filename=_name(uploads["mask"]), max_pixels=limit)
     return {"width": w, "height": h, "pixel_size_um": disp_pitch, "regions": regions,
             "triangles": triangles,
