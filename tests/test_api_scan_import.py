@@ -168,7 +168,7 @@ def _no_uv_obj() -> bytes:
     return buf.getvalue()
 
 
-@pytest.mark.parametrize("case", ["not_a_mesh", "no_uvs", "normals_too_large",
+@pytest.mark.parametrize("case", ["not_a_mesh", "empty_mesh", "no_uvs", "normals_too_large",
                                   "mask_size", "implausible_unit"])
 def test_import_refusals_store_nothing(client, api_app, workspace, tokens, enqueued,
                                        scan_inputs, snapshot, case):
@@ -178,6 +178,9 @@ def test_import_refusals_store_nothing(client, api_app, workspace, tokens, enque
     if case == "not_a_mesh":
         upload["mesh"] = ("head.glb", b"this is not a GLB file at all")
         field, text = "mesh", "mesh (head.glb): not a glTF 2.0 binary"
+    elif case == "empty_mesh":
+        upload["mesh"] = ("head.glb", b"")
+        field, text = "mesh", "mesh (head.glb): too short for a GLB file"
     elif case == "no_uvs":
         upload["mesh"] = ("flat.obj", _no_uv_obj())
         field, text = "mesh", "mesh (flat.obj):"

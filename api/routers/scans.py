@@ -279,7 +279,9 @@ def import_scan(
         "mesh": mesh, "normals": normals, "mask": mask, "displacement": displacement,
         "diffuse_albedo": diffuse_albedo, "specular_albedo": specular_albedo,
     }
-    uploads = {k: u for k, u in uploads.items() if u is not None and _given(u)}
+    # The required files stay, even empty (their checks refuse them); absent optional ones go.
+    uploads = {k: u for k, u in uploads.items()
+               if k in ("mesh", "normals", "mask") or (u is not None and _given(u))}
     tmp_root = settings.home / "tmp"
     tmp_root.mkdir(parents=True, exist_ok=True)
     folder = Path(tempfile.mkdtemp(prefix="scan-import-", dir=tmp_root))
