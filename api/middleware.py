@@ -59,6 +59,7 @@ API_CSP = "default-src 'none'; frame-ancestors 'none'; base-uri 'none'; form-act
 BODY_LIMITS = {
     "upload_patch": "max_chunk_bytes",
     "create_scan": "max_scan_bytes",
+    "import_scan": "max_scan_bytes",
     "create_exemplar": "max_scan_bytes",
     "create_session": "max_manifest_bytes",
 }

@@ -25,7 +25,6 @@ from api.deletion import commit_and_remove, may_delete, refuse_in_use
 from api.deps import DB, Enqueue, IdPath, SettingsDep, StaffToken, Store
 from api.idempotency import Idempotency, IdempotencyKeyHeader
 from api.job_views import job_out, send_or_fail
-from api.middleware import BODY_LIMITS
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
@@ -53,9 +52,6 @@ _FORM_LIMITS: dict[str, Any] = (
     if "form_limits" in inspect.signature(APIRouter.post).parameters
     else {}
 )
-# The import's multipart body is bounded like the scan upload's. This belongs in
-# api.middleware.BODY_LIMITS itself (not this module's file); registered here until it is.
-BODY_LIMITS.setdefault("import_scan", "max_scan_bytes")
 _IMPORT_FORM_LIMITS: dict[str, Any] = (
     {"form_limits": {"max_files": 6, "max_fields": 12}} if _FORM_LIMITS else {}
 )
