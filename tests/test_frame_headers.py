@@ -13,15 +13,18 @@ from services import simulate, skin
 from services.files import sha256_file
 from tests.conftest import REPO
 
+# The child's peak RSS is VmHWM of its own address space: getrusage's ru_maxrss carries the
+# forking parent's high-water mark across exec (a large pytest process made it read 1.18 GB).
 _CHECK = """
-import resource, sys
+import sys
 from services.errors import InvalidInput
 from services.session import load_session
 try:
     load_session(sys.argv[1])
 except InvalidInput as exc:
     print("REFUSED", exc)
-print("RSS_MB", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+hwm = next(ln for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
+print("RSS_MB", int(hwm.split()[1]) / 1024)
 """
 
 
