@@ -23,11 +23,10 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-import httpx
 
 from microgeo.bench._face import face_inputs, region_figures
 from microgeo.bench._proctree import TreeSampler
-from microgeo.demo import Client
+from microgeo.client import Client
 
 TERMINAL = ("succeeded", "failed", "cancelled")
 
@@ -48,23 +47,17 @@ def _span(a: float | None, b: float | None) -> float | None:
 
 
 class _Api(Client):
-    """``microgeo.demo.Client`` with a long timeout, retried GETs and a job's children."""
+    """``microgeo.client.Client`` with a long timeout, GETs retried on a dropped connection
+    (the API shares 2 cores with the worker), plain ``get``/``post`` and a job's children."""
 
     def __init__(self, url: str, token: str):
-        super().__init__(url, token)
-        self.http.timeout = httpx.Timeout(600)
+        super().__init__(url, token, timeout=600)
 
     def get(self, path: str, **kw) -> dict:
-        for attempt in range(5):  # the API shares 2 cores with the worker: be patient
-            try:
-                r = self.http.get(path, **kw)
-                r.raise_for_status()
-                return r.json()
-            except httpx.TransportError:
-                if attempt == 4:
-                    raise
-                time.sleep(2)
-        raise AssertionError
+        return self._json("GET", path, idempotent=True, **kw)
+
+    def post(self, path: str, **kw) -> dict:
+        return self._json("POST", path, **kw)
 
     def children(self, parent: str) -> list[dict]:
         items, cursor = [], None
