@@ -23,7 +23,6 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-
 from microgeo.bench._face import face_inputs, region_figures
 from microgeo.bench._proctree import TreeSampler
 from microgeo.client import Client
