@@ -103,16 +103,25 @@ def test_srgb_encode_matches_standard_points():
 def test_read_refuses_oversized_image_from_its_header(tmp_path):
     """A 20000^2 mask of 0.4 MB is refused before a pixel is decoded (issue 12: it took the API
     from 216 MB to 4.9 GB), with the file, its size and the limit in the message."""
-    import resource
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
 
     bomb = tmp_path / "mask.png"
     png_bomb(bomb, 20000, 20000)
     assert bomb.stat().st_size < 1_000_000
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with pytest.raises(ImageFileError, match=r"mask\.png.*20000 x 20000 pixels, above the limit of 268435456"):
         imageio.read_mask_png(bomb)
-    grown_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
-    assert grown_mib < 64, f"peak memory grew by {grown_mib:.0f} MiB"
+    # The memory it costs, in a fresh process (its own VmHWM: this process's peak may be higher
+    # than a decode already, and a child's ru_maxrss carries its parent's across exec).
+    code = ("import sys\nfrom services import imageio\nfrom services.errors import ImageFileError\n"
+            "try:\n    imageio.read_mask_png(sys.argv[1])\nexcept ImageFileError:\n    pass\n"
+            "import numpy\nbase = next(l for l in open('/proc/self/status') if l.startswith('VmHWM:'))\n"
+            "print(int(base.split()[1]) // 1024)")
+    peak_mib = int(subprocess.run([sys.executable, "-c", code, str(bomb)], cwd=REPO, capture_output=True,
+                                  text=True, check=True, timeout=120).stdout.split()[-1])
+    assert peak_mib < 300, f"peak memory {peak_mib} MiB: the 400 MB mask was decoded"
     small = imageio.write_exr(tmp_path / "s.exr", np.zeros((64, 64), np.float32), kind="displacement",
                               pixel_size_um=7.0)
     with pytest.raises(ImageFileError, match=r"64 x 64 pixels, above the limit of 4000"):
