@@ -127,13 +127,16 @@ class Client:
     def job(self, job_id: str) -> Json:
         return self._json("GET", f"/v1/jobs/{job_id}")
 
-    def jobs(self, *, limit: int = 50, cursor: str | None = None, **filters: str | None) -> Json:
-        """One page of jobs (``kind``, ``state``, ``subject``, ``session``, ``parent``)."""
-        params = {k: v for k, v in filters.items() if v is not None}
+    def _page(self, path: str, limit: int, cursor: str | None, filters: dict[str, str | None]) -> Json:
+        params: dict[str, Any] = {k: v for k, v in filters.items() if v is not None}
         params["limit"] = limit
         if cursor:
             params["cursor"] = cursor
-        return self._json("GET", "/v1/jobs", params=params)
+        return self._json("GET", path, params=params)
+
+    def jobs(self, *, limit: int = 50, cursor: str | None = None, **filters: str | None) -> Json:
+        """One page of jobs (``kind``, ``state``, ``subject``, ``session``, ``parent``)."""
+        return self._page("/v1/jobs", limit, cursor, filters)
 
     def job_logs(self, job_id: str, *, tail: int | None = None) -> str:
         params = {"tail": tail} if tail else None
@@ -147,11 +150,7 @@ class Client:
 
     def sessions(self, *, limit: int = 50, cursor: str | None = None, **filters: str | None) -> Json:
         """One page of capture sessions (``subject``, ``state``, ``region``)."""
-        params = {k: v for k, v in filters.items() if v is not None}
-        params["limit"] = limit
-        if cursor:
-            params["cursor"] = cursor
-        return self._json("GET", "/v1/sessions", params=params)
+        return self._page("/v1/sessions", limit, cursor, filters)
 
     def scan(self, scan_id: str) -> Json:
         return self._json("GET", f"/v1/scans/{scan_id}")

@@ -76,15 +76,19 @@ def make_tx(src: str | os.PathLike, dest: str | os.PathLike, *, colorspace: str)
     cfg.attribute("tile_height", TILE)
     cfg.attribute("oiio:ColorSpace", colorspace)
     # The map's own tag (OpenEXR's colorInteropID, which OpenImageIO reads as oiio:ColorSpace;
-    # every map microgeo writes has one, by its kind) would win over cfg's: the source is read
-    # and retagged in memory. The values are not converted: the tag says what they already are.
+    # every map microgeo writes has one, by its kind) wins over cfg's. Where it differs (ACEScg
+    # asked) the map is read and retagged in memory; otherwise make_texture reads the file
+    # itself. The values are never converted: the tag says what they already are.
+    source: str | oiio.ImageBuf = str(src)
     buf = oiio.ImageBuf(str(src))
-    if not buf.read(0, 0, True):
-        raise InvalidInput(f"{Path(src).name}: {buf.geterror()}")
-    buf.specmod().erase_attribute("colorInteropID")
-    buf.specmod().attribute("oiio:ColorSpace", colorspace)
+    if buf.spec().getattribute("oiio:ColorSpace") != colorspace:
+        if not buf.read(0, 0, True):
+            raise InvalidInput(f"{Path(src).name}: {buf.geterror()}")
+        buf.specmod().erase_attribute("colorInteropID")
+        buf.specmod().attribute("oiio:ColorSpace", colorspace)
+        source = buf
     try:
-        if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, buf, str(tmp), cfg):
+        if not oiio.ImageBufAlgo.make_texture(oiio.MakeTxTexture, source, str(tmp), cfg):
             raise InvalidInput(f"{Path(src).name}: make_texture failed: {oiio.geterror()}")
         os.chmod(tmp, 0o644)
         os.replace(tmp, dest)

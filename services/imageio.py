@@ -348,6 +348,12 @@ def read_mask_png(path: str | os.PathLike, *, max_pixels: int | None = None) -> 
     return np.rint(px.astype(np.float32) * 255.0).astype(np.uint8)
 
 
+def srgb_decode(encoded: np.ndarray) -> np.ndarray:
+    """sRGB-encoded [0, 1] to linear (IEC 61966-2-1), e.g. an 8-bit albedo texture."""
+    x = np.asarray(encoded)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """Linear [0, 1] to sRGB-encoded [0, 1] (IEC 61966-2-1) for previews."""
     x = np.clip(linear, 0.0, 1.0)

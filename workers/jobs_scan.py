@@ -20,6 +20,7 @@ import numpy as np
 from services.db.models import FaceScan, Job
 from services.db.session import session_scope
 from services.files import atomic_write_json
+from services.imageio import srgb_decode
 from services.progress import scaled
 from services.scan_records import check_scan_maps, store_face_scan
 from workers.inputs import job_inputs
@@ -107,12 +108,12 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
 
 def _albedo(px: np.ndarray, hdr: dict[str, Any]) -> np.ndarray:
     """An albedo map as linear values: 8/16-bit files are sRGB-encoded colour (IEC 61966-2-1);
-    an alpha channel is dropped. (The same decoding as ``microgeo scan import``.)"""
+    an alpha channel is dropped (``services.imageio.srgb_decode``, as ``microgeo scan import``)."""
     if px.ndim == 3 and px.shape[2] == 4:
         px = px[..., :3]
     if hdr["integer"]:
         x = px / np.float32(2 ** hdr["bits"] - 1)
-        px = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+        px = srgb_decode(x)
     return np.ascontiguousarray(px, dtype=np.float32)
 
 

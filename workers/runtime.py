@@ -25,11 +25,11 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from services.db.models import Job, JobState
 from services.db.session import session_scope
@@ -377,11 +377,13 @@ def resend_stranded(settings: Settings | None = None) -> list[str]:
     from workers.dispatch import enqueue, queue_depth
 
     settings = settings or get_settings()
-    cutoff = _now().timestamp() - settings.job_lease_s
+    cutoff = _now() - timedelta(seconds=settings.job_lease_s)
     sent: list[tuple[str, str]] = []
     with session_scope(settings.database_url) as db:
-        waiting = db.execute(select(Job).where(Job.state == JobState.queued)).scalars().all()
-        old = [j for j in waiting if (_aware(j.heartbeat_at) or _aware(j.created_at)).timestamp() < cutoff]
+        # Only the jobs queued past their lease leave the database (a backlog stays there).
+        old = db.execute(select(Job).where(
+            Job.state == JobState.queued,
+            func.coalesce(Job.heartbeat_at, Job.created_at) < cutoff)).scalars().all()
         empty = {q: queue_depth(q) == 0 for q in {j.queue for j in old}}
         for job in old:
             if empty[job.queue] and not job.cancel_requested:

@@ -56,17 +56,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
-def _srgb_to_linear(x):
-    import numpy as np
-
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
 def run_import(args: argparse.Namespace) -> int:
     import numpy as np
 
     from services.files import atomic_write_json, sha256_file
-    from services.imageio import write_exr, write_mask_png
+    from services.imageio import srgb_decode, write_exr, write_mask_png
     from services.metrics._common import _json
     from services.scan_mesh import import_scan
 
@@ -119,7 +113,7 @@ def run_import(args: argparse.Namespace) -> int:
             px = r[key]
             hdr = r["headers"][key]
             if hdr["integer"]:  # 8/16-bit albedo files are sRGB-encoded colour
-                px = _srgb_to_linear(px / np.float32(2 ** hdr["bits"] - 1))
+                px = srgb_decode(px / np.float32(2 ** hdr["bits"] - 1))
             w = r["headers"][key]["width"]
             files[key] = write_exr(out / f"{kind}.exr", px, kind=kind, half=True,
                                    pixel_size_um=pitch * r["headers"]["normals"]["width"] / w,
