@@ -176,6 +176,22 @@ def subprocess_env(settings, **extra) -> dict[str, str]:
     return env
 
 
+_PEAK = ("\nhwm = next(ln for ln in open('/proc/self/status') if ln.startswith('VmHWM:'))\n"
+         "print('PEAK_MIB', int(hwm.split()[1]) // 1024)\n")
+
+
+def run_measuring_peak(code: str, *args: str) -> tuple[str, int]:
+    """Run ``code`` in a fresh Python in the repository; its stdout and its own peak RSS (MiB).
+
+    The peak is VmHWM of the child's own address space: getrusage's ``ru_maxrss`` carries the
+    forking parent's high-water mark across exec (a large pytest process made it read 1.18 GB).
+    """
+    out = subprocess.run([sys.executable, "-c", code + _PEAK, *args], cwd=REPO, capture_output=True,
+                         text=True, timeout=300, check=True).stdout
+    peak = next(ln for ln in out.splitlines() if ln.startswith("PEAK_MIB"))
+    return out, int(peak.split()[1])
+
+
 def stop_group(proc: subprocess.Popen, grace_s: float = 3.0) -> None:
     """End a test's server process group: SIGTERM, then SIGKILL after ``grace_s``.
 

@@ -4,17 +4,13 @@ are decoded (issue 12): a small zip-compressed EXR of 12000^2 costs no memory.""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 
 from services import simulate, skin
 from services.files import sha256_file
-from tests.conftest import REPO
+from tests.conftest import run_measuring_peak
 
-# The child's peak RSS is VmHWM of its own address space: getrusage's ru_maxrss carries the
-# forking parent's high-water mark across exec (a large pytest process made it read 1.18 GB).
 _CHECK = """
 import sys
 from services.errors import InvalidInput
@@ -23,8 +19,6 @@ try:
     load_session(sys.argv[1])
 except InvalidInput as exc:
     print("REFUSED", exc)
-hwm = next(ln for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
-print("RSS_MB", int(hwm.split()[1]) / 1024)
 """
 
 
@@ -55,9 +49,7 @@ def test_a_frame_above_the_camera_size_is_refused_undecoded(tmp_path):
             f["sha256"] = sha256_file(session / name)
     (session / "session.json").write_text(json.dumps(data))
 
-    out = subprocess.run([sys.executable, "-c", _CHECK, str(session)], cwd=REPO, capture_output=True,
-                         text=True, timeout=300, check=True).stdout
+    out, peak_mib = run_measuring_peak(_CHECK, str(session))
     refused = next(ln for ln in out.splitlines() if ln.startswith("REFUSED"))
     assert name in refused and "12000 x 12000" in refused and "camera is 32x32" in refused, refused
-    rss = float(next(ln for ln in out.splitlines() if ln.startswith("RSS_MB")).split()[1])
-    assert rss < 450, f"peak RSS {rss:.0f} MB: the frame was decoded"
+    assert peak_mib < 450, f"peak RSS {peak_mib} MiB: the frame was decoded"

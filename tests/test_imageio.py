@@ -103,24 +103,17 @@ def test_srgb_encode_matches_standard_points():
 def test_read_refuses_oversized_image_from_its_header(tmp_path):
     """A 20000^2 mask of 0.4 MB is refused before a pixel is decoded (issue 12: it took the API
     from 216 MB to 4.9 GB), with the file, its size and the limit in the message."""
-    import subprocess
-    import sys
-
-    from tests.conftest import REPO
+    from tests.conftest import run_measuring_peak
 
     bomb = tmp_path / "mask.png"
     png_bomb(bomb, 20000, 20000)
     assert bomb.stat().st_size < 1_000_000
     with pytest.raises(ImageFileError, match=r"mask\.png.*20000 x 20000 pixels, above the limit of 268435456"):
         imageio.read_mask_png(bomb)
-    # The memory it costs, in a fresh process (its own VmHWM: this process's peak may be higher
-    # than a decode already, and a child's ru_maxrss carries its parent's across exec).
+    # The memory it costs, in a fresh process (this process's peak may be above a decode already).
     code = ("import sys\nfrom services import imageio\nfrom services.errors import ImageFileError\n"
-            "try:\n    imageio.read_mask_png(sys.argv[1])\nexcept ImageFileError:\n    pass\n"
-            "import numpy\nbase = next(l for l in open('/proc/self/status') if l.startswith('VmHWM:'))\n"
-            "print(int(base.split()[1]) // 1024)")
-    peak_mib = int(subprocess.run([sys.executable, "-c", code, str(bomb)], cwd=REPO, capture_output=True,
-                                  text=True, check=True, timeout=120).stdout.split()[-1])
+            "try:\n    imageio.read_mask_png(sys.argv[1])\nexcept ImageFileError:\n    pass\n")
+    _, peak_mib = run_measuring_peak(code, str(bomb))
     assert peak_mib < 300, f"peak memory {peak_mib} MiB: the 400 MB mask was decoded"
     small = imageio.write_exr(tmp_path / "s.exr", np.zeros((64, 64), np.float32), kind="displacement",
                               pixel_size_um=7.0)

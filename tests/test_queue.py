@@ -151,6 +151,7 @@ def test_redis_broker_runs_jobs_and_survives_killed_child(workspace, redis_url, 
         w.stop()
 
 
+@pytest.mark.alldb
 def test_queued_jobs_whose_message_was_lost_are_sent_again_once(workspace, tmp_path):
     """A job committed as queued whose message never reached the broker (a crash between the
     commit and the send, a worker killed holding it reserved, a broker restarted empty) is sent
