@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from services import brdf, photometry, preview
+from services.check_report import write_check_images
 from services.imageio import read_image
 from services.measure import plan_measurement
 from services.measure.layers import ANALYSER_TRANSMISSION
@@ -218,7 +219,7 @@ def _stats(resid: np.ndarray, photo: np.ndarray, var: np.ndarray | None, mask: n
 
 def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLike, *,
                    out_dir: str | os.PathLike | None = None, border_px: int = 2,
-                   maps: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+                   maps: dict[str, np.ndarray] | None = None, previews: str = "panel") -> dict[str, Any]:
     """Re-render an exemplar under its session's conditions and compare with the frames.
 
     Parameters
@@ -230,6 +231,10 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     border_px : pixels at each border left out of the statistics (the integrable projection's
         border, docs/measurement.md section 3.6).
     maps : replaces the folder's maps (tests: a spoiled exemplar).
+    previews : ``"panel"``: one ``<frame>.png`` contact sheet per frame; ``"separate"``:
+        ``<stem>/photograph.png``, ``render.png``, ``difference.png`` per frame and per
+        condition's polarization difference (stem ``<condition>_polarization_difference``),
+        named in each entry's ``previews`` (:func:`services.check_report.write_check_images`).
 
     Returns
     -------
@@ -253,6 +258,8 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     ----------
     G. Graham et al., "Measurement-Based Synthesis of Facial Microgeometry", EG 2013, Figs. 4, 5.
     """
+    if previews not in ("panel", "separate"):
+        raise ValueError(f"previews must be 'panel' or 'separate', got {previews!r}")
     ex, root = Path(exemplar_dir), Path(session_dir)
     sess = load_session(root)
     maps = dict(maps) if maps is not None else _read_maps(ex)
@@ -291,9 +298,12 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         entry = {"file": f.file, "condition": f.condition, "polarization": f.polarization}
         entry.update(_stats(resid, frames[f.file], var.get(f.file), m3, carried.get(f.file)))
         report["frames"].append(entry)
-        if out_dir is not None:
+        if out_dir is not None and previews == "panel":
             _write_panel(Path(out_dir) / f"{Path(f.file).stem}.png", frames[f.file], rendered[f.file],
                          entry.get("noise_rms") or entry["rms"])
+        elif out_dir is not None:
+            entry["previews"] = write_check_images(out_dir, Path(f.file).stem, frames[f.file], rendered[f.file],
+                                                   scale=_image_scale(entry))
     for f in sess.frames:
         c = sess.frame(f.condition, "cross", light=f.light) if f.polarization == "parallel" else None
         if c is None or f.file not in rendered:
@@ -306,6 +316,9 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         v = var[f.file] + var[c.file] if noisy else None
         entry = {"condition": f.condition, "parallel": f.file, "cross": c.file}
         entry.update(_stats(resid, photo, v, m3, carried.get(("S", f.condition))))
+        if out_dir is not None and previews == "separate":
+            entry["previews"] = write_check_images(out_dir, f"{f.condition}_polarization_difference", photo,
+                                                   rendered[f.file] - rendered[c.file], scale=_image_scale(entry))
         report["differences"].append(entry)
     ratios = [e["ratio_to_noise"] for e in report["frames"] if e.get("ratio_to_noise") is not None]
     report["max_ratio_to_noise"] = max(ratios) if ratios else None
@@ -315,6 +328,12 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         out.mkdir(parents=True, exist_ok=True)
         (out / "check.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return report
+
+
+def _image_scale(entry: dict[str, Any]) -> float:
+    """The residual shown at +-1/4 of the difference image's range: the noise RMS, else the
+    residual's RMS (no noise model), else 1 (an exact reproduction)."""
+    return entry.get("noise_rms") or entry["rms"] or 1.0
 
 
 def _write_panel(path: Path, photo: np.ndarray, render: np.ndarray, scale: float) -> None:
