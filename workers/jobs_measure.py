@@ -3,7 +3,7 @@
 Fetches the session by id (:func:`workers.inputs.session_folder`), runs
 :func:`services.measure.process_session`, stores the exemplar folder as artifacts of a new
 ``Exemplar`` row keyed by this job (a retried job that made its exemplar is done), and queues a
-render of it. No science here.
+render of it and its check against the photographs (:mod:`workers.jobs_check`). No science here.
 """
 
 from __future__ import annotations
@@ -68,6 +68,7 @@ def _measure(ctx: JobContext, session_id: str) -> dict[str, Any]:
             sess.exemplar_id = ex.id
         exemplar_id = ex.id
     ctx.then("render", {"exemplar_id": exemplar_id})
+    ctx.then("exemplar_check", {"exemplar_id": exemplar_id})  # its own job: the measurement's time stays
     return {"exemplar_id": exemplar_id, "report": _summary(report)}
 
 

@@ -33,6 +33,8 @@ KINDS: dict[str, JobKind] = {k.name: k for k in (
     JobKind("synthesis_tile", "synthesis", "Synthesize one tile of a face; the last tile to finish queues "
                                            "the stitch."),
     JobKind("synthesis_stitch", "synthesis", "Stitch a face's tiles into the output maps and report."),
+    JobKind("exemplar_check", "measure", "Check an exemplar against its photographs (issue 17): its maps "
+                                         "rendered under every condition of its session, residual per frame."),
     JobKind("render", "render", "Render previews of an exemplar or a synthesis result (issue 5)."),
     JobKind("scan_import", "measure", "Import a face scan from its mesh and maps (issue 17): tangent-space "
                                       "normals, the displacement integrated or fused, the scan's row."),

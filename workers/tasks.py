@@ -17,6 +17,7 @@ from services.errors import TransientError
 from services.settings import get_settings
 from workers import webhooks
 from workers.app import app
+from workers.jobs_check import exemplar_check
 from workers.jobs_measure import measure
 from workers.jobs_probe import probe
 from workers.jobs_render import render
@@ -45,6 +46,7 @@ BODIES: dict[str, Callable[[JobContext], dict[str, Any]]] = {
     "synthesis": synthesis,
     "synthesis_tile": synthesis_tile,
     "synthesis_stitch": synthesis_stitch,
+    "exemplar_check": exemplar_check,
     "render": render,
     "scan_import": scan_import,
     "probe": probe,
