@@ -4,11 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SYSSTAMP := $(VENV)/.system-packages
+# MediaPipe's face-landmark model, taken from its 0.10.21 wheel (services/landmarks.py).
+FACE_MODEL := $(VENV)/share/microgeo/face_landmark.tflite
 PYTEST_ARGS ?=
 
 .PHONY: setup demo test bench lint clean system-packages
 
-setup: $(STAMP)
+setup: $(STAMP) $(FACE_MODEL)
 
 # System packages only where a wheel cannot do it: redis-server (tests' private broker),
 # libusb (pyusb's backend on the rig PC), binutils (PoCL links kernels with ld), chromium
@@ -34,6 +36,9 @@ $(STAMP): pyproject.toml $(SYSSTAMP)
 	@$(BIN)/python -m pip install -q --upgrade pip >/dev/null
 	$(BIN)/python -m pip install -q -e '.[test]'
 	@touch $@
+
+$(FACE_MODEL): | $(STAMP)
+	$(BIN)/python -m services.landmarks install-model $@
 
 demo: setup
 	$(BIN)/microgeo demo
