@@ -235,6 +235,56 @@ class ExemplarPage(Page[ExemplarOut]):
     pass
 
 
+class CheckResidual(BaseModel):
+    """One frame's (or one polarization difference's) residual, render minus photograph, in
+    the frames' units (full scale per second); docs/exemplar-check.md."""
+
+    file: str | None = Field(None, description="the frame (absent for a polarization difference)")
+    polarization: str | None = None
+    parallel: str | None = Field(None, description="a polarization difference: its parallel frame")
+    cross: str | None = Field(None, description="a polarization difference: its cross frame")
+    rms: float
+    relative_rms: float = Field(description="residual RMS over the photograph's RMS")
+    noise_rms: float | None = Field(None, description="the camera noise predicted from the frame")
+    expected_rms: float | None = Field(None, description="that noise plus what the albedos carry")
+    ratio_to_noise: float | None = None
+    ratio_to_expected: float | None = None
+    ratio: float | None = Field(None, description="ratio_to_expected, else ratio_to_noise: the judged one")
+    within_noise: bool | None = Field(None, description="ratio <= within_noise_bound; null without noise model")
+    outlier_fraction: float | None = Field(None, description="pixels beyond 5 sigma of their noise")
+    rms_without_outliers: float | None = None
+    mean_over_standard_error: float | None = None
+    previews: dict[str, str] = Field(
+        default_factory=dict, description="photograph | render | difference -> PNG artifact id"
+    )
+
+
+class CheckCondition(BaseModel):
+    condition: str
+    within_noise: bool | None = None
+    frames: list[CheckResidual]
+    polarization_difference: CheckResidual | None = Field(
+        None, description="parallel minus cross (the specular and single-scattering layer)"
+    )
+
+
+class ExemplarCheck(BaseModel):
+    """An exemplar checked against its photographs (Graham et al. 2013, Figs. 4, 5)."""
+
+    exemplar_id: str
+    state: Literal["checked", "pending", "failed", "not_checked", "no_photographs"]
+    verdict: Literal["within_noise", "outside_noise", "no_noise_model", "no_photographs"] | None = None
+    reason: str | None = None
+    job_id: str | None = Field(None, description="the check job (the latest one)")
+    report_artifact_id: str | None = Field(None, description="check.json, the whole report")
+    checked_at: UtcDatetime | None = None
+    within_noise_bound: float | None = None
+    outside: list[str] = Field(default_factory=list, description="conditions beyond the bound")
+    camera_noise: dict[str, Any] | None = None
+    units: str | None = None
+    conditions: list[CheckCondition] = Field(default_factory=list)
+
+
 class ScanOut(Out):
     id: str
     name: str

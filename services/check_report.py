@@ -30,8 +30,9 @@ SUMMARY_SCHEMA = "microgeo.exemplar-check-summary/1"
 #: albedos carry from the full-on pair; ``ratio_to_noise`` for the full-on frames, which carry
 #: nothing). An exact exemplar gives 1; the fitted normals' own noise raises the frames they
 #: were not fitted to by up to about 20 % (docs/exemplar-check.md: 0.96 to 1.20 on the LED
-#: sphere), which this bound admits and a 3 degree tilt of the normals (1.2 to 3 times the RMS)
-#: does not.
+#: sphere), which this bound admits. It is a coarse test: every specular normal tilted by 3
+#: degrees lifts the x gradients' parallel frames only to 1.27 and 1.35 (256^2 LED sphere) and
+#: the flash's to 4.3 (2.4 exact); a tilt shows first in ``mean_over_standard_error``.
 WITHIN_NOISE = 1.25
 
 #: The images of one frame, in the order they are shown: the photograph, the render at the

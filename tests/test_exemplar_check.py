@@ -105,3 +105,138 @@ def test_exemplar_check_cli_writes_the_report_and_refuses_a_missing_session(meas
     assert (tmp_path / "o" / "check.json").is_file() and (tmp_path / "o" / "point_par.png").is_file()
     assert main(["exemplar", "check", str(ex), str(tmp_path / "none"), "--out", str(tmp_path / "p")]) == 2
     assert "no session.json" in capsys.readouterr().err
+
+
+def test_summarize_check_judges_each_condition_against_the_camera_noise(measured):
+    from services.check_report import WITHIN_NOISE, summarize_check
+
+    ex, sess, _ = measured
+    summary = summarize_check(check_exemplar(ex, sess))
+    conds = {c["condition"]: c for c in summary["conditions"]}
+    assert list(conds) == ["full_on", "gradient_x", "gradient_y", "gradient_z", "gradient_x_inv",
+                           "gradient_y_inv", "gradient_z_inv", "point"]
+    for name in ("gradient_x", "gradient_y", "gradient_z", "gradient_x_inv", "gradient_y_inv"):
+        assert conds[name]["within_noise"] is True, conds[name]
+    # the flash's polarization difference is set by the normals' noise (docs/exemplar-check.md)
+    assert conds["point"]["within_noise"] is False
+    assert conds["point"]["polarization_difference"]["ratio"] > WITHIN_NOISE
+    assert summary["verdict"] == "outside_noise" and "point" in summary["outside"]
+    # the full-on frames carry no albedo noise: judged against the frame's own noise
+    full = {f["polarization"]: f for f in conds["full_on"]["frames"]}
+    assert full["cross"]["ratio"] == full["cross"]["ratio_to_noise"] < 1e-3
+    # a spoiled exemplar (every normal tilted by 8 degrees) leaves the x gradients' noise
+    maps = _read_maps(ex)
+    a = math.radians(8.0)
+    rot = np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
+    maps["normals"] = maps["normals"] @ rot.T
+    bad = summarize_check(check_exemplar(ex, sess, maps=maps))
+    assert {"gradient_x", "gradient_x_inv"} <= set(bad["outside"]), bad["outside"]
+
+
+def test_check_previews_are_photograph_render_difference_per_frame(measured, tmp_path):
+    import cv2
+
+    ex, sess, _ = measured
+    rep = check_exemplar(ex, sess, out_dir=tmp_path, previews="separate")
+    grad = _by_file(rep)["grad_x_par.exr"]
+    assert grad["previews"] == {"photograph": "grad_x_par/photograph.png", "render": "grad_x_par/render.png",
+                                "difference": "grad_x_par/difference.png"}
+    photo, render, diff = (cv2.imread(str(tmp_path / grad["previews"][k])).astype(float) for k in
+                           ("photograph", "render", "difference"))
+    assert photo.shape == render.shape == diff.shape == (64, 64, 3)
+    # one exposure for both: a render within the noise looks like its photograph
+    assert abs(photo.mean() - render.mean()) < 2.0 and photo.mean() > 60
+    # the difference is mid grey on average (no residual), spread by the noise (+-4 sigma = 0..255)
+    assert abs(diff.mean() - 127.5) < 4.0 and 15.0 < diff.std() < 60.0
+    s = _by_cond(rep)["point"]
+    assert s["previews"]["difference"] == "point_polarization_difference/difference.png"
+    assert (tmp_path / s["previews"]["difference"]).is_file()
+    with pytest.raises(ValueError, match="previews"):
+        check_exemplar(ex, sess, previews="sheet")
+
+
+def _committed_session(client, tokens, folder):
+    """A simulated session pushed through the API as a rig would: its manifest declares the
+    camera's noise (the simulator's camera, as a real rig would declare its sensor's)."""
+    from tests.api_fixtures import bearer, create_session, upload_frame
+
+    manifest = json.loads((folder / "session.json").read_text())
+    cam = json.loads((folder / "ground_truth" / "truth.json").read_text())["camera"]
+    manifest["camera"].update({k: cam[k] for k in ("full_well_e", "read_noise_e", "bits", "averaged_shots")})
+    sess = create_session(client, tokens["capture"], manifest)
+    for f in manifest["frames"]:
+        upload_frame(client, tokens["capture"], sess["id"], f["file"], (folder / f["file"]).read_bytes(),
+                     chunk=4 << 20)
+    r = client.post(f"/v1/sessions/{sess['id']}/commit", headers=bearer(tokens["capture"]))
+    assert r.status_code == 202, r.text
+    return sess["id"], r.json()["id"]
+
+
+def test_measure_job_queues_the_check_and_the_api_shows_it(client, tokens, workspace, measured):
+    """Through the queue's job bodies on one machine's store: the measure job's follow-up checks
+    the exemplar it made; the API answers the per-condition summary and the images."""
+    from services.db.models import Job
+    from services.db.session import session_scope
+    from tests.api_fixtures import bearer
+    from workers.jobs_check import exemplar_check
+    from workers.jobs_measure import measure
+    from workers.runtime import run_job
+
+    _, folder, _ = measured
+    _, job_id = _committed_session(client, tokens, folder)
+    assert run_job(job_id, measure, settings=workspace) == "succeeded"
+    with session_scope(workspace.database_url) as db:
+        job = db.get(Job, job_id)
+        ex_id = job.result["exemplar_id"]
+        kids = [db.get(Job, k) for k in job.result["follow_ups"]]
+        (check_id,) = [k.id for k in kids if k.kind == "exemplar_check"]
+        assert db.get(Job, check_id).queue == "measure"
+    staff = bearer(tokens["staff"])
+    r = client.get(f"/v1/exemplars/{ex_id}/check", headers=staff)
+    assert r.status_code == 200 and r.json()["state"] == "pending", r.text
+    assert run_job(check_id, exemplar_check, settings=workspace) == "succeeded"
+    got = client.get(f"/v1/exemplars/{ex_id}/check", headers=staff).json()
+    assert got["state"] == "checked" and got["job_id"] == check_id, got
+    assert got["camera_noise"]["source"] == "session.json camera"
+    conds = {c["condition"]: c for c in got["conditions"]}
+    assert len(conds) == 8 and conds["gradient_y"]["within_noise"] is True
+    assert got["verdict"] == "outside_noise" and got["outside"] == ["point"], got["outside"]
+    grad = conds["gradient_x"]["frames"][0]
+    assert 0.85 < grad["ratio_to_expected"] < 1.25 and set(grad["previews"]) == {"photograph", "render",
+                                                                                  "difference"}
+    png = client.get(f"/v1/artifacts/{grad['previews']['difference']}/content", headers=staff)
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+    whole = client.get(f"/v1/artifacts/{got['report_artifact_id']}/content", headers=staff).json()
+    assert whole["schema"] == "microgeo.exemplar-check/1" and whole["exemplar"] == ex_id
+    # the check's images are not the exemplar's map previews
+    ex = client.get(f"/v1/exemplars/{ex_id}", headers=staff).json()
+    assert not [n for n in ex["previews"] if n.startswith("check/")]
+    # a second check replaces the first's artifacts
+    r = client.post(f"/v1/exemplars/{ex_id}/check", headers=staff)
+    assert r.status_code == 202 and r.json()["kind"] == "exemplar_check", r.text
+    assert client.post(f"/v1/exemplars/{ex_id}/check", headers=staff).status_code == 409
+    assert run_job(r.json()["id"], exemplar_check, settings=workspace) == "succeeded"
+    again = client.get(f"/v1/exemplars/{ex_id}/check", headers=staff).json()
+    assert again["job_id"] == r.json()["id"]
+    assert client.get(f"/v1/artifacts/{grad['previews']['difference']}", headers=staff).status_code == 404
+    new = {c["condition"]: c for c in again["conditions"]}["gradient_x"]["frames"][0]
+    assert new["ratio_to_expected"] == grad["ratio_to_expected"]  # the same frames and maps
+    png = client.get(f"/v1/artifacts/{new['previews']['difference']}/content", headers=staff)
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_an_imported_exemplar_has_no_photographs_to_check(client, tokens, workspace, measured):
+    from tests.api_fixtures import bearer
+
+    ex, _, _ = measured
+    staff = bearer(tokens["staff"])
+    files = [("files", (p.name, p.read_bytes())) for p in sorted(ex.glob("*.exr"))]
+    r = client.post("/v1/exemplars", headers=staff, files=files, data={"region": "forehead"})
+    assert r.status_code == 201, r.text
+    ex_id = r.json()["id"]
+    got = client.get(f"/v1/exemplars/{ex_id}/check", headers=staff).json()
+    assert got["state"] == "no_photographs" and got["verdict"] == "no_photographs"
+    assert "imported without a capture session" in got["reason"] and got["conditions"] == []
+    r = client.post(f"/v1/exemplars/{ex_id}/check", headers=staff)
+    assert r.status_code == 409 and "no photographs" in r.text
+    assert client.get("/v1/exemplars/0123456789abcdef0123456789abcdef/check", headers=staff).status_code == 404

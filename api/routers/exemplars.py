@@ -1,5 +1,7 @@
 """Exemplars (measured skin patches, SPEC section 5): list, filter by subject and region, get,
-and upload an exemplar folder measured elsewhere (``POST /v1/exemplars``, multipart).
+and upload an exemplar folder measured elsewhere (``POST /v1/exemplars``, multipart), and the
+exemplar's check against its photographs (``GET``/``POST /v1/exemplars/{id}/check``, issue 17
+item 5; docs/exemplar-check.md).
 
 An upload's files are named by their path in the folder (``displacement.exr``,
 ``previews/displacement.png``); they are written into a temporary folder and registered by
@@ -21,12 +23,13 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from api.deletion import commit_and_remove, may_delete, refuse_in_use
-from api.deps import DB, IdPath, SettingsDep, StaffToken, Store
+from api.deps import DB, Enqueue, IdPath, SettingsDep, StaffToken, Store
+from api.job_views import job_out, send_or_fail
 from api.pagination import Cursor, Limit, paginate
 from api.problems import Problem, problems
 from api.routing import StrictJsonRoute
-from api.schemas import ExemplarDetail, ExemplarOut, ExemplarPage
-from services.db.models import Artifact, Exemplar
+from api.schemas import ExemplarCheck, ExemplarDetail, ExemplarOut, ExemplarPage, JobOut
+from services.db.models import Artifact, CaptureSession, Exemplar, Job, JobState
 from services.manifest import normalize_region
 from services.regions import REGIONS
 
@@ -112,6 +115,82 @@ def get_exemplar(exemplar_id: IdPath, db: DB, token: StaffToken) -> ExemplarDeta
         raise Problem(404, f"no exemplar {exemplar_id}")
     out = exemplar_out(e, _previews(db, [e])[e.id])
     return ExemplarDetail(**out.model_dump(), report=e.report or {})
+
+
+_CHECK_KIND = "exemplar_check"
+
+
+def _check_jobs(db: Session, e: Exemplar) -> list[Job]:
+    """The exemplar's check jobs, newest first (a measurement's follow-up carries its session)."""
+    stmt = select(Job).where(Job.kind == _CHECK_KIND)
+    if e.session_id is not None:
+        stmt = stmt.where(Job.session_id == e.session_id)
+    rows = db.scalars(stmt.order_by(Job.created_at.desc(), Job.id.desc())).all()
+    return [j for j in rows if (j.params or {}).get("exemplar_id") == e.id]
+
+
+@router.get("/{exemplar_id}/check", response_model=ExemplarCheck, responses=problems(404))
+def get_exemplar_check(exemplar_id: IdPath, db: DB, token: StaffToken) -> ExemplarCheck:
+    """The exemplar re-rendered under every condition of its session, against the photographs:
+    per condition each frame's residual over the camera noise, whether it is within the noise,
+    and its photograph / render / difference images (artifact ids). ``state``: ``checked``,
+    ``pending`` (a check is queued or running), ``failed`` (the last check job failed),
+    ``not_checked``, or ``no_photographs`` (imported without a session, or its session deleted:
+    nothing to compare with, not a failure)."""
+    e = db.get(Exemplar, exemplar_id)
+    if e is None:
+        raise Problem(404, f"no exemplar {exemplar_id}")
+    art = db.scalars(
+        select(Artifact)
+        .where(Artifact.exemplar_id == e.id, Artifact.name == "check/check.json", Artifact.kind == "check")
+        .order_by(Artifact.created_at.desc(), Artifact.id.desc())
+    ).first()
+    jobs = _check_jobs(db, e)
+    latest = jobs[0] if jobs else None
+    if art is not None:
+        summary = dict(art.meta or {})
+        return ExemplarCheck.model_validate({
+            **{k: v for k, v in summary.items() if k in ExemplarCheck.model_fields},
+            "exemplar_id": e.id, "state": "checked", "job_id": art.job_id,
+            "report_artifact_id": art.id, "checked_at": art.created_at,
+        })
+    if e.session_id is None or db.get(CaptureSession, e.session_id) is None:
+        why = "its capture session was deleted" if e.session_id else "it was imported without a capture session"
+        return ExemplarCheck(exemplar_id=e.id, state="no_photographs", verdict="no_photographs",
+                             reason=f"no photographs to check against: {why}")
+    if latest is not None and latest.state in (JobState.queued, JobState.running):
+        return ExemplarCheck(exemplar_id=e.id, state="pending", job_id=latest.id,
+                             reason=f"check job {latest.id} is {latest.state.value}")
+    if latest is not None and latest.state == JobState.failed:
+        return ExemplarCheck(exemplar_id=e.id, state="failed", job_id=latest.id,
+                             reason=f"check job {latest.id} failed (its error: GET /v1/jobs/{latest.id})")
+    return ExemplarCheck(exemplar_id=e.id, state="not_checked",
+                         reason=f"not checked yet: POST /v1/exemplars/{e.id}/check")
+
+
+@router.post("/{exemplar_id}/check", status_code=202, response_model=JobOut, responses=problems(404, 409, 503))
+def check_exemplar(exemplar_id: IdPath, db: DB, token: StaffToken, enqueue: Enqueue,
+                   response: Response) -> JobOut:
+    """Queue a check of the exemplar against its session's photographs (``exemplar_check``, on
+    the measure queue); the new check replaces the previous one when it has been stored. 409
+    when the exemplar has no photographs or a check of it is already queued or running."""
+    from workers.dispatch import create_job
+
+    e = db.get(Exemplar, exemplar_id)
+    if e is None:
+        raise Problem(404, f"no exemplar {exemplar_id}")
+    if e.session_id is None or db.get(CaptureSession, e.session_id) is None:
+        raise Problem(409, f"exemplar {exemplar_id} has no photographs to check against (no capture session)")
+    busy = [j for j in _check_jobs(db, e) if j.state in (JobState.queued, JobState.running)]
+    if busy:
+        raise Problem(409, f"a check of exemplar {exemplar_id} is already {busy[0].state.value}: job {busy[0].id}",
+                      job_id=busy[0].id)
+    job = create_job(db, kind=_CHECK_KIND, params={"exemplar_id": e.id}, owner_token_id=token.id,
+                     subject_id=e.subject_id, session_id=e.session_id)
+    db.commit()
+    send_or_fail(db, job, enqueue)
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return job_out(db, job)
 
 
 def _relative(name: str | None) -> PurePosixPath:
