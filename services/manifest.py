@@ -320,6 +320,52 @@ def _check_intrinsics(c: _Checker, k: Any, out: dict) -> None:
             out["camera"]["intrinsics"][key] = x
 
 
+def _check_calibration(c: _Checker, cal: Any, frames: Any) -> None:
+    """``calibration.radiometric`` (optional): a diffuse white standard under full-on.
+
+    ``reflectance`` 1 or 3 numbers in (0, 1]; ``value`` 1 or 3 numbers > 0 (full scale after the
+    black and white level); ``exposure_s`` > 0; ``polarization`` parallel or cross in a
+    polarized session, none in an unpolarized one; ``condition`` full_on (the default).
+    """
+    cal = c.obj(cal, "calibration")
+    if cal is None or cal.get("radiometric") is None:
+        return
+    r = c.obj(cal["radiometric"], "calibration.radiometric")
+    if r is None:
+        return
+    f = "calibration.radiometric"
+    for key, hi in (("reflectance", 1.0), ("value", None)):
+        v = r.get(key)
+        if key not in r:
+            c.err(f"{f}.{key}", "is required")
+            continue
+        vals = v if isinstance(v, list) else [v]
+        if not 1 <= len(vals) <= 3 or len(vals) == 2:
+            c.err(f"{f}.{key}", "must be 1 or 3 numbers (RGB)")
+            continue
+        for j, x in enumerate(vals):
+            y = c.number(x, f"{f}.{key}" + (f"[{j}]" if isinstance(v, list) else ""), positive=True)
+            if y is not None and hi is not None and y > hi:
+                c.err(f"{f}.{key}", f"must be in (0, 1] (a reflectance), got {x}")
+    if "exposure_s" not in r:
+        c.err(f"{f}.exposure_s", "is required (the exposure of the standard's frame)")
+    else:
+        c.number(r["exposure_s"], f"{f}.exposure_s", positive=True)
+    cond = r.get("condition", "full_on")
+    if cond != "full_on":
+        c.err(f"{f}.condition", f"must be 'full_on' (the pattern the standard is captured under), got {cond!r}")
+    pol = r.get("polarization")
+    if pol not in POLARIZATIONS:
+        c.err(f"{f}.polarization", f"must be one of {', '.join(POLARIZATIONS)}, got {pol!r}")
+        return
+    pols = {fr.get("polarization") for fr in frames if isinstance(fr, dict)} if isinstance(frames, list) else set()
+    if pols == {"none"} and pol != "none":
+        c.err(f"{f}.polarization", f"is {pol!r}, but the session is unpolarized (its frames are 'none')")
+    elif pols and "none" not in pols and pol == "none":
+        c.err(f"{f}.polarization", "is 'none', but the session is polarized: give the analyser "
+                                   "the standard was seen through (parallel or cross)")
+
+
 def _check_frames(c: _Checker, frames: Any, out: dict, light_ids: set, max_frames: int) -> None:
     if not isinstance(frames, list):
         c.err("frames", f"must be a list, got {_json_type(frames)}")
@@ -455,6 +501,8 @@ def validate_manifest(data: Any, *, max_frames: int = 512) -> dict:
     light_ids = _check_rig(c, data.get("rig"), out)
     _check_camera(c, data.get("camera"), out)
     _check_frames(c, data.get("frames"), out, light_ids, max_frames)
+    if data.get("calibration") is not None:
+        _check_calibration(c, data["calibration"], data.get("frames"))
     if c.errors:
         raise ManifestError(c.errors)
     return out

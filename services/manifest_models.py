@@ -9,7 +9,10 @@ decides: a manifest the models accept may still be refused by the validator (a d
 is not a unit vector, an olat frame naming no light of the rig, two frames with one file).
 
 Beyond SPEC section 4, ``camera`` may carry ``intrinsics`` (``ManifestIntrinsics``): the pinhole
-K of the frames' pixel grid, in pixels (docs/measurement.md, section 1).
+K of the frames' pixel grid, in pixels (docs/measurement.md, section 1); and the session may
+carry ``calibration.radiometric`` (``ManifestRadiometric``): the camera value of a diffuse white
+standard under the full-on pattern, which turns camera values into reflectance
+(docs/measurement.md, section 3.5).
 """
 
 from __future__ import annotations
@@ -95,6 +98,27 @@ class ManifestCamera(BaseModel):
     )
 
 
+class ManifestRadiometric(BaseModel):
+    """A diffuse white standard (a Spectralon tile) of known reflectance, flat at the patch,
+    facing the camera, captured under the full-on pattern (a microgeo extension of SPEC
+    section 4): its camera value fixes the camera's gain, so albedos come out in reflectance."""
+
+    reflectance: Annotated[float, Field(gt=0, le=1)] | list[Annotated[float, Field(gt=0, le=1)]] = Field(
+        description="the standard's Lambertian reflectance, 0 < r <= 1: 1 or 3 numbers (RGB)")
+    value: list[Annotated[float, Field(gt=0)]] = Field(
+        min_length=1, max_length=3,
+        description="its camera value, full scale after the black and white level: 1 or 3 numbers")
+    exposure_s: float = Field(gt=0, description="the exposure of that capture, seconds")
+    polarization: Literal[POLARIZATIONS] = Field(  # type: ignore[valid-type]
+        description="the analyser it was seen through: parallel or cross (a polarized rig), none")
+    condition: Literal["full_on"] = "full_on"
+
+
+class ManifestCalibration(BaseModel):
+    radiometric: ManifestRadiometric | None = Field(
+        None, description="without it albedos stay in camera values (report.json says so)")
+
+
 class ManifestFrame(BaseModel):
     file: str = Field(
         min_length=1,
@@ -124,3 +148,5 @@ class Manifest(BaseModel):
     rig: ManifestRig
     camera: ManifestCamera
     frames: list[ManifestFrame] = Field(min_length=1)
+    calibration: ManifestCalibration | None = Field(
+        None, description="optional: the rig's radiometric calibration for this session")

@@ -26,7 +26,7 @@ from services.measure import plan_measurement
 from services.measure.layers import ANALYSER_TRANSMISSION
 from services.session import Session, load_session
 
-__all__ = ["CHECK_SCHEMA", "check_exemplar", "frame_noise_variance", "render_frames"]
+__all__ = ["CHECK_SCHEMA", "check_exemplar", "exemplar_gain", "frame_noise_variance", "render_frames"]
 
 CHECK_SCHEMA = "microgeo.exemplar-check/1"
 _MAPS = {"normals": 3, "diffuse_normals": 3, "specular_albedo": 1, "single_scatter_albedo": 1,
@@ -34,6 +34,10 @@ _MAPS = {"normals": 3, "diffuse_normals": 3, "specular_albedo": 1, "single_scatt
 
 
 def _read_maps(folder: Path) -> dict[str, np.ndarray]:
+    report = folder / "report.json"
+    if report.is_file() and json.loads(report.read_text(encoding="utf-8")).get("not_measured"):
+        raise ValueError(f"exemplar {folder}: measured from an unpolarized session (photometric stereo): no "
+                         "specular layers to render; the check needs a polarized exemplar")
     maps = {}
     for name, ch in _MAPS.items():
         path = folder / f"{name}.exr"
@@ -60,8 +64,22 @@ def _pattern(table: np.ndarray, condition: str) -> np.ndarray:
     return 0.5 * (table[..., 0] + sign * table[..., 1 + k])
 
 
+def exemplar_gain(exemplar_dir: str | os.PathLike) -> np.ndarray | None:
+    """The camera gain an exemplar's albedos were divided by (``report.json``'s
+    ``radiometry.gain``, docs/measurement.md section 3.5); None for albedos in camera values
+    (``radiometry.units`` ``camera``, or a report from before the calibration: no
+    ``radiometry``)."""
+    path = Path(exemplar_dir) / "report.json"
+    if not path.is_file():
+        return None
+    rad = json.loads(path.read_text(encoding="utf-8")).get("radiometry") or {}
+    if rad.get("units") != "reflectance" or not rad.get("gain"):
+        return None
+    return np.asarray(rad["gain"], np.float64)
+
+
 def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: float,
-                  weights: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                  weights: np.ndarray | None = None, gain: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Render an exemplar's maps under every frame of a gradient (or gradient + flash) session.
 
     Parameters
@@ -72,6 +90,9 @@ def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: flo
     lobes, eta : the specular BRDF (the exemplar's ``brdf.json``).
     weights : the channel weights of the session's grey images (``photometry.channel_weights``);
         they fix the colour of the specular layer, ``white / (white . weights)``.
+    gain : the camera's gain per channel that the albedos were divided by (reflectance
+        exemplars, :func:`exemplar_gain`); the renders are multiplied by it. None: the albedos
+        are camera values already.
 
     Returns
     -------
@@ -117,6 +138,8 @@ def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: flo
             cross = (plan.radiance * ANALYSER_TRANSMISSION * rho_d * white
                      * (_pattern(fdd, f.condition) / fd_z)[..., None])
         out[f.file] = cross + s_img if f.polarization == "parallel" else cross
+        if gain is not None:
+            out[f.file] = out[f.file] * np.asarray(gain, np.float64)[: out[f.file].shape[-1]]
     return out
 
 
@@ -271,7 +294,8 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     frames = {f.file: sess.pixels(f)[..., :3].astype(np.float64) for f in sess.frames}
     ref_p, ref_c = sess.frame("full_on", "parallel"), sess.frame("full_on", "cross")
     weights = photometry.channel_weights(frames[ref_p.file], frames[ref_c.file]) if ref_p and ref_c else None
-    rendered = render_frames(maps, sess, lobes=lobes, eta=eta, weights=weights)
+    gain = exemplar_gain(ex)
+    rendered = render_frames(maps, sess, lobes=lobes, eta=eta, weights=weights, gain=gain)
     cam = _camera_model(sess)
     base = np.zeros((h, w), bool)
     bp = max(int(border_px), 0)
@@ -279,6 +303,7 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     report: dict[str, Any] = {"schema": CHECK_SCHEMA, "exemplar": str(ex), "session": str(root),
                               "rig": {"id": sess.rig_id, "kind": sess.rig_kind}, "lobes": lobes, "eta": eta,
                               "camera_noise": cam, "border_px": bp, "units": "full scale per second",
+                              "albedo_gain": None if gain is None else [float(g) for g in gain],
                               "frames": [], "differences": [], "skipped": []}
     noisy = cam is not None and cam.get("noise") != "none"
     var: dict[str, np.ndarray] = {}

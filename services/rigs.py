@@ -21,7 +21,9 @@ A rig file is JSON, the ``rig`` object of ``session.json`` plus a few optional f
 
 Bundled rigs (``services/rigs/*.json``): ``dome12`` (twelve lights on the faces of the upper
 half of a deltoidal icositetrahedron, as in Graham et al. 2013) and ``led-sphere`` (a
-continuous sphere, as Ma et al. 2007's LED sphere approximates). ``olat`` rigs come from a file.
+continuous sphere, as Ma et al. 2007's LED sphere approximates) and ``olat-dome`` (a PTM-style
+one-light-at-a-time dome without polarizers: 24 point lights in three rings at 15, 35 and 55
+degrees; its sessions are measured by photometric stereo). Other ``olat`` rigs come from a file.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ __all__ = [
 ]
 
 RIG_DIR = Path(__file__).resolve().parent / "rigs"
-BUNDLED = ("dome12", "led-sphere")
+BUNDLED = ("dome12", "led-sphere", "olat-dome")
 _UNIT_TOL = 1e-2
 
 
@@ -297,7 +299,7 @@ def rig_from_dict(data: Any, *, source: str = "rig") -> Rig:
 
 
 def load_rig(name_or_path: str | os.PathLike | Rig) -> Rig:
-    """A bundled rig by name (``dome12``, ``led-sphere``) or a rig file.
+    """A bundled rig by name (``dome12``, ``led-sphere``, ``olat-dome``) or a rig file.
 
     Raises
     ------

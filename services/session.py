@@ -18,7 +18,9 @@ manifest field) and the problem, so a failed job says what to fix.
 
 Frames come back linear float32 in units of full scale per second of exposure:
 ``(raw - black_level) / (white_level - black_level) / exposure_s`` (an ``exposure_s`` of 1 is
-assumed where a frame gives none), so frames taken with different exposures combine directly.
+assumed where a frame gives none), so frames taken with different exposures combine directly;
+divided further by the camera's gain once :meth:`Session.apply_gain` has been given it (the
+measurement's radiometric calibration, from ``calibration.radiometric``: :class:`WhiteStandard`).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from services.manifest_models import (  # SPEC section 4, once
 GRADIENT_AXES = ("x", "y", "z")
 MAX_SATURATED_FRACTION = 0.05
 MIN_SIGNAL = 2e-3
+_LUMA = np.array([0.2989, 0.5870, 0.1140])  # Rec. 601, as services.photometry.LUMA
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,28 @@ class Light:
     direction: tuple[float, float, float]
     solid_angle_sr: float
     intensity: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class WhiteStandard:
+    """``calibration.radiometric`` of ``session.json``: a flat diffuse white standard of
+    Lambertian ``reflectance`` (RGB), facing the camera at the patch, captured under the full-on
+    pattern through the analyser ``polarization`` with ``exposure_s``; ``value`` is its camera
+    value (RGB, full scale after the black and white level)."""
+
+    reflectance: tuple[float, float, float]
+    value: tuple[float, float, float]
+    exposure_s: float
+    polarization: str
+    condition: str = "full_on"
+
+    def level_per_s(self) -> np.ndarray:
+        """The standard's camera value per second of exposure (the frames' unit), RGB."""
+        return np.asarray(self.value, np.float64) / self.exposure_s
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"reflectance": list(self.reflectance), "value": list(self.value), "exposure_s": self.exposure_s,
+                "polarization": self.polarization, "condition": self.condition}
 
 
 @dataclass(frozen=True)
@@ -101,6 +126,10 @@ class Session:
     #: ``camera.intrinsics`` (fx, fy, cx, cy in pixels; an extension of SPEC section 4) or
     #: None: an orthographic camera.
     intrinsics: dict[str, float] | None = None
+    #: ``calibration.radiometric`` (a diffuse white standard) or None: camera values.
+    radiometric: WhiteStandard | None = None
+    #: the camera's gain per channel that :meth:`pixels` divides by (None: 1)
+    gain: np.ndarray | None = field(default=None, repr=False)
     max_saturated_fraction: float = MAX_SATURATED_FRACTION
     min_signal: float = MIN_SIGNAL
     saturated: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
@@ -125,6 +154,18 @@ class Session:
         if frame.file not in self._cache:
             self._cache[frame.file] = _read_frame(self, frame)
         return self._cache[frame.file]
+
+    def apply_gain(self, gain: np.ndarray) -> None:
+        """Divide every frame by the camera's ``gain`` (one per channel, or one for all) from
+        now on: the cached frames in place, frames read later as they are read."""
+        g = np.asarray(gain, np.float64).reshape(-1)
+        if g.size not in (1, 3) or not np.all(np.isfinite(g)) or not np.all(g > 0):
+            raise ValueError(f"gain must be 1 or 3 finite numbers > 0, got {gain!r}")
+        if self.gain is not None:
+            raise ValueError("the session's frames are already divided by a gain")
+        self.gain = g
+        for px in self._cache.values():
+            px *= _inverse_gain(g, px.shape[-1])
 
     def release(self, keep: set[str] | frozenset[str] = frozenset()) -> None:
         """Drop the cached pixels of every frame not in ``keep`` (file names); a later
@@ -325,8 +366,58 @@ def parse_manifest(data: Any, root: str | os.PathLike = ".") -> Session:
     sess = Session(root=root, manifest=dict(data), rig_kind=kind, rig_id=str(rig.get("id", kind)),
                    lights=lights, pixel_size_um=pitch, width=dims[0], height=dims[1],
                    black_level=black, white_level=white, view=view, frames=frames,
-                   intrinsics=intrinsics)
+                   intrinsics=intrinsics, radiometric=_parse_radiometric(data, frames))
     return sess
+
+
+def _parse_radiometric(data: Mapping[str, Any], frames: list[Frame]) -> WhiteStandard | None:
+    """``calibration.radiometric`` (optional; docs/measurement.md section 3.5)."""
+    cal = data.get("calibration")
+    if cal is None:
+        return None
+    if not isinstance(cal, Mapping):
+        raise _fail("session.json: calibration", f"must be an object, got {cal!r}")
+    r = cal.get("radiometric")
+    if r is None:
+        return None
+    where = "session.json: calibration.radiometric"
+    if not isinstance(r, Mapping):
+        raise _fail(where, f"must be an object, got {r!r}")
+
+    def rgb(key: str) -> tuple[float, float, float]:
+        if key not in r:
+            raise _fail(f"{where}.{key}", "is required")
+        v = r[key] if isinstance(r[key], (list, tuple)) else [r[key]]
+        if len(v) not in (1, 3):
+            raise _fail(f"{where}.{key}", f"must be 1 or 3 numbers (RGB), got {r[key]!r}")
+        out = tuple(_number(x, f"{where}.{key}", positive=True) for x in v)
+        return out * 3 if len(out) == 1 else out
+
+    refl, value = rgb("reflectance"), rgb("value")
+    if max(refl) > 1.0:
+        raise _fail(f"{where}.reflectance", f"must be in (0, 1] (a reflectance), got {list(refl)}")
+    if "exposure_s" not in r:
+        raise _fail(f"{where}.exposure_s", "is required (the exposure of the standard's frame)")
+    exposure = _number(r["exposure_s"], f"{where}.exposure_s", positive=True)
+    cond = r.get("condition", "full_on")
+    if cond != "full_on":
+        raise _fail(f"{where}.condition", f"must be 'full_on', got {cond!r}")
+    pol = r.get("polarization")
+    if pol not in POLARIZATIONS:
+        raise _fail(f"{where}.polarization", f"must be one of {', '.join(POLARIZATIONS)}, got {pol!r}")
+    unpolarized = {f.polarization for f in frames} == {"none"}
+    if unpolarized != (pol == "none"):
+        raise _fail(f"{where}.polarization",
+                    f"is {pol!r}, but the session's frames are " + ("'none'" if unpolarized else "polarized"))
+    return WhiteStandard(refl, value, exposure, pol, cond)
+
+
+def _inverse_gain(gain: np.ndarray, channels: int) -> np.ndarray:
+    """1 / gain for frames of ``channels`` channels (float32; a grey frame takes the luma)."""
+    g = np.asarray(gain, np.float64)
+    if g.size == 3 and channels != 3:
+        g = np.full(channels, float(_LUMA @ g))
+    return (1.0 / np.broadcast_to(g, (channels,))).astype(np.float32)
 
 
 def _parse_intrinsics(value: Any) -> dict[str, float] | None:
@@ -383,7 +474,10 @@ def _read_frame(sess: Session, frame: Frame) -> np.ndarray:
             f"black frame: its 99.5th percentile is {p995:.2g} of full scale above the black "
             f"level {sess.black_level:g} (at least {sess.min_signal:.2g} needed; did the light fire?)",
         )
-    return (norm / np.float32(frame.exposure_s)).astype(np.float32)
+    out = (norm / np.float32(frame.exposure_s)).astype(np.float32)
+    if sess.gain is not None:
+        out *= _inverse_gain(sess.gain, out.shape[-1])
+    return out
 
 
 def _check_files(sess: Session, check_hashes: bool) -> None:

@@ -145,14 +145,17 @@ def test_manifest_contradicting_the_files_is_refused(small_session, tmp_path):
     _assert_refused(s, tmp_path / "cond", data["frames"][3]["file"], "gradient_q")
 
 
-def test_unpolarized_session_is_refused(small_session, tmp_path):
+def test_unpolarized_gradient_session_is_refused(small_session, tmp_path):
+    """Without polarization only OLAT sessions are measured (photometric stereo); unpolarized
+    gradient frames are refused, naming the conditions."""
     s = _copy(small_session, tmp_path / "s")
     data = _manifest(s)
     data["frames"] = [f for f in data["frames"] if f["polarization"] == "parallel"]
     for f in data["frames"]:
         f["polarization"] = "none"
+    del data["calibration"]
     _save_manifest(s, data)
-    _assert_refused(s, tmp_path, "unpolarized")
+    _assert_refused(s, tmp_path, "unpolarized frames (polarization 'none') under full_on, gradient_x")
 
 
 def test_existing_folder_that_is_not_an_exemplar_is_kept(small_session, tmp_path):

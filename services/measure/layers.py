@@ -20,11 +20,10 @@ import numpy as np
 
 from services import brdf_fit, photometry
 from services.measure.images import grey
+from services.measure.plan import ANALYSER_TRANSMISSION
 from services.progress import Progress
 
 __all__ = ["ANALYSER_TRANSMISSION", "albedos", "diffuse", "integrable", "specular_layers"]
-
-ANALYSER_TRANSMISSION = 0.5  # an ideal linear analyser passes half of depolarized light
 
 
 def specular_layers(m, cal: photometry.RigCalibration, pixels: np.ndarray | None = None) -> photometry.SpecularLayers:
@@ -71,10 +70,38 @@ def _olat_layers(m, cal) -> photometry.SpecularLayers:
                                      rho_ss.astype(np.float32), 1)
 
 
+def unpolarized_stereo(m) -> None:
+    """Normals and diffuse albedo of an unpolarized OLAT session (docs/measurement.md 3.4).
+
+    Robust photometric stereo (Woodham 1980, rank-trimmed) on the colour stack, each frame
+    over its light's irradiance (a point source's, or an extended one's ``intensity *
+    solid_angle_sr``): the normals from the luma, ``rho`` per channel with the normal fixed and
+    the same observations kept; ``I = rho_d / pi (n.l) E``, so ``rho_d = pi rho``. The
+    brightest 20 % of each pixel's observations (the specular highlights) and the darkest 30 %
+    (shadows) are left out; what remains is mostly subsurface light, whose shading follows the
+    surface blurred by the scattering, so these normals are the diffuse normals."""
+    sess = m.sess
+    frames = sess.olat_frames("none")
+    stack = np.stack([m.aligned[f.file] for f in frames])
+    irr = []
+    for f in frames:
+        light = sess.light_by_id(f.light)
+        scale = light.solid_angle_sr if light is not None and light.solid_angle_sr > 0 else 1.0
+        irr.append(scale * np.asarray(f.intensity or (1.0, 1.0, 1.0), np.float64)[: stack.shape[-1]])
+    n, rho = photometry.robust_photometric_stereo(stack, np.array([f.direction for f in frames]),
+                                                  intensities=np.asarray(irr))
+    m.n_diff = n.astype(np.float32)
+    m.rho_d = (np.float32(math.pi) * rho).astype(np.float32)
+    m.weights = np.ones(1) if stack.ndim == 3 or stack.shape[-1] == 1 else np.asarray(photometry.LUMA)
+
+
 def diffuse(m, progress: Progress) -> None:
     """Phase ``diffuse``: diffuse normals and the diffuse albedo."""
     sess, plan, cal = m.sess, m.plan, m.cal
     with m.timer("diffuse"):
+        if not plan.polarized:
+            unpolarized_stereo(m)
+            return
         if plan.mode == "olat":
             par = sess.olat_frames("parallel")
             cro = [sess.frame("olat", "cross", light=f.light) for f in par]
@@ -94,7 +121,8 @@ def diffuse(m, progress: Progress) -> None:
 
 def integrable(m, progress: Progress) -> None:
     """Phase ``normals``: the normals to write (integrable projection unless raw ones were asked)."""
-    m.normals_raw = m.layers.normals.astype(np.float32)
+    # the specular normals; an unpolarized session has only photometric stereo's
+    m.normals_raw = (m.layers.normals if m.plan.polarized else m.n_diff).astype(np.float32)
     with m.timer("integrable"):
         m.normals = photometry.integrable_normals(m.normals_raw) if m.plan.integrable else m.normals_raw
 

@@ -22,12 +22,18 @@ from services.imageio import write_exr
 from services.measure.displacement import DISPLACEMENT_MEANING
 from services.progress import Progress
 
-__all__ = ["EXEMPLAR_FILES", "REPORT_SCHEMA", "build_report", "commit", "temporary_folder", "write_exemplar",
+__all__ = ["EXEMPLAR_FILES", "NOT_MEASURED_UNPOLARIZED", "REPORT_SCHEMA", "UNPOLARIZED_EXEMPLAR_FILES", "build_report", "commit", "temporary_folder", "write_exemplar",
            "write_json"]
 
 REPORT_SCHEMA = "microgeo.exemplar-report/1"
 EXEMPLAR_FILES = ("normals.exr", "diffuse_normals.exr", "displacement.exr", "specular_albedo.exr",
                   "diffuse_albedo.exr", "single_scatter_albedo.exr", "brdf.json", "report.json")
+#: What an unpolarized (photometric stereo) exemplar holds: no specular or single-scattering
+#: albedo; its ``brdf.json`` is the placeholder of :func:`write_exemplar` (``"measured": false``).
+UNPOLARIZED_EXEMPLAR_FILES = tuple(f for f in EXEMPLAR_FILES
+                                   if f not in ("specular_albedo.exr", "single_scatter_albedo.exr"))
+#: The maps an unpolarized session cannot give (report.json's ``not_measured``).
+NOT_MEASURED_UNPOLARIZED = ("specular_albedo", "single_scatter_albedo", "brdf")
 
 
 def temporary_folder(out_dir: Path) -> Path:
@@ -70,14 +76,16 @@ def write_exemplar(m, progress: Progress) -> None:
         source = json.dumps({"generator": "microgeo.measure", "session": sess.manifest.get("client_session_id"),
                              "rig": sess.rig_id, "inputs_sha256": m.inputs_sha256}, separators=(",", ":"))
         px = sess.pixel_size_um
+        units = m.plan.radiometry.units  # "reflectance", or "camera" without a calibration
         maps = {
             "normals.exr": (m.normals, "normal", None),
             "diffuse_normals.exr": (m.n_diff.astype(np.float32), "normal", None),
             "displacement.exr": (m.disp.astype(np.float32), "displacement", "um"),
-            "specular_albedo.exr": (m.spec_alb, "specular_albedo", "reflectance"),
-            "diffuse_albedo.exr": (np.maximum(m.rho_d, 0.0).astype(np.float32), "diffuse_albedo", "reflectance"),
-            "single_scatter_albedo.exr": (m.ss_map.astype(np.float32), "single_scatter_albedo", "reflectance"),
+            "diffuse_albedo.exr": (np.maximum(m.rho_d, 0.0).astype(np.float32), "diffuse_albedo", units),
         }
+        if m.plan.polarized:  # an unpolarized session has no specular layers (docs/measurement.md 5)
+            maps["specular_albedo.exr"] = (m.spec_alb, "specular_albedo", units)
+            maps["single_scatter_albedo.exr"] = (m.ss_map.astype(np.float32), "single_scatter_albedo", units)
         for name, (pixels, kind, units) in maps.items():
             write_exr(m.tmp / name, pixels, kind=kind, pixel_size_um=px, units=units, source=source)
         used_lobes = fit.lobes if fit is not None else [dict(lobe) for lobe in brdf.DEFAULT_LOBES]
@@ -87,8 +95,14 @@ def write_exemplar(m, progress: Progress) -> None:
             "residual": None if fit is None else round(fit.residual, 6),
             "fitted": fit is not None,
             "single_scatter_constant": m.sc_used,
+            "radiometry": m.plan.radiometry.record(),
             "tabulated": brdf.tabulate_lobe(used_lobes, n_theta=90),
         }
+        if not m.plan.polarized:
+            from services.measure.plan import UNPOLARIZED_NOTE
+
+            doc["measured"] = False
+            doc["reason"] = UNPOLARIZED_NOTE
         if fit is not None:
             doc["confidence"] = {"sigma": {k: round(v, 6) for k, v in fit.sigma.items()},
                                  "relative": {k: round(v, 5) for k, v in fit.confidence().items()}}
@@ -109,15 +123,14 @@ def write_exemplar(m, progress: Progress) -> None:
 
 def build_report(m) -> dict[str, Any]:
     """``report.json`` (``microgeo.exemplar-report/1``) without its ``timings``."""
+    if not m.plan.polarized:
+        return _unpolarized_report(m)
     sess, plan, normals, cal, fit = m.sess, m.plan, m.normals, m.cal, m.fit
     doc, rho_d, disp, layers = m.brdf_doc, m.rho_d, m.disp, m.layers
     tilt = _tilt_deg(normals)
     return {
         "schema": REPORT_SCHEMA,
-        "session": {"client_session_id": sess.manifest.get("client_session_id"),
-                    "subject": sess.manifest.get("subject"), "rig": {"id": sess.rig_id, "kind": sess.rig_kind},
-                    "mode": plan.mode, "complements": plan.complements, "frames": len(sess.frames),
-                    "session_json_sha256": sha256_file(sess.root / "session.json")},
+        "session": _session_record(m),
         "inputs_sha256": m.inputs_sha256,
         "pixel_size_um": sess.pixel_size_um,
         "width": sess.width,
@@ -137,6 +150,7 @@ def build_report(m) -> dict[str, Any]:
         "camera": m.camera_model,
         "displacement": {"units": "um", "meaning": DISPLACEMENT_MEANING[m.camera_model["model"]],
                          "rms": float(np.std(disp)), "min": float(disp.min()), "max": float(disp.max())},
+        "radiometry": plan.radiometry.record(),
         "specular_albedo": _stats(m.spec_alb),
         "diffuse_albedo_mean_rgb": [float(v) for v in np.mean(rho_d.reshape(-1, rho_d.shape[-1]) if rho_d.ndim == 3
                                                               else rho_d.reshape(-1, 1), axis=0)],
@@ -151,6 +165,58 @@ def build_report(m) -> dict[str, Any]:
                  "normal_noise_deg": doc.get("normal_noise_deg")},
         "calibration": {"kind": cal.kind, "valid_tilt_deg": round(cal.valid_tilt_deg("specular"), 2),
                         "white": [float(v) for v in cal.white], "sphere_radiance": plan.radiance},
+        "warnings": m.warnings,
+    }
+
+
+def _session_record(m) -> dict[str, Any]:
+    sess, plan = m.sess, m.plan
+    return {"client_session_id": sess.manifest.get("client_session_id"),
+            "subject": sess.manifest.get("subject"), "rig": {"id": sess.rig_id, "kind": sess.rig_kind},
+            "mode": plan.mode, "complements": plan.complements, "frames": len(sess.frames),
+            "session_json_sha256": sha256_file(sess.root / "session.json")}
+
+
+def _unpolarized_report(m) -> dict[str, Any]:
+    """``report.json`` of an unpolarized (photometric stereo) exemplar: what was measured,
+    and ``not_measured`` with the reason."""
+    from services.measure.plan import UNPOLARIZED_NOTE
+
+    sess, plan, normals, rho_d, disp = m.sess, m.plan, m.normals, m.rho_d, m.disp
+    return {
+        "schema": REPORT_SCHEMA,
+        "session": _session_record(m),
+        "inputs_sha256": m.inputs_sha256,
+        "pixel_size_um": sess.pixel_size_um,
+        "width": sess.width,
+        "height": sess.height,
+        "saturated_fraction": {k: round(float(v.mean()), 5) for k, v in sess.saturated.items()},
+        "motion": m.motion_report,
+        "method": "robust photometric stereo (Woodham 1980; each pixel's darkest 30 % and brightest 20 % "
+                  "of observations left out) on the unpolarized OLAT stack",
+        "not_measured": list(NOT_MEASURED_UNPOLARIZED),
+        "not_measured_reason": UNPOLARIZED_NOTE,
+        "files": list(UNPOLARIZED_EXEMPLAR_FILES),
+        "normals": {
+            "source": "photometric stereo (diffuse normals)",
+            "integrable_projection": plan.integrable,
+            "tilt_deg": _stats(_tilt_deg(normals)),
+            "rms_slope": float(np.sqrt(np.mean((normals[..., 0] ** 2 + normals[..., 1] ** 2)
+                                               / np.maximum(normals[..., 2], 1e-6) ** 2))),
+            "raw_vs_integrable_deg": _stats(photometry.angular_error_deg(m.normals_raw, normals)),
+        },
+        "camera": m.camera_model,
+        "displacement": {"units": "um", "meaning": DISPLACEMENT_MEANING[m.camera_model["model"]],
+                         "rms": float(np.std(disp)), "min": float(disp.min()), "max": float(disp.max())},
+        "radiometry": plan.radiometry.record(),
+        "specular_albedo": None,
+        "diffuse_albedo_mean_rgb": [float(v) for v in np.mean(rho_d.reshape(-1, rho_d.shape[-1]) if rho_d.ndim == 3
+                                                              else rho_d.reshape(-1, 1), axis=0)],
+        "single_scatter": None,
+        "brdf": {"fitted": False, "measured": False, "lobes": m.brdf_doc["lobes"],
+                 "reason": "no polarization: the specular lobe cannot be separated from the subsurface light"},
+        "calibration": {"kind": "photometric stereo (no gradient forward model)",
+                        "lights": len(sess.olat_frames("none"))},
         "warnings": m.warnings,
     }
 

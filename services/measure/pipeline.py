@@ -14,6 +14,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from services import brdf
 from services.measure.displacement import integrate
 from services.measure.images import polarization_images
@@ -26,24 +28,28 @@ from services.measure.output import (
     write_json,
 )
 from services.measure.phases import Phase, PhaseProgress
-from services.measure.plan import MeasurementPlan, check_options, plan_measurement
+from services.measure.plan import UNPOLARIZED_NOTE, MeasurementPlan, check_options, plan_measurement
 from services.measure.registration import compensate
 from services.measure.rounds import brdf_rounds
 from services.measure.state import Measurement
 from services.progress import Progress
 from services.session import Session, load_session
 
-__all__ = ["PHASES", "load", "process_session"]
+__all__ = ["PHASES", "UNCALIBRATED_NOTE", "load", "process_session"]
+
+UNCALIBRATED_NOTE = ("no radiometric calibration (session.json has no calibration.radiometric): the albedo "
+                     "maps are camera values, not reflectance (radiometry.units 'camera')")
 
 #: The phases after ``load``, in order: (name, share of the progress bar, message, function).
 PHASES = (
     Phase("motion", 0.05, 0.25, "compensating motion", compensate, applies=lambda plan: plan.compensate_motion),
-    Phase("images", 0.25, 0.25, None, polarization_images),
-    Phase("brdf", 0.25, 0.78, None, brdf_rounds),  # "normals and albedos", "fitting the BRDF" per round
-    Phase("diffuse", 0.78, 0.82, "diffuse normals and albedo", diffuse),
+    Phase("images", 0.25, 0.25, None, polarization_images, applies=lambda plan: plan.polarized),
+    # "normals and albedos", "fitting the BRDF" per round
+    Phase("brdf", 0.25, 0.78, None, brdf_rounds, applies=lambda plan: plan.polarized),
+    Phase("diffuse", 0.78, 0.82, "diffuse normals and albedo", diffuse),  # unpolarized: photometric stereo
     Phase("normals", 0.78, 0.82, None, integrable),
     Phase("integrate", 0.82, 0.9, "integrating the displacement", integrate),
-    Phase("albedos", 0.9, 0.9, None, albedos),
+    Phase("albedos", 0.9, 0.9, None, albedos, applies=lambda plan: plan.polarized),
     Phase("write", 0.9, 1.0, "writing the exemplar", write_exemplar),
 )
 
@@ -56,6 +62,8 @@ def load(session_dir: str | os.PathLike, phases: PhaseProgress, *, check_hashes:
     with phases.timer("load"):
         sess = load_session(session_dir, check_hashes=check_hashes)
         plan = plan_measurement(sess, **options)
+        if plan.radiometry.gain is not None:  # camera values -> the rig model's radiance units
+            sess.apply_gain(np.asarray(plan.radiometry.gain))
     return sess, plan
 
 
@@ -132,8 +140,13 @@ def process_session(
     tmp = temporary_folder(out_dir)
     try:
         frames = {f.file: sess.pixels(f) for f in sess.frames}
+        warnings = [plan.motion_note] if plan.motion_note else []
+        if plan.radiometry.units == "camera":
+            warnings.append(UNCALIBRATED_NOTE)
+        if not plan.polarized:
+            warnings.append(UNPOLARIZED_NOTE)
         m = Measurement(sess=sess, plan=plan, tmp=tmp, phases=phases, frames=frames, aligned=frames,
-                        warnings=[plan.motion_note] if plan.motion_note else [])
+                        warnings=warnings)
         phases.run(PHASES, m, plan)
         report = build_report(m)
         report["timings"] = phases.timings()  # seconds

@@ -6,7 +6,9 @@ or without the complements ``gradient_k_inv``; Ma et al. 2007) or one light at a
 three OLAT lights, each parallel and cross), and the optional point flash for the BRDF fit
 (paper section 4). What is missing is an :class:`~services.errors.InvalidInput` naming it. The
 plan also fixes the rig's forward model (its lights, the sphere's radiance, the flash's
-irradiance), motion compensation on or off, the BRDF rounds and the camera model.
+irradiance), motion compensation on or off, the BRDF rounds, the camera model and the
+radiometric calibration (:class:`Radiometry`: the camera's gain from the session's white
+standard, which puts the albedos in reflectance units; docs/measurement.md section 3.5).
 """
 
 from __future__ import annotations
@@ -23,17 +25,88 @@ from services.errors import InvalidInput
 from services.manifest import INTRINSICS_KEYS
 from services.session import Light, Session, require
 
-__all__ = ["MeasurementPlan", "check_options", "plan_measurement"]
+__all__ = ["ANALYSER_TRANSMISSION", "MIN_OLAT_LIGHTS", "UNPOLARIZED_NOTE", "MeasurementPlan", "Radiometry", "check_options", "plan_measurement",
+           "radiometry"]
+
+#: The fewest lights an OLAT session may have (photometric stereo solves three unknowns).
+MIN_OLAT_LIGHTS = 3
+#: Why an unpolarized session's exemplar has no specular layers (report.json, brdf.json).
+UNPOLARIZED_NOTE = ("unpolarized session (polarization 'none'): specular and subsurface reflection cannot "
+                    "be separated, so there is no specular albedo, no single-scattering albedo and no BRDF "
+                    "fit; normals, displacement and diffuse albedo come from robust photometric stereo on the "
+                    "unpolarized stack (they follow the subsurface-blurred shading, not the specular surface)")
 
 OLAT_MOTION_NOTE = ("motion compensation skipped: one-light-at-a-time frames share too little "
                     "appearance to register reliably")
+
+
+#: Light that an ideal linear analyser passes of depolarized light (a white standard's, the
+#: subsurface light).
+ANALYSER_TRANSMISSION = 0.5
+
+
+@dataclass(frozen=True)
+class Radiometry:
+    """What the measured albedos are in: ``units`` ``"reflectance"`` (the session's white
+    standard gave the camera's ``gain``; frames are divided by it) or ``"camera"`` (no
+    calibration: gain 1, albedos are camera values relative to the rig's nominal light
+    intensities). ``white_model`` is the model's full-on radiance of a unit white diffuser
+    (:func:`services.photometry.white_radiance`), ``transmission`` the analyser's share of the
+    standard's depolarized light."""
+
+    units: str
+    gain: tuple[float, ...] | None = None
+    standard: dict[str, Any] | None = None
+    white_model: tuple[float, float, float] | None = None
+    transmission: float | None = None
+
+    def record(self) -> dict[str, Any]:
+        """``report.json``'s and ``brdf.json``'s ``radiometry``: the units and the calibration used."""
+        if self.units == "camera":
+            return {"units": "camera", "calibration": None,
+                    "meaning": "no calibration.radiometric in session.json: albedos are camera values "
+                               "(full scale per second) over the rig's nominal light intensities, not "
+                               "reflectance"}
+        return {"units": "reflectance", "calibration": self.standard,
+                "gain": [round(g, 9) for g in self.gain],
+                "white_model_radiance": [round(w, 9) for w in self.white_model],
+                "analyser_transmission": self.transmission,
+                "meaning": "gain = (white standard value / exposure_s) / (reflectance x analyser "
+                           "transmission x white_model_radiance); frames are divided by it: diffuse albedo "
+                           "is a fraction in 0..1, specular albedo the scale on the dielectric Fresnel "
+                           "reflectance (1 = a clean skin surface)"}
+
+
+def radiometry(sess: Session, lights: Sequence[Light] | None, radiance: float) -> Radiometry:
+    """The camera's gain from the session's white standard (``calibration.radiometric``).
+
+    The standard, Lambertian of reflectance ``r`` and facing the camera, shows under the full-on
+    pattern the model radiance ``r t W`` (``W`` the full-on radiance of a unit white diffuser in
+    the rig's light units, ``t`` the analyser's transmission of its depolarized light, 1/2; 1
+    unpolarized), so ``gain = (value / exposure_s) / (r t W)`` per channel. Without a standard
+    the gain is 1 and the units ``camera``.
+    """
+    std = sess.radiometric
+    if std is None:
+        return Radiometry("camera")
+    white = photometry.white_radiance(lights, radiance=radiance)
+    t = 1.0 if std.polarization == "none" else ANALYSER_TRANSMISSION
+    denom = np.asarray(std.reflectance) * t * white
+    if not np.all(denom > 0):
+        raise InvalidInput(f"session {sess.root.name}: calibration.radiometric: the rig's lights give no "
+                           "light on a white standard facing the camera (full-on radiance "
+                           f"{[round(float(w), 6) for w in white]})")
+    gain = std.level_per_s() / denom
+    return Radiometry("reflectance", tuple(float(g) for g in gain), std.to_dict(),
+                      tuple(float(w) for w in white), t)
 
 
 @dataclass(frozen=True)
 class MeasurementPlan:
     """Everything :func:`services.measure.process_session` decides before measuring."""
 
-    mode: str  #: "gradient" or "olat"
+    #: "gradient", "olat" (polarized) or "unpolarized_olat" (photometric stereo only)
+    mode: str
     #: The gradient images include complements: captured (gradient sessions), or synthesized
     #: from the OLAT frames (always, in OLAT sessions).
     complements: bool
@@ -55,12 +128,19 @@ class MeasurementPlan:
     #: image rows per block of the per-pixel stages (None: ``photometry.BLOCK_PIXELS`` pixels);
     #: bounds their memory, the outputs do not depend on it
     block_rows: int | None = None
+    #: the albedos' units and the camera's gain (``calibration.radiometric``)
+    radiometry: Radiometry = Radiometry("camera")
 
     def block_pixels(self, width: int) -> int:
         """Pixels per block of the per-pixel stages for frames ``width`` pixels wide."""
         if self.block_rows is None:
             return max(photometry.BLOCK_PIXELS // max(int(width), 1), 1) * max(int(width), 1)
         return int(self.block_rows) * max(int(width), 1)
+
+    @property
+    def polarized(self) -> bool:
+        """Parallel and cross frames: the specular layers and the BRDF can be measured."""
+        return self.mode != "unpolarized_olat"
 
     @property
     def brdf_rounds(self) -> int:
@@ -98,7 +178,7 @@ def plan_measurement(sess: Session, *, sc_constant: float | str | None, compensa
     the motion limit in pixels (default :data:`services.motion.MAX_SHIFT_PX`)."""
     check_options(sc_constant, brdf_iterations, max_shift_px, block_rows)
     frames = _frames(sess)
-    olat = frames["mode"] == "olat"
+    olat = frames["mode"] in ("olat", "unpolarized_olat")
     lights = None if (sess.rig_kind == "led-sphere" and not sess.lights) else sess.lights
     bundled = _bundled_rig(sess)
     radiance = float(bundled.radiance) if (bundled is not None and lights is None) else 1.0
@@ -117,7 +197,8 @@ def plan_measurement(sess: Session, *, sc_constant: float | str | None, compensa
         iterations=int(brdf_iterations), integrable=integrable, eta=float(eta), sc_constant=sc_constant,
         single_scatter_sigma_px=float(single_scatter_sigma_px), lights=lights, radiance=radiance,
         flash_irradiance=flash, view=sess.view, unused_intrinsics=tuple(extra),
-        max_shift_px=float(motion.MAX_SHIFT_PX if max_shift_px is None else max_shift_px), block_rows=block_rows)
+        max_shift_px=float(motion.MAX_SHIFT_PX if max_shift_px is None else max_shift_px), block_rows=block_rows,
+        radiometry=radiometry(sess, lights, radiance))
 
 
 def _bundled_rig(sess: Session):
@@ -135,14 +216,29 @@ def _bundled_rig(sess: Session):
     return None
 
 
+def _unpolarized_frames(sess: Session) -> dict[str, Any]:
+    """An unpolarized session (every frame ``none``): one light at a time, at least
+    :data:`MIN_OLAT_LIGHTS` lights, measured by robust photometric stereo."""
+    olat = [f for f in sess.frames if f.condition == "olat"]
+    other = sorted({f.condition for f in sess.frames if f.condition not in ("olat", "point")})
+    if other or not olat:
+        raise InvalidInput(
+            f"session {sess.root.name}: unpolarized frames (polarization 'none') under "
+            f"{', '.join(other) or 'no olat light'}: without polarization only one-light-at-a-time "
+            "(olat) sessions are measured, by photometric stereo; gradient illumination needs "
+            "parallel and cross frames")
+    lights = {f.light for f in olat}
+    if len(lights) < MIN_OLAT_LIGHTS:
+        raise InvalidInput(f"session {sess.root.name}: missing condition: {len(lights)} olat lights, at "
+                           f"least {MIN_OLAT_LIGHTS} needed")
+    return {"mode": "unpolarized_olat", "complements": False, "point": False}
+
+
 def _frames(sess: Session) -> dict[str, Any]:
     """Which estimator the session's frames allow; raise InvalidInput for what is missing."""
     pols = sess.polarizations
     if pols == {"none"}:
-        raise InvalidInput(
-            f"session {sess.root.name}: unpolarized frames (polarization 'none'): specular and "
-            "subsurface reflection cannot be separated, so no exemplar can be measured; "
-            "process-patch needs parallel and cross frames")
+        return _unpolarized_frames(sess)
     for f in sess.frames:
         if f.polarization == "none":
             raise InvalidInput(f"frame {f.file}: polarization 'none' in a polarized session")
@@ -167,9 +263,9 @@ def _frames(sess: Session) -> dict[str, Any]:
             odd = sorted(par ^ cro, key=str)
             raise InvalidInput(f"session {sess.root.name}: missing condition: olat light(s) {odd} have a "
                                "parallel or a cross frame but not both")
-        if len(par) < 3:
+        if len(par) < MIN_OLAT_LIGHTS:
             raise InvalidInput(f"session {sess.root.name}: missing condition: {len(par)} olat lights, at "
-                               "least 3 needed")
+                               f"least {MIN_OLAT_LIGHTS} needed")
         comps, mode = False, "olat"
     point = sess.frame("point", "parallel"), sess.frame("point", "cross")
     if (point[0] is None) != (point[1] is None):

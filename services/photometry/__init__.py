@@ -54,6 +54,7 @@ from services.photometry.calibration import (
     calibrate_rig,
     specular_full_response,
     specular_response_curve,
+    white_radiance,
 )
 from services.photometry.gradients import (
     channel_weights,
@@ -96,4 +97,5 @@ __all__ = [
     "specular_normals",
     "specular_response_curve",
     "to_grey",
+    "white_radiance",
 ]

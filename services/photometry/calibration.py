@@ -264,6 +264,25 @@ def _rig_samples(lights: Sequence[Any], samples_per_light: int):
     return np.concatenate(dirs), np.concatenate(irr), np.concatenate(pattern), np.concatenate(rgb)
 
 
+def _white_of_samples(samples) -> np.ndarray:
+    """RGB full-on radiance of a white Lambertian diffuser facing +z from ``_rig_samples``."""
+    return (np.maximum(samples[0] @ np.array([0.0, 0.0, 1.0]), 0.0) / math.pi) @ samples[3]
+
+
+def white_radiance(lights: Sequence[Any] | None, *, radiance: float = 1.0,
+                   samples_per_light: int = 300) -> np.ndarray:
+    """RGB full-on radiance of a white (reflectance 1) Lambertian diffuser facing the camera
+    (+z) under a rig's lights, in the lights' units: ``sum_i int_cap_i L_i (n.w) / pi dw``
+    (each light a uniform cap of its solid angle, as :func:`calibrate_rig` samples it; a point
+    source ``E_i (n.w_i) / pi``); ``radiance`` for the continuous sphere (``lights`` None or
+    empty). The same value as ``calibrate_rig(lights).white``: what the radiometric calibration
+    divides a white standard's camera value by (docs/measurement.md section 3.5).
+    """
+    if lights is None or len(lights) == 0:
+        return np.full(3, float(radiance))
+    return _white_of_samples(_rig_samples(lights, samples_per_light))
+
+
 def _get(obj: Any, key: str, default: Any = None) -> Any:
     if isinstance(obj, Mapping):
         return obj.get(key, default)
@@ -491,8 +510,7 @@ def calibrate_rig(
         kind = "discrete"
         samples = _rig_samples(lights, samples_per_light)
         fwd = {m: _discrete_forward(m, normals, v, lobes, eta, samples) for m in ("specular", "diffuse")}
-        rgb = samples[3]
-        white = (np.maximum(samples[0] @ np.array([0.0, 0.0, 1.0]), 0.0) / math.pi) @ rgb
+        white = _white_of_samples(samples)
     fine_axis = np.linspace(-lim, lim, (int(grid) - 1) * int(refine) + 1)
     tables = {}
     for m, out in fwd.items():

@@ -61,11 +61,16 @@ from services.simulate.motion import motion_offsets
 from services.simulate.optics import DEFAULT_LOBES
 from services.simulate.output import TRUTH_SCHEMA
 from services.simulate.scene import SkinOptics, default_albedo_maps, normals_from_height
-from services.simulate.session import simulate_session
+from services.simulate.session import (
+    WHITE_STANDARD_REFLECTANCE,
+    simulate_session,
+    white_standard_record,
+)
 
 __all__ = [
     "DEFAULT_LOBES",
     "TRUTH_SCHEMA",
+    "WHITE_STANDARD_REFLECTANCE",
     "CameraModel",
     "Condition",
     "ConditionImage",
@@ -78,4 +83,5 @@ __all__ = [
     "normals_from_height",
     "render_conditions",
     "simulate_session",
+    "white_standard_record",
 ]

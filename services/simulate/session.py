@@ -9,6 +9,7 @@ written), and ``_finish`` (ground truth, ``session.json``, ``truth.json``).
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -35,7 +36,10 @@ from services.simulate.output import (
 )
 from services.simulate.scene import SkinOptics, _prepare, _Scene
 
-__all__ = ["simulate_session"]
+__all__ = ["WHITE_STANDARD_REFLECTANCE", "simulate_session", "white_standard_record"]
+
+#: A Spectralon-like diffuse white standard (docs/simulation.md)
+WHITE_STANDARD_REFLECTANCE = 0.99
 
 
 @dataclass
@@ -63,6 +67,7 @@ class _Session:
     frames: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
     motion: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
     exposures: dict[str, float] = field(default_factory=dict)
+    calibration: dict[str, Any] | None = None  #: ``session.json``'s ``calibration`` block
 
     @property
     def bright_pol(self) -> str:
@@ -94,6 +99,7 @@ def simulate_session(
     client_session_id: str | None = None,
     complements: bool = True,
     exposure: str = "per_condition",
+    white_standard: float | None = WHITE_STANDARD_REFLECTANCE,
     progress=None,
 ) -> Path:
     """Simulate a capture session of a skin patch and write it with its ground truth.
@@ -118,6 +124,11 @@ def simulate_session(
         of its parallel (or unpolarized) frame sits at ``target_level`` of full scale, as a
         rig that meters each pattern does; ``shared``: one exposure for every frame, metered
         on the brightest (parallel full-on) frame.
+    white_standard : the reflectance of the diffuse white standard whose full-on frame the
+        simulated studio captures for the radiometric calibration (default 0.99, a Spectralon
+        tile): ``session.json``'s ``calibration.radiometric`` (see :func:`white_standard_record`),
+        which makes the measured albedos reflectance; None writes no calibration (the
+        measurement then keeps camera values).
     progress : ``progress(fraction, message)`` callback.
 
     Returns
@@ -141,9 +152,42 @@ def simulate_session(
                 progress=progress, region=region)
     if st.exposure == "shared":
         _meter_shared(st)
+    if white_standard is not None:
+        st.calibration = {"radiometric": white_standard_record(st.rig, st.camera, white_standard,
+                                                               optics=st.scene.optics)}
     _capture(st)
     return _finish(st, height_um, subject=subject, motion_px=motion_px,
                    seed=seed, complements=complements, client_session_id=client_session_id)
+
+
+def white_standard_record(rig: str | os.PathLike | Rig, camera: CameraModel | None = None,
+                          reflectance: float = WHITE_STANDARD_REFLECTANCE, *,
+                          optics: SkinOptics | None = None) -> dict[str, Any]:
+    """``calibration.radiometric`` of a simulated session: the camera value of a flat diffuse
+    white standard of ``reflectance`` facing the camera under the rig's full-on pattern.
+
+    Rendered by the simulator itself (a flat Lambertian patch, no specular or single
+    scattering, through the cross analyser, or none on an unpolarized rig) and noise-free, as
+    a studio averages the tile's pixels; exposed so the value sits at the camera's
+    ``target_level``. What the measurement divides the frames by follows from it
+    (``services.measure.plan.radiometry``), so a simulated session measures in reflectance.
+    """
+    rig = load_rig(rig)
+    camera = camera or CameraModel()
+    r = float(reflectance)
+    if not (math.isfinite(r) and 0 < r <= 1):
+        raise ValueError(f"white_standard must be a reflectance in (0, 1], got {reflectance!r}")
+    scene, lobes_key, eta = _prepare(np.zeros((8, 8), np.float32), 7.0, DEFAULT_LOBES, brdf.DEFAULT_ETA, 0.0,
+                                     r, 0.0, optics, 0)
+    pol = "cross" if rig.polarized else "none"
+    img = _render_one(scene, rig, Condition("full_on"), lobes_key, eta).image(pol)
+    radiance = img.reshape(-1, 3).astype(np.float64).mean(axis=0)
+    if not np.all(radiance > 0):
+        raise ValueError(f"rig {rig.id}: the full-on pattern leaves a white standard black")
+    exposure_s = camera.target_level / (float(radiance.max()) * camera.sensitivity)
+    value = radiance * exposure_s * camera.sensitivity
+    return {"reflectance": r, "value": [round(float(v), 9) for v in value], "exposure_s": float(f"{exposure_s:.9g}"),
+            "polarization": pol, "condition": "full_on"}
 
 
 def _begin(height_um, *, rig, out_dir, pixel_size_um, brdf_lobes, eta, specular_albedo, diffuse_albedo,
@@ -240,6 +284,8 @@ def _finish(st: _Session, height_um, *, subject, motion_px, seed, complements,
                                                st.scene.px, subject, region_spec, complements,
                                                st.exposure)
     manifest = _manifest(client_session_id, subject, region_spec, st.rig, st.scene, frames)
+    if st.calibration is not None:
+        manifest["calibration"] = st.calibration
     centre = np.array([(_GRID // 2) * _GRID + _GRID // 2])
     flat_spec = float(_sphere_table(st.lobes_key, st.eta).ensure(centre)[_GRID // 2, _GRID // 2, 0])
     truth = _truth(subject=subject, region_spec=region_spec, seed=seed, scene=st.scene, rig=st.rig,
