@@ -608,6 +608,7 @@ def landmark_region_mask(
     albedo: np.ndarray,
     shape: tuple[int, int],
     *,
+    uv_origin: str = "bottom",
     view: str = "auto",
     render_px: int = 1024,
     model_path: str | os.PathLike | None = None,
@@ -616,7 +617,9 @@ def landmark_region_mask(
 
     Parameters
     ----------
-    mesh : ``load_mesh``'s dict, texture coordinates already in the maps' convention.
+    mesh : ``services.scan_mesh.load_mesh``'s dict.
+    uv_origin : ``"bottom"`` (the maps follow the mesh format's texture convention) or
+        ``"top"`` (flipped against it, as ``services.scan_mesh.import_scan``).
     albedo : the diffuse albedo map (uint8/uint16 sRGB-coded, or float linear).
     shape : (rows, cols) of the mask (the scan's displacement).
     view : ``"auto"`` (``+z`` first, glTF's front, then ``-z``, ``+x``, ``-x`` until a face is
@@ -635,6 +638,12 @@ def landmark_region_mask(
 
     Raises :class:`NoFaceFound` when no view shows a face.
     """
+    if uv_origin not in ("bottom", "top"):
+        raise ValueError(f"uv_origin must be 'bottom' or 'top', got {uv_origin!r}")
+    if uv_origin == "top":
+        uv = np.array(mesh["texcoords"], np.float64)
+        uv[:, 1] = 1.0 - uv[:, 1]
+        mesh = dict(mesh, texcoords=uv)
     views = ("+z", "-z", "+x", "-x") if view == "auto" else (view,)
     times: dict[str, float] = {}
     tried: list[str] = []

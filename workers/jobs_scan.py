@@ -5,8 +5,11 @@ body fetches them by id (:func:`workers.inputs.job_inputs`), runs
 :func:`services.scan_mesh.import_scan`, writes the scan's maps (the reconstructed
 mesostructure, else the given or integrated displacement; the specular albedo decoded to
 linear), and makes the ``FaceScan`` and its artifacts as ``POST /v1/scans`` does
-(:mod:`services.scan_records`). The scan's id is the job's: a retried job that made its scan is
-done. No science here.
+(:mod:`services.scan_records`). Without a given region mask, the mask is found from facial
+landmarks on a frontal render of the mesh with its diffuse albedo
+(:func:`services.landmarks.landmark_region_mask`); a given mask wins. Either way the mask over
+the albedo (``region_overlay.png``) is stored for review. The scan's id is the job's: a
+retried job that made its scan is done. No science here.
 """
 
 from __future__ import annotations
@@ -90,10 +93,13 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
                                     "displacement_pixel_size_um")}
     report["checked"] = p.get("checked")
     report["specular_resampled"] = resampled
+    ctx.progress(0.88, "region mask")
+    mask, report["region_mask"], previews = _region_mask(files, r, out)
+    extra.extend(previews)
     report = json.loads(json.dumps(report, default=_plain))
     extra.append(("report", "import_report.json",
                   atomic_write_json(out / "import_report.json", report)))
-    checked = check_scan_maps(disp, files["mask"], spec, max_pixels=limit)
+    checked = check_scan_maps(disp, mask, spec, max_pixels=limit)
     ctx.progress(0.95, "storing the scan")
     with session_scope(ctx.db_url) as db:
         scan = store_face_scan(
@@ -104,6 +110,37 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
         )
         scan_id = scan.id
     return {"scan_id": scan_id, "report": _summary(report)}
+
+
+def _region_mask(files: dict[str, Path], r: dict[str, Any],
+                 out: Path) -> tuple[Path, dict[str, Any], list[tuple[str, str, Path]]]:
+    """The scan's region mask: the given one, else found from landmarks on the diffuse albedo
+    (``services.landmarks``; ``NoFaceFound`` fails the job naming why); with the review
+    previews (the mask over the albedo, the landmarks on the render) as extra artifacts."""
+    from services import landmarks
+    from services.imageio import read_mask_png, write_mask_png, write_png
+    from services.scan_mesh import load_mesh
+
+    previews: list[tuple[str, str, Path]] = []
+    albedo = None if r["diffuse"] is None else _albedo(r["diffuse"], r["headers"]["diffuse"])
+    if files.get("mask") is not None:
+        path = files["mask"]
+        info: dict[str, Any] = {"method": "given"}
+        labels = read_mask_png(path) if albedo is not None else None
+    else:
+        if albedo is None:
+            raise landmarks.NoFaceFound("no region mask given and no diffuse albedo to find "
+                                        "the face's landmarks in")
+        mesh = load_mesh(files["mesh"])
+        labels, info, render, lm = landmarks.landmark_region_mask(
+            mesh, albedo, r["mesostructure_um"].shape, uv_origin=r["uv_origin"])
+        path = write_mask_png(out / "mask.png", labels)
+        previews.append(("preview", "landmarks.png",
+                         write_png(out / "landmarks.png", landmarks.landmark_view(render, lm))))
+    if labels is not None:
+        previews.append(("preview", "region_overlay.png",
+                         write_png(out / "region_overlay.png", landmarks.overlay(albedo, labels))))
+    return path, info, previews
 
 
 def _albedo(px: np.ndarray, hdr: dict[str, Any]) -> np.ndarray:

@@ -243,12 +243,13 @@ def import_scan(
         Form(description="the normal map's space: world (the mesh's object space, converted "
              "with its MikkTSpace frames) or tangent (MikkTSpace)"),
     ],
-    mask: Annotated[
-        UploadFile,
-        File(description="region mask PNG (8-bit labels 0..6) at the displacement's size (the "
-             "given displacement's, else the normal map's)"),
-    ],
     name: Annotated[Text, Form(min_length=1, max_length=200)],
+    mask: Annotated[
+        UploadFile | None,
+        File(description="region mask PNG (8-bit labels 0..6) at the displacement's size (the "
+             "given displacement's, else the normal map's); without one, the job finds it from "
+             "facial landmarks on the mesh rendered with its diffuse_albedo"),
+    ] = None,
     displacement: Annotated[
         UploadFile | None, File(description="displacement map (optional; fused with the normals)")
     ] = None,
@@ -277,7 +278,7 @@ def import_scan(
     }
     # The required files stay, even empty (their checks refuse them); absent optional ones go.
     uploads = {k: u for k, u in uploads.items()
-               if k in ("mesh", "normals", "mask") or (u is not None and _given(u))}
+               if k in ("mesh", "normals") or (u is not None and _given(u))}
     tmp_root = settings.home / "tmp"
     tmp_root.mkdir(parents=True, exist_ok=True)
     folder = Path(tempfile.mkdtemp(prefix="scan-import-", dir=tmp_root))
@@ -346,7 +347,21 @@ def _check_import(paths: dict[str, Path], uploads: dict[str, UploadFile], unit_u
             headers[field] = map_header(paths[field], channels=channels, max_pixels=limit)
         except ImageFileError as exc:
             raise file_refusal(field, _name(uploads[field]), exc, limit) from None
-    mask_info = check_header("mask", _name(uploads["mask"]), paths["mask"], max_pixels=limit)
+    if "mask" in paths:
+        mask_info = check_header("mask", _name(uploads["mask"]), paths["mask"],
+                                 max_pixels=limit)
+    elif "diffuse_albedo" not in paths:
+        message = ("none given, and no diffuse_albedo to find the face's landmarks in: give "
+                   "one of them")
+        raise ScanFileError("mask", f"mask: {message}", message)
+    else:
+        from services.landmarks import default_model_path
+
+        if not default_model_path().is_file():
+            message = ("none given, and this server has no face-landmark model to find one "
+                       "(make setup installs it)")
+            raise ScanFileError("mask", f"mask: {message}", message)
+        mask_info = None
     try:
         mesh = load_mesh(paths["mesh"])
     except ImageFileError as exc:
@@ -368,6 +383,10 @@ def _check_import(paths: dict[str, Path], uploads: dict[str, UploadFile], unit_u
                    f"{hi:g} um/px")
         raise ScanFileError("unit_um", f"unit_um: {message}", message)
     disp_pitch = check_scan_pitch(disp_pitch, "unit_um")
+    if mask_info is None:  # found by the job (services.landmarks)
+        return {"width": w, "height": h, "pixel_size_um": disp_pitch, "regions": None,
+                "mask": "from landmarks", "triangles": triangles,
+                "files": {k: _name(u) for k, u in uploads.items()}}
     if (mask_info["width"], mask_info["height"]) != (w, h):  # labels are not resampled
         message = f"is {mask_info['width']}x{mask_info['height']}, the displacement will be {w}x{h}"
         raise ScanFileError("mask", f"mask ({_name(uploads['mask'])}): {message}",

@@ -3,7 +3,9 @@
 A scan as it arrives (mesh with UVs + maps) into microgeo's maps (Graham et al. 2013,
 section 4; ``services.scan_mesh.import_scan``): tangent-space normals, the displacement
 integrated from them or the given one compared with them, the reconstructed mesostructure of a
-quantized displacement, albedos as scene-linear EXR, and ``report.json``.
+quantized displacement, albedos as scene-linear EXR, and ``report.json``. With a diffuse albedo
+and no ``--mask``, the region mask is found from facial landmarks (``services.landmarks``);
+either way ``region_overlay.png`` shows it over the albedo for review.
 """
 
 from __future__ import annotations
@@ -32,6 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.add_argument("--displacement", metavar="MAP", help="displacement map (optional)")
     i.add_argument("--diffuse", metavar="MAP", help="diffuse albedo map (optional)")
     i.add_argument("--specular", metavar="MAP", help="specular albedo map (optional)")
+    i.add_argument("--mask", metavar="PNG", help="region mask (8-bit labels 0..6, SPEC section 3) "
+                   "at the displacement's size; default: found from facial landmarks on the "
+                   "mesh rendered with --diffuse")
+    i.add_argument("--no-region-mask", action="store_true",
+                   help="make no region mask (no landmark search)")
     i.add_argument("--uv-origin", choices=("bottom", "top"), default="bottom",
                    help="top: the maps are flipped against the mesh format's texture convention "
                    "(the Lee Perry-Smith files); default bottom")
@@ -65,7 +72,7 @@ def run_import(args: argparse.Namespace) -> int:
     from services.scan_mesh import import_scan
 
     out = Path(args.out)
-    for name in ("mesh", "normals", "displacement", "diffuse", "specular"):
+    for name in ("mesh", "normals", "displacement", "diffuse", "specular", "mask"):
         v = getattr(args, name)
         if v is not None and not Path(v).is_file():
             raise ValueError(f"{v}: no such file")
@@ -132,6 +139,7 @@ def run_import(args: argparse.Namespace) -> int:
         "agreement": r["agreement"],
         "quantization": r["quantization"],
         "reconstruction": r.get("reconstruction"),
+        "region_mask": _region_mask(args, r, out, files),
         "timings_s": r["timings_s"],
         "files": {k: str(Path(v).name) for k, v in files.items()},
     }
@@ -141,3 +149,42 @@ def run_import(args: argparse.Namespace) -> int:
     else:
         print(f"wrote {out}", file=sys.stderr)
     return 0
+
+
+def _region_mask(args: argparse.Namespace, r: dict, out: Path, files: dict) -> dict | None:
+    """``region_mask.png`` (the given mask, checked, or one found from landmarks), the review
+    previews beside it, and what the report says of it (None: no mask made)."""
+    import numpy as np
+
+    from services import landmarks
+    from services.imageio import read_mask_png, srgb_decode, write_mask_png, write_png
+    from services.scan_mesh import load_mesh
+
+    if args.no_region_mask and args.mask is None:
+        return None
+    shape = r["mesostructure_um"].shape
+    albedo = None
+    if r["diffuse"] is not None:
+        hdr = r["headers"]["diffuse"]
+        albedo = r["diffuse"]
+        if hdr["integer"]:
+            albedo = srgb_decode(albedo / np.float32(2 ** hdr["bits"] - 1))
+    if args.mask is not None:
+        labels = read_mask_png(args.mask)
+        if labels.shape != shape or labels.max() > len(landmarks.REGIONS):
+            raise ValueError(f"--mask {args.mask}: {labels.shape[1]}x{labels.shape[0]} with "
+                             f"labels up to {labels.max()}; expected {shape[1]}x{shape[0]}, "
+                             f"labels 0..{len(landmarks.REGIONS)}")
+        info: dict = {"method": "given", "file": Path(args.mask).name}
+    elif albedo is None:
+        return None
+    else:
+        mesh = load_mesh(args.mesh)
+        labels, info, render, lm = landmarks.landmark_region_mask(mesh, albedo, shape,
+                                                                  uv_origin=args.uv_origin)
+        files["landmarks"] = write_png(out / "landmarks.png", landmarks.landmark_view(render, lm))
+    files["region_mask"] = write_mask_png(out / "region_mask.png", labels)
+    if albedo is not None:
+        files["region_overlay"] = write_png(out / "region_overlay.png",
+                                            landmarks.overlay(albedo, labels))
+    return info

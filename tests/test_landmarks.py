@@ -1,0 +1,219 @@
+"""Region masks from facial landmarks (``services.landmarks``; issue 17, item 3).
+
+The render and the mapping back to texture space on small synthetic meshes; the model (the
+file ``make setup`` installs) on images without a face; the whole step on the Lee Perry-Smith
+scan against its hand-drawn mask (shared data); the scan import without a mask.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from services import landmarks as L
+from services.regions import REGION_LABELS, REGIONS
+from tests.api_fixtures import assert_problem, bearer
+from tests.test_api_scan_import import _post, _run, scan_inputs  # noqa: F401 (a fixture)
+
+needs_model = pytest.mark.skipif(not L.default_model_path().is_file(),
+                                 reason=f"{L.default_model_path()} absent (make setup)")
+
+
+def _quad(z: float, x0: float, x1: float, u0: float, u1: float):
+    """A square facing +z from (x0, -1) to (x1, 1) at depth z, texture s from u0 to u1."""
+    pos = np.array([[x0, -1, z], [x1, -1, z], [x1, 1, z], [x0, 1, z]], np.float64)
+    uv = np.array([[u0, 0], [u1, 0], [u1, 1], [u0, 1]], np.float64)
+    return pos, uv, np.array([[0, 1, 2], [0, 2, 3]], np.int64)
+
+
+def _mesh(*quads):
+    pos, uv, idx, base = [], [], [], 0
+    for p, t, f in quads:
+        pos.append(p)
+        uv.append(t)
+        idx.append(f + base)
+        base += len(p)
+    p = np.concatenate(pos)
+    return {"positions": p, "texcoords": np.concatenate(uv), "indices": np.concatenate(idx),
+            "normals": np.tile([0.0, 0.0, 1.0], (len(p), 1))}
+
+
+def test_render_frontal_keeps_the_nearer_surface_and_its_texcoords():
+    # Two overlapping squares: the far one (z = 0) textured left half, the near one (z = 1)
+    # right half of a texture whose left half is dark and right half bright.
+    mesh = _mesh(_quad(0.0, -1, 1, 0.0, 0.5), _quad(1.0, 0, 1, 0.5, 1.0))
+    tex = np.zeros((8, 16, 3), np.uint8)
+    tex[:, 8:] = 200
+    r = L.render_frontal(mesh, tex, size=128)
+    assert r.image.shape == (128, 128, 3) and r.image.dtype == np.uint8
+    row = 64
+    left, right = (r.project(np.array([[x, 0.0, 0.0]]))[0, 0] for x in (-0.5, 0.5))
+    # The near square covers the right half: its texcoords, its depth, the bright texels.
+    s, d = r.texcoord[row, int(right)], r.depth[row, int(right)]
+    assert 0.5 <= s[0] <= 1.0 and d == pytest.approx(1.0)
+    assert r.depth[row, int(left)] == pytest.approx(0.0) and r.texcoord[row, int(left), 0] < 0.5
+    assert r.image[row, int(right)].min() > 100 and r.image[row, int(left)].max() < 5
+    # The background has no texcoord and no triangle.
+    assert np.isnan(r.texcoord[0, 0]).all() and r.triangle[0, 0] == -1
+    # Texture coordinate s runs linearly across the far square's visible half.
+    xs = np.arange(int(left) - 20, int(left) + 20)
+    assert np.all(np.diff(r.texcoord[row, xs, 0]) > 0)
+
+
+def test_render_frontal_refuses_bad_arguments():
+    mesh = _mesh(_quad(0.0, -1, 1, 0, 1))
+    with pytest.raises(ValueError, match="view"):
+        L.render_frontal(mesh, np.zeros((4, 4, 3), np.uint8), view="up")
+    with pytest.raises(ValueError, match="albedo"):
+        L.render_frontal(mesh, np.zeros((4, 4, 2), np.uint8))
+
+
+def test_region_agreement_counts_each_region():
+    a = np.zeros((4, 4), np.uint8)
+    b = np.zeros((4, 4), np.uint8)
+    a[:2, :2], b[:2, :] = 1, 1  # forehead: 4 in common of 8
+    a[3, 0], b[3, 0] = 3, 4
+    agree = L.region_agreement(a, b)
+    assert agree["forehead"] == {"iou": 0.5, "recall": 0.5}
+    assert agree["nose"]["iou"] == 0.0 and agree["nose"]["recall"] is None
+    assert agree["chin"] == {"iou": None, "recall": None}
+    assert agree["labelled_agree"] == pytest.approx(4 / 5)
+    with pytest.raises(ValueError, match="differ"):
+        L.region_agreement(a, b[:2])
+
+
+def test_polygons_name_landmarks_and_every_region():
+    assert set(L.REGION_POLYGONS) == set(REGIONS)
+    for rings in (*L.REGION_POLYGONS.values(), *L.EXCLUDED.values()):
+        for ring in rings:
+            assert len(ring) >= 3 and all(0 <= k < 468 for k in ring)
+    assert len(set(L.FACE_OVAL)) == 36
+
+
+def test_install_model_checks_the_file_it_extracts(tmp_path):
+    wheel = tmp_path / "mediapipe-0.10.21-py3-none-any.whl"
+    with zipfile.ZipFile(wheel, "w") as z:
+        z.writestr("mediapipe/modules/face_landmark/face_landmark.tflite", b"not the model")
+    with pytest.raises(RuntimeError, match="sha256"):
+        L.install_model(tmp_path / "m.tflite", wheel=wheel)
+    assert not (tmp_path / "m.tflite").exists()
+
+
+@needs_model
+def test_install_model_from_a_wheel(tmp_path):
+    wheel = tmp_path / "mediapipe-0.10.21-py3-none-any.whl"
+    with zipfile.ZipFile(wheel, "w") as z:
+        z.writestr("mediapipe/modules/face_landmark/face_landmark.tflite",
+                   L.default_model_path().read_bytes())
+    out = L.install_model(tmp_path / "share" / "m.tflite", wheel=wheel)
+    assert out.read_bytes() == L.default_model_path().read_bytes()
+
+
+def test_a_missing_model_is_named(tmp_path):
+    with pytest.raises(L.NoFaceFound, match="not installed"):
+        L.detect_landmarks(np.zeros((64, 64, 3), np.uint8), model_path=tmp_path / "none.tflite")
+
+
+@needs_model
+@pytest.mark.parametrize("value", [0, 128])
+def test_detect_landmarks_finds_no_face_in_a_flat_image(value):
+    with pytest.raises(L.NoFaceFound, match="no face found"):
+        L.detect_landmarks(np.full((256, 256, 3), value, np.uint8))
+
+
+@needs_model
+def test_landmark_region_mask_says_no_face_on_a_plain_square():
+    mesh = _mesh(_quad(0.0, -1, 1, 0, 1))
+    with pytest.raises(L.NoFaceFound, match="give a region mask"):
+        L.landmark_region_mask(mesh, np.full((16, 16, 3), 180, np.uint8), (32, 32),
+                               render_px=256)
+
+
+# ------------------------------------------------------------------------- the scan import
+
+def test_import_without_mask_needs_a_diffuse_albedo(client, tokens, scan_inputs):  # noqa: F811
+    files, _, _ = scan_inputs
+    r = _post(client, tokens["staff"], {"mesh": files["glb"], "normals": files["tangent"]},
+              normal_space="tangent")
+    body = assert_problem(r, 422, contains="diffuse_albedo")
+    assert body["errors"][0]["field"] == "mask"
+
+
+@needs_model
+def test_import_without_mask_fails_clearly_without_a_face(client, workspace, tokens, enqueued,
+                                                          scan_inputs):  # noqa: F811
+    files, _, _ = scan_inputs
+    staff = tokens["staff"]
+    r = _post(client, staff, {"mesh": files["glb"], "normals": files["tangent"],
+                              "diffuse_albedo": files["diffuse8"]}, normal_space="tangent")
+    assert r.status_code == 202, r.text
+    assert _run(workspace, r.json()["id"]) == "failed"
+    done = client.get(f"/v1/jobs/{r.json()['id']}", headers=bearer(staff)).json()
+    assert "no face found" in done["error"] and "give a region mask" in done["error"]
+
+
+def test_import_with_a_mask_keeps_it_and_shows_it_over_the_albedo(client, workspace, tokens,
+                                                                  enqueued, scan_inputs,  # noqa: F811
+                                                                  tmp_path):
+    from services.imageio import read_mask_png
+
+    files, _, _ = scan_inputs
+    staff = tokens["staff"]
+    r = _post(client, staff, {"mesh": files["glb"], "normals": files["tangent"],
+                              "mask": files["mask"], "diffuse_albedo": files["diffuse8"]},
+              normal_space="tangent")
+    assert r.status_code == 202, r.text
+    assert _run(workspace, r.json()["id"]) == "succeeded"
+    result = client.get(f"/v1/jobs/{r.json()['id']}", headers=bearer(staff)).json()["result"]
+    scan = client.get(f"/v1/scans/{result['scan_id']}", headers=bearer(staff)).json()
+    assert scan["meta"]["import"]["region_mask"] == {"method": "given"}
+    assert "region_overlay.png" in scan["meta"]["files"]
+    assert "landmarks.png" not in scan["meta"]["files"]
+    got = client.get(f"/v1/artifacts/{scan['maps']['mask']}/content", headers=bearer(staff))
+    (tmp_path / "m.png").write_bytes(got.content)
+    np.testing.assert_array_equal(read_mask_png(tmp_path / "m.png"),
+                                  read_mask_png(files["mask"]))
+    png = client.get(f"/v1/artifacts/{scan['meta']['files']['region_overlay.png']}/content",
+                     headers=bearer(staff))
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------------- Lee Perry-Smith
+
+@needs_model
+@pytest.mark.shared_data
+def test_lee_perry_smith_regions_agree_with_the_hand_drawn_mask():
+    import cv2
+
+    from services import scan as lps
+    from services.scan_mesh import load_mesh
+
+    d = lps.lps_data_dir()
+    if d is None:
+        pytest.skip("../shared/data/lee-perry-smith absent")
+    mesh = load_mesh(d / "LeePerrySmith.glb")
+    albedo = cv2.imread(str(d / "Map-COL.jpg"))[..., ::-1].copy()
+    shape = (1024, 1024)
+    labels, report, _, lm = L.landmark_region_mask(mesh, albedo, shape, uv_origin="top")
+    assert report["view"] == "+z" and report["face_score"] > 0.99
+    assert report["landmarks"] == report["landmarks_on_mesh"] == 468
+    assert "regions_missing" not in report
+    # The eyes' outer corners are level and either side of the nose's bridge (168).
+    p = lm.points
+    assert abs(p[33, 1] - p[263, 1]) < 5 and p[33, 0] < p[168, 0] < p[263, 0]
+    agree = L.region_agreement(labels, lps.region_mask(shape))
+    print(json.dumps(agree))
+    # Measured 0.68 / 0.38 / 0.56 / 0.44 / 0.50 / 0.13 (docs/scan-import.md); the eyelids
+    # differ by design (the hand mask keeps only the lid, these go up to the brow).
+    floors = {"forehead": 0.6, "temples": 0.3, "nose": 0.5, "cheeks": 0.38, "chin": 0.45,
+              "upper_eyelids": 0.08}
+    for name, floor in floors.items():
+        assert agree[name]["iou"] > floor, (name, agree[name])
+    assert agree["labelled_agree"] > 0.8
+    # Paired regions come out on both sides of the face's middle (texture x = 0.5 here).
+    for name in ("temples", "cheeks", "upper_eyelids"):
+        cols = np.nonzero(labels == REGION_LABELS[name])[1] / shape[1]
+        assert (cols < 0.5).mean() == pytest.approx(0.5, abs=0.1), name
