@@ -109,6 +109,15 @@ class SimulatedCamera:
     def describe(self) -> str:
         return f"simulated ({self.noise} noise, sensitivity {self.camera_model.sensitivity:.4g})"
 
+    def radiometric_calibration(self) -> dict[str, Any]:
+        """``calibration.radiometric`` for the manifest: a diffuse white standard (reflectance
+        0.99) under this dome's full-on pattern through this camera
+        (``services.simulate.white_standard_record``), as a studio measures a Spectralon tile;
+        with it the measured albedos are reflectance (docs/measurement.md section 3.5)."""
+        from services import simulate
+
+        return simulate.white_standard_record(self.rig, self.camera_model)
+
     def close(self) -> None:
         self._cache.clear()
 

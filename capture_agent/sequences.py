@@ -266,6 +266,8 @@ def capture_session(dome: Any, camera: Any, rig: Any, spool: Any, *, subject: st
                      "vendor": dome.identity.vendor},
             "camera": camera.describe() if hasattr(camera, "describe") else type(camera).__name__,
         }}
+        if hasattr(camera, "radiometric_calibration"):  # a white standard: albedos in reflectance
+            extra["calibration"] = {"radiometric": camera.radiometric_calibration()}
         manifest = build_manifest(client_session_id=client_id, subject=subject, region=region, rig=rig,
                                   camera_info=info, frames=frames, extra=extra)
         # Our own bugs are caught before the session leaves the rig; the normalized form

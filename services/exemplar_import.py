@@ -13,6 +13,15 @@ anywhere inside it) or anything but regular files and folders is refused, naming
 Previews (``previews/*``) must be PNG or JPEG by their content (magic bytes, whatever their
 name says); their artifacts get that content type.
 
+Albedo units (docs/measurement.md section 3.5): a microgeo exemplar's ``report.json`` says what
+its albedo maps are in (``radiometry.units``: ``reflectance``, or ``camera`` for a session without
+a radiometric calibration). A microgeo exemplar report (schema ``microgeo.exemplar-report/1``)
+without ``radiometry`` was measured before the albedos were calibrated: its albedo maps are
+camera values (specular means of about 229) that a render or a synthesis would take for
+reflectance, so such a folder is refused while it holds albedo maps (its displacement and
+normals alone may be imported). The units found are recorded in ``report.import.albedo_units``
+(``reflectance``, ``camera``, or ``unknown`` for a folder without a microgeo report).
+
 Artifacts are named by their path in the folder (``displacement.exr``, ``previews/x.png``), as
 ``workers.inputs.exemplar_folder`` rebuilds the folder from them for a synthesis job.
 """
@@ -72,11 +81,38 @@ def _check_tree(root: Path) -> None:
                 raise InvalidInput(f"exemplar folder {root}: {rel} is outside the folder")
 
 
+#: The report schema of ``process-patch`` exemplars (services.measure.REPORT_SCHEMA).
+MEASURED_REPORT_SCHEMA = "microgeo.exemplar-report/1"
+ALBEDO_MAPS = ("specular_albedo.exr", "diffuse_albedo.exr", "single_scatter_albedo.exr")
+
+
+def albedo_units(report: dict[str, Any], root: Path, names: list[str]) -> str:
+    """What the folder's albedo maps are in: ``reflectance`` or ``camera`` (``report.json``'s
+    ``radiometry.units``), ``unknown`` without a microgeo report. Raises ``InvalidInput`` for
+    a microgeo exemplar measured before the calibration (no ``radiometry``) that holds albedo
+    maps: they are camera values."""
+    rad = report.get("radiometry") if isinstance(report, dict) else None
+    if isinstance(rad, dict) and rad.get("units") in ("reflectance", "camera"):
+        return rad["units"]
+    if isinstance(rad, dict):
+        raise InvalidInput(f"{root / 'report.json'}: radiometry.units must be 'reflectance' or 'camera', "
+                           f"got {rad.get('units')!r}")
+    if report.get("schema") == MEASURED_REPORT_SCHEMA:
+        held = [n for n in names if n in ALBEDO_MAPS]
+        if held:
+            raise InvalidInput(
+                f"exemplar folder {root}: report.json has no radiometry.units: it was measured before albedos "
+                f"were calibrated, so {', '.join(held)} hold camera values, not reflectance (a render or a "
+                "synthesis would take them for reflectance); measure its session again with process-patch, or "
+                "import the folder without its albedo maps")
+    return "unknown"
+
+
 def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
     """Check an exemplar folder; returns what to store. Raises ``InvalidInput`` naming the file.
 
     Returns ``{"pixel_size_um", "width", "height", "brdf", "report", "files": [(name, kind,
-    path)], "ignored": [names]}``.
+    path)], "ignored": [names], "albedo_units"}`` (:func:`albedo_units`).
     """
     from services.imageio import read_image
     from services.synthesis.face import EXEMPLAR_PITCH_RANGE_UM  # the bounds synthesis checks
@@ -132,6 +168,7 @@ def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
             raise InvalidInput(f"{path}: expected a JSON object, got {type(value).__name__}")
         meta[key] = value
         files.append((name, key, path))
+    units = albedo_units(meta["report"], root, [n for n, _, _ in files])
     previews = root / "previews"
     if previews.is_dir():
         for p in sorted(previews.rglob("*")):
@@ -152,6 +189,7 @@ def check_folder(folder: str | os.PathLike) -> dict[str, Any]:
         "height": h,
         "files": files,
         "ignored": ignored,
+        "albedo_units": units,
         **meta,
     }
 
@@ -217,6 +255,7 @@ def import_exemplar(
                     "folder": origin or str(root),
                     "files": [n for n, *_ in stored],
                     "ignored": info["ignored"],
+                    "albedo_units": info["albedo_units"],
                 },
             )
             ex = Exemplar(

@@ -397,7 +397,9 @@ def folder_previews(
     the microgeometry's RMS slope against the microgeometry under the micro-scale lobes); with
     ``unconstrained_displacement``, ``compare_constrained_vs_unconstrained.png`` (Fig. 9).
 
-    ``brdf`` defaults to ``folder/brdf.json``, else the paper's forehead lobes. Everything is
+    ``brdf`` defaults to ``folder/brdf.json``, else the paper's forehead lobes. Albedo maps in
+    camera values (``microgeo:units`` ``camera``: a session without a radiometric calibration)
+    are shown but not rendered with (the renders take the default albedos). Everything is
     computed before the first file is written (a failure leaves earlier previews in place).
     """
     from services.brdf import DEFAULT_LOBES, load_brdf
@@ -422,8 +424,11 @@ def folder_previews(
             raise ValueError(f"{disp_path}: no integer reduction of {info['height']}x{info['width']} fits {view_px}")
     maps_in = {"displacement": disp_path}
     for name in ("specular_albedo", "diffuse_albedo", "single_scatter_albedo", "diffuse_normals"):
-        if (folder / f"{name}.exr").is_file():
-            maps_in[name] = folder / f"{name}.exr"
+        path = folder / f"{name}.exr"
+        # albedos in camera values (an uncalibrated session, microgeo:units "camera") are not
+        # reflectance: the renders take the defaults instead (docs/measurement.md section 3.5)
+        if path.is_file() and not (name.endswith("_albedo") and image_info(path).get("units") == "camera"):
+            maps_in[name] = path
     if region_mask is not None:
         maps_in["region_mask"] = region_mask
     progress = progress or (lambda f, m="": None)

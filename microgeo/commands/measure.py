@@ -34,7 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="measure a capture session into an exemplar folder",
         description="Measure a polarized capture session (SPEC section 4) into an exemplar folder "
         "(SPEC section 5): normals.exr, diffuse_normals.exr, displacement.exr, specular_albedo.exr, "
-        "diffuse_albedo.exr, single_scatter_albedo.exr, brdf.json, report.json and previews/. The "
+        "diffuse_albedo.exr, single_scatter_albedo.exr, brdf.json, report.json and previews/. An "
+        "unpolarized one-light-at-a-time session is measured by photometric stereo (no specular or "
+        "single-scattering albedo, no BRDF fit; report.json says so). Albedos are reflectance when "
+        "session.json has calibration.radiometric, else camera values. The "
         "folder is written beside DIR and renamed into place at the end; an existing exemplar "
         "folder at DIR is replaced, any other non-empty folder refused.",
     )
@@ -78,10 +81,14 @@ def run(args: argparse.Namespace) -> int:
                                  brdf_iterations=args.brdf_iterations, eta=args.eta,
                                  block_rows=args.block_rows)
     lobes = report["brdf"]["lobes"]
-    fit = "fitted" if report["brdf"]["fitted"] else "default (not fitted)"
+    units = report["radiometry"]["units"]
+    if report.get("not_measured"):
+        brdf = f"not measured: {', '.join(report['not_measured'])} (unpolarized session)"
+    else:
+        fit = "fitted" if report["brdf"]["fitted"] else "default (not fitted)"
+        brdf = f"BRDF {fit}: m1={lobes[0]['m']:.4f} m2={lobes[1]['m']:.4f} w={lobes[0]['weight']:.3f}"
     print(f"wrote {out}: {report['width']}x{report['height']} at {report['pixel_size_um']} um/px; "
-          f"BRDF {fit}: m1={lobes[0]['m']:.4f} m2={lobes[1]['m']:.4f} w={lobes[0]['weight']:.3f}",
-          file=sys.stderr)
+          f"albedos in {units} units; {brdf}", file=sys.stderr)
     for warning in report.get("warnings", []):
         print(f"warning: {warning}", file=sys.stderr)
     return 0

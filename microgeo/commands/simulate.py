@@ -23,7 +23,7 @@ _nonneg_float = number(float, lo=0)
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "simulate-capture", help="simulate a polarized capture session of a skin patch",
+        "simulate-capture", help="simulate a capture session of a skin patch",
         description="Render every capture condition of a rig (full-on, gradients, the point "
                     "flash pair, OLAT) for a height map or a procedural skin patch, through a "
                     "14-bit camera model, and write SESSION_DIR/session.json, one EXR per frame "
@@ -42,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pixel-size", type=_positive_float, default=7.0, metavar="UM",
                    help="pitch of the generated patch in micrometres (with --region; default 7)")
     p.add_argument("--rig", default="dome12", metavar="RIG",
-                   help="dome12, led-sphere or a rig file (default dome12)")
+                   help="dome12, led-sphere, olat-dome (unpolarized, one light at a time) or a rig file "
+                        "(default dome12)")
     p.add_argument("--out", required=True, metavar="SESSION_DIR", help="session folder to write")
     p.add_argument("--noise", choices=("realistic", "none"), default="realistic",
                    help="camera noise (default realistic: shot, read and 14-bit quantization)")
@@ -52,6 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--subject", default="S1", help="subject id written to session.json")
     p.add_argument("--session-region", default=None, metavar="R",
                    help="region written to session.json (default: --region, else forehead)")
+    p.add_argument("--no-white-standard", action="store_true",
+                   help="write no radiometric calibration (calibration.radiometric: the white standard's "
+                        "full-on frame); the measured albedos then stay camera values")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=simulate_capture)
 
@@ -97,6 +101,7 @@ def _load_surface(path: str):
 
 def simulate_capture(args: argparse.Namespace) -> int:
     from microgeo.progress import cli_bar
+    from services import simulate
     from services.rigs import load_rig
     from services.simulate import simulate_session
 
@@ -117,6 +122,7 @@ def simulate_capture(args: argparse.Namespace) -> int:
     with cli_bar("simulate-capture", disable=args.quiet) as bar:
         path = simulate_session(height, rig=rig, out_dir=args.out, pixel_size_um=pitch, subject=args.subject,
                                 region=region, noise=args.noise, motion_px=args.motion, seed=args.seed,
+                                white_standard=None if args.no_white_standard else simulate.WHITE_STANDARD_REFLECTANCE,
                                 progress=bar)
     print(f"wrote {path} ({height.shape[1]} x {height.shape[0]} px at {pitch:g} um, rig {rig.id})",
           file=sys.stderr)

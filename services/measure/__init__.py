@@ -26,6 +26,13 @@ phases (:data:`services.measure.pipeline.PHASES`) over one state object:
    a temporary folder beside the destination and renamed into place at the end, so a failure
    leaves nothing partial (``output``).
 
+An unpolarized session (every frame ``none``: a PTM-style OLAT dome) skips phases 3, 4 and 7:
+robust photometric stereo gives the normals and the diffuse albedo, and the exemplar holds
+:data:`UNPOLARIZED_EXEMPLAR_FILES` (no specular or single-scattering albedo; ``brdf.json`` a
+placeholder with ``"measured": false``). Albedos are in reflectance units when the session
+carries its white standard (``calibration.radiometric``), else camera values
+(``report.json``'s ``radiometry``).
+
 ``docs/measurement.md`` describes the method, its accuracy and its choices.
 """
 
@@ -37,7 +44,12 @@ from services.measure.displacement import (
     working_distance_um,
 )
 from services.measure.layers import ANALYSER_TRANSMISSION
-from services.measure.output import EXEMPLAR_FILES, REPORT_SCHEMA
+from services.measure.output import (
+    EXEMPLAR_FILES,
+    NOT_MEASURED_UNPOLARIZED,
+    REPORT_SCHEMA,
+    UNPOLARIZED_EXEMPLAR_FILES,
+)
 from services.measure.pipeline import PHASES, process_session
 from services.measure.plan import MeasurementPlan, plan_measurement
 from services.measure.registration import (
@@ -57,8 +69,10 @@ __all__ = [
     "MIN_CORRELATION",
     "MIN_SHIFT_PX",
     "NOISE_FACTOR",
+    "NOT_MEASURED_UNPOLARIZED",
     "PHASES",
     "REPORT_SCHEMA",
+    "UNPOLARIZED_EXEMPLAR_FILES",
     "MeasurementPlan",
     "integrate_displacement",
     "plan_measurement",

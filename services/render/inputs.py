@@ -161,4 +161,10 @@ def _albedo(name: str, value: Any, full: tuple[int, int], default: float, kind: 
         if not (math.isfinite(float(value)) and float(value) >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {value}")
         return float(value)
+    if isinstance(value, (str, os.PathLike)) and Path(value).is_file():
+        from services.exr_tiles import image_info
+
+        if image_info(value).get("units") == "camera":  # docs/measurement.md section 3.5
+            raise ValueError(f"{name}: {value} holds camera values (microgeo:units 'camera': measured without a "
+                             "radiometric calibration), not the reflectance the render takes")
     return _Map(name, value, full, channels=(1, 3), kind=kind)
