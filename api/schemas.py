@@ -420,6 +420,18 @@ class RenderRequest(BaseModel):
         description="direction towards the light (normalized)",
     )
     polarization: Literal[POLARIZATIONS] = "parallel"  # type: ignore[valid-type]
+    face: bool = Field(
+        False,
+        description="render the paper's face figures (Figs. 8, 9, 10, 12) of a synthesis job with "
+        "Mitsuba 3 on the scan's mesh (a scan imported as mesh + maps); light and polarization "
+        "are then fixed: a flash beside the camera, parallel and cross polarized",
+    )
+    face_width: int = Field(1024, ge=16, le=4096, description="face figures: pixels per panel side")
+    face_spp: int = Field(16, ge=1, le=1024, description="face figures: samples per pixel")
+    compare_job_id: Text | None = Field(
+        None, min_length=1, max_length=64,
+        description="face figures: an alpha 1.0 synthesis of the same scan, for Fig. 9",
+    )
 
 
 # --- webhooks -------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 
 from services import brdf, imageio
 from services.render import face
+from tests.test_api_scan_import import _post, _run, scan_inputs  # noqa: F401 - the fixture
 
 mi = pytest.importorskip("mitsuba")
 
@@ -166,3 +168,129 @@ def test_face_camera_frames_the_head_of_a_bust():
     ox = np.array(cam.origin) - np.array(cam.target)
     angle = math.degrees(math.acos(lx @ ox / np.linalg.norm(lx) / np.linalg.norm(ox)))
     assert angle == pytest.approx(face.DEFAULT_LIGHT_OFFSET_DEG)
+
+
+def _dome(n=9):
+    """A shallow dome over [-1, 1]^2 facing +z, t = 0 at the bottom, with its vertex normals."""
+    t = np.linspace(0, 1, n)
+    u, v = np.meshgrid(t, t)
+    x, y = 2 * u - 1, 2 * v - 1
+    z = 0.3 * (1 - 0.5 * (x * x + y * y))
+    pos = np.stack([x, y, z], -1).reshape(-1, 3)
+    nrm = np.stack([0.3 * x, 0.3 * y, np.ones_like(x)], -1).reshape(-1, 3)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    idx = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a = i * n + j
+            idx += [[a, a + 1, a + n + 1], [a, a + n + 1, a + n]]
+    return {"positions": pos, "normals": nrm, "texcoords": np.stack([u, v], -1).reshape(-1, 2),
+            "indices": np.array(idx, np.int64)}
+
+
+def test_face_figures_write_each_figure(tmp_path):
+    rng = np.random.default_rng(5)
+    import cv2
+
+    coarse = cv2.GaussianBlur(rng.normal(0, 60, (32, 32)).astype(np.float32), (0, 0), 2.0)
+    meso = imageio.write_exr(tmp_path / "meso.exr", coarse, kind="displacement",
+                             pixel_size_um=100.0, units="um")
+    fine = cv2.resize(coarse, (128, 128), interpolation=cv2.INTER_CUBIC)
+    fine += rng.normal(0, 6, (128, 128)).astype(np.float32)  # the microstructure
+    disp = imageio.write_exr(tmp_path / "displacement.exr", fine, kind="displacement",
+                             pixel_size_um=25.0, units="um")
+    from services.render import normals_from_displacement
+
+    normals = imageio.write_exr(tmp_path / "normals.exr", normals_from_displacement(fine, pixel_size_um=25.0),
+                                kind="normal", pixel_size_um=25.0)
+    synth = {"normals": normals, "specular_albedo": np.full((16, 16), 0.8, np.float32),
+             "displacement": disp}
+    seen = []
+    r = face.face_figures(_dome(), tmp_path / "out", synthesis=synth, meso_displacement=meso,
+                          diffuse_albedo=0.5, width=40, spp=2, workdir=tmp_path / "work",
+                          progress=lambda f, m="": seen.append(f))
+    assert set(r["figures"]) == {"fig08_meso_vs_synthesized", "fig10_brdf_scales", "fig12_face"}
+    assert "fig09_alpha" in r["skipped"] and r["variant"] == "scalar_rgb" and r["spp"] == 2
+    assert seen[-1] == 1.0 and all(b >= a - 1e-9 for a, b in itertools.pairwise(seen))
+    for stem, fig in r["figures"].items():
+        img = imageio.read_image(fig["exr"]).pixels
+        assert img.shape == (40, 2 * 40 + 8, 3), stem  # two panels and the gap
+        assert (tmp_path / "out" / f"{stem}.png").is_file()
+        assert len(fig["panels"]) == 2
+    # the meso-scale lobes are wider than the micro-scale ones by the missing RMS slope
+    assert r["micro_rms_slope"] > 0
+    assert all(w["m"] > lb["m"] for w, lb in zip(r["meso_scale_lobes"]["default"], brdf.DEFAULT_LOBES))
+    f8 = imageio.read_image(r["figures"]["fig08_meso_vs_synthesized"]["exr"]).pixels
+    assert not np.allclose(f8[:, :40], f8[:, 48:], rtol=0.05)  # different normals, different glints
+    f12 = imageio.read_image(r["figures"]["fig12_face"]["exr"]).pixels
+    spec_plus = f12[:, :40] - f12[:, 48:]  # parallel - cross = the specular pass
+    assert spec_plus.min() > -1e-3 and spec_plus.max() > 0.01
+    assert (tmp_path / "out" / "face_renders.json").is_file()
+
+
+def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, scan_inputs,  # noqa: F811
+                                         tmp_path):
+    """A scan imported as mesh + maps (the cylinder patch of tests/test_api_scan_import.py), a
+    finished synthesis' stored 4x maps, then ``POST /v1/renders {"face": true}``: the render
+    job's real body stores each figure (EXR + PNG) and names them on the synthesis job."""
+    from services.db.models import FaceScan, JobState
+    from services.db.session import session_scope
+    from services.render import normals_from_displacement
+    from services.storage import open_store
+    from tests.api_fixtures import assert_problem, bearer
+    from workers.artifacts import store_file
+    from workers.dispatch import create_job
+    from workers.jobs_render import render
+    from workers.runtime import run_job
+
+    files, h, _ = scan_inputs
+    staff = tokens["staff"]
+    r = _post(client, staff, {"mesh": files["glb"], "normals": files["tangent"], "mask": files["mask"],
+                              "displacement": files["disp8"], "specular_albedo": files["spec8"],
+                              "diffuse_albedo": files["diffuse8"]}, normal_space="tangent")
+    assert r.status_code == 202, r.text
+    assert _run(workspace, r.json()["id"]) == "succeeded"
+    with session_scope(workspace.database_url) as db:
+        scan = db.query(FaceScan).one()
+        scan_id, pitch = scan.id, scan.pixel_size_um
+    # the synthesis' outputs at 4x (stored as a stitch would store them)
+    rng = np.random.default_rng(3)
+    fine = np.kron(h.astype(np.float32), np.ones((4, 4), np.float32)) * 2.0
+    fine += rng.normal(0, 0.5, fine.shape).astype(np.float32)
+    out = tmp_path / "synth"
+    imageio.write_exr(out / "displacement.exr", fine, kind="displacement", pixel_size_um=pitch / 4, units="um")
+    imageio.write_exr(out / "normals.exr", normals_from_displacement(fine, pixel_size_um=pitch / 4),
+                      kind="normal", pixel_size_um=pitch / 4)
+    imageio.write_exr(out / "specular_albedo.exr", np.full(fine.shape, 0.9, np.float32),
+                      kind="specular_albedo", half=True, pixel_size_um=pitch / 4)
+    store = open_store(workspace.store_url)
+    with session_scope(workspace.database_url) as db:
+        job = create_job(db, kind="synthesis", params={"scan_id": scan_id, "alpha": 0.5, "exemplars": {}})
+        for name, kind in (("displacement.exr", "displacement"), ("normals.exr", "normal"),
+                           ("specular_albedo.exr", "specular_albedo")):
+            store_file(db, store, out / name, name=name, kind=kind, job_id=job.id)
+        job.state, job.progress, job.result = JobState.succeeded, 1.0, {"artifacts": {}}
+        synth_id = job.id
+    s = bearer(staff)
+    assert_problem(client.post("/v1/renders", json={"exemplar_id": "x", "face": True}, headers=s), 422)
+    assert_problem(client.post("/v1/renders", json={"job_id": synth_id, "face": True,
+                                                    "compare_job_id": "nope"}, headers=s), 422)
+    r = client.post("/v1/renders", json={"job_id": synth_id, "face": True, "face_width": 32,
+                                         "face_spp": 2}, headers=s)
+    assert r.status_code == 202, r.text
+    rj = r.json()
+    assert rj["params"]["face"] is True and rj["params"]["face_width"] == 32
+    assert run_job(rj["id"], render, settings=workspace) == "succeeded"
+    done = client.get(f"/v1/jobs/{rj['id']}", headers=s).json()
+    assert done["progress"] == 1.0
+    res = done["result"]
+    assert res["face_figures"] == ["fig08_meso_vs_synthesized", "fig10_brdf_scales", "fig12_face"]
+    assert res["variant"] == "scalar_rgb" and res["spp"] == 2 and "fig09_alpha" in res["skipped"]
+    synth = client.get(f"/v1/jobs/{synth_id}", headers=s).json()
+    named = synth["result"]["face_renders"]
+    for stem in res["face_figures"]:
+        assert {f"face/{stem}.exr", f"face/{stem}.png"} <= set(named)
+    exr = tmp_path / "fig12.exr"
+    exr.write_bytes(client.get(f"/v1/artifacts/{named['face/fig12_face.exr']}/content", headers=s).content)
+    img = imageio.read_image(exr).pixels
+    assert img.shape == (32, 72, 3) and img[:, :32].max() > 0  # the cylinder is lit

@@ -1,4 +1,5 @@
-"""Render job body: previews of an exemplar or a finished synthesis (issue 5).
+"""Render job body: previews of an exemplar or a finished synthesis (issue 5), and the paper's
+face figures of a synthesis rendered with Mitsuba 3 (``face: true``; issue 17, item 4).
 
 Renders land in a fresh folder and are stored as new artifacts; earlier previews stay until
 the new ones are complete, so a failed render never replaces a good preview.
@@ -9,11 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from services.db.models import Exemplar, Job
+from services.db.models import Artifact, Exemplar, FaceScan, Job
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
 from services.progress import scaled
-from workers.artifacts import store_folder
+from workers.artifacts import fetch, store_folder
 from workers.inputs import exemplar_folder, job_outputs, scan_files
 from workers.runtime import JobContext
 
@@ -45,10 +46,85 @@ def _synthesis_context(ctx: JobContext, job_id: str, dest: Path) -> dict[str, An
     return out
 
 
+def _outputs(ctx: JobContext, job_id: str, names: tuple[str, ...], dest: Path) -> dict[str, Path]:
+    """Some stored outputs of a finished job ({stem: path}); a missing one is an InvalidInput."""
+    with session_scope(ctx.db_url) as db:
+        job = db.get(Job, job_id)
+        if job is None:
+            raise NotFound(f"job {job_id} no longer exists")
+        keys = {a.name: a.key for a in db.query(Artifact).filter(Artifact.job_id == job_id,
+                                                                 Artifact.name.in_(names))}
+    missing = [n for n in names if n not in keys]
+    if missing:
+        raise InvalidInput(f"job {job_id} has no {', '.join(missing)} to render the face with")
+    return {n.rpartition(".")[0]: fetch(ctx.store, keys[n], dest / n) for n in names}
+
+
+def _face(ctx: JobContext) -> dict[str, Any]:
+    """The face figures of a synthesis job (``services.render.face.face_figures``): the scan's
+    mesh, 4K mesostructure and diffuse albedo, the synthesis' 16K normals and specular albedo,
+    its per-region lobes; Fig. 9 from ``compare_job_id`` (an alpha 1.0 synthesis)."""
+    from services.render.face import face_figures
+
+    params = ctx.params
+    job_id = params["job_id"]
+    with session_scope(ctx.db_url) as db:
+        job = db.get(Job, job_id)
+        if job is None or job.kind != "synthesis":
+            raise InvalidInput(f"job {job_id}: face renders are made of a synthesis job")
+        sp = dict(job.params or {})
+        scan = db.get(FaceScan, sp.get("scan_id"))
+        if scan is None:
+            raise NotFound(f"face scan {sp.get('scan_id')} no longer exists")
+        files = dict((scan.meta or {}).get("files") or {})
+        uv_origin = ((scan.meta or {}).get("import") or {}).get("uv_origin") or "bottom"
+        mesh_name = next((n for n in files if n.startswith("mesh.")), None)
+        if mesh_name is None:
+            raise InvalidInput(f"scan {scan.id} has no mesh: face renders need a scan imported as "
+                               "mesh + maps (POST /v1/scans/import)")
+        extra = {n: db.get(Artifact, files[n]).key for n in (mesh_name, "diffuse_albedo.exr")
+                 if n in files and db.get(Artifact, files[n]) is not None}
+        scan_id = scan.id
+    ctx.progress(0.02, "fetching the mesh and maps")
+    dest = ctx.workdir / "face_in"
+    mesh = fetch(ctx.store, extra[mesh_name], dest / "scan" / mesh_name)
+    diffuse = (fetch(ctx.store, extra["diffuse_albedo.exr"], dest / "scan" / "diffuse_albedo.exr")
+               if "diffuse_albedo.exr" in extra else 0.5)
+    context = _synthesis_context(ctx, job_id, dest / "scan")
+    names = ("normals.exr", "specular_albedo.exr", "displacement.exr")
+    synth = _outputs(ctx, job_id, names, dest / "synthesis")
+    compare = None
+    if params.get("compare_job_id"):
+        compare = _outputs(ctx, params["compare_job_id"], names[:2], dest / "compare")
+    ctx.progress(0.08, "rendering the face figures (Mitsuba 3)")
+    out = ctx.workdir / "render"
+    result = face_figures(
+        mesh, out / "face", synthesis=synth, meso_displacement=context.get("meso_displacement")
+        or scan_files(ctx, scan_id, dest / "scan", only=("displacement",))["displacement"],
+        compare=compare, alpha=sp.get("alpha"), diffuse_albedo=diffuse,
+        region_mask=context.get("region_mask"), region_brdfs=context.get("region_brdfs"),
+        uv_origin=uv_origin, width=int(params.get("face_width") or 1024),
+        spp=int(params.get("face_spp") or 16), workdir=dest / "textures",
+        progress=scaled(ctx.progress, 0.08, 0.95))
+    ctx.progress(0.95, f"storing {len(result['figures'])} face figures")
+    with session_scope(ctx.db_url) as db:
+        stored = store_folder(db, ctx.store, out, job_id=ctx.job_id, meta={"rendered_for": job_id})
+        target = db.get(Job, job_id)
+        if target is not None:
+            target.result = {**(target.result or {}), "face_renders": stored}
+    summary = {k: result.get(k) for k in ("variant", "spp", "width", "height", "skipped",
+                                          "micro_rms_slope", "seconds")}
+    return {"artifacts": stored, "face_figures": sorted(result["figures"]), **summary}
+
+
 def render(ctx: JobContext) -> dict[str, Any]:
     from services.preview import folder_previews
 
     params = ctx.params
+    if params.get("face"):
+        if not params.get("job_id"):
+            raise InvalidInput("face renders need job_id (a synthesis job)")
+        return _face(ctx)
     light = tuple(params["light"]) if params.get("light") else None
     out = ctx.workdir / "render"
     extra: dict[str, Any] = {}

@@ -164,6 +164,17 @@ def _render_job(body: RenderRequest, db, token, idem: Idempotency) -> Job:
             )
         params["job_id"] = src.id
         subject_id = src.subject_id
+    if body.face:
+        if body.job_id is None or src.kind != "synthesis":
+            raise Problem(422, "face: face renders are made of a synthesis job (job_id)",
+                          errors=[{"field": "face", "message": "needs a synthesis job_id"}])
+        params.update(face=True, face_width=body.face_width, face_spp=body.face_spp)
+        if body.compare_job_id is not None:
+            other = db.get(Job, body.compare_job_id)
+            if other is None or other.kind != "synthesis" or other.state != JobState.succeeded:
+                raise Problem(422, f"compare_job_id: no finished synthesis job {body.compare_job_id}",
+                              errors=[{"field": "compare_job_id", "message": "not a finished synthesis"}])
+            params["compare_job_id"] = other.id
     job = create_job(
         db, kind="render", params=params, owner_token_id=token.id, subject_id=subject_id
     )

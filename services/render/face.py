@@ -52,11 +52,12 @@ References
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,11 +69,14 @@ from services.progress import Progress, noop
 
 __all__ = [
     "FACE_PASSES",
+    "FIGURES",
     "MITSUBA_VARIANTS",
     "FacePasses",
     "compose",
     "face_camera",
+    "face_figures",
     "render_face",
+    "render_face_views",
     "select_variant",
 ]
 
@@ -198,7 +202,12 @@ def _texture(mi, value: Any, name: str, workdir: Path, *, normal: bool = False,
         path = Path(value)
         if not path.is_file():
             raise ValueError(f"{name}: no such file {path}")
-        enc = _exr_band_encoder(path, workdir / f"{name}.fp16.exr", normal=normal)
+        st = path.stat()
+        tag = hashlib.sha1(f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{normal}".encode()).hexdigest()[:12]
+        enc = workdir / f"{name}-{tag}.fp16.exr"  # made once per source file and workdir
+        if not enc.is_file():
+            _exr_band_encoder(path, enc.with_suffix(".part.exr"), normal=normal)
+            os.replace(enc.with_suffix(".part.exr"), enc)
         return mi.load_dict({**base, "filename": str(enc)})
     arr = np.asarray(value, np.float32)
     if arr.ndim == 2:
@@ -303,8 +312,16 @@ def _mesh(mi, m: dict[str, np.ndarray], bsdf: Any) -> Any:
     return mesh
 
 
-def render_face(
+def render_face(mesh: Any, *, camera: Camera | None = None, framing: str = "face",
+                **kwargs: Any) -> FacePasses:
+    """Render a face's specular and diffuse passes with Mitsuba 3 (module docstring); one view
+    (``framing`` or ``camera``) of :func:`render_face_views`, whose parameters it takes."""
+    return render_face_views(mesh, [camera or framing], **kwargs)[0]
+
+
+def render_face_views(
     mesh: Any,
+    views: Sequence[str | Camera] = ("face",),
     *,
     normals: Any = None,
     specular_albedo: Any = 1.0,
@@ -318,20 +335,19 @@ def render_face(
     height: int | None = None,
     spp: int = DEFAULT_SPP,
     spp_per_pass: int = 4,
-    framing: str = "face",
-    camera: Camera | None = None,
     light_offset_deg: float = DEFAULT_LIGHT_OFFSET_DEG,
     passes: tuple[str, ...] = FACE_PASSES,
     variant: str = "scalar_rgb",
     threads: int | None = None,
     workdir: str | os.PathLike | None = None,
     progress: Progress | None = None,
-) -> FacePasses:
-    """Render a face's specular and diffuse passes with Mitsuba 3 (module docstring).
+) -> list[FacePasses]:
+    """Render a face's passes from several views, the textures loaded once per pass.
 
     Parameters
     ----------
     mesh : mesh path (GLB/glTF/OBJ) or ``services.scan_mesh.load_mesh``'s dict.
+    views : framings of ``face_camera`` (``face``, ``closeup``, ``mesh``) or ``Camera``s.
     normals : tangent-space unit normals for the specular pass ((H, W, 3) array or EXR path,
         e.g. a synthesis output's 16K ``normals.exr``); None: the mesh's own shading normals.
     specular_albedo : rho_s, a float or a 1- or 3-channel map (array or EXR path).
@@ -342,9 +358,8 @@ def render_face(
     diffuse_normals : tangent-space normals of the diffuse pass (the 4K mesostructure's), or None.
     uv_origin : ``bottom`` or ``top``: which row of the maps holds t = 0 (``services.scan_mesh``).
     width, height : image size (height default: width).
-    spp, spp_per_pass : samples per pixel in all, and per Mitsuba render call (the passes are
+    spp, spp_per_pass : samples per pixel in all, and per Mitsuba render call (the calls are
         averaged; progress is reported after each).
-    framing, camera : ``face_camera``'s framing, or an explicit ``Camera``.
     passes : which of ``FACE_PASSES`` to render.
     variant : one of ``MITSUBA_VARIANTS``.
     threads : render threads (default: Mitsuba's, all cores).
@@ -352,7 +367,7 @@ def render_face(
 
     Returns
     -------
-    FacePasses with ``meta``: variant, spp, size, camera, seconds per pass.
+    One FacePasses per view, with ``meta``: variant, spp, size, camera, seconds per pass.
     """
     import drjit as dr
 
@@ -367,61 +382,76 @@ def render_face(
     unknown = set(passes) - set(FACE_PASSES)
     if unknown or not passes:
         raise ValueError(f"passes must be a non-empty subset of {FACE_PASSES}, got {passes!r}")
+    if not views:
+        raise ValueError("views: at least one framing or camera")
     m = _mesh_arrays(mesh, uv_origin)
     v = select_variant(variant)
     import mitsuba as mi
 
     if threads:
         dr.set_thread_count(int(threads))
-    cam = camera or face_camera(m["positions"], framing=framing, width=width, height=height,
-                                light_offset_deg=light_offset_deg)
+    cams = [c if isinstance(c, Camera) else
+            face_camera(m["positions"], framing=c, width=width, height=height,
+                        light_offset_deg=light_offset_deg) for c in views]
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="microgeo-face-")
         workdir = tmp.name
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
-    meta: dict[str, Any] = {"variant": v, "spp": spp, "width": width, "height": height,
-                            "integrator": "direct (1 light sample)", "camera": cam.__dict__,
-                            "seconds": {}}
-    out: dict[str, np.ndarray | None] = {"specular": None, "diffuse": None}
-    try:
-        sensor = {
+    metas = [{"variant": v, "spp": spp, "width": width, "height": height,
+              "integrator": "direct (1 light sample, no indirect light)", "camera": cam.__dict__,
+              "seconds": {}} for cam in cams]
+    out: list[dict[str, np.ndarray | None]] = [{"specular": None, "diffuse": None} for _ in cams]
+
+    def sensor(cam: Camera) -> dict[str, Any]:
+        return {
             "type": "perspective", "fov": cam.fov_deg, "fov_axis": "larger",
-            "to_world": mi.ScalarTransform4f().look_at(origin=list(cam.origin), target=list(cam.target),
-                                                       up=[0, 1, 0]),
+            "to_world": mi.ScalarTransform4f().look_at(origin=list(cam.origin),
+                                                       target=list(cam.target), up=[0, 1, 0]),
             "film": {"type": "hdrfilm", "width": width, "height": height, "pixel_format": "rgb",
                      "rfilter": {"type": "box"}},
             "sampler": {"type": "independent"},
         }
-        d2 = float(np.sum((np.array(cam.light) - np.array(cam.target)) ** 2))
-        light = {"type": "point", "position": list(cam.light), "intensity": {"type": "rgb", "value": d2}}
+
+    try:
         todo = [p for p in FACE_PASSES if p in passes]
+        steps = len(todo) * len(cams)
+        chunks = [spp_per_pass] * (spp // spp_per_pass) + ([spp % spp_per_pass] if spp % spp_per_pass else [])
         for k, name in enumerate(todo):
             t0 = time.perf_counter()
-            progress(k / len(todo), f"{name} pass: loading textures")
+            progress(k * len(cams) / steps, f"{name} pass: loading textures")
             bsdf = _specular_bsdf(mi, normals, specular_albedo, brdf, region_mask, region_brdfs, work) \
                 if name == "specular" else _diffuse_bsdf(mi, diffuse_albedo, diffuse_normals, work)
-            scene = mi.load_dict({
-                "type": "scene",
-                "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
-                "sensor": sensor, "light": light, "face": _mesh(mi, m, bsdf)})
+            face_shape = _mesh(mi, m, bsdf)
             del bsdf
-            acc = np.zeros((height, width, 3), np.float64)
-            chunks = [spp_per_pass] * (spp // spp_per_pass) + ([spp % spp_per_pass] if spp % spp_per_pass else [])
-            done = 0
-            for i, n in enumerate(chunks):
-                img = mi.render(scene, spp=n, seed=i)
-                acc += np.asarray(img, np.float64).reshape(height, width, -1)[..., :3] * n
-                done += n
-                progress((k + done / spp) / len(todo), f"{name} pass: {done}/{spp} spp")
-            del scene
-            out[name] = (acc / spp).astype(np.float32)
-            meta["seconds"][name] = round(time.perf_counter() - t0, 2)
+            t_load = time.perf_counter() - t0
+            for j, cam in enumerate(cams):
+                t1 = time.perf_counter()
+                d2 = float(np.sum((np.array(cam.light) - np.array(cam.target)) ** 2))
+                scene = mi.load_dict({
+                    "type": "scene",
+                    "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
+                    "sensor": sensor(cam),
+                    "light": {"type": "point", "position": list(cam.light),
+                              "intensity": {"type": "rgb", "value": d2}},
+                    "face": face_shape})
+                acc = np.zeros((height, width, 3), np.float64)
+                done = 0
+                for i, n in enumerate(chunks):
+                    img = mi.render(scene, spp=n, seed=i)
+                    acc += np.asarray(img, np.float64).reshape(height, width, -1)[..., :3] * n
+                    done += n
+                    progress((k * len(cams) + j + done / spp) / steps,
+                             f"{name} pass, view {j + 1}/{len(cams)}: {done}/{spp} spp")
+                del scene
+                out[j][name] = (acc / spp).astype(np.float32)
+                metas[j]["seconds"][name] = round(time.perf_counter() - t1 + t_load * (j == 0), 2)
+            del face_shape
     finally:
         if tmp is not None:
             tmp.cleanup()
-    return FacePasses(out["specular"], out["diffuse"], meta)
+    return [FacePasses(o["specular"], o["diffuse"], meta) for o, meta in zip(out, metas)]
 
 
 def _specular_bsdf(mi, normals, specular_albedo, brdf, region_mask, region_brdfs, work: Path):
@@ -457,3 +487,181 @@ def _diffuse_bsdf(mi, diffuse_albedo, diffuse_normals, work: Path):
                  "bsdf": inner}
     return mi.load_dict(inner)
 
+
+
+# ------------------------------------------------------------------------------ figures
+
+#: The paper's face figures: file stem, panels (label, pass key), framing, caption.
+FIGURES = {
+    "fig08_meso_vs_synthesized": ((("mesostructure only", "meso"), ("synthesized", "synth")),
+                                  "closeup", ("Mesostructure only against synthesized microstructure "
+                                             "(Graham et al. 2013, Fig. 8)")),
+    "fig09_alpha": ((("alpha 1.0", "alpha1"), ("this synthesis", "synth")), "closeup",
+                    "Synthesis with alpha 1.0 (the exemplar alone) against this job's alpha (Fig. 9)"),
+    "fig10_brdf_scales": ((("meso-scale BRDF, mesostructure", "meso_wide"),
+                           ("micro-scale BRDF, microstructure", "synth")), "closeup",
+                          ("Meso-scale BRDF on the mesostructure against the micro-scale BRDF on the "
+                          "synthesized microstructure (Fig. 10)")),
+    "fig12_face": ((("parallel polarized", "synth"), ("cross polarized", "cross")), "face",
+                   "The full face, parallel and cross polarized (Fig. 12)"),
+}
+_GAP = 8  # black pixels between panels
+
+
+def face_figures(
+    mesh: Any,
+    out_dir: str | os.PathLike,
+    *,
+    synthesis: Mapping[str, Any],
+    meso_displacement: Any,
+    compare: Mapping[str, Any] | None = None,
+    alpha: float | None = None,
+    diffuse_albedo: Any = 0.5,
+    brdf: Any = None,
+    region_mask: Any = None,
+    region_brdfs: Mapping[int, Any] | None = None,
+    uv_origin: str = "bottom",
+    figures: Sequence[str] = tuple(FIGURES),
+    width: int = 1024,
+    spp: int = DEFAULT_SPP,
+    workdir: str | os.PathLike | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """The paper's face figures (``FIGURES``), each an EXR (linear, panels side by side) and a
+    PNG preview (one exposure for all panels, labelled), plus a PNG per panel for the zoom.
+
+    Parameters
+    ----------
+    mesh : the scan's mesh (path or ``load_mesh`` dict).
+    out_dir : where ``<figure>.exr``, ``<figure>.png``, ``<figure>_<panel>.png`` and
+        ``face_renders.json`` are written.
+    synthesis : the synthesis output: ``normals`` (16K tangent-space normals, EXR path or
+        array) and ``specular_albedo``; ``displacement`` (for the microgeometry's RMS slope).
+    meso_displacement : the scan's mesostructure (an EXR path carrying its pitch, or an
+        ``Image``): its normals are the diffuse pass's 4K normals and Figs. 8 and 10's
+        mesostructure-only specular normals.
+    compare : Fig. 9's alpha 1.0 synthesis (``normals``, ``specular_albedo``); without it
+        Fig. 9 is skipped (named in ``skipped``).
+    alpha : this synthesis' alpha (Fig. 9's label).
+    diffuse_albedo, brdf, region_mask, region_brdfs, uv_origin : as ``render_face_views``.
+    figures : which of ``FIGURES``.
+    width, spp : each panel's size (square) and samples per pixel.
+
+    Returns
+    -------
+    dict: ``figures`` {stem: {"exr", "png", "panels", "caption"}}, ``skipped`` {stem: why},
+    ``meso_scale_lobes`` (Fig. 10), ``micro_rms_slope``, ``variant``, ``spp``, ``width``,
+    ``seconds`` (per pass and view).
+
+    Notes
+    -----
+    Fig. 10's meso-scale lobes are ``services.preview.meso_scale_lobes``: each lobe widened by
+    the RMS slope the mesostructure lacks, ``s^2 = s_16K^2 - s_meso^2`` (the conventional
+    approach: a BRDF fitted at 4K absorbs the unresolved microgeometry). The diffuse pass is
+    the same for every figure of a framing and rendered once.
+    """
+    import json
+
+    from services import imageio, preview
+    from services.render.geometry import normals_from_displacement
+    from services.render.inputs import Displacement
+
+    progress = progress or noop
+    unknown = [f for f in figures if f not in FIGURES]
+    if unknown:
+        raise ValueError(f"figures: unknown {unknown}; known {list(FIGURES)}")
+    for key in ("normals", "specular_albedo"):
+        if synthesis.get(key) is None:
+            raise ValueError(f"synthesis: missing {key!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    skipped: dict[str, str] = {}
+    figs = [f for f in figures]
+    if "fig09_alpha" in figs and not compare:
+        figs.remove("fig09_alpha")
+        skipped["fig09_alpha"] = "needs an alpha 1.0 synthesis of the same scan (compare)"
+    meso = Displacement(meso_displacement, None)
+    meso_n = normals_from_displacement(meso.block(0, meso.shape[0], 0, meso.shape[1], 0),
+                                       pixel_size_um=meso.dx)
+    m = _mesh_arrays(mesh, uv_origin)
+    base = brdf if brdf is not None else {"lobes": list(DEFAULT_LOBES)}
+    # which specular renders each framing needs
+    needs: dict[str, set[str]] = {}
+    for f in figs:
+        panels, framing, _ = FIGURES[f]
+        needs.setdefault(framing, set()).update(k for _, k in panels if k != "cross")
+    keys = sorted(set().union(*needs.values())) if needs else []
+    result: dict[str, Any] = {"figures": {}, "skipped": skipped, "seconds": {}}
+    wide_brdf, wide_regions = base, region_brdfs
+    if "meso_wide" in keys:
+        disp = synthesis.get("displacement")
+        if disp is None:
+            raise ValueError("synthesis: Fig. 10 needs its 'displacement' (the RMS slope)")
+        s_micro = math.sqrt(max(0.0, preview.rms_slope(disp) ** 2 - preview.rms_slope(meso_displacement) ** 2))
+        b = load_brdf(base)
+        wide_brdf = {"lobes": preview.meso_scale_lobes(b["lobes"], s_micro), "eta": b["eta"]}
+        wide_regions = {k: {"lobes": preview.meso_scale_lobes(load_brdf(v)["lobes"], s_micro),
+                            "eta": load_brdf(v)["eta"]} for k, v in (region_brdfs or {}).items()}
+        result["micro_rms_slope"] = round(s_micro, 5)
+        result["meso_scale_lobes"] = {"default": wide_brdf["lobes"],
+                                      **{str(k): v["lobes"] for k, v in wide_regions.items()}}
+    spec_inputs = {
+        "synth": {"normals": synthesis["normals"], "specular_albedo": synthesis["specular_albedo"],
+                      "brdf": base, "region_brdfs": region_brdfs},
+        "meso": {"normals": meso_n, "specular_albedo": synthesis["specular_albedo"], "brdf": base,
+                     "region_brdfs": region_brdfs},
+        "meso_wide": {"normals": meso_n, "specular_albedo": synthesis["specular_albedo"], "brdf": wide_brdf,
+                          "region_brdfs": wide_regions},
+        "alpha1": {"normals": (compare or {}).get("normals"),
+                       "specular_albedo": (compare or {}).get("specular_albedo"), "brdf": base,
+                       "region_brdfs": region_brdfs},
+    }
+    framings = sorted(needs)
+    steps = len(keys) + 1
+    common = {"region_mask": region_mask, "uv_origin": uv_origin, "width": width, "spp": spp,
+                  "workdir": workdir}
+    images: dict[tuple[str, str], np.ndarray] = {}
+    meta: dict[str, Any] = {}
+    for i, key in enumerate(keys):
+        views = [fr for fr in framings if key in needs[fr]]
+        got = render_face_views(m, views, passes=("specular",), **spec_inputs[key], **common,
+                                progress=_scaled(progress, i / steps, (i + 1) / steps, key))
+        for fr, p in zip(views, got):
+            images[(key, fr)] = p.specular
+            result["seconds"][f"{key}/{fr}"] = p.meta["seconds"]["specular"]
+            meta = p.meta
+    got = render_face_views(m, framings, passes=("diffuse",), diffuse_albedo=diffuse_albedo,
+                            diffuse_normals=meso_n, **common,
+                            progress=_scaled(progress, len(keys) / steps, 1.0, "diffuse"))
+    diffuse = {fr: p.diffuse for fr, p in zip(framings, got)}
+    for fr, p in zip(framings, got):
+        result["seconds"][f"diffuse/{fr}"] = p.meta["seconds"]["diffuse"]
+    for f in figs:
+        panels, framing, caption = FIGURES[f]
+        imgs = []
+        for label, key in panels:
+            passes = FacePasses(images.get((key, framing)), diffuse[framing], {})
+            imgs.append((label if key != "synth" or f != "fig09_alpha" or alpha is None
+                         else f"alpha {alpha:g}", compose(passes, "cross" if key == "cross" else "parallel")))
+        gap = np.zeros((imgs[0][1].shape[0], _GAP, 3), np.float32)
+        strip = np.concatenate([x for _, img in imgs for x in (img, gap)][:-1], axis=1)
+        exr = imageio.write_exr(out / f"{f}.exr", strip, kind="render", pixel_size_um=None,
+                                half=True, source="microgeo services.render.face (Mitsuba 3)",
+                                extra={"microgeo:panels": json.dumps([lb for lb, _ in imgs])})
+        exposure = preview.auto_exposure(strip)
+        png = imageio.write_png(out / f"{f}.png", preview.comparison_strip(
+            imgs, height=imgs[0][1].shape[0], exposure=exposure, gap=_GAP))
+        pan = {}
+        for (label, key), (_, img) in zip(panels, imgs):
+            pan[key] = str(imageio.write_png(out / f"{f}_{key}.png", preview.tone_map(img, exposure=exposure)))
+        result["figures"][f] = {"exr": str(exr), "png": str(png), "panels": pan, "caption": caption,
+                                "labels": [lb for lb, _ in imgs], "framing": framing}
+    result.update({k: meta.get(k) for k in ("variant", "spp", "width", "height", "integrator")})
+    result["polarization"] = "parallel = specular + diffuse / 2, cross = diffuse / 2 (separate passes)"
+    (out / "face_renders.json").write_text(json.dumps(result, indent=2))
+    progress(1.0, f"{len(result['figures'])} face figures")
+    return result
+
+
+def _scaled(progress: Progress, a: float, b: float, what: str) -> Progress:
+    return lambda f, msg="": progress(a + (b - a) * f, f"{what}: {msg}")
