@@ -206,9 +206,9 @@ def test_lee_perry_smith_regions_agree_with_the_hand_drawn_mask():
     assert abs(p[33, 1] - p[263, 1]) < 5 and p[33, 0] < p[168, 0] < p[263, 0]
     agree = L.region_agreement(labels, lps.region_mask(shape))
     print(json.dumps(agree))
-    # Measured 0.68 / 0.38 / 0.56 / 0.44 / 0.50 / 0.13 (docs/scan-import.md); the eyelids
-    # differ by design (the hand mask keeps only the lid, these go up to the brow).
-    floors = {"forehead": 0.6, "temples": 0.3, "nose": 0.5, "cheeks": 0.38, "chin": 0.45,
+    # Measured 0.68 / 0.38 / 0.59 / 0.44 / 0.50 / 0.15 at 1024^2 (docs/scan-import.md: 4096^2);
+    # the eyelids differ by design (the hand mask keeps only the lid, these reach the brow).
+    floors = {"forehead": 0.6, "temples": 0.3, "nose": 0.53, "cheeks": 0.38, "chin": 0.45,
               "upper_eyelids": 0.08}
     for name, floor in floors.items():
         assert agree[name]["iou"] > floor, (name, agree[name])

@@ -8,6 +8,7 @@ import { sessionsPage, sessionPage } from "./pages/sessions.js";
 import { jobsPage, jobPage } from "./pages/jobs.js";
 import { exemplarsPage, exemplarPage } from "./pages/exemplars.js";
 import { synthesisPage, synthesisJobPage } from "./pages/synthesis.js";
+import { scansPage, scanPage } from "./pages/scans.js";
 import { adminPage } from "./pages/admin.js";
 
 // What each role may do: the API enforces it; the dashboard only leaves out what would be
@@ -35,6 +36,8 @@ const ROUTES = [
   [/^\/jobs\/([A-Za-z0-9_-]+)$/, jobPage, "jobs"],
   [/^\/exemplars$/, exemplarsPage, "exemplars"],
   [/^\/exemplars\/([A-Za-z0-9_-]+)$/, exemplarPage, "exemplars"],
+  [/^\/scans$/, scansPage, "synthesis"],
+  [/^\/scans\/([A-Za-z0-9_-]+)$/, scanPage, "synthesis"],
   [/^\/synthesis$/, synthesisPage, "synthesis"],
   [/^\/synthesis\/([A-Za-z0-9_-]+)$/, synthesisJobPage, "synthesis"],
   [/^\/admin$/, adminPage, "admin"],
