@@ -1087,3 +1087,80 @@ def test_real_synthesis_progress_moves_and_preview_appears(
         timeout=60000,
     )
     shot(page, "e2e-synthesis")
+
+
+@pytest.mark.skipif(
+    not HAS_MEASURE, reason="the measurement (issue 3, services.measure) is not in this tree yet"
+)
+def test_exemplar_page_shows_photograph_render_difference_per_condition(
+    workspace, dash, page, staff_token, tmp_path
+):
+    """Issue 17 item 5: a measured exemplar's check (the real check of a simulated 48^2 LED-sphere
+    session, stored as the check job stores it) on its page: the verdict, the residual table
+    and per condition photograph / render / difference side by side; an imported exemplar says
+    it has no photographs."""
+    from services import simulate, skin
+    from services.db.models import Exemplar, Subject
+    from services.measure import process_session
+    from services.measure_check import check_exemplar
+    from services.storage import open_store
+    from workers.artifacts import store_folder
+    from workers.jobs_check import store_check
+
+    sess = simulate.simulate_session(skin.generate_skin((48, 48), region="forehead", seed=2), rig="led-sphere",
+                                     out_dir=tmp_path / "session", noise="realistic", seed=2).parent
+    ex_dir = tmp_path / "exemplar"
+    process_session(sess, ex_dir, brdf_iterations=1, progress=None)
+    report = check_exemplar(ex_dir, sess, out_dir=tmp_path / "check", previews="separate")
+    store = open_store(workspace.store_url)
+    with _db(workspace) as db:
+        db.add(Subject(id="S7"))
+        db.flush()
+        brdf = json.loads((ex_dir / "brdf.json").read_text())
+        ex = Exemplar(subject_id="S7", region="forehead", pixel_size_um=7.0, width=48, height=48, brdf=brdf,
+                      report={})
+        db.add(ex)
+        db.flush()
+        ex.maps = store_folder(db, store, ex_dir, exemplar_id=ex.id)
+        store_check(db, store, tmp_path / "check", report, exemplar_id=ex.id, session_id=None, job_id=None)
+        checked = ex.id
+    imported = seed_exemplar(workspace, tmp_path, subject="S8", region="nose", seed=4)
+
+    sign_in(page, dash, staff_token, f"#/exemplars/{checked}")
+    sec = page.locator("#exemplar-check")
+    expect(sec.locator("h2")).to_have_text("Checked against its photographs")
+    # The flash's polarization difference is set by the normals' noise (docs/exemplar-check.md).
+    expect(sec.locator(".notice")).to_contain_text(re.compile(r"^Outside the camera noise in: .*Point flash"))
+    rows = sec.locator("#check-table tbody tr")
+    expect(rows).to_have_count(16 + 8)  # every frame and every condition's parallel − cross
+    grad = sec.locator("#check-table tbody tr[data-condition='gradient_y']")
+    expect(grad.first.locator("th")).to_have_text("Gradient y")
+    expect(grad.first.locator("td").nth(0)).to_have_text("parallel")
+    expect(grad.first.locator(".badge")).to_have_text("within noise")
+    expect(sec.locator("#check-table tbody tr[data-condition='point']").last.locator(".badge")).to_have_text(
+        "outside noise")
+    blocks = sec.locator("details.check-condition")
+    expect(blocks).to_have_count(8)
+    # open where the residual is outside the noise; the others open on a click
+    expect(sec.locator("details.check-condition[data-condition='point']")).to_have_attribute("open", "")
+    block = sec.locator("details.check-condition[data-condition='gradient_x']")
+    expect(block).not_to_have_attribute("open", "")
+    block.locator("summary").click()
+    expect(block.locator(".check-row")).to_have_count(3)  # parallel, cross, parallel − cross
+    first = block.locator(".check-row").first
+    expect(first.locator("figcaption")).to_have_text([c for _, c in (
+        ("photograph", "Photograph"), ("render", "Render"), ("difference", "Difference (render − photograph)"))])
+    first.scroll_into_view_if_needed()
+    imgs = first.locator("img")
+    expect(imgs).to_have_count(3)
+    page.wait_for_function("(els) => els.every(i => i.complete && i.naturalWidth === 48)",
+                           arg=imgs.element_handles())
+    assert imgs.first.get_attribute("src").startswith("blob:")  # fetched with the token
+    # side by side: one row, three images of one width
+    boxes = [first.locator("img").nth(i).bounding_box() for i in range(3)]
+    assert len({round(b["y"]) for b in boxes}) == 1 and boxes[0]["x"] < boxes[1]["x"] < boxes[2]["x"]
+    shot(page, "exemplar-check")
+
+    page.goto(dash + f"/#/exemplars/{imported}")
+    expect(page.locator("#exemplar-check .notice")).to_contain_text(
+        "no photographs to check against: it was imported without a capture session")

@@ -15,7 +15,10 @@ No science here.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
+
+from sqlalchemy.orm import Session
 
 from services.db.models import Artifact, CaptureSession, Exemplar
 from services.db.session import session_scope
@@ -24,7 +27,7 @@ from workers.artifacts import delete_artifacts, delete_objects, store_file
 from workers.inputs import exemplar_folder, session_folder
 from workers.runtime import JobContext
 
-__all__ = ["CHECK_PREFIX", "exemplar_check"]
+__all__ = ["CHECK_PREFIX", "exemplar_check", "store_check"]
 
 #: Every artifact of an exemplar's check is named under this folder.
 CHECK_PREFIX = "check/"
@@ -36,7 +39,7 @@ def exemplar_check(ctx: JobContext) -> dict[str, Any]:
     """Check exemplar ``params["exemplar_id"]`` against its session's frames; an exemplar without
     a session (imported, or its session deleted) has no photographs: the job says so and
     succeeds."""
-    from services.check_report import no_photographs, summarize_check
+    from services.check_report import no_photographs
     from services.measure_check import check_exemplar
 
     exemplar_id = ctx.params["exemplar_id"]
@@ -59,26 +62,40 @@ def exemplar_check(ctx: JobContext) -> dict[str, Any]:
     report["exemplar"], report["session"] = exemplar_id, session_id  # ids, not this machine's paths
     (out / "check.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     ctx.progress(0.8, "storing the check")
-    summary = summarize_check(report)
     with session_scope(ctx.db_url) as db:
         if db.get(Exemplar, exemplar_id) is None:
             raise NotFound(f"exemplar {exemplar_id} no longer exists")
-        ids: dict[str, str] = {}
-        for path in sorted(out.rglob("*.png")):
-            rel = path.relative_to(out).as_posix()
-            ids[rel] = store_file(db, ctx.store, path, name=CHECK_PREFIX + rel, kind="check_preview",
-                                  job_id=ctx.job_id, exemplar_id=exemplar_id).id
-        for cond in summary["conditions"]:
-            for row in [*cond["frames"], cond["polarization_difference"]]:
-                if row and "previews" in row:
-                    row["previews"] = {k: ids[v] for k, v in row["previews"].items()}
-        summary.update(exemplar_id=exemplar_id, session_id=session_id, job_id=ctx.job_id)
-        art = store_file(db, ctx.store, out / "check.json", name=CHECK_PREFIX + "check.json", kind="check",
-                         job_id=ctx.job_id, exemplar_id=exemplar_id, meta=summary)
-        old = db.query(Artifact).filter(Artifact.exemplar_id == exemplar_id, Artifact.job_id != ctx.job_id,
-                                        Artifact.name.startswith(CHECK_PREFIX)).all()
-        stale = delete_artifacts(db, old)
-        report_id = art.id
+        art, stale = store_check(db, ctx.store, out, report, exemplar_id=exemplar_id, session_id=session_id,
+                                 job_id=ctx.job_id)
+        summary, report_id = art.meta, art.id
     delete_objects(ctx.store, stale)  # after the commit: a rolled-back check loses no bytes
     return {"exemplar_id": exemplar_id, "verdict": summary["verdict"], "outside": summary["outside"],
-            "check": report_id, "previews": len(ids)}
+            "check": report_id}
+
+
+def store_check(db: Session, store, out: Path, report: dict[str, Any], *, exemplar_id: str,
+                session_id: str | None, job_id: str | None) -> tuple[Artifact, set[str]]:
+    """Store a check folder (``check.json`` and the images :func:`check_exemplar` wrote in
+    ``out``) as artifacts of the exemplar and the job, and delete the rows of its previous
+    check. Returns the ``check/check.json`` artifact (``meta``: the summary, the images by
+    artifact id) and the object keys no row names any more (the caller removes them from the
+    store after the commit)."""
+    from services.check_report import summarize_check
+
+    summary = summarize_check(report)
+    ids: dict[str, str] = {}
+    for path in sorted(out.rglob("*.png")):
+        rel = path.relative_to(out).as_posix()
+        ids[rel] = store_file(db, store, path, name=CHECK_PREFIX + rel, kind="check_preview", job_id=job_id,
+                              exemplar_id=exemplar_id).id
+    for cond in summary["conditions"]:
+        for row in [*cond["frames"], cond["polarization_difference"]]:
+            if row and "previews" in row:
+                row["previews"] = {k: ids[v] for k, v in row["previews"].items()}
+    summary.update(exemplar_id=exemplar_id, session_id=session_id, job_id=job_id)
+    art = store_file(db, store, out / "check.json", name=CHECK_PREFIX + "check.json", kind="check", job_id=job_id,
+                     exemplar_id=exemplar_id, meta=summary)
+    mine = set(ids.values()) | {art.id}
+    old = [a for a in db.query(Artifact).filter(Artifact.exemplar_id == exemplar_id,
+                                                 Artifact.name.startswith(CHECK_PREFIX)) if a.id not in mine]
+    return art, delete_artifacts(db, old)

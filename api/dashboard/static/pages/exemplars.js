@@ -1,6 +1,8 @@
 // Exemplars: a grid of thumbnails (previews fetched with the token, lazily, as they scroll
 // into view) with subject, region, pitch and the fitted BRDF lobes as in Table 1 of Graham et
-// al. 2013 (m1, m2, w); one exemplar's maps side by side, with the zoom.
+// al. 2013 (m1, m2, w); one exemplar's maps side by side, with the zoom, and its check against
+// the photographs (Figs. 4, 5): per condition photograph / render / difference side by side
+// with the residual over the camera noise (GET /v1/exemplars/{id}/check).
 
 import { api, artifactURL, downloadArtifact, plainWords } from "../api.js";
 import { add, defList, fmtNumber, fmtTime, h, jsonBlock, link, notice, shortId } from "../ui.js";
@@ -123,6 +125,104 @@ export function brdfTable(rows, caption, id) {
     })));
 }
 
+// The images of one checked frame, in the order they are shown (services/check_report.py).
+export const CHECK_IMAGES = [
+  ["photograph", "Photograph"],
+  ["render", "Render"],
+  ["difference", "Difference (render − photograph)"],
+];
+
+const CONDITION_LABELS = {
+  full_on: "Full on", gradient_x: "Gradient x", gradient_y: "Gradient y", gradient_z: "Gradient z",
+  gradient_x_inv: "Gradient x complement", gradient_y_inv: "Gradient y complement",
+  gradient_z_inv: "Gradient z complement", point: "Point flash",
+};
+
+export function conditionLabel(c) {
+  return CONDITION_LABELS[c] || String(c).replace(/_/g, " ");
+}
+
+/** One checked frame's rows: [label, residual] for its frames and its polarization difference. */
+export function checkRows(cond) {
+  const rows = (cond.frames || []).map((f) => [`${f.polarization}`, f]);
+  if (cond.polarization_difference) rows.push(["parallel − cross", cond.polarization_difference]);
+  return rows;
+}
+
+function verdictText(check) {
+  const bound = fmtNumber(check.within_noise_bound);
+  if (check.verdict === "within_noise") return `Within the camera noise in every condition (residual RMS at most ${bound} × the noise expected).`;
+  if (check.verdict === "outside_noise") return `Outside the camera noise in: ${check.outside.map(conditionLabel).join(", ")} (residual RMS above ${bound} × the noise expected).`;
+  if (check.verdict === "no_noise_model") return "The session declares no camera noise model: residuals are shown, not judged.";
+  return check.reason || "";
+}
+
+/** "within noise" / "outside noise" as a badge; null (not judged) as nothing. */
+export function withinBadge(within) {
+  if (within === null || within === undefined) return null;
+  return h("span", { class: `badge state-${within ? "succeeded" : "failed"}` }, within ? "within noise" : "outside noise");
+}
+
+function withinCell(r) {
+  return h("td", {}, withinBadge(r.within_noise) || "—");
+}
+
+/** The check against the photographs: the verdict, a table of residuals, the images per condition. */
+export function checkSection(check, ctx) {
+  const sec = h("section", { class: "card", "aria-labelledby": "check-h", id: "exemplar-check" },
+    h("h2", { id: "check-h" }, "Checked against its photographs"));
+  if (!check) return add(sec, notice("error", "The check could not be loaded."));
+  if (check.state !== "checked") {
+    const kind = check.state === "failed" ? "error" : "info";
+    return add(sec, notice(kind, check.reason || check.state.replace(/_/g, " ")),
+      check.job_id ? h("p", {}, link(`#/jobs/${check.job_id}`, `check job ${shortId(check.job_id)}`)) : null);
+  }
+  const judged = check.verdict === "within_noise" ? "ok" : (check.verdict === "outside_noise" ? "error" : "info");
+  const table = h("table", { class: "data", id: "check-table" },
+    h("caption", {}, `Residual per frame, ${check.units || "in the frames' units"}: render minus photograph`),
+    h("thead", {}, h("tr", {},
+      h("th", { scope: "col" }, "Condition"), h("th", { scope: "col" }, "Frame"),
+      h("th", { scope: "col", title: "residual RMS over the photograph's RMS" }, "Relative RMS"),
+      h("th", { scope: "col", title: "residual RMS over the camera noise predicted from the frame" }, "× noise"),
+      h("th", { scope: "col", title: "residual RMS over the noise plus what the albedos carry from the full-on pair" }, "× expected"),
+      h("th", { scope: "col", title: "pixels beyond 5 sigma of their noise" }, "Outliers"),
+      h("th", { scope: "col" }, "Within noise"))),
+    h("tbody", {}, ...check.conditions.flatMap((c) => checkRows(c).map(([label, r], i) => h("tr", { "data-condition": c.condition },
+      i === 0 ? h("th", { scope: "row", rowspan: String(checkRows(c).length) }, conditionLabel(c.condition)) : null,
+      h("td", {}, label),
+      h("td", { class: "num" }, `${fmtNumber(100 * r.relative_rms, 3)} %`),
+      h("td", { class: "num" }, fmtNumber(r.ratio_to_noise)),
+      h("td", { class: "num" }, fmtNumber(r.ratio_to_expected)),
+      h("td", { class: "num" }, r.outlier_fraction === null || r.outlier_fraction === undefined ? "—" : `${fmtNumber(100 * r.outlier_fraction, 2)} %`),
+      withinCell(r))))));
+  // One block per condition, open where the residual is outside the noise (else the first):
+  // its rows (parallel, cross, parallel − cross), each photograph | render | difference.
+  const open = new Set(check.outside.length ? check.outside : check.conditions.slice(0, 1).map((c) => c.condition));
+  const blocks = check.conditions.map((c) => h("details", { class: "check-condition", "data-condition": c.condition, open: open.has(c.condition) },
+    h("summary", {}, h("strong", {}, conditionLabel(c.condition)), " ", withinBadge(c.within_noise), " photograph, render and difference"),
+    ...checkRows(c).map(([label, r]) => h("div", { class: "check-row" },
+      h("p", { class: "muted" }, `${label}${r.file ? ` (${r.file})` : ""}: ${fmtNumber(100 * r.relative_rms, 3)} % of the photograph, ${r.ratio === null || r.ratio === undefined ? "no noise model" : `${fmtNumber(r.ratio)} × the noise expected`}`),
+      h("ul", { class: "maps", style: "grid-template-columns: repeat(3, minmax(0, 240px))", "aria-label": `${conditionLabel(c.condition)} ${label}` },
+        ...CHECK_IMAGES.map(([k, caption]) => h("li", {}, h("figure", { class: "map" },
+          lazyImage((r.previews || {})[k], `${caption}: ${conditionLabel(c.condition)}, ${label}`, "map-img"),
+          h("figcaption", {}, caption)))))))));
+  const actions = h("p", {});
+  if (check.report_artifact_id) {
+    const b = h("button", { type: "button" }, "Download check.json");
+    b.addEventListener("click", () => downloadArtifact(check.report_artifact_id, "check.json").catch((err) => ctx.error(err, "download")));
+    actions.append(b);
+  }
+  return add(sec,
+    notice(judged, verdictText(check)),
+    h("p", { class: "muted" }, "The exemplar's measured maps rendered under every condition of the session it was measured from (Graham et al. 2013, Figs. 4, 5), beside the photographs at one exposure; the difference is mid grey where they agree, black or white at 4 noise RMS (docs/exemplar-check.md)."),
+    defList([
+      ["Checked", fmtTime(check.checked_at)],
+      ["By", check.job_id ? link(`#/jobs/${check.job_id}`, `job ${shortId(check.job_id)}`) : ""],
+      ["Camera noise", check.camera_noise ? `${check.camera_noise.source}: full well ${fmtNumber(check.camera_noise.full_well_e)} e⁻, read noise ${fmtNumber(check.camera_noise.read_noise_e)} e⁻` : "none declared"],
+    ]),
+    table, actions, ...blocks);
+}
+
 export async function exemplarsPage(ctx) {
   ctx.title("Exemplars");
   const filters = filtersFromQuery(ctx, ["subject", "region"]);
@@ -159,7 +259,13 @@ export async function exemplarsPage(ctx) {
 
 export async function exemplarPage(ctx) {
   const [id] = ctx.params;
-  const e = await api(`/v1/exemplars/${id}`, { signal: ctx.signal });
+  const [e, check] = await Promise.all([
+    api(`/v1/exemplars/${id}`, { signal: ctx.signal }),
+    api(`/v1/exemplars/${id}/check`, { signal: ctx.signal }).catch((err) => {
+      if (ctx.signal && ctx.signal.aborted) throw err;
+      return null;
+    }),
+  ]);
   const title = `${e.region.replace(/_/g, " ")} · ${e.subject_id}`;
   ctx.title(`Exemplar ${title}`);
   const named = { ...(e.maps || {}), ...(e.previews || {}) };
@@ -240,6 +346,7 @@ export async function exemplarPage(ctx) {
     h("section", { class: "card", "aria-labelledby": "maps-h" }, h("h2", { id: "maps-h" }, "Maps side by side"),
       sources.length ? figures : notice("info", "No maps or previews yet.")),
     zoomOptions.length ? zoomBox : null,
+    checkSection(check, ctx),
     Object.keys(e.report || {}).length ? h("section", { class: "card", "aria-labelledby": "report-h" },
       h("h2", { id: "report-h" }, "Quality report"),
       defList(Object.entries(e.report).filter(([, v]) => typeof v !== "object").map(([k, v]) => [k.replace(/_/g, " "), typeof v === "number" ? fmtNumber(v, 4) : String(v)])),
