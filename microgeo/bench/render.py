@@ -6,6 +6,13 @@ once in the bench's folder (``--out`` or a temporary folder) and reused: a synth
 micro-noise; 20 um/px), a 16K half-float specular albedo, a 4K RGB diffuse albedo and a 4K
 region mask with per-region lobes (the paper's Table 1). ``--quick`` uses 4K down to 1K.
 
+``--face`` instead renders the Lee Perry-Smith head with Mitsuba 3 (``services/render/face.py``)
+at 4K from a synthesis output folder's 16K maps (``--face-maps DIR``: ``normals.exr`` and
+``specular_albedo.exr``, e.g. ``microgeo synthesize --out DIR`` on the scan), the scan's 4K
+mesostructure normals and 1K colour map for the diffuse pass, Table 1's lobes per region.
+Goal (issue 17): at most 5 minutes and 6 GiB on 2 cores; the samples per pixel and the variant
+are reported. ``--quick``: 512^2 from the scan's 4K maps alone (no 16K folder needed).
+
 Each run is a fresh child process (so its peak resident memory, ``ru_maxrss``, is the render's
 own, with Python, NumPy, OpenImageIO and OpenCL loaded); the figures are the median over runs.
 ``cpu_s`` (user + system seconds of the child, all threads) and the load averages are reported
@@ -42,6 +49,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render bench: runs to take the median of (default 1, quick 3)")
     parser.add_argument("--scale-claim", action="store_true",
                         help="render bench: Table 2's scale claim instead (services/render/scale_claim.py)")
+    parser.add_argument("--face", action="store_true",
+                        help="render bench: the Lee Perry-Smith head with Mitsuba 3 at 4K from 16K maps")
+    parser.add_argument("--face-maps", default=None,
+                        help="render bench --face: a synthesis output folder (normals.exr, specular_albedo.exr)")
+    parser.add_argument("--face-width", type=int, default=4096, help="render bench --face: image side")
+    parser.add_argument("--face-spp", type=int, default=4,
+                        help="render bench --face: samples per pixel of the specular pass")
+    parser.add_argument("--face-diffuse-spp", type=int, default=1,
+                        help="render bench --face: samples per pixel of the diffuse pass")
 
 
 def _log(msg: str) -> None:
@@ -122,6 +138,103 @@ print(json.dumps({"render_s": t2 - t1, "import_s": t1 - t0, "shape": list(img.sh
 """
 
 
+_FACE_CHILD = r"""
+import json, os, sys, time
+t0 = time.perf_counter()
+import numpy as np
+from services import imageio, scan
+from services.render import normals_from_displacement
+from services.render.face import render_face, compose
+cfg = json.loads(sys.argv[1])
+s = scan.load_lps_scan()
+meso_n = normals_from_displacement(s["displacement_um"], pixel_size_um=s["pixel_size_um"])
+col = imageio.read_image(cfg["colour"]).pixels[..., :3]
+col = imageio.srgb_decode(col) if cfg["colour"].endswith(".jpg") else col
+t1 = time.perf_counter()
+p = render_face(cfg["mesh"], normals=cfg.get("normals") or meso_n,
+                specular_albedo=cfg.get("specular_albedo") or 0.8, region_mask=s["region_mask"],
+                region_brdfs={int(k): v for k, v in cfg["region_brdfs"].items()},
+                diffuse_albedo=col, diffuse_normals=meso_n, uv_origin="top", width=cfg["width"],
+                spp=cfg["spp"], diffuse_spp=cfg["diffuse_spp"], threads=cfg["threads"],
+                workdir=cfg["workdir"])
+t2 = time.perf_counter()
+img = compose(p, "parallel")
+imageio.write_exr(cfg["out"] + ".exr", img, kind="render", pixel_size_um=None, half=True)
+from services.preview import tone_map
+imageio.write_png(cfg["out"] + ".png", tone_map(img))
+ru = os.times()
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
+print(json.dumps({"render_s": t2 - t1, "setup_s": t1 - t0, "seconds": p.meta["seconds"],
+                  "variant": p.meta["variant"], "spp": p.meta["spp"], "diffuse_spp": p.meta["diffuse_spp"],
+                  "shape": list(img.shape), "mean": float(img.mean()), "finite": bool(np.isfinite(img).all()),
+                  "cpu_s": ru.user + ru.system, "maxrss_kib": hwm}))
+"""
+
+FACE_GOAL_S = 300.0
+FACE_GOAL_GIB = 6.0
+
+
+def _face_run(args: argparse.Namespace) -> dict:
+    """The Mitsuba 3 face render (module docstring), in a fresh child process."""
+    from services.scan import require_lps_data_dir
+
+    lps = require_lps_data_dir(None)
+    quick = bool(getattr(args, "quick", False))
+    maps = getattr(args, "face_maps", None)
+    width = 512 if quick else int(args.face_width)
+    cfg: dict = {"mesh": str(Path(lps) / "LeePerrySmith.glb"),
+                 "colour": str(Path(lps) / "Map-COL.jpg"), "width": width,
+                 "spp": int(args.face_spp), "diffuse_spp": int(args.face_diffuse_spp), "threads": 2,
+                 "region_brdfs": {str(k): v for k, v in REGION_BRDFS.items()}}
+    if maps and not quick:
+        folder = Path(maps)
+        for name in ("normals.exr", "specular_albedo.exr"):
+            if not (folder / name).is_file():
+                raise SystemExit(f"bench render --face: {folder / name}: no such file (a synthesis output folder)")
+        cfg["normals"] = str(folder / "normals.exr")
+        cfg["specular_albedo"] = str(folder / "specular_albedo.exr")
+    elif not quick:
+        raise SystemExit("bench render --face: --face-maps DIR (a synthesis output folder with the 16K "
+                         "normals.exr and specular_albedo.exr) is needed; --quick renders the scan's 4K maps")
+    from services.exr_tiles import image_info
+
+    maps_size = image_info(cfg["normals"])["width"] if "normals" in cfg else 4096
+    out_dir = Path(getattr(args, "out", None) or tempfile.mkdtemp(prefix="microgeo-bench-face-"))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg["workdir"] = str(out_dir / "textures")
+    cfg["out"] = str(out_dir / f"face_{width}")
+    repo = Path(__file__).resolve().parents[2]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(repo) + os.pathsep + env.get("PYTHONPATH", "")
+    load_before = os.getloadavg()
+    _log(f"face: {maps_size} maps -> {width}x{width}, {cfg['spp']} spp (diffuse {cfg['diffuse_spp']})")
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", _FACE_CHILD, json.dumps(cfg)], check=False,
+                          capture_output=True, text=True, env=env, cwd=repo)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"face render child failed: {proc.stderr.strip()[-2000:]}")
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    peak = r["maxrss_kib"] / 2**20
+    return {
+        "what": "Lee Perry-Smith head, Mitsuba 3, parallel polarized (specular + diffuse / 2, "
+                "rendered as separate passes)",
+        "maps": f"{maps_size}^2 normals + specular albedo" + ("" if "normals" in cfg else " (the scan's own)"),
+        "size": f"{width}x{width}",
+        "variant": r["variant"], "spp": r["spp"], "diffuse_spp": r["diffuse_spp"],
+        "integrator": "direct, one light sample; point light 8 degrees above the lens",
+        "threads": cfg["threads"],
+        "render_s": round(r["render_s"], 1), "setup_s": round(r["setup_s"], 1),
+        "pass_s": r["seconds"], "process_s": round(wall, 1), "cpu_s": round(r["cpu_s"], 1),
+        "peak_rss_gib": round(peak, 3),
+        "load_average_before": [round(x, 2) for x in load_before],
+        "load_average_after": [round(x, 2) for x in os.getloadavg()],
+        "goal_s": FACE_GOAL_S, "goal_gib": FACE_GOAL_GIB,
+        "meets_goals": None if quick else bool(wall <= FACE_GOAL_S and peak <= FACE_GOAL_GIB),
+        "image": cfg["out"] + ".png", "quick": quick, "cpus": os.cpu_count(),
+    }
+
+
 def _one_run(cfg: dict) -> dict:
     repo = Path(__file__).resolve().parents[2]
     env = dict(os.environ)
@@ -143,6 +256,8 @@ def run(args: argparse.Namespace) -> dict:
         from services.render.scale_claim import scale_claim_regions
 
         return scale_claim_regions(size=256 if quick else 1024)
+    if getattr(args, "face", False):
+        return _face_run(args)
     size = 4096 if quick else 16384
     runs = getattr(args, "render_runs", None) or (3 if quick else 1)
     out_dir = getattr(args, "out", None)

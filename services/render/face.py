@@ -174,7 +174,7 @@ def _exr_band_encoder(src: Path, dest: Path, *, normal: bool) -> Path:
     if normal and c != 3:
         raise ValueError(f"{src}: a normal map needs 3 channels, it has {c}")
     spec = oiio.ImageSpec(w, h, c, oiio.HALF)
-    spec.attribute("compression", "zip")
+    spec.attribute("compression", "none")  # a scratch copy: fast to write and for Mitsuba to read
     out = oiio.ImageOutput.create(str(dest))
     if out is None or not out.open(str(dest), spec):
         raise OSError(f"{dest}: cannot write ({oiio.geterror()})")
@@ -335,6 +335,7 @@ def render_face_views(
     height: int | None = None,
     spp: int = DEFAULT_SPP,
     spp_per_pass: int = 4,
+    diffuse_spp: int | None = None,
     light_offset_deg: float = DEFAULT_LIGHT_OFFSET_DEG,
     passes: tuple[str, ...] = FACE_PASSES,
     variant: str = "scalar_rgb",
@@ -360,6 +361,8 @@ def render_face_views(
     width, height : image size (height default: width).
     spp, spp_per_pass : samples per pixel in all, and per Mitsuba render call (the calls are
         averaged; progress is reported after each).
+    diffuse_spp : samples per pixel of the diffuse pass (default ``spp``): its 4K normals and
+        albedo vary slowly across a pixel, so fewer samples do.
     passes : which of ``FACE_PASSES`` to render.
     variant : one of ``MITSUBA_VARIANTS``.
     threads : render threads (default: Mitsuba's, all cores).
@@ -377,8 +380,10 @@ def render_face_views(
     if width < 1 or height < 1:
         raise ValueError(f"width and height must be positive, got {width}x{height}")
     spp, spp_per_pass = int(spp), int(spp_per_pass)
-    if spp < 1 or spp_per_pass < 1:
-        raise ValueError(f"spp and spp_per_pass must be positive, got {spp}, {spp_per_pass}")
+    dspp = int(diffuse_spp or spp)
+    if spp < 1 or spp_per_pass < 1 or dspp < 1:
+        raise ValueError(f"spp, spp_per_pass and diffuse_spp must be positive, got {spp}, "
+                         f"{spp_per_pass}, {diffuse_spp}")
     unknown = set(passes) - set(FACE_PASSES)
     if unknown or not passes:
         raise ValueError(f"passes must be a non-empty subset of {FACE_PASSES}, got {passes!r}")
@@ -399,7 +404,7 @@ def render_face_views(
         workdir = tmp.name
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
-    metas = [{"variant": v, "spp": spp, "width": width, "height": height,
+    metas = [{"variant": v, "spp": spp, "diffuse_spp": dspp, "width": width, "height": height,
               "integrator": "direct (1 light sample, no indirect light)", "camera": cam.__dict__,
               "seconds": {}} for cam in cams]
     out: list[dict[str, np.ndarray | None]] = [{"specular": None, "diffuse": None} for _ in cams]
@@ -417,8 +422,9 @@ def render_face_views(
     try:
         todo = [p for p in FACE_PASSES if p in passes]
         steps = len(todo) * len(cams)
-        chunks = [spp_per_pass] * (spp // spp_per_pass) + ([spp % spp_per_pass] if spp % spp_per_pass else [])
         for k, name in enumerate(todo):
+            n_spp = spp if name == "specular" else dspp
+            chunks = [spp_per_pass] * (n_spp // spp_per_pass) + ([n_spp % spp_per_pass] if n_spp % spp_per_pass else [])
             t0 = time.perf_counter()
             progress(k * len(cams) / steps, f"{name} pass: loading textures")
             bsdf = _specular_bsdf(mi, normals, specular_albedo, brdf, region_mask, region_brdfs, work) \
@@ -442,10 +448,10 @@ def render_face_views(
                     img = mi.render(scene, spp=n, seed=i)
                     acc += np.asarray(img, np.float64).reshape(height, width, -1)[..., :3] * n
                     done += n
-                    progress((k * len(cams) + j + done / spp) / steps,
-                             f"{name} pass, view {j + 1}/{len(cams)}: {done}/{spp} spp")
+                    progress((k * len(cams) + j + done / n_spp) / steps,
+                             f"{name} pass, view {j + 1}/{len(cams)}: {done}/{n_spp} spp")
                 del scene
-                out[j][name] = (acc / spp).astype(np.float32)
+                out[j][name] = (acc / n_spp).astype(np.float32)
                 metas[j]["seconds"][name] = round(time.perf_counter() - t1 + t_load * (j == 0), 2)
             del face_shape
     finally:
@@ -524,6 +530,7 @@ def face_figures(
     figures: Sequence[str] = tuple(FIGURES),
     width: int = 1024,
     spp: int = DEFAULT_SPP,
+    diffuse_spp: int | None = None,
     workdir: str | os.PathLike | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
@@ -545,7 +552,8 @@ def face_figures(
     alpha : this synthesis' alpha (Fig. 9's label).
     diffuse_albedo, brdf, region_mask, region_brdfs, uv_origin : as ``render_face_views``.
     figures : which of ``FIGURES``.
-    width, spp : each panel's size (square) and samples per pixel.
+    width, spp, diffuse_spp : each panel's size (square) and samples per pixel (the diffuse
+        pass: ``diffuse_spp``, default ``spp``).
 
     Returns
     -------
@@ -631,7 +639,7 @@ def face_figures(
             result["seconds"][f"{key}/{fr}"] = p.meta["seconds"]["specular"]
             meta = p.meta
     got = render_face_views(m, framings, passes=("diffuse",), diffuse_albedo=diffuse_albedo,
-                            diffuse_normals=meso_n, **common,
+                            diffuse_normals=meso_n, diffuse_spp=diffuse_spp, **common,
                             progress=_scaled(progress, len(keys) / steps, 1.0, "diffuse"))
     diffuse = {fr: p.diffuse for fr, p in zip(framings, got)}
     for fr, p in zip(framings, got):
