@@ -17,6 +17,7 @@ from services import landmarks as L
 from services.regions import REGION_LABELS, REGIONS
 from tests.api_fixtures import assert_problem, bearer
 from tests.test_api_scan_import import _post, _run, scan_inputs  # noqa: F401 (a fixture)
+from tests.test_scan_mesh import UNIT_UM
 
 needs_model = pytest.mark.skipif(not L.default_model_path().is_file(),
                                  reason=f"{L.default_model_path()} absent (make setup)")
@@ -217,3 +218,28 @@ def test_lee_perry_smith_regions_agree_with_the_hand_drawn_mask():
     for name in ("temples", "cheeks", "upper_eyelids"):
         cols = np.nonzero(labels == REGION_LABELS[name])[1] / shape[1]
         assert (cols < 0.5).mean() == pytest.approx(0.5, abs=0.1), name
+
+
+def test_cli_import_keeps_a_given_mask_and_refuses_a_faceless_one(tmp_path, scan_inputs,  # noqa: F811
+                                                                   capsys):
+    from microgeo.cli import main
+    from services.imageio import read_mask_png
+
+    files, _, _ = scan_inputs
+    base = ["scan", "import", str(files["glb"]), "--normals", str(files["tangent"]),
+            "--normal-space", "tangent", "--diffuse", str(files["diffuse8"]), "--unit-um",
+            str(UNIT_UM)]
+    assert main([*base, "--mask", str(files["mask"]), "--out", str(tmp_path / "a")]) == 0
+    report = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert report["region_mask"] == {"method": "given", "file": "mask.png"}
+    assert report["files"]["region_overlay"] == "region_overlay.png"
+    np.testing.assert_array_equal(read_mask_png(tmp_path / "a" / "region_mask.png"),
+                                  read_mask_png(files["mask"]))
+    if L.default_model_path().is_file():
+        # No mask: the landmarks are searched for, and a plain cylinder has no face.
+        assert main([*base, "--out", str(tmp_path / "b")]) == 2
+        assert "no face found" in capsys.readouterr().err
+    # --no-region-mask: no search, no mask.
+    assert main([*base, "--no-region-mask", "--out", str(tmp_path / "c")]) == 0
+    report = json.loads((tmp_path / "c" / "report.json").read_text())
+    assert report["region_mask"] is None and "region_mask" not in report["files"]
