@@ -1164,3 +1164,52 @@ def test_exemplar_page_shows_photograph_render_difference_per_condition(
     page.goto(dash + f"/#/exemplars/{imported}")
     expect(page.locator("#exemplar-check .notice")).to_contain_text(
         "no photographs to check against: it was imported without a capture session")
+
+
+def test_scan_page_shows_the_region_mask_over_the_albedo(workspace, dash, page, staff_token,
+                                                         tmp_path):
+    # A scan whose import found its mask from landmarks: the review images are its artifacts.
+    from services.db.models import FaceScan
+    from services.imageio import write_png
+    from services.landmarks import overlay
+    from services.storage import open_store
+    from workers.artifacts import store_file
+
+    scan = upload_scan(dash, staff_token, tmp_path, size=64, name="face L")
+    labels = np.zeros((64, 64), np.uint8)
+    labels[:32], labels[32:] = 1, 4
+    albedo = np.full((64, 64, 3), 0.4, np.float32)
+    write_png(tmp_path / "region_overlay.png", overlay(albedo, labels))
+    write_png(tmp_path / "landmarks.png", np.full((32, 32, 3), 0.5, np.float32))
+    info = {"method": "landmarks", "model": "MediaPipe 0.10.21 face_landmark.tflite",
+            "view": "+z", "render_px": 1024, "landmarks": 468, "landmarks_on_mesh": 468,
+            "face_score": 0.99991, "refinements": 3}
+    store = open_store(workspace.store_url)
+    with _db(workspace) as db:
+        files = {name: store_file(db, store, tmp_path / name, name=name, kind="preview",
+                                  scan_id=scan["id"]).id
+                 for name in ("region_overlay.png", "landmarks.png")}
+        row = db.get(FaceScan, scan["id"])
+        row.meta = {**row.meta, "files": files, "import": {"region_mask": info}}
+    sign_in(page, dash, staff_token, "#/scans")
+    listed = page.locator(f"#scan-list tbody tr[data-id='{scan['id']}']")
+    expect(listed).to_contain_text("found from facial landmarks")
+    listed.get_by_role("link", name="face L").click()
+    expect(page.get_by_role("heading", name="Scan face L")).to_be_visible()
+    expect(page.locator(".facts")).to_contain_text("468 (468 on the mesh), view +z")
+    expect(page.locator(".facts")).to_contain_text("0.9999")
+    review = page.locator("#scan-review figure")
+    expect(review.locator("figcaption")).to_have_text(
+        ["Region mask over the diffuse albedo (texture space)",
+         "Frontal render: landmarks and region outlines"])
+    page.wait_for_function("""() => [...document.querySelectorAll('#scan-review img')]
+                              .every(i => i.complete && i.naturalWidth > 0)""")
+    assert page.locator("#region-overlay img").get_attribute("src").startswith("blob:")
+    expect(page.locator("#region-legend li")).to_have_text(
+        ["forehead", "temples", "nose", "cheeks", "chin", "upper eyelids"])
+    shot(page, "scan-regions")
+    # A scan uploaded as maps has no albedo: the page says so.
+    other = upload_scan(dash, staff_token, tmp_path, size=64, name="face M")
+    page.goto(dash + f"/#/scans/{other['id']}")
+    expect(page.get_by_text("No review image")).to_be_visible()
+    expect(page.locator(".facts")).to_contain_text("uploaded with the scan")
