@@ -240,3 +240,17 @@ def test_an_imported_exemplar_has_no_photographs_to_check(client, tokens, worksp
     r = client.post(f"/v1/exemplars/{ex_id}/check", headers=staff)
     assert r.status_code == 409 and "no photographs" in r.text
     assert client.get("/v1/exemplars/0123456789abcdef0123456789abcdef/check", headers=staff).status_code == 404
+
+
+def test_exemplar_check_cli_separate_images_and_verdict(measured, tmp_path, capsys):
+    from microgeo.cli import main
+
+    ex, sess, _ = measured
+    assert main(["exemplar", "check", str(ex), str(sess), "--out", str(tmp_path), "--images", "separate"]) == 0
+    out = capsys.readouterr().out
+    assert "gradient_x: within the camera noise" in out and "point: outside the camera noise" in out
+    assert out.rstrip().splitlines()[-1].startswith("verdict: outside noise (bound 1.25x")
+    for name in ("photograph", "render", "difference"):
+        assert (tmp_path / "grad_y_cross" / f"{name}.png").is_file()
+    assert (tmp_path / "gradient_y_polarization_difference" / "difference.png").is_file()
+    assert not (tmp_path / "grad_y_cross.png").exists()

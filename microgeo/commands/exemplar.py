@@ -44,11 +44,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Render an exemplar folder's measured maps under every condition of the "
         "capture session it was measured from (the measurement's forward model) and report the "
         "residual against each frame beside the camera noise (Graham et al. 2013, Figs. 4, 5; "
-        "docs/exemplar-check.md). Writes DIR/check.json and photograph | render | difference PNGs.",
+        "docs/exemplar-check.md). Writes DIR/check.json and photograph | render | difference PNGs "
+        "(one contact sheet per frame, or with --images separate three PNGs per frame and per "
+        "polarization difference, as the exemplar_check job stores them), and prints per "
+        "condition whether the residual is within the camera noise.",
     )
     k.add_argument("exemplar", metavar="EXEMPLAR_DIR")
     k.add_argument("session", metavar="SESSION_DIR")
     k.add_argument("--out", required=True, metavar="DIR", help="folder for check.json and the PNGs")
+    k.add_argument("--images", choices=("panel", "separate"), default="panel",
+                   help="panel: <frame>.png contact sheets (default); separate: "
+                   "<frame>/photograph.png, render.png, difference.png")
     k.add_argument("--json", action="store_true", help="print the report as JSON")
     k.set_defaults(func=check_cmd)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -86,11 +92,12 @@ def import_cmd(args: argparse.Namespace) -> int:
 
 def check_cmd(args: argparse.Namespace) -> int:
     from microgeo.cli import CliError
+    from services.check_report import summarize_check
     from services.errors import InvalidInput
     from services.measure_check import check_exemplar
 
     try:
-        rep = check_exemplar(args.exemplar, args.session, out_dir=args.out)
+        rep = check_exemplar(args.exemplar, args.session, out_dir=args.out, previews=args.images)
     except InvalidInput as exc:
         raise CliError(str(exc)) from None
     if args.json:
@@ -101,4 +108,10 @@ def check_cmd(args: argparse.Namespace) -> int:
         ratio = e.get("ratio_to_expected") or e.get("ratio_to_noise")
         extra = f", {ratio:.2f}x noise" if ratio is not None else ""
         print(f"{name}: rms {e['rms']:.3g} ({100 * e['relative_rms']:.2f}%){extra}")
+    summary = summarize_check(rep)
+    for c in summary["conditions"]:
+        judged = {True: "within the camera noise", False: "outside the camera noise", None: "not judged"}
+        print(f"{c['condition']}: {judged[c['within_noise']]}")
+    print(f"verdict: {summary['verdict'].replace('_', ' ')} (bound {summary['within_noise_bound']:g}x the "
+          f"expected noise RMS)" + (f"; outside: {', '.join(summary['outside'])}" if summary["outside"] else ""))
     return 0
