@@ -78,6 +78,14 @@ def exemplar_gain(exemplar_dir: str | os.PathLike) -> np.ndarray | None:
     return np.asarray(rad["gain"], np.float64)
 
 
+def _session_gain(sess: Session) -> np.ndarray | None:
+    """The camera gain of the session's ``calibration.radiometric`` (None without one)."""
+    plan = plan_measurement(sess, sc_constant="model", compensate_motion=False, brdf_iterations=1,
+                            integrable=True, eta=brdf.DEFAULT_ETA, single_scatter_sigma_px=24.0)
+    g = plan.radiometry.gain
+    return None if g is None else np.asarray(g, np.float64)
+
+
 def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: float,
                   weights: np.ndarray | None = None, gain: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Render an exemplar's maps under every frame of a gradient (or gradient + flash) session.
@@ -294,7 +302,9 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     frames = {f.file: sess.pixels(f)[..., :3].astype(np.float64) for f in sess.frames}
     ref_p, ref_c = sess.frame("full_on", "parallel"), sess.frame("full_on", "cross")
     weights = photometry.channel_weights(frames[ref_p.file], frames[ref_c.file]) if ref_p and ref_c else None
-    gain = exemplar_gain(ex)
+    # the gain the exemplar's albedos were divided by: its report's, else (a folder fetched
+    # without report.json) the one its session's white standard gives, which is the same
+    gain = exemplar_gain(ex) if (ex / "report.json").is_file() else _session_gain(sess)
     rendered = render_frames(maps, sess, lobes=lobes, eta=eta, weights=weights, gain=gain)
     cam = _camera_model(sess)
     base = np.zeros((h, w), bool)

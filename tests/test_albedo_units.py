@@ -96,7 +96,7 @@ def test_without_a_calibration_camera_values_are_kept(tmp_path):
                brdf=tmp_path / "e" / "brdf.json", light=(0, 0, 1))
 
 
-def test_exemplar_check_renders_in_the_frames_units(measured):
+def test_exemplar_check_renders_in_the_frames_units(measured, tmp_path):
     from services.measure_check import check_exemplar, exemplar_gain
 
     session, ex, _ = measured["led-sphere"]
@@ -107,6 +107,13 @@ def test_exemplar_check_renders_in_the_frames_units(measured):
     # render is brought back to camera values with the same gain
     assert full["full_on_cross.exr"]["relative_rms"] < 1e-3
     assert rep["max_relative_rms"] < 0.05
+    # a folder fetched without its report.json (the check job's maps): the session's gain
+    bare = Path(shutil.copytree(ex, tmp_path / "bare"))
+    (bare / "report.json").unlink()
+    rep2 = check_exemplar(bare, session)
+    np.testing.assert_allclose(rep2["albedo_gain"], rep["albedo_gain"], rtol=1e-8)  # the report rounds to 1e-9
+    np.testing.assert_allclose([e["relative_rms"] for e in rep2["frames"]],
+                               [e["relative_rms"] for e in rep["frames"]], rtol=1e-5, atol=1e-9)
 
 
 @pytest.mark.parametrize(("edit", "needle"), [
