@@ -88,8 +88,11 @@ def test_without_a_calibration_camera_values_are_kept(tmp_path):
     assert diffuse.units == "camera"
     np.testing.assert_allclose(diffuse.pixels.reshape(-1, 3).mean(axis=0), np.multiply(DIFFUSE, SENSITIVITY),
                                rtol=0.01)
-    # a render does not take camera values for reflectance
+    # neither a render nor a synthesis takes camera values for reflectance
     from services.render import render
+    from services.synthesis import face
+
+    assert face.resolve_exemplar(tmp_path / "e").specular_albedo is None
 
     with pytest.raises(ValueError, match="camera values"):
         render(tmp_path / "e" / "displacement.exr", specular_albedo=tmp_path / "e" / "specular_albedo.exr",

@@ -38,8 +38,8 @@ EXEMPLAR_PITCH_RANGE_UM = (0.5, 100.0)
 
 @dataclass
 class ExemplarSource:
-    """An exemplar on disk: a folder (``displacement.exr`` + optional ``specular_albedo.exr``)
-    or a displacement EXR."""
+    """An exemplar on disk: a folder (``displacement.exr`` + optional ``specular_albedo.exr``,
+    not taken when its ``microgeo:units`` is ``camera``) or a displacement EXR."""
 
     path: Path
     displacement: Path
@@ -69,7 +69,9 @@ def resolve_exemplar(path: str | os.PathLike) -> ExemplarSource:
         if not disp.exists():
             raise InvalidInput(f"exemplar folder {p} has no displacement.exr")
         alb = p / "specular_albedo.exr"
-        alb = alb if alb.exists() else None
+        # an albedo in camera values (a session without a radiometric calibration) is not
+        # borrowed as reflectance (docs/measurement.md section 3.5)
+        alb = alb if alb.exists() and image_info(alb).get("units") != "camera" else None
     elif p.exists():
         disp, alb = p, None
     else:
