@@ -285,6 +285,10 @@ export async function synthesisJobPage(ctx) {
     h("h2", { id: "szoom-h" }, "Zoom: full-resolution pixels"));
   const zoomRoot = h("div");
   zoomBox.append(zoomRoot);
+  const faceBox = h("section", { class: "card", "aria-labelledby": "face-h", id: "face-renders" },
+    h("h2", { id: "face-h" }, "Face renders (Mitsuba 3)"));
+  const faceBody = h("div", {}, notice("info", "No face renders yet."));
+  faceBox.append(faceBody);
   add(ctx.main, 
     h("nav", { class: "crumbs", "aria-label": "breadcrumb" }, link("#/synthesis", "Scans & synthesis"), " / ", shortId(id)),
     h("h1", {}, "Synthesis ", h("span", { class: "mono" }, shortId(id))),
@@ -299,7 +303,9 @@ export async function synthesisJobPage(ctx) {
       ])),
     compare,
     zoomBox,
+    faceBox,
   );
+  let lastFace = null;
   let lastKey = null;
   let lastState = null;
   let finishedAt = null;
@@ -326,6 +332,11 @@ export async function synthesisJobPage(ctx) {
     if (k !== lastKey && Object.keys(named).length) {
       lastKey = k;
       renderCompare(ctx, compareBody, zoomBox, zoomRoot, named, scan, job);
+    }
+    const faceKey = `${job.state}|${JSON.stringify(r.face_renders || {})}`;
+    if (faceKey !== lastFace) {
+      lastFace = faceKey;
+      renderFace(ctx, faceBody, job, r.face_renders || {});
     }
     if (isFinished(job) && !finishedAt) finishedAt = Date.now();
   };
@@ -397,4 +408,84 @@ function renderCompare(ctx, body, zoomBox, zoomRoot, named, scan, job) {
       { title: "Synthesized", options: right, initial: 0 },
     ],
   });
+}
+
+// The paper's face figures, rendered by a render job with ``face: true`` (services/render/face.py):
+// each figure's PNG (panels side by side under one exposure) with its EXR, and the panels in the
+// zoom at 1:1.
+export const FACE_FIGURES = {
+  fig08_meso_vs_synthesized: ["Fig. 8", "Mesostructure only against synthesized microstructure", { meso: "mesostructure only", synth: "synthesized" }],
+  fig09_alpha: ["Fig. 9", "alpha 1.0 (the exemplar alone) against this synthesis' alpha", { alpha1: "alpha 1.0", synth: "this synthesis" }],
+  fig10_brdf_scales: ["Fig. 10", "Meso-scale BRDF on the mesostructure against the micro-scale BRDF on the microstructure", { meso_wide: "meso-scale BRDF", synth: "micro-scale BRDF" }],
+  fig12_face: ["Fig. 12", "The full face, parallel polarized (specular + diffuse) and cross polarized (diffuse)", { synth: "parallel polarized", cross: "cross polarized" }],
+};
+
+/** The face figures of ``named`` ({"face/<stem>.png": id, ...}): [{stem, num, caption, png, exr, panels: [{key, label, png}]}]. */
+export function faceFigures(named) {
+  const out = [];
+  for (const [stem, [num, caption, panels]] of Object.entries(FACE_FIGURES)) {
+    const png = named[`face/${stem}.png`];
+    if (!png) continue;
+    out.push({ stem, num, caption, png, exr: named[`face/${stem}.exr`],
+      panels: Object.entries(panels).filter(([k]) => named[`face/${stem}_${k}.png`]).map(([key, label]) => ({ key, label, png: named[`face/${stem}_${key}.png`] })) });
+  }
+  return out;
+}
+
+function renderFace(ctx, body, job, named) {
+  const figs = faceFigures(named);
+  body.replaceChildren();
+  const status = h("div", { class: "action-status", id: "face-status", "aria-live": "polite" });
+  if (!figs.length) {
+    body.append(notice("info", job.state === "succeeded"
+      ? "No face renders yet. They need a scan imported as mesh + maps; a render takes a few minutes per figure at 1024 × 1024."
+      : "The face renders can be made when the synthesis has finished."));
+  }
+  if (job.state === "succeeded") {
+    const width = h("select", { id: "face-width" }, ...["256", "512", "1024", "2048"].map((v) => h("option", { value: v, selected: v === "1024" }, `${v} px`)));
+    const spp = h("select", { id: "face-spp" }, ...["4", "16", "64"].map((v) => h("option", { value: v, selected: v === "16" }, `${v} spp`)));
+    const compare = h("input", { id: "face-compare", type: "text", size: "34", autocomplete: "off", placeholder: "job id (optional)" });
+    const go = h("button", { type: "button", id: "face-render", onclick: async () => {
+      go.disabled = true;
+      try {
+        const json = { job_id: job.id, face: true, face_width: Number(width.value), face_spp: Number(spp.value) };
+        if (compare.value.trim()) json.compare_job_id = compare.value.trim();
+        const made = await api("/v1/renders", { method: "POST", json, signal: ctx.signal });
+        status.replaceChildren(notice("ok", h("span", {}, "Face render queued: ", link(`#/jobs/${made.id}`, `job ${shortId(made.id)}`), ". The figures appear here when it finishes.")));
+      } catch (err) {
+        status.replaceChildren(notice("error", plainWords(err)));
+      } finally {
+        go.disabled = false;
+      }
+    } }, figs.length ? "Render the face figures again" : "Render the face figures");
+    body.append(h("div", { class: "field-row" },
+      h("label", { for: "face-width" }, "panel size"), width, h("label", { for: "face-spp" }, "samples"), spp,
+      h("label", { for: "face-compare" }, "alpha 1.0 synthesis for Fig. 9"), compare, go), status);
+  }
+  for (const f of figs) {
+    body.append(h("figure", { class: "compare-strip", "data-stem": f.stem },
+      lazyImage(f.png, `${f.num}: ${f.caption}`, "strip-img"),
+      h("figcaption", {}, h("strong", {}, `${f.num}. `), f.caption,
+        f.exr ? h("span", { class: "muted" }, " · linear HDR: ", h("a", { href: "#", "data-artifact": f.exr, onclick: (e) => { e.preventDefault(); downloadExr(f.exr, `${f.stem}.exr`).catch((err) => ctx.error(err)); } }, `${f.stem}.exr`)) : "")));
+  }
+  const options = figs.flatMap((f) => f.panels.map((p) => ({ label: `${f.num}: ${p.label}`, open: () => openPng(p.png, `${f.num} ${p.label}`) })));
+  if (options.length) {
+    const zoom = h("div", { id: "face-zoom" });
+    body.append(h("h3", {}, "Zoom: the face renders' own pixels"), zoom);
+    const right = Math.min(1, options.length - 1);
+    new ZoomViewer(zoom, { panels: [
+      { title: "Left", options, initial: 0 },
+      { title: "Right", options, initial: right },
+    ] });
+  }
+}
+
+async function downloadExr(id, name) {
+  const { artifactBlob } = await import("../api.js");
+  const url = URL.createObjectURL(await artifactBlob(id));
+  const a = h("a", { href: url, download: name });
+  document.body.append(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10000);
 }
