@@ -66,6 +66,8 @@ def test_photometric_stereo_exemplar(olat):
     truth = read_image(session / "ground_truth" / "diffuse_albedo.exr").pixels.reshape(-1, 3).mean(axis=0)
     meas = read_image(ex / "diffuse_albedo.exr")
     assert meas.units == "reflectance" and report["radiometry"]["units"] == "reflectance"
+    np.testing.assert_allclose(report["radiometry"]["gain"], 50.0, rtol=1e-4)  # the camera's sensitivity
+    assert report["radiometry"]["analyser_transmission"] == 1.0
     ratio = meas.pixels.reshape(-1, 3).mean(axis=0) / truth
     assert np.all(ratio > 1.0) and np.all(ratio < 1.045), ratio
     disp = read_image(ex / "displacement.exr")

@@ -25,8 +25,8 @@ from services.errors import InvalidInput
 from services.manifest import INTRINSICS_KEYS
 from services.session import Light, Session, require
 
-__all__ = ["ANALYSER_TRANSMISSION", "MIN_OLAT_LIGHTS", "UNPOLARIZED_NOTE", "MeasurementPlan", "Radiometry", "check_options", "plan_measurement",
-           "radiometry"]
+__all__ = ["ANALYSER_TRANSMISSION", "MIN_OLAT_LIGHTS", "UNPOLARIZED_NOTE", "MeasurementPlan", "Radiometry",
+           "check_options", "plan_measurement", "radiometry"]
 
 #: The fewest lights an OLAT session may have (photometric stereo solves three unknowns).
 MIN_OLAT_LIGHTS = 3
