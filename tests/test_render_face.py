@@ -294,3 +294,37 @@ def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, sc
     exr.write_bytes(client.get(f"/v1/artifacts/{named['face/fig12_face.exr']}/content", headers=s).content)
     img = imageio.read_image(exr).pixels
     assert img.shape == (32, 72, 3) and img[:, :32].max() > 0  # the cylinder is lit
+
+
+def test_cli_render_face(tmp_path, capsys):
+    """``microgeo render-face``: a GLB and a synthesis folder in, the figures out; a missing
+    input is named."""
+    import json
+
+    from microgeo.cli import main
+    from services.render import normals_from_displacement
+    from tests.test_scan_mesh import _write_mesh
+
+    d = _dome()
+    mesh = _write_mesh(tmp_path / "dome.glb", d["positions"], d["normals"], d["texcoords"], d["indices"])
+    rng = np.random.default_rng(2)
+    coarse = rng.normal(0, 2, (32, 32)).astype(np.float32)
+    meso = imageio.write_exr(tmp_path / "meso.exr", coarse, kind="displacement", pixel_size_um=100.0,
+                             units="um")
+    synth = tmp_path / "synth"
+    fine = rng.normal(0, 3, (64, 64)).astype(np.float32)
+    imageio.write_exr(synth / "displacement.exr", fine, kind="displacement", pixel_size_um=50.0, units="um")
+    imageio.write_exr(synth / "normals.exr", normals_from_displacement(fine, pixel_size_um=50.0),
+                      kind="normal", pixel_size_um=50.0)
+    imageio.write_exr(synth / "specular_albedo.exr", np.ones((64, 64), np.float32), kind="specular_albedo",
+                      pixel_size_um=50.0, half=True)
+    out = tmp_path / "out"
+    args = ["render-face", str(mesh), "--synthesis", str(synth), "--meso", str(meso), "--out", str(out),
+            "--figures", "fig08_meso_vs_synthesized", "--width", "24", "--spp", "1", "--json", "--quiet"]
+    assert main(args) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert list(r["figures"]) == ["fig08_meso_vs_synthesized"] and r["width"] == 24
+    assert (out / "fig08_meso_vs_synthesized.exr").is_file() and not (out / ".textures").exists()
+    (synth / "normals.exr").unlink()
+    assert main(args) == 2
+    assert "normals.exr: no such file" in capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""``microgeo render``: a point-lit render of a displacement map (SPEC section 7)."""
+"""``microgeo render``: a point-lit render of a displacement map (SPEC section 7);
+``microgeo render-face``: the paper's face figures of a synthesis with Mitsuba 3 (issue 17)."""
 
 from __future__ import annotations
 
@@ -61,6 +62,87 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preview", metavar="R.png", help="also write an 8-bit sRGB preview")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+    f = sub.add_parser(
+        "render-face", help="the paper's face figures of a synthesis (Mitsuba 3)",
+        description="Render the scan's mesh with a synthesis output's 16K normals and specular "
+                    "albedo (specular pass) and the scan's diffuse albedo on its 4K mesostructure "
+                    "normals (diffuse pass), lit by a flash beside the camera: Figs. 8, 9, 10 and 12 "
+                    "of Graham et al. 2013, each an EXR and a PNG (services/render/face.py).")
+    f.add_argument("mesh", metavar="MESH", help="the scan's mesh (GLB, glTF or OBJ with UVs)")
+    f.add_argument("--synthesis", required=True, metavar="DIR",
+                   help="synthesis output folder (normals.exr, specular_albedo.exr, displacement.exr)")
+    f.add_argument("--meso", required=True, metavar="MESO.exr", help="the scan's mesostructure (um, with its pitch)")
+    f.add_argument("--compare", metavar="DIR", help="an alpha 1.0 synthesis output folder (Fig. 9)")
+    f.add_argument("--alpha", type=float, default=None, help="this synthesis' alpha (Fig. 9's label)")
+    f.add_argument("--diffuse-albedo", metavar="D.exr", help="the scan's diffuse albedo (linear; default 0.5 grey)")
+    f.add_argument("--brdf", metavar="brdf.json", help="lobes outside the regions (default: the paper's forehead)")
+    f.add_argument("--region-mask", metavar="M.png", help="region label map (SPEC section 3)")
+    f.add_argument("--region-brdf", action="append", type=_region_brdf, default=[], metavar="LABEL=brdf.json",
+                   help="lobes for one region label (repeatable; needs --region-mask)")
+    f.add_argument("--uv-origin", choices=("bottom", "top"), default="bottom",
+                   help="which row of the maps holds t = 0 (services.scan_mesh; the Lee Perry-Smith maps: top)")
+    f.add_argument("--figures", nargs="+", default=None, metavar="FIG",
+                   help="some of fig08_meso_vs_synthesized fig09_alpha fig10_brdf_scales fig12_face")
+    f.add_argument("--width", type=int, default=1024, help="pixels per panel side (default 1024)")
+    f.add_argument("--spp", type=int, default=16, help="samples per pixel (default 16)")
+    f.add_argument("--diffuse-spp", type=int, default=None, help="samples per pixel of the diffuse pass")
+    f.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    f.add_argument("--json", action="store_true", help="print the summary as JSON")
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.set_defaults(func=run_face)
+
+
+def run_face(args: argparse.Namespace) -> int:
+    from services.brdf import load_brdf
+    from services.imageio import read_image, read_mask_png
+    from services.render.face import FIGURES, face_figures
+
+    synth_dir = Path(args.synthesis)
+    synthesis = {k: synth_dir / f"{k}.exr" for k in ("normals", "specular_albedo", "displacement")}
+    for p in synthesis.values():
+        if not p.is_file():
+            raise CliError(f"--synthesis: {p}: no such file")
+    compare = None
+    if args.compare:
+        compare = {k: Path(args.compare) / f"{k}.exr" for k in ("normals", "specular_albedo")}
+        for p in compare.values():
+            if not p.is_file():
+                raise CliError(f"--compare: {p}: no such file")
+    for name in ("mesh", "meso", "diffuse_albedo", "region_mask", "brdf"):
+        path = getattr(args, name)
+        if path is not None and not Path(path).is_file():
+            raise CliError(f"{name.replace('_', ' ')}: {path}: no such file")
+    if args.region_brdf and not args.region_mask:
+        raise CliError("--region-brdf needs --region-mask")
+    if args.figures and set(args.figures) - set(FIGURES):
+        raise CliError(f"--figures: unknown {sorted(set(args.figures) - set(FIGURES))}; known {list(FIGURES)}")
+    diffuse = read_image(args.diffuse_albedo).pixels if args.diffuse_albedo else 0.5
+    t0 = time.perf_counter()
+    with cli_bar("render-face", disable=args.quiet) as bar:
+        try:
+            r = face_figures(
+                args.mesh, args.out, synthesis=synthesis, meso_displacement=args.meso, compare=compare,
+                alpha=args.alpha, diffuse_albedo=diffuse, brdf=load_brdf(args.brdf) if args.brdf else None,
+                region_mask=read_mask_png(args.region_mask) if args.region_mask else None,
+                region_brdfs={label: load_brdf(p) for label, p in args.region_brdf} or None,
+                uv_origin=args.uv_origin, figures=tuple(args.figures or FIGURES), width=args.width,
+                spp=args.spp, diffuse_spp=args.diffuse_spp, workdir=Path(args.out) / ".textures",
+                progress=bar)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    r["elapsed_s"] = round(time.perf_counter() - t0, 1)
+    if args.json:
+        print(json.dumps(r, indent=2))
+    else:
+        for stem, fig in r["figures"].items():
+            print(f"{stem}: {fig['png']}")
+        for stem, why in r["skipped"].items():
+            print(f"{stem}: skipped ({why})")
+    import shutil
+
+    shutil.rmtree(Path(args.out) / ".textures", ignore_errors=True)
+    return 0
 
 
 
