@@ -528,7 +528,7 @@ def test_sign_in_roles_and_refusals(workspace, dash, page, capture_token, staff_
     assert page.evaluate("sessionStorage.getItem('microgeo.token')") is None
     sign_in(page, dash, staff_token, "#/sessions")
     expect(nav.get_by_role("link")).to_have_text(
-        ["Sessions", "Jobs", "Exemplars", "Scans & synthesis"]
+        ["Sessions", "Jobs", "Exemplars", "Scans", "Synthesis"]
     )
     expect(page.locator("#sessions-table tbody tr")).to_have_count(2)
 

@@ -25,7 +25,8 @@ const NAV = [
   { cap: "sessions", href: "#/sessions", text: "Sessions" },
   { cap: "jobs", href: "#/jobs", text: "Jobs" },
   { cap: "exemplars", href: "#/exemplars", text: "Exemplars" },
-  { cap: "synthesis", href: "#/synthesis", text: "Scans & synthesis" },
+  { cap: "synthesis", href: "#/scans", text: "Scans" },
+  { cap: "synthesis", href: "#/synthesis", text: "Synthesis" },
   { cap: "admin", href: "#/admin", text: "Admin" },
 ];
 
