@@ -172,7 +172,7 @@ def _committed_session(client, tokens, folder):
     return sess["id"], r.json()["id"]
 
 
-def test_measure_job_queues_the_check_and_the_api_shows_it(client, tokens, workspace, measured):
+def test_measure_job_queues_the_check_and_the_api_shows_it(client, tokens, workspace, measured, tmp_path):
     """Through the queue's job bodies on one machine's store: the measure job's follow-up checks
     the exemplar it made; the API answers the per-condition summary and the images."""
     from services.db.models import Job
@@ -211,6 +211,13 @@ def test_measure_job_queues_the_check_and_the_api_shows_it(client, tokens, works
     # the check's images are not the exemplar's map previews
     ex = client.get(f"/v1/exemplars/{ex_id}", headers=staff).json()
     assert not [n for n in ex["previews"] if n.startswith("check/")]
+    # nor part of its folder when a render or a synthesis fetches it
+    from workers.inputs import exemplar_folder
+    from workers.runtime import JobContext
+
+    ctx = JobContext(job_id="t", kind="render", params={}, settings=workspace, attempt=1, workdir=tmp_path)
+    fetched = exemplar_folder(ctx, ex_id, tmp_path / "ex")
+    assert (fetched / "normals.exr").is_file() and not (fetched / "check").exists()
     # a second check replaces the first's artifacts
     r = client.post(f"/v1/exemplars/{ex_id}/check", headers=staff)
     assert r.status_code == 202 and r.json()["kind"] == "exemplar_check", r.text

@@ -50,7 +50,8 @@ def session_folder(ctx: JobContext, session_id: str) -> tuple[Path, dict[str, An
 
 
 def exemplar_folder(ctx: JobContext, exemplar_id: str, dest: Path, *, only: tuple[str, ...] | None = None) -> Path:
-    """Rebuild an exemplar's on-disk folder (SPEC section 5) from its artifacts (``only``: those files)."""
+    """Rebuild an exemplar's on-disk folder (SPEC section 5) from its artifacts (``only``: those
+    files); its previews and its check against the photographs (``check/``) are not fetched."""
     with session_scope(ctx.db_url) as db:
         ex = db.get(Exemplar, exemplar_id)
         if ex is None:
@@ -58,7 +59,7 @@ def exemplar_folder(ctx: JobContext, exemplar_id: str, dest: Path, *, only: tupl
         arts = [(a.name, a.key) for a in db.query(Artifact).filter(Artifact.exemplar_id == exemplar_id)]
     store = ctx.store
     for name, key in arts:
-        if name.startswith("previews/") or (only is not None and name not in only):
+        if name.startswith(("previews/", "check/")) or (only is not None and name not in only):
             continue
         fetch(store, key, dest / name)
     return dest
