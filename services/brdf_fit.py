@@ -67,6 +67,8 @@ class LobeSamples:
     y_sum: np.ndarray
     z_sum: np.ndarray
     count: np.ndarray
+    pixel_index: np.ndarray | None = None  # flat index of each sample in the image
+    shape: tuple[int, int] | None = None  # the image's (H, W)
 
     def usable(self, min_count: int) -> np.ndarray:
         return (self.count >= min_count) & (self.y_sum > 0) & (self.weight > 0)
@@ -90,6 +92,8 @@ class BrdfFit:
     single_scatter_scale: float = 1.0
     notes: list[str] = field(default_factory=list)
     normal_sigma_rad: float = 0.0
+    resolution: dict[str, Any] | None = None  # :func:`lobe_resolution`'s verdict, when it ran
+    minima: list[dict[str, float]] = field(default_factory=list)  # each start's optimum (two lobes)
 
     @property
     def lobes(self) -> list[dict[str, float]]:
@@ -299,7 +303,80 @@ def observed_lobe(
     count = np.bincount(b, minlength=nbins)
     d = np.where(wsum > 0, (ysum - zsum) / np.maximum(wsum, _EPS), 0.0)
     centres = (np.arange(nbins) + 0.5) * bin_deg
-    return LobeSamples(t, x, z, y, b, centres, d, wsum, ysum, zsum, count)
+    return LobeSamples(t, x, z, y, b, centres, d, wsum, ysum, zsum, count, pixel_index=idx, shape=s.shape)
+
+
+class _LobeProblem:
+    """The least-squares problem of :func:`fit_two_lobe` on a set of lobe samples, with the
+    pixels pooled into 0.01-degree sub-bins of each half-angle bin (x-weighted mean angle:
+    exact to ~1e-5, and an evaluation costs O(sub-bins) instead of O(pixels)). :meth:`data`
+    gives the sums of any subset of the pixels on the same sub-bins, so that the model's
+    lobe values, the costly part, are shared between the full data and jackknife subsets."""
+
+    def __init__(self, samples: LobeSamples, *, min_count: int, albedo_response, albedo_lobes,
+                 fit_single_scatter: bool, normal_sigma_rad: float):
+        use = samples.usable(min_count)
+        if int(use.sum()) < 5:
+            raise ValueError(f"too few usable half-angle bins to fit a two-lobe BRDF ({int(use.sum())} "
+                             f"with >= {min_count} pixels and positive specular signal)")
+        self.samples, self.use = samples, use
+        self.bins = bins = np.flatnonzero(use)
+        self.keep = keep = np.isin(samples.bin_of, bins)
+        theta = np.radians(samples.theta_deg[keep])
+        x = samples.x[keep]
+        remap = -np.ones(len(samples.d), dtype=np.intp)
+        remap[bins] = np.arange(len(bins))
+        which = remap[samples.bin_of[keep]]
+        sub = np.floor(np.degrees(theta) / 0.01).astype(np.intp)
+        key = which * (sub.max() + 1) + sub
+        _, inv = np.unique(key, return_inverse=True)
+        self.inv, self.pix_bin = inv, which
+        x_sub = np.bincount(inv, weights=x)
+        self.theta = np.bincount(inv, weights=x * theta) / np.maximum(x_sub, _EPS)
+        w = np.bincount(inv, weights=which.astype(np.float64)) / np.bincount(inv)
+        self.which = np.rint(w).astype(np.intp)
+        self.fit_ss = bool(fit_single_scatter and np.any(samples.z_sum[bins] > 0))
+        self.albedo_response = albedo_response
+        self.scale_ref = None
+        if albedo_response is not None and albedo_lobes is not None:
+            self.scale_ref = float(albedo_response(brdf.validate_lobes(list(albedo_lobes))))
+        self.sigma_n = sigma_n = float(normal_sigma_rad)
+        if not (math.isfinite(sigma_n) and 0.0 <= sigma_n < 0.2):
+            raise ValueError(f"normal_sigma_rad must be in [0, 0.2), got {normal_sigma_rad!r}")
+        self.mix = _mix_evaluator(self.theta, sigma_n)
+
+    def data(self, pixels: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Sums per sub-bin and bin of the kept pixels (all, or those ``pixels`` selects, a
+        boolean over the samples' pixels): ``x_sub``, ``log_obs``, ``z``, ``sqrt_w``, ``ok``."""
+        s, nb = self.samples, len(self.bins)
+        if pixels is None:
+            x_sub = np.bincount(self.inv, weights=s.x[self.keep])
+            y, z, cnt = s.y_sum[self.bins], s.z_sum[self.bins], s.count[self.bins].astype(np.float64)
+        else:
+            sel = np.asarray(pixels, bool)[self.keep]
+            x_sub = np.bincount(self.inv[sel], weights=s.x[self.keep][sel], minlength=len(self.theta))
+            b = self.pix_bin[sel]
+            y = np.bincount(b, weights=s.y[self.keep][sel], minlength=nb)
+            z = np.bincount(b, weights=s.z[self.keep][sel], minlength=nb)
+            cnt = np.bincount(b, minlength=nb).astype(np.float64)
+        ok = (cnt > 0) & (y > 0)
+        return {"x_sub": x_sub, "log_obs": np.log(np.where(ok, y, 1.0)), "z": z,
+                "sqrt_w": np.where(ok, np.sqrt(cnt / max(cnt.max(), 1.0)), 0.0), "ok": ok}
+
+    def lobe(self, p: np.ndarray) -> np.ndarray:
+        """The model's lobe values per sub-bin, with the albedo-consistency scale."""
+        d = self.mix(p[0], p[1], p[2])
+        if self.scale_ref is not None:
+            lobes = [{"m": float(p[0]), "weight": float(p[2])}, {"m": float(p[1]), "weight": 1.0 - float(p[2])}]
+            d = d * (self.scale_ref / max(float(self.albedo_response(lobes)), _EPS))
+        return d
+
+    def resid(self, p: np.ndarray, data: dict[str, np.ndarray], lobe: np.ndarray | None = None) -> np.ndarray:
+        """Weighted log residual per bin for parameters ``(m1, m2, w[, beta])``."""
+        d = self.lobe(p) if lobe is None else lobe
+        spec = np.bincount(self.which, weights=data["x_sub"] * d, minlength=len(self.bins))
+        total = spec + (p[3] if self.fit_ss else 1.0) * data["z"]
+        return data["sqrt_w"] * (np.log(np.maximum(total, 1e-300)) - data["log_obs"])
 
 
 def fit_two_lobe(
@@ -366,55 +443,17 @@ def fit_two_lobe(
     ----------
     .. [1] Graham et al. 2013, section 4 and Table 1.
     """
-    use = samples.usable(min_count)
-    if int(use.sum()) < 5:
-        raise ValueError(f"too few usable half-angle bins to fit a two-lobe BRDF ({int(use.sum())} "
-                         f"with >= {min_count} pixels and positive specular signal)")
-    bins = np.flatnonzero(use)
-    keep = np.isin(samples.bin_of, bins)
-    theta = np.radians(samples.theta_deg[keep])
-    x = samples.x[keep]
-    remap = -np.ones(len(samples.d), dtype=np.intp)
-    remap[bins] = np.arange(len(bins))
-    which = remap[samples.bin_of[keep]]
-    # The model sums x D(theta) over each bin's pixels; pool the pixels into 0.01-degree
-    # sub-bins first (x-weighted mean angle), which is exact to ~1e-5 and makes an
-    # evaluation cost O(sub-bins) instead of O(pixels).
-    sub = np.floor(np.degrees(theta) / 0.01).astype(np.intp)
-    key = which * (sub.max() + 1) + sub
-    _, inv = np.unique(key, return_inverse=True)
-    x_sub = np.bincount(inv, weights=x)
-    theta = np.bincount(inv, weights=x * theta) / np.maximum(x_sub, _EPS)
-    which = np.bincount(inv, weights=which.astype(np.float64)) / np.bincount(inv)
-    which = np.rint(which).astype(np.intp)
-    x = x_sub
-    cnt = samples.count[bins].astype(np.float64)
-    sqrt_w = np.sqrt(cnt / cnt.max())
-    log_obs = np.log(samples.y_sum[bins])
-    z_b = samples.z_sum[bins]
-    fit_ss = bool(fit_single_scatter and np.any(z_b > 0))
-    scale_ref = None
-    if albedo_response is not None and albedo_lobes is not None:
-        scale_ref = float(albedo_response(brdf.validate_lobes(list(albedo_lobes))))
-
-    sigma_n = float(normal_sigma_rad)
-    if not (math.isfinite(sigma_n) and 0.0 <= sigma_n < 0.2):
-        raise ValueError(f"normal_sigma_rad must be in [0, 0.2), got {normal_sigma_rad!r}")
-
-    mix = _mix_evaluator(theta, sigma_n)
-
-    def spec_sum(p: np.ndarray) -> np.ndarray:
-        d = mix(p[0], p[1], p[2])
-        out = np.bincount(which, weights=x * d, minlength=len(bins))
-        if scale_ref is not None:
-            lobes = [{"m": float(p[0]), "weight": float(p[2])}, {"m": float(p[1]), "weight": 1.0 - float(p[2])}]
-            out = out * (scale_ref / max(float(albedo_response(lobes)), _EPS))
-        return out
+    prob = _LobeProblem(samples, min_count=min_count, albedo_response=albedo_response,
+                        albedo_lobes=albedo_lobes, fit_single_scatter=fit_single_scatter,
+                        normal_sigma_rad=normal_sigma_rad)
+    use, bins, fit_ss, sigma_n = prob.use, prob.bins, prob.fit_ss, prob.sigma_n
+    keep = prob.keep
+    full = prob.data()
 
     def resid(p: np.ndarray) -> np.ndarray:
-        total = spec_sum(p) + (p[3] if fit_ss else 1.0) * z_b
-        return sqrt_w * (np.log(np.maximum(total, 1e-300)) - log_obs)
+        return prob.resid(p, full)
 
+    minima: list[dict[str, float]] = []  # every start's optimum (two lobes), for lobe_resolution
     if single_lobe:
         # one lobe: p = (m, beta) -> (m, m, 1, beta); reported with the same fields
         def resid1(q: np.ndarray) -> np.ndarray:
@@ -422,7 +461,7 @@ def fit_two_lobe(
 
         n1 = 2 if fit_ss else 1
         best = None
-        for m0 in (0.05, 0.1, 0.2):
+        for m0 in ((float(init[0][0]),) if init else (0.05, 0.1, 0.2)):
             r = least_squares(resid1, np.array([m0, 1.0][:n1]), bounds=([M_BOUNDS[0], 0.5][:n1],
                               [M_BOUNDS[1], 1.5][:n1]), x_scale=[0.05, 0.1][:n1], method="trf")
             if best is None or r.cost < best.cost:
@@ -444,6 +483,11 @@ def fit_two_lobe(
             r = least_squares(resid if fit_ss else (lambda q: resid(np.append(q, 1.0))), p0,
                               bounds=(lo[:npar], hi[:npar]), x_scale=[0.05, 0.05, 0.2, 0.1][:npar],
                               method="trf")
+            q = [float(v) for v in r.x[:3]]
+            if q[1] > q[0]:
+                q = [q[1], q[0], 1.0 - q[2]]
+            minima.append({"m1": q[0], "m2": q[1], "w": q[2], "beta": float(r.x[3]) if fit_ss else 1.0,
+                           "cost": float(r.cost)})
             if best is None or r.cost < best.cost:
                 best = r
     m1, m2, w = (float(v) for v in best.x[:3])
@@ -480,7 +524,168 @@ def fit_two_lobe(
     return BrdfFit(m1=m1, m2=m2, w=w, eta=float(eta), residual=float(math.sqrt(s2)),
                    sigma={"m1": float(sd[0]), "m2": float(sd[1]), "w": float(sd[2])}, table=table,
                    n_pixels=int(np.count_nonzero(keep)), theta_max_deg=float(samples.centres_deg[bins].max()),
-                   single_scatter_scale=beta, notes=notes, normal_sigma_rad=sigma_n)
+                   single_scatter_scale=beta, notes=notes, normal_sigma_rad=sigma_n, minima=minima)
+
+
+RESOLUTION_Z = 3.0
+"""Two lobes count as resolved when their separation ``m1 - m2`` and the smaller weight both
+exceed this many jackknife standard deviations (:func:`lobe_resolution`)."""
+
+
+def lobe_resolution(
+    samples: LobeSamples, two: BrdfFit, one: BrdfFit, *, blocks: int = 16, z: float = RESOLUTION_Z,
+    **fit_kwargs: Any,
+) -> dict[str, Any]:
+    """Whether the data resolve two lobes, with jackknife confidence (issue 13, item 6).
+
+    The patch is cut into ``blocks`` bands of rows. Leaving out one band at a time, the
+    two-lobe and the one-lobe fit are updated by one Gauss-Newton step from ``two`` and ``one``
+    (the linearized jackknife: the lobe values at the fits and their finite-difference
+    neighbours are shared by all bands, a few milliseconds per band), and the delete-one-block
+    jackknife gives standard deviations of ``m1``, ``m2``, ``w``, ``m1 - m2`` and the single
+    lobe's ``m`` that include the spatially correlated errors of the normals and albedo (the
+    Jacobian's ``s^2 (J^T J)^-1`` treats the bins as independent and is singular where the
+    lobes coincide). The same bands give the scatter of the cost gaps between the best fit and
+    the one-lobe fit and every other local optimum of the two-lobe fit (``two.minima``).
+
+    Verdict: ``two_lobes`` when ``m1 - m2 >= z sd``, ``min(w, 1 - w) >= z sd`` and the one lobe
+    fits worse by more than ``z`` sd of that gap, with no other optimum within ``z`` sd of the
+    best; ``ambiguous`` when all that holds but another optimum fits as well (the data need
+    two lobes and fix their distribution, not their split); ``one_lobe`` otherwise (the fit
+    collapsed onto one lobe, or the two are within the noise of each other).
+
+    ``fit_kwargs`` are :func:`fit_two_lobe`'s (``min_count``, ``albedo_response``,
+    ``albedo_lobes``, ``fit_single_scatter``, ``normal_sigma_rad``).
+
+    Returns
+    -------
+    dict: ``verdict``, ``resolved`` (``verdict == "two_lobes"``), ``reason`` (a sentence),
+    ``z``, ``blocks`` (bands used), ``sd`` (None for the two-lobe entries when the fit
+    collapsed), ``separation``, ``minor_weight``, ``residual_two``, ``residual_one``,
+    ``cost_gap_one_lobe`` and ``rivals`` (the optima within the noise of the best).
+    """
+    if samples.pixel_index is None or samples.shape is None:
+        raise ValueError("lobe_resolution needs samples from observed_lobe (pixel positions)")
+    kw = {k: v for k, v in fit_kwargs.items() if k not in ("init", "single_lobe", "eta")}
+    prob = _LobeProblem(samples, min_count=kw.get("min_count", 10), albedo_response=kw.get("albedo_response"),
+                        albedo_lobes=kw.get("albedo_lobes"), fit_single_scatter=kw.get("fit_single_scatter", True),
+                        normal_sigma_rad=kw.get("normal_sigma_rad", 0.0))
+    total = int(np.prod(samples.shape))
+    band = (samples.pixel_index.astype(np.int64) * blocks) // max(total, 1)
+    # Each leave-one-out estimate is one Gauss-Newton step from the full fit (the linearized
+    # jackknife): the lobe values at the fit and at its finite-difference neighbours are
+    # computed once and shared by every subset.
+    p_two = np.array([two.m1, two.m2, two.w, two.single_scatter_scale])
+    p_one = np.array([one.m1, one.m1, 1.0, one.single_scatter_scale])
+    h_two = [(0, 1e-4), (1, 1e-4), (2, -1e-3 if two.w + 1e-3 > 1.0 else 1e-3)]
+    h_one = [((0, 1), 1e-4)]
+    if prob.fit_ss:
+        h_two.append((3, 1e-3))
+        h_one.append(((3,), 1e-3))
+    base_two, base_one = prob.lobe(p_two), prob.lobe(p_one)
+    steps_two = []
+    for j, h in h_two:
+        q = p_two.copy()
+        q[j] += h
+        steps_two.append((q, h, base_two if j == 3 else prob.lobe(q)))
+    steps_one = []
+    for js, h in h_one:
+        q = p_one.copy()
+        q[list(js)] += h
+        steps_one.append((q, h, base_one if js == (3,) else prob.lobe(q)))
+
+    def gn_step(p0, base, steps, data):
+        r = prob.resid(p0, data, base)
+        jac = np.stack([(prob.resid(q, data, lobe) - r) / h for q, h, lobe in steps], axis=1)
+        delta = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        return delta
+
+    def cost(p, lobe, data):
+        return 0.5 * float(np.sum(prob.resid(p, data, lobe) ** 2))
+
+    rows: list[tuple[float, float, float, float]] = []
+    subsets: list[dict[str, np.ndarray]] = []
+    for k in range(blocks):
+        keep = band != k
+        if keep.all() or not keep.any():
+            continue
+        data = prob.data(keep)
+        if int(data["ok"].sum()) < 5:
+            continue
+        d2 = gn_step(p_two, base_two, steps_two, data)
+        d1 = gn_step(p_one, base_one, steps_one, data)
+        rows.append((p_two[0] + d2[0], p_two[1] + d2[1], p_two[2] + d2[2], p_one[0] + d1[0]))
+        subsets.append(data)
+    n = len(rows)
+    sep, minor = two.m1 - two.m2, min(two.w, 1.0 - two.w)
+    out: dict[str, Any] = {"z": z, "blocks": n, "separation": round(sep, 6), "minor_weight": round(minor, 6),
+                           "residual_two": round(two.residual, 6), "residual_one": round(one.residual, 6)}
+    if n < 4:
+        out.update(resolved=False, verdict="one_lobe", sd=None,
+                   reason=f"only {n} of {blocks} jackknife bands had data: too little to judge two lobes")
+        return out
+    collapsed = sep <= 0.01 * two.m1 or minor <= 1e-3
+    a = np.asarray(rows, dtype=np.float64)
+    a = np.concatenate([a[:, :3], (a[:, 0] - a[:, 1])[:, None], a[:, 3:]], axis=1)
+    sd = np.sqrt((n - 1) / n * np.sum((a - a.mean(axis=0)) ** 2, axis=0))
+    names = ("m1", "m2", "w", "m1_minus_m2", "m_single")
+    out["sd"] = {k: (None if collapsed and k != "m_single" else round(float(v), 6)) for k, v in zip(names, sd)}
+    # the other local optima of the two-lobe fit (its other starting points) that differ from
+    # the best by more than z sd in a parameter; and the one-lobe fit
+    alts = [c for c in two.minima
+            if any(abs(c[k] - getattr(two, k)) > max(z * sd[i], 1e-4) for i, k in enumerate(("m1", "m2", "w")))]
+    alt_p = [np.array([c["m1"], c["m2"], c["w"], c["beta"]]) for c in alts]
+    alt_lobe = [prob.lobe(q) for q in alt_p]
+    full = prob.data()
+    c_two = cost(p_two, base_two, full)
+    gaps_full = [cost(p_one, base_one, full) - c_two] + [cost(q, lb, full) - c_two for q, lb in zip(alt_p, alt_lobe)]
+    gaps = []
+    for data in subsets:
+        ck = cost(p_two, base_two, data)
+        gaps.append([cost(p_one, base_one, data) - ck] + [cost(q, lb, data) - ck for q, lb in zip(alt_p, alt_lobe)])
+    g = np.asarray(gaps, dtype=np.float64)
+    g_sd = np.sqrt((n - 1) / n * np.sum((g - g.mean(axis=0)) ** 2, axis=0))
+    # the one lobe fits worse than the two by more than the data's own scatter of that gap
+    needs_two = gaps_full[0] > z * g_sd[0]
+    out["cost_gap_one_lobe"] = {"gap": round(gaps_full[0], 8), "sd": round(float(g_sd[0]), 8)}
+    rivals = [{**{k: round(v, 5) for k, v in a.items() if k in ("m1", "m2", "w")},
+               "cost_gap": round(gf, 8), "sd": round(float(gs), 8)}
+              for a, gf, gs in zip(alts, gaps_full[1:], g_sd[1:]) if gf <= z * gs]
+    sep_ok = not collapsed and sep >= z * sd[3]
+    w_ok = not collapsed and minor >= z * sd[2]
+    out["resolved"] = bool(sep_ok and w_ok and needs_two and not rivals)
+    out["verdict"] = ("two_lobes" if out["resolved"] else
+                      "ambiguous" if sep_ok and w_ok and needs_two else "one_lobe")
+    if rivals:
+        out["rivals"] = rivals
+    if out["verdict"] == "ambiguous":
+        r = rivals[0]
+        out["reason"] = (f"the data need two lobes but do not determine them: m1 {two.m1:.4f}, m2 {two.m2:.4f}, "
+                         f"w {two.w:.3f} and m1 {r['m1']:.4f}, m2 {r['m2']:.4f}, w {r['w']:.3f} fit equally well "
+                         f"(cost gap {r['cost_gap']:.2e}, within {z:g} sd {r['sd']:.2e}); the reported lobes are "
+                         "the better fit, and their distribution, not the split, is what the data show")
+    elif not collapsed and not needs_two:
+        out["reason"] = (f"two lobes are not resolvable at this noise: one lobe of m = {one.m1:.4f} "
+                         f"(sd {sd[4]:.4f}) fits within the data's scatter (cost gap {gaps_full[0]:.2e}, "
+                         f"sd {g_sd[0]:.2e})")
+    elif collapsed:
+        # two lobes that coincide, or one with no weight: their parameters have no
+        # deviation to speak of (the problem is singular there)
+        out["reason"] = (f"two lobes are not resolvable at this noise: the best two-lobe fit is one lobe "
+                         f"(m1 - m2 = {sep:.4f}, smaller weight {minor:.3f}); one lobe of m = {one.m1:.4f} "
+                         f"(sd {sd[4]:.4f}) describes the data")
+    elif out["resolved"]:
+        out["reason"] = (f"two lobes resolved: m1 - m2 = {sep:.4f} (sd {sd[3]:.4f}), smaller weight "
+                         f"{minor:.3f} (sd {sd[2]:.3f})")
+    else:
+        why = []
+        if not sep_ok:
+            why.append(f"m1 - m2 = {sep:.4f} is within {z:g} sd ({sd[3]:.4f})")
+        if not w_ok:
+            why.append(f"the smaller weight {minor:.3f} is within {z:g} sd ({sd[2]:.3f})")
+        out["reason"] = ("two lobes are not resolvable at this noise (" + "; ".join(why)
+                         + f"): one lobe of m = {one.m1:.4f} (sd {sd[4]:.4f}) describes the data")
+    return out
 
 
 def fit_brdf(
@@ -495,6 +700,7 @@ def fit_brdf(
     eta: float = brdf.DEFAULT_ETA,
     mask: np.ndarray | None = None,
     normal_noise_rad: float = 0.0,
+    resolve: bool = True,
     **kwargs: Any,
 ) -> BrdfFit:
     """Fit the two-lobe Beckmann BRDF to a point-lit polarization-difference image.
@@ -505,6 +711,10 @@ def fit_brdf(
     error per axis (e.g. :func:`normal_noise_sigma`); when > 0 the pixels are binned by their
     :func:`posterior_normals` and the fit models the posterior spread (errors in variables:
     at realistic noise the measured lobe is otherwise some 15 % too wide in its narrow lobe).
+    With ``resolve`` (default) a two-lobe fit is judged by :func:`lobe_resolution`: where the
+    data do not resolve two lobes the one-lobe fit is returned (``m1 = m2``, ``w = 1``) with
+    the reason in ``notes``; either way ``sigma`` holds the jackknife's deviations and
+    ``resolution`` the verdict.
 
     Returns
     -------
@@ -529,8 +739,23 @@ def fit_brdf(
     samples = observed_lobe(point_specular, normals, specular_albedo, light=light, view=view,
                             irradiance=irradiance, single_scatter_albedo=single_scatter_albedo, eta=eta,
                             mask=mask, **{k: v for k, v in kwargs.items() if k not in fit_keys})
-    return fit_two_lobe(samples, eta=eta, normal_sigma_rad=spread,
-                        **{k: v for k, v in kwargs.items() if k in fit_keys})
+    fit_kw = {"eta": eta, "normal_sigma_rad": spread, **{k: v for k, v in kwargs.items() if k in fit_keys}}
+    two = fit_two_lobe(samples, **fit_kw)
+    if fit_kw.get("single_lobe") or not resolve:
+        return two
+    one_kw = {k: v for k, v in fit_kw.items() if k not in ("single_lobe", "init")}
+    one = fit_two_lobe(samples, single_lobe=True, **one_kw)
+    res = lobe_resolution(samples, two, one, **one_kw)
+    two_lobes = res.get("verdict") in ("two_lobes", "ambiguous")
+    chosen = two if two_lobes else one
+    chosen.resolution = res
+    if res["sd"] is not None:  # the jackknife's deviations replace the Jacobian's
+        sd = res["sd"]
+        chosen.sigma = ({"m1": sd["m1"], "m2": sd["m2"], "w": sd["w"]} if two_lobes
+                        else {"m1": sd["m_single"], "m2": sd["m_single"], "w": 0.0})
+    if not res["resolved"]:
+        chosen.notes = [*chosen.notes, res["reason"]]
+    return chosen
 
 
 def single_scatter_albedo(

@@ -133,3 +133,106 @@ def test_errors_in_variables_fit_undoes_the_normal_noise():
     assert eiv.normal_sigma_rad > 0 and "d_fit_observed" in eiv.table
     with pytest.raises(ValueError, match="normal_noise_rad"):
         BF.fit_brdf(s, noisy, np.ones(s.shape), light=L_FLASH, normal_noise_rad=float("nan"))
+
+
+def _noisy_fit(region: str, normal_noise_deg: float, seed: int, size: int = 96):
+    """A point-lit patch with 1 % image noise whose normals are measured with Gaussian error."""
+    m1, m2, w = TABLE1[region]
+    lobes = [{"m": m1, "weight": w}, {"m": m2, "weight": 1 - w}]
+    n, rho = _patch(size=size, seed=seed)
+    rng = np.random.default_rng(seed + 100)
+    image = _render(n, rho, lobes) * (1 + 0.01 * rng.standard_normal(n.shape[:2]))
+    sigma = np.radians(normal_noise_deg)
+    measured = n.copy()
+    measured[..., :2] += sigma * rng.standard_normal(n.shape[:2] + (2,))
+    measured /= np.linalg.norm(measured, axis=-1, keepdims=True)
+    return BF.fit_brdf(image, measured, rho, light=L_FLASH, normal_noise_rad=sigma)
+
+
+@pytest.mark.parametrize("region", sorted(TABLE1))
+def test_noise_free_near_equal_lobes_are_resolved(region):
+    m1, m2, w = TABLE1[region]
+    lobes = [{"m": m1, "weight": w}, {"m": m2, "weight": 1 - w}]
+    n, rho = _patch()
+    fit = BF.fit_brdf(_render(n, rho, lobes), n, rho, light=L_FLASH)
+    res = fit.resolution
+    assert res["resolved"] and res["blocks"] == 16
+    assert res["separation"] == pytest.approx(m1 - m2, rel=0.02)
+    # the jackknife's deviations are those of exact data: far below the separation
+    assert res["sd"]["m1_minus_m2"] < 0.02 * (m1 - m2)
+    assert fit.sigma == {k: res["sd"][k] for k in ("m1", "m2", "w")}
+    assert not any("not resolvable" in note for note in fit.notes)
+
+
+@pytest.mark.parametrize("region", ["nose", "chin", "cheek"])
+def test_near_equal_lobes_at_two_degrees_of_normal_noise_give_one_lobe_and_say_so(region):
+    m1, m2, w = TABLE1[region]
+    fit = _noisy_fit(region, 2.0, seed=0)
+    assert not fit.resolution["resolved"]
+    assert fit.m1 == fit.m2 and fit.w == 1.0  # the one-lobe fit, not a guess at two
+    assert any(note.startswith("two lobes are not resolvable at this noise") for note in fit.notes)
+    assert fit.sigma["m1"] == fit.resolution["sd"]["m_single"] > 0 and fit.sigma["w"] == 0.0
+    # the one lobe describes the true distribution where the data are (0 to 12 degrees)
+    theta = np.radians(np.linspace(0.0, 12.0, 25))
+    ratio = BF._mix(theta, fit.m1, fit.m1, 1.0) / BF._mix(theta, m1, m2, w)
+    assert np.all(np.abs(ratio - 1) < 0.25)
+
+
+def test_well_separated_lobes_stay_resolved_at_noise():
+    fit = _noisy_fit("forehead", 1.5, seed=0, size=128)
+    res = fit.resolution
+    assert res["verdict"] == "two_lobes" and res["resolved"] and "rivals" not in res
+    assert res["separation"] > 10 * res["sd"]["m1_minus_m2"]
+    assert res["cost_gap_one_lobe"]["gap"] > 3 * res["cost_gap_one_lobe"]["sd"]
+    assert fit.m2 < 0.5 * fit.m1 and fit.notes == []
+
+
+def test_lobe_resolution_flags_rival_optima_that_fit_as_well():
+    """A rival optimum that describes the same distribution with other parameters (here the
+    two lobes' labels exchanged, the same D) makes the verdict ``ambiguous``; a rival on the
+    w profile 30 jackknife deviations away fits measurably worse and is not a rival."""
+    from scipy.optimize import least_squares
+
+    m1, m2, w = TABLE1["cheek"]
+    lobes = [{"m": m1, "weight": w}, {"m": m2, "weight": 1 - w}]
+    n, rho = _patch(size=96, seed=0)
+    image = _render(n, rho, lobes) * (1 + 0.01 * np.random.default_rng(100).standard_normal(n.shape[:2]))
+    s = BF.observed_lobe(image, n, rho, light=L_FLASH)
+    two, one = BF.fit_two_lobe(s), BF.fit_two_lobe(s, single_lobe=True)
+    assert BF.lobe_resolution(s, two, one)["verdict"] == "two_lobes"
+    sd_w = BF.lobe_resolution(s, two, one)["sd"]["w"]
+    same = {"m1": two.m2, "m2": two.m1, "w": 1.0 - two.w, "beta": two.single_scatter_scale, "cost": 0.0}
+    two.minima = [same]
+    res = BF.lobe_resolution(s, two, one)
+    assert res["verdict"] == "ambiguous" and not res["resolved"]
+    assert res["rivals"][0]["m1"] == pytest.approx(two.m2, abs=1e-5)
+    assert "do not determine them" in res["reason"]
+    prob = BF._LobeProblem(s, min_count=10, albedo_response=None, albedo_lobes=None, fit_single_scatter=True,
+                           normal_sigma_rad=0.0)
+    full = prob.data()
+    w_far = two.w - 30 * sd_w
+    r = least_squares(lambda q: prob.resid(np.array([q[0], q[1], w_far, q[2]]), full), [two.m1, two.m2, 1.0])
+    two.minima = [{"m1": r.x[0], "m2": r.x[1], "w": w_far, "beta": r.x[2], "cost": r.cost}]
+    assert BF.lobe_resolution(s, two, one)["verdict"] == "two_lobes"
+
+
+def test_jackknife_deviation_is_the_spread_over_independent_captures():
+    """Eight captures of the forehead lobes with 1 degree of normal noise: the reported
+    deviation of each parameter is within a factor 2.5 of the spread of the fits (measured:
+    the spread is 1.2x (m1), 1.9x (m2) and 1.7x (w) the median reported deviation)."""
+    fits = [_noisy_fit("forehead", 1.0, seed=s) for s in range(8)]
+    assert all(f.resolution["resolved"] for f in fits)
+    for k in ("m1", "m2", "w"):
+        spread = float(np.std([getattr(f, k) for f in fits], ddof=1))
+        reported = float(np.median([f.sigma[k] for f in fits]))
+        assert 1 / 2.5 < spread / reported < 2.5, (k, spread, reported)
+
+
+def test_lobe_resolution_needs_pixel_positions():
+    n, rho = _patch(size=32)
+    lobes = [{"m": 0.15, "weight": 0.88}, {"m": 0.05, "weight": 0.12}]
+    s = BF.observed_lobe(_render(n, rho, lobes), n, rho, light=L_FLASH)
+    two = BF.fit_two_lobe(s)
+    s.pixel_index = None
+    with pytest.raises(ValueError, match="pixel positions"):
+        BF.lobe_resolution(s, two, two)

@@ -161,8 +161,9 @@ def bench_motion(work: Path, size: int, quick: bool) -> dict:
 def bench_brdf(work: Path, size: int, quick: bool) -> dict:
     cases = [("led-sphere", "none", r) for r in TABLE1]
     if not quick:
-        cases += [("dome12", "none", "forehead"), ("led-sphere", "realistic", "forehead"),
-                  ("led-sphere", "realistic", "cheek")]
+        # at realistic noise: which regions' two lobes the data resolve (issue 13, item 6)
+        cases += [("dome12", "none", "forehead")] + [(rig, "realistic", r) for rig in ("led-sphere", "dome12")
+                                                     for r in TABLE1]
     else:
         cases = cases[:2]
     out = {}
@@ -189,6 +190,9 @@ def bench_brdf(work: Path, size: int, quick: bool) -> dict:
             "lobe_d_max_rel_error_0_20_deg": round(float(d_err.max()), 4),
             "residual": rep["brdf"]["residual"],
             "confidence_rel_sd": (rep["brdf"].get("confidence") or {}).get("relative"),
+            # brdf_fit.lobe_resolution: two_lobes, ambiguous or one_lobe, with its reason
+            "verdict": (rep["brdf"].get("resolution") or {}).get("verdict"),
+            "verdict_reason": (rep["brdf"].get("resolution") or {}).get("reason"),
             "rounds": rep["brdf"]["iterations"],
         }
     return out

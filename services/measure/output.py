@@ -113,6 +113,8 @@ def write_exemplar(m, progress: Progress) -> None:
             doc["normal_noise_deg"] = round(math.degrees(m.normal_noise or 0.0), 4)
             doc["posterior_spread_deg"] = round(math.degrees(fit.normal_sigma_rad), 4)
             doc["iterations"] = m.history
+            if fit.resolution is not None:  # whether the data resolve two lobes (brdf_fit.lobe_resolution)
+                doc["resolution"] = fit.resolution
             if fit.notes:
                 doc["notes"] = fit.notes
         brdf.load_brdf(doc)  # the same validation readers apply
@@ -160,7 +162,8 @@ def build_report(m) -> dict[str, Any]:
                            "model_estimate_mean": float(layers.single_scatter_albedo.mean()),
                            "polarization_preserving_reflectance_mean": float(m.r_pp.mean())},
         "brdf": {"fitted": fit is not None, "lobes": doc["lobes"], "residual": doc["residual"],
-                 "confidence": doc.get("confidence"), "iterations": m.history,
+                 "confidence": doc.get("confidence"), "resolution": doc.get("resolution"),
+                 "iterations": m.history,
                  "flash_irradiance": plan.flash_irradiance if m.s_point is not None else None,
                  "normal_noise_deg": doc.get("normal_noise_deg")},
         "calibration": {"kind": cal.kind, "valid_tilt_deg": round(cal.valid_tilt_deg("specular"), 2),

@@ -182,7 +182,8 @@ def brdf_rounds(m, progress: Progress) -> None:
         if fit is None:
             break
         m.history.append({"m1": round(fit.m1, 5), "m2": round(fit.m2, 5), "w": round(fit.w, 5),
-                          "residual": round(fit.residual, 6), **({"single_lobe": True} if it == 0 else {})})
+                          "residual": round(fit.residual, 6), **({"single_lobe": True} if it == 0 else {}),
+                          **({"two_lobes_resolved": fit.resolution["resolved"]} if fit.resolution else {})})
         if it > 0:
             m.fits.append(fit)
         lobes = m.lobes
