@@ -249,7 +249,9 @@ def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
     # Issue 4: on the Lee Perry-Smith nose the scan's band (4 to 2 texels) is mostly 8-bit
     # quantization terraces, light-tailed and of another spectrum than A. Scaled by its std
     # only, it steers the matches away from the exemplar's deep pores: the output loses power
-    # at 200 to 550 um (spectrum distance 0.19 on this crop); remapped, 0.08.
+    # at 200 to 550 um (spectrum distance 0.19 on this crop); remapped, 0.08 (both without the
+    # matching's histogram term, which takes "std" to 0.11 by itself; with it and the remap,
+    # the default, 0.069).
     from services import scan
 
     if scan.lps_data_dir() is None:
@@ -260,8 +262,9 @@ def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
     assert np.all(s["region_mask"][1519:1647, 1983:2111] == 3)  # inside the nose
     ex = generate_skin((1152, 1728), region="nose", pixel_size_um=EX_PITCH, seed=102)
     dist = {}
-    for remap in ("std", "spectrum"):
-        res = an.synthesize(b, p, ex, EX_PITCH, params=an.SynthesisParams(guide_remap=remap))
+    for remap, hist in (("std", 0.0), ("spectrum", 0.0), ("default", 1.0)):
+        prm = an.SynthesisParams(guide_remap="spectrum" if remap == "default" else remap)
+        res = an.synthesize(b, p, ex, EX_PITCH, params=dataclasses.replace(prm, histogram=hist))
         q = metrics.quality_report(
             res.displacement,
             b,
@@ -276,6 +279,7 @@ def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
         assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
     assert dist["spectrum"] <= 0.12
     assert dist["std"] >= dist["spectrum"] + 0.06
+    assert dist["default"] <= 0.10
 
 
 def test_params_refuse_an_unknown_band_match():

@@ -74,10 +74,14 @@ def test_occurrence_penalty_moves_matches_off_overused_windows(data):
     out = {}
     for w in (0.0, 0.5):
         pyr = an.prepare_exemplar(
-            ex, EX_PITCH, b_pitch_um=B_PITCH, params=an.SynthesisParams(occurrence=w, seed=1)
+            ex,
+            EX_PITCH,
+            b_pitch_um=B_PITCH,
+            params=an.SynthesisParams(occurrence=w, histogram=0.0, seed=1),
         )
         res = an.synthesize(b, B_PITCH, pyr, backend="numpy", match_std=False)
         out[w] = float(res.band.std() / pyr.hp_std)
-    # Parallel L2 matching keeps 0.802 of the band's amplitude here; with the penalty 0.817
-    # (a small effect: most of the wash-out is not overuse, docs/synthesis.md).
+    # Parallel L2 matching (the histogram term off) keeps 0.802 of the band's amplitude here;
+    # with the penalty 0.817 (a small effect: most of the wash-out is not overuse,
+    # docs/synthesis.md).
     assert out[0.5] > out[0.0] + 0.01, out

@@ -8,7 +8,8 @@ Sections (each a dict in the result):
   measures of ``services.metrics.scan_band_measures`` (low and mid band correlation with the
   scan, high band std and log-spectrum distance against the exemplar), wall and CPU time per
   stage, the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
-  former cut-off (480 um); ``band_split_k`` 1.5 without and with the occurrence penalty.
+  former cut-off (480 um); the matching energy's histogram term off (``histogram_0``), the
+  variance-preserving seam vote, ``band_split_k`` 1.5 with the mean and with that vote.
 - ``procedural``: a procedural cheek exemplar (services.skin, 7 um/px, 24 x 16 mm) onto a scan
   band made from another procedural patch (60 um/px), 2048^2 output at 15 um/px (``--quick``:
   512^2). Quality (``services.metrics.quality_report`` on the central 1024^2), time,
@@ -279,10 +280,16 @@ def _fine_scan(quick: bool) -> dict:
     main["former_cutoff_480um"] = {
         k: r[k] for k in (*keys, "wall_s", "cpu_s", "band_gain", "subband_gains")
     }
-    # Towards the power complement (band_split_k) and with the occurrence penalty.
+    # The matching energy's histogram term (default on) off, the variance-preserving seam
+    # vote, and towards the power complement (band_split_k).
     for name, kw in (
+        ("histogram_0", {"histogram": 0.0}),
+        ("vote_variance_histogram_0.5", {"vote": "variance", "histogram": 0.5}),
         ("band_split_k_1.5", {"band_split_k": 1.5}),
-        ("band_split_k_1.5_occurrence_0.2", {"band_split_k": 1.5, "occurrence": 0.2}),
+        (
+            "band_split_k_1.5_vote_variance_histogram_0.5",
+            {"band_split_k": 1.5, "vote": "variance", "histogram": 0.5},
+        ),
     ):
         r, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1, **kw))
         main[name] = {

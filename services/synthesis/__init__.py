@@ -22,6 +22,7 @@ This package exports the public names of the solver (``analogies`` and the modul
 
 from services.synthesis.analogies import (
     SynthesisResult,
+    band_vote,
     crop_coords,
     level_domains,
     make_solver,
@@ -108,6 +109,7 @@ __all__ = [
     "b_crop_box",
     "b_margin",
     "band_gain",
+    "band_vote",
     "correct_subpass_numpy",
     "crop_coords",
     "exemplar_subband_std",

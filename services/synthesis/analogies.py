@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -81,7 +82,7 @@ from services.synthesis.guide import GuideMap
 from services.synthesis.matching import (
     NumpySolver,
     init_coords,
-    occurrence_penalty,
+    level_penalty,
     upsample_coords,
     upsample_counts,
     usage_counts,
@@ -92,6 +93,7 @@ from services.synthesis.target import target_level
 
 __all__ = [
     "SynthesisResult",
+    "band_vote",
     "crop_coords",
     "level_domains",
     "make_solver",
@@ -230,18 +232,22 @@ def solve_levels(
             s0 = upsample_coords(s, origin, (dom[0], dom[2]), shape, pyr.levels[l])
         t1 = time.perf_counter()
         solver = make_solver(backend, pyr, l, tgt, s0)
-        lam = pyr.params.occurrence
+        prm = pyr.params
+        terms = {"occurrence": prm.occurrence, "histogram": prm.histogram}
+        usage = prm.occurrence > 0 or prm.histogram > 0
         n_out = shape[0] * shape[1]
-        if lam > 0 and s is not None:
+        if usage and s is not None:
             # Below the coarsest level: the usage of the whole coarser map (the same for
             # every tile), as this level's initial map inherits it.
-            cnt = upsample_counts(usage_counts(s, pyr.levels[l - 1].shape), pyr.levels[l].shape)
-            n_up = 4 * s.shape[0] * s.shape[1]
-            solver.set_penalty(occurrence_penalty(cnt, pyr.levels[l], n_up, lam))
+            solver.set_penalty(_inherited_penalty(s, pyr, l, terms))
         for p in range(pyr.plan.passes[l]):
-            if lam > 0 and s is None:  # the coarsest level, solved whole: the current usage
+            # The levels above the finest are solved whole (the coarsest from random
+            # coordinates, the others over a component's box in ``tiles.solve_coarse``): their
+            # usage is recounted before every pass. The finest level is solved per tile; it
+            # keeps the usage it inherits, so tiles stay exact.
+            if usage and (s is None or (p > 0 and l < L - 1)):
                 cnt = usage_counts(solver.coords() if p else s0, pyr.levels[l].shape)
-                solver.set_penalty(occurrence_penalty(cnt, pyr.levels[l], n_out, lam))
+                solver.set_penalty(level_penalty(cnt, pyr.levels[l], n_out, **terms))
             solver.run_pass(p)
             done += shape[0] * shape[1] * pyr.plan.windows[l] ** 2
             if progress is not None:
@@ -251,6 +257,23 @@ def solve_levels(
             timings[f"level{l}_target_s"] = t1 - t0
             timings[f"level{l}_solve_s"] = time.perf_counter() - t1
     return s, origin
+
+
+_inherited: dict[tuple, np.ndarray] = {}
+
+
+def _inherited_penalty(s: np.ndarray, pyr: ExemplarPyramid, l: int, terms: dict) -> np.ndarray:
+    """The usage terms of level ``l`` from the whole coarser map ``s`` (every tile of a
+    component gets the same coarse map: computed once per map, level and weights)."""
+    key = (id(s), id(pyr.levels[l].ex), l, tuple(sorted(terms.items())))
+    pen = _inherited.get(key)
+    if pen is None:
+        cnt = upsample_counts(usage_counts(s, pyr.levels[l - 1].shape), pyr.levels[l].shape)
+        pen = level_penalty(cnt, pyr.levels[l], 4 * s.shape[0] * s.shape[1], **terms)
+        _inherited.clear()  # one entry: the tiles of one component come one after another
+        _inherited[key] = pen
+        weakref.finalize(s, _inherited.pop, key, None)
+    return pen
 
 
 def resolve_backend(backend: str) -> str:
@@ -285,6 +308,8 @@ def render_band(
     values: np.ndarray,
     *,
     sigma: float = 1.0,
+    preserve_variance: bool = False,
+    mean: float = 0.0,
 ) -> np.ndarray:
     """B' over ``box`` from a source map: each pixel the Gaussian-weighted (3x3) vote of its
     neighbours' patches, ``sum_d w(d) A'(S(q + d) - d) / sum w``.
@@ -295,6 +320,13 @@ def render_band(
     Wexler et al. 2007 / Kwatra et al. 2005 restricted to 3x3. ``coords`` covers a domain
     (global ``origin``) that holds ``box`` plus one pixel where the image allows; ``sigma=0``
     gives the plain copy ``A'(S(q))``.
+
+    ``preserve_variance``: the variance-preserving blend of Heitz & Neyret 2018 (section 3,
+    eq. 3) instead of the mean: ``mean + sum_i w_i (v_i - mean) / sqrt(sum_ij w_i w_j [p_i =
+    p_j])`` with ``w`` normalized to a sum of 1 and ``p_i`` the exemplar pixel of vote i, so
+    votes from one patch count as one: inside a patch the result is the copy, on a seam of
+    independent patches the blend keeps their variance where the mean halves it (a seam
+    pixel of two patches is ``(a + b) / sqrt 2``, not ``(a + b) / 2``). ``mean`` is the band's.
 
     ``values`` is (He, We) or (He, We, C) (the band, or a specular albedo).
     """
@@ -309,6 +341,7 @@ def render_band(
     acc = np.zeros((h, w) + values.shape[2:], np.float64)
     wsum = 0.0
     ys, xs = np.arange(h) + oy, np.arange(w) + ox
+    wts, srcs = [], []
     for dy in (-1, 0, 1):
         yy = np.clip(ys + dy, 0, dh - 1)
         for dx in (-1, 0, 1):
@@ -322,7 +355,33 @@ def render_band(
             cx = np.clip(c[..., 1] - rx, 0, we - 1)
             acc += wt * values[cy, cx]
             wsum += wt
-    return (acc / wsum).astype(np.float32)
+            if preserve_variance:
+                wts.append(wt)
+                srcs.append(cy.astype(np.int64) * we + cx)
+    if not preserve_variance:
+        return (acc / wsum).astype(np.float32)
+    wn = np.array(wts) / wsum
+    den = np.zeros((h, w), np.float64)
+    for i in range(len(srcs)):
+        for j in range(len(srcs)):
+            den += wn[i] * wn[j] * (srcs[i] == srcs[j])
+    den = np.sqrt(den)
+    if acc.ndim == 3:
+        den = den[..., None]
+    return (mean + (acc / wsum - mean) / den).astype(np.float32)
+
+
+def band_vote(pyr: ExemplarPyramid) -> dict:
+    """``render_band``'s blend for the output band of ``pyr`` (``SynthesisParams.vote``): the
+    keyword arguments, with the band's mean over the finest level's valid area."""
+    if pyr.params.vote != "variance":
+        return {}
+    fin = pyr.levels[-1]
+    r = fin.r
+    return {
+        "preserve_variance": True,
+        "mean": float(fin.ex[r : fin.shape[0] - r, r : fin.shape[1] - r].mean()),
+    }
 
 
 def render_band_on(backend: str):
@@ -446,7 +505,7 @@ def synthesize(
     coords = crop_coords(s, origin, box)
     fin = pyr.levels[-1]
     render = render_band_on(resolve_backend(backend))
-    band = render(s, origin, box, fin.ex, sigma=vote_sigma)
+    band = render(s, origin, box, fin.ex, sigma=vote_sigma, **band_vote(pyr))
     tm["vote_s"] = time.perf_counter() - t
     t = time.perf_counter()
     g = band_gain(band, pyr) if match_std else 1.0

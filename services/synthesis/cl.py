@@ -273,7 +273,15 @@ def project_target(lev, big: np.ndarray) -> np.ndarray:
 
 
 def render_band(
-    coords: np.ndarray, origin, box, values: np.ndarray, *, sigma: float = 1.0, lev=None
+    coords: np.ndarray,
+    origin,
+    box,
+    values: np.ndarray,
+    *,
+    sigma: float = 1.0,
+    preserve_variance: bool = False,
+    mean: float = 0.0,
+    lev=None,
 ) -> np.ndarray:
     """``analogies.render_band`` on the device (float32 sums; same votes)."""
     import pyopencl as cl
@@ -318,6 +326,8 @@ def render_band(
         np.int32(nch),
         np.float32(w1),
         np.float32(w2),
+        np.int32(bool(preserve_variance) and sigma > 0),
+        np.float32(mean),
     )
     cl.enqueue_copy(queue, out, ob)
     return out

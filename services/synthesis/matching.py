@@ -11,6 +11,8 @@ PatchMatch random search of Barnes et al. 2009), and keeping the coherent winner
 
 from __future__ import annotations
 
+import weakref
+
 import cv2
 import numpy as np
 
@@ -25,7 +27,10 @@ __all__ = [
     "OFFS8",
     "NumpySolver",
     "correct_subpass_numpy",
+    "histogram_bins",
+    "histogram_penalty",
     "init_coords",
+    "level_penalty",
     "occurrence_penalty",
     "target_features",
     "upsample_coords",
@@ -126,6 +131,85 @@ def upsample_counts(counts: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     h, w = min(shape[0], up.shape[0]), min(shape[1], up.shape[1])
     out[:h, :w] = up[:h, :w]
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# The histogram term
+
+
+HIST_BINS = 32
+# The histogram term's variable: the local energy of a level's own finest octave,
+# ``G_s (A' - G_s A')^2`` (Gaussians of sigma HIST_SIGMA_PX level pixels).
+HIST_SIGMA_PX = 1.0
+
+_bins_cache: dict[tuple[int, int], np.ndarray] = {}
+
+
+def histogram_bins(lev: ExemplarLevel, bins: int = HIST_BINS) -> np.ndarray:
+    """Each exemplar pixel's bin (He, We) int32 for the histogram term.
+
+    The variable is the local energy of the level's finest octave, ``e = G (A' - G A')^2``
+    (what a level adds to the coarser one: the detail parallel L2 matching washes out when it
+    prefers flat windows); ``bins`` equal-count bins of ``e`` over the valid area, so the
+    exemplar's own histogram is flat (``1 / bins`` a bin). Cached per level.
+    """
+    key = (id(lev.ex), int(bins))
+    got = _bins_cache.get(key)
+    if got is not None:
+        return got
+    x = np.ascontiguousarray(lev.ex, np.float32)
+    s = HIST_SIGMA_PX
+    d = x - cv2.GaussianBlur(x, (0, 0), s, borderType=cv2.BORDER_REFLECT)
+    e = cv2.GaussianBlur(d * d, (0, 0), s, borderType=cv2.BORDER_REFLECT)
+    r = lev.r
+    v = e[r : lev.shape[0] - r, r : lev.shape[1] - r]
+    edges = np.quantile(v, np.arange(1, bins) / bins).astype(np.float32)
+    out = np.searchsorted(edges, e, side="right").astype(np.int32)
+    _bins_cache[key] = out
+    weakref.finalize(lev.ex, _bins_cache.pop, key, None)
+    return out
+
+
+def histogram_penalty(
+    counts: np.ndarray, lev: ExemplarLevel, weight: float, bins: int = HIST_BINS
+) -> np.ndarray:
+    """The histogram term of a level's exemplar pixels, (He, We) float32.
+
+    ``pen(p) = weight * max(0, h_out(b(p)) / h_A'(b(p)) - 1)``: ``h_out`` the histogram of
+    the pixels the source map places (``counts``: how often each exemplar pixel is used),
+    ``h_A'`` the exemplar's own over its valid area, ``b(p)`` the bin of p's local detail
+    energy (``histogram_bins``). A candidate whose bin is already over-represented in the
+    output pays for it, so matching fills the histogram's deficit (the textured windows:
+    parallel L2 matching prefers the exemplar's flat ones) instead of a gain scaling the band
+    afterwards: the histogram-preserving search of Kaspar et al. 2015 (section 4.3), per level
+    inside the matching energy, in the form of the occurrence penalty.
+    """
+    b = histogram_bins(lev, bins)
+    r = lev.r
+    h_ex = np.bincount(
+        b[r : lev.shape[0] - r, r : lev.shape[1] - r].ravel(), minlength=bins
+    ).astype(np.float64)
+    h_out = np.bincount(b.ravel(), weights=np.asarray(counts, np.float64).ravel(), minlength=bins)
+    tot = h_out.sum()
+    if tot <= 0:
+        return np.zeros(lev.shape, np.float32)
+    ratio = (h_out / tot) / np.maximum(h_ex / h_ex.sum(), 1e-12)
+    per_bin = (weight * np.maximum(ratio - 1.0, 0.0)).astype(np.float32)
+    return per_bin[b]
+
+
+def level_penalty(
+    counts: np.ndarray, lev: ExemplarLevel, n_out: int, *, occurrence: float, histogram: float
+) -> np.ndarray | None:
+    """The matching energy's usage terms for one level: the occurrence penalty plus the
+    histogram term (None when both weights are 0)."""
+    pen = None
+    if occurrence > 0:
+        pen = occurrence_penalty(counts, lev, n_out, occurrence)
+    if histogram > 0:
+        h = histogram_penalty(counts, lev, histogram)
+        pen = h if pen is None else pen + h
+    return pen
 
 
 # --------------------------------------------------------------------------------------------

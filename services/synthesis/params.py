@@ -29,6 +29,7 @@ GUIDE_BINS = 9
 GUIDE_QUANTILES = 1001
 GUIDE_MARGIN_PX = math.ceil(4.0 * max(GUIDE_SIGMAS_PX)) + 1
 BAND_MATCHES = ("subbands", "std")
+VOTES = ("mean", "variance")
 # Octave sub-bands of the output band (Gaussians of these sigmas in output pixels: 50 %
 # transmission at periods of 4, 8 and 16 pixels) for the per-sub-band variance matching.
 BAND_SIGMAS_PX = (0.75, 1.5, 3.0)
@@ -66,6 +67,15 @@ class SynthesisParams:
         (``matching.occurrence_penalty``; Kaspar et al. 2015): a candidate whose window is
         used more than a uniform use of the exemplar pays ``occurrence * (u / u_mean - 1)``;
         0 turns it off.
+    histogram : weight of the histogram term in the matching energy
+        (``matching.histogram_penalty``; Kaspar et al. 2015): a candidate whose A' value falls
+        in a bin the output already over-represents pays ``histogram * (h_out / h_A' - 1)``
+        (bins of the local detail energy, ``matching.histogram_bins``); 1 (default) keeps
+        more of the band's amplitude in the matching, so the variance matching's gains are
+        smaller (docs/synthesis.md); 0 turns it off.
+    vote : how the output band's seam vote blends the patches that meet at a pixel
+        (``analogies.render_band``): ``"mean"`` their weighted mean, ``"variance"`` the
+        variance-preserving blend of Heitz & Neyret 2018 (a seam keeps the band's variance).
     band_split_k : the exemplar band's filter ``(1 - G^k)^(1/k)`` against B's low-pass ``G``
         (``services.bands.complement_highpass``): 1 (default) the amplitude complement (the
         ISO high-pass), 2 the power complement; see docs/synthesis.md for the measured trade.
@@ -88,6 +98,8 @@ class SynthesisParams:
     guide_remap: str = "spectrum"
     band_match: str = "subbands"
     occurrence: float = 0.0
+    histogram: float = 1.0
+    vote: str = "mean"
     band_split_k: float = 1.0
 
     def __post_init__(self) -> None:
@@ -95,6 +107,8 @@ class SynthesisParams:
             raise ValueError(
                 f"band_match must be one of {', '.join(BAND_MATCHES)}, got {self.band_match!r}"
             )
+        if self.vote not in VOTES:
+            raise ValueError(f"vote must be one of {', '.join(VOTES)}, got {self.vote!r}")
         if self.guide_remap not in GUIDE_REMAPS:
             raise ValueError(
                 f"guide_remap must be one of {', '.join(GUIDE_REMAPS)}, got {self.guide_remap!r}"
@@ -111,6 +125,8 @@ class SynthesisParams:
             raise ValueError(f"band_split_k must be positive, got {self.band_split_k}")
         if not self.occurrence >= 0:
             raise ValueError(f"occurrence must be >= 0, got {self.occurrence}")
+        if not self.histogram >= 0:
+            raise ValueError(f"histogram must be >= 0, got {self.histogram}")
         if self.k < 0 or self.random_samples < 0 or min(self.passes) < 1:
             raise ValueError("k and random_samples must be >= 0 and passes >= 1")
 

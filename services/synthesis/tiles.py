@@ -36,6 +36,7 @@ import numpy as np
 from services.exr_tiles import TiledExrWriter, read_region
 from services.files import atomic_savez
 from services.synthesis.analogies import (
+    band_vote,
     crop_coords,
     level_domains,
     render_band_on,
@@ -363,7 +364,9 @@ def synthesize_tile(
         "outer": np.array(tile.outer),
         "box": np.array(tile.box),
         # The vote reads one pixel beyond the outer box: the solved domain (with its halo) has it.
-        "band": render_band(s, origin, tile.outer, fin.ex, sigma=inputs.vote_sigma),
+        "band": render_band(
+            s, origin, tile.outer, fin.ex, sigma=inputs.vote_sigma, **band_vote(pyr)
+        ),
         "coords": coords.astype(np.int32),
     }
     if pyr.albedo is not None:

@@ -268,31 +268,48 @@ __kernel void project(
 }
 
 /* B' from the source map with the 3x3 seam vote (analogies.render_band): coords over a domain
- * (dh, dw), the box starting at (oy, ox) in it, values (He, We) with NCH channels. */
+ * (dh, dw), the box starting at (oy, ox) in it, values (He, We) with NCH channels. pv = 1: the
+ * variance-preserving blend (Heitz & Neyret 2018), mean + sum w (v - mean) / sqrt(sum_ij w_i w_j
+ * [p_i == p_j]) with w normalized, votes from one exemplar pixel counted as one. */
 __kernel void vote(
     __global const int2* restrict S,
     __global const float* restrict values,
     __global float* restrict out,
     const int dh, const int dw, const int oy, const int ox, const int h, const int w,
-    const int He, const int We, const int nch, const float w1, const float w2)
+    const int He, const int We, const int nch, const float w1, const float w2,
+    const int pv, const float mean)
 {
     const int x = (int)get_global_id(0), y = (int)get_global_id(1);
     if (y >= h || x >= w) return;
     const int ys = y + oy, xs = x + ox;
-    for (int c = 0; c < nch; ++c) {
-        float acc = 0.0f, wsum = 0.0f;
-        for (int dy = -1; dy <= 1; ++dy) {
-            const int yy = iclamp(ys + dy, 0, dh - 1);
-            for (int dx = -1; dx <= 1; ++dx) {
-                const int xx = iclamp(xs + dx, 0, dw - 1);
-                const float wt = (dy == 0 && dx == 0) ? 1.0f : ((dy == 0 || dx == 0) ? w1 : w2);
-                const int2 s = S[yy * dw + xx];
-                const int cy = iclamp(s.x - (yy - ys), 0, He - 1);
-                const int cx = iclamp(s.y - (xx - xs), 0, We - 1);
-                acc += wt * values[((size_t)cy * We + cx) * nch + c];
-                wsum += wt;
-            }
+    size_t src[9];
+    float wts[9];
+    float wsum = 0.0f;
+    int i = 0;
+    for (int dy = -1; dy <= 1; ++dy) {
+        const int yy = iclamp(ys + dy, 0, dh - 1);
+        for (int dx = -1; dx <= 1; ++dx, ++i) {
+            const int xx = iclamp(xs + dx, 0, dw - 1);
+            const int2 s = S[yy * dw + xx];
+            const int cy = iclamp(s.x - (yy - ys), 0, He - 1);
+            const int cx = iclamp(s.y - (xx - xs), 0, We - 1);
+            src[i] = (size_t)cy * We + cx;
+            wts[i] = (dy == 0 && dx == 0) ? 1.0f : ((dy == 0 || dx == 0) ? w1 : w2);
+            wsum += wts[i];
         }
-        out[((size_t)y * w + x) * nch + c] = acc / wsum;
+    }
+    float den = 1.0f;
+    if (pv) {
+        float d2 = 0.0f;
+        for (int a = 0; a < 9; ++a)
+            for (int b = 0; b < 9; ++b)
+                if (src[a] == src[b]) d2 += (wts[a] / wsum) * (wts[b] / wsum);
+        den = sqrt(d2);
+    }
+    for (int c = 0; c < nch; ++c) {
+        float acc = 0.0f;
+        for (int k = 0; k < 9; ++k) acc += wts[k] * values[src[k] * nch + c];
+        const float m = acc / wsum;
+        out[((size_t)y * w + x) * nch + c] = pv ? mean + (m - mean) / den : m;
     }
 }
