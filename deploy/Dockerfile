@@ -9,7 +9,10 @@ COPY api ./api
 COPY workers ./workers
 COPY services ./services
 COPY capture_agent ./capture_agent
+# The face-landmark model (region masks of imported scans) is taken from MediaPipe's wheel into
+# /usr/local/share/microgeo (services/landmarks.py; MediaPipe itself is not installed).
 RUN pip install --no-cache-dir . \
+    && python -m services.landmarks install-model \
     && useradd --system --uid 10001 --home-dir /data --shell /usr/sbin/nologin microgeo \
     && mkdir -p /data && chown microgeo:microgeo /data
 ENV MICROGEO_HOME=/data
