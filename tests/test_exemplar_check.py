@@ -261,3 +261,28 @@ def test_exemplar_check_cli_separate_images_and_verdict(measured, tmp_path, caps
         assert (tmp_path / "grad_y_cross" / f"{name}.png").is_file()
     assert (tmp_path / "gradient_y_polarization_difference" / "difference.png").is_file()
     assert not (tmp_path / "grad_y_cross.png").exists()
+
+
+def test_an_unpolarized_exemplar_is_not_checkable_and_the_job_says_why(client, tokens, workspace, tmp_path):
+    """An OLAT dome without polarizers gives an exemplar without specular layers: its check job
+    succeeds with the reason and the API answers ``not_checked`` with it (no failure)."""
+    from services.db.models import Job
+    from services.db.session import session_scope
+    from tests.api_fixtures import bearer
+    from workers.jobs_check import exemplar_check
+    from workers.jobs_measure import measure
+    from workers.runtime import run_job
+
+    h = skin.generate_skin((32, 32), region="forehead", seed=3)
+    folder = simulate.simulate_session(h, rig="olat-dome", out_dir=tmp_path / "s", noise="realistic",
+                                       seed=3).parent
+    _, job_id = _committed_session(client, tokens, folder)
+    assert run_job(job_id, measure, settings=workspace) == "succeeded"
+    with session_scope(workspace.database_url) as db:
+        job = db.get(Job, job_id)
+        ex_id = job.result["exemplar_id"]
+        (check_id,) = [k for k in job.result["follow_ups"] if db.get(Job, k).kind == "exemplar_check"]
+    assert run_job(check_id, exemplar_check, settings=workspace) == "succeeded"
+    got = client.get(f"/v1/exemplars/{ex_id}/check", headers=bearer(tokens["staff"])).json()
+    assert got["state"] == "not_checked" and got["job_id"] == check_id, got
+    assert got["reason"].startswith("not checkable: the exemplar has no ") and "specular_albedo.exr" in got["reason"]

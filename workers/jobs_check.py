@@ -31,14 +31,16 @@ __all__ = ["CHECK_PREFIX", "exemplar_check", "store_check"]
 
 #: Every artifact of an exemplar's check is named under this folder.
 CHECK_PREFIX = "check/"
-_MAPS = ("normals.exr", "diffuse_normals.exr", "specular_albedo.exr", "single_scatter_albedo.exr",
-         "diffuse_albedo.exr", "brdf.json")
+_RENDERED = ("normals.exr", "diffuse_normals.exr", "specular_albedo.exr", "single_scatter_albedo.exr",
+             "diffuse_albedo.exr")
+_MAPS = (*_RENDERED, "brdf.json", "report.json")  # report.json: the albedos' units and gain
 
 
 def exemplar_check(ctx: JobContext) -> dict[str, Any]:
     """Check exemplar ``params["exemplar_id"]`` against its session's frames; an exemplar without
-    a session (imported, or its session deleted) has no photographs: the job says so and
-    succeeds."""
+    a session (imported, or its session deleted) has no photographs, and one without specular
+    layers (measured from an unpolarized session) cannot be rendered: the job says so in its
+    result's ``reason`` and succeeds."""
     from services.check_report import no_photographs
     from services.measure_check import check_exemplar
 
@@ -56,6 +58,13 @@ def exemplar_check(ctx: JobContext) -> dict[str, Any]:
     sess_dir, _ = session_folder(ctx, session_id)
     ctx.progress(0.1, "fetching the exemplar's maps")
     ex_dir = exemplar_folder(ctx, exemplar_id, ctx.workdir / "exemplar", only=_MAPS)
+    missing = [name for name in _RENDERED if not (ex_dir / name).is_file()]
+    if missing:  # an unpolarized (photometric stereo) exemplar: no specular layers to render
+        report_path = ex_dir / "report.json"
+        why = (json.loads(report_path.read_text(encoding="utf-8")).get("not_measured_reason")
+               if report_path.is_file() else None)
+        reason = f"not checkable: the exemplar has no {', '.join(missing)}" + (f" ({why})" if why else "")
+        return {"exemplar_id": exemplar_id, "verdict": None, "reason": reason}
     ctx.progress(0.2, "rendering the exemplar under every condition")
     out = ctx.workdir / "check"
     report = check_exemplar(ex_dir, sess_dir, out_dir=out, previews="separate")

@@ -135,7 +135,7 @@ def get_exemplar_check(exemplar_id: IdPath, db: DB, token: StaffToken) -> Exempl
     per condition each frame's residual over the camera noise, whether it is within the noise,
     and its photograph / render / difference images (artifact ids). ``state``: ``checked``,
     ``pending`` (a check is queued or running), ``failed`` (the last check job failed),
-    ``not_checked``, or ``no_photographs`` (imported without a session, or its session deleted:
+    ``not_checked`` (with the reason: not yet, or nothing to render), or ``no_photographs`` (imported without a session, or its session deleted:
     nothing to compare with, not a failure)."""
     e = db.get(Exemplar, exemplar_id)
     if e is None:
@@ -164,6 +164,10 @@ def get_exemplar_check(exemplar_id: IdPath, db: DB, token: StaffToken) -> Exempl
     if latest is not None and latest.state == JobState.failed:
         return ExemplarCheck(exemplar_id=e.id, state="failed", job_id=latest.id,
                              reason=f"check job {latest.id} failed (its error: GET /v1/jobs/{latest.id})")
+    if latest is not None and latest.state == JobState.succeeded and (latest.result or {}).get("reason"):
+        # the job found nothing to check (an unpolarized exemplar has no specular layers)
+        return ExemplarCheck(exemplar_id=e.id, state="not_checked", job_id=latest.id,
+                             reason=str(latest.result["reason"]))
     return ExemplarCheck(exemplar_id=e.id, state="not_checked",
                          reason=f"not checked yet: POST /v1/exemplars/{e.id}/check")
 
