@@ -16,8 +16,9 @@ rendered separately and composed as the polarization filters would see them:
   ``normalmap``. Per-region lobes come from the region mask: ``alpha`` of each lobe and the
   blend weight are textures made from the mask (nearest-neighbour lookups), so every texel
   gets its region's ``w1 D(m1) + w2 D(m2)``. Mitsuba's shadowing-masking is Smith's, not the
-  Cook-Torrance V-groove of ``services.brdf``: the two agree within 1% up to 40 degrees from
-  the normal (the flat-quad test) and differ towards the silhouettes.
+  Cook-Torrance V-groove of ``services.brdf``: on a flat quad lit 8 and 30 degrees off the
+  view the image means agree within 0.5% (tests/test_render_face.py); they differ more
+  towards the silhouettes.
 - ``diffuse`` (depolarized subsurface): a Lambertian lobe with the scan's diffuse albedo on a
   coarse (4K) normal map, the paper's choice of keeping subsurface scattering at 4K.
 
@@ -66,6 +67,7 @@ import numpy as np
 
 from services.brdf import DEFAULT_LOBES, load_brdf
 from services.progress import Progress, noop
+from services.render.setup import POLARIZATIONS
 
 __all__ = [
     "FACE_PASSES",
@@ -279,8 +281,8 @@ def compose(passes: FacePasses, polarization: str = "parallel") -> np.ndarray:
     """``parallel``: specular + diffuse / 2; ``cross``: diffuse / 2; ``none``: both in full."""
     spec = passes.specular
     diff = passes.diffuse
-    if polarization not in ("parallel", "cross", "none"):
-        raise ValueError(f"polarization must be 'parallel', 'cross' or 'none', got {polarization!r}")
+    if polarization not in POLARIZATIONS:
+        raise ValueError(f"polarization must be one of {POLARIZATIONS}, got {polarization!r}")
     need = {"parallel": ("specular", "diffuse"), "cross": ("diffuse",), "none": ("specular", "diffuse")}
     for p in need[polarization]:
         if getattr(passes, p) is None:
