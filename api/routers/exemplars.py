@@ -135,8 +135,9 @@ def get_exemplar_check(exemplar_id: IdPath, db: DB, token: StaffToken) -> Exempl
     per condition each frame's residual over the camera noise, whether it is within the noise,
     and its photograph / render / difference images (artifact ids). ``state``: ``checked``,
     ``pending`` (a check is queued or running), ``failed`` (the last check job failed),
-    ``not_checked`` (with the reason: not yet, or nothing to render), or ``no_photographs`` (imported without a session, or its session deleted:
-    nothing to compare with, not a failure)."""
+    ``not_checked`` (with the reason: not yet, or nothing to render), or ``no_photographs``
+    (imported without a session, or its session deleted: nothing to compare with, not a
+    failure)."""
     e = db.get(Exemplar, exemplar_id)
     if e is None:
         raise Problem(404, f"no exemplar {exemplar_id}")
