@@ -245,6 +245,12 @@ def _defines(lev, jump2: int = 0, pen: int = 0) -> dict[str, int]:
     }
 
 
+# Pixels of a row one work item of ``project`` computes: each filter tap is loaded once for
+# all of them (measured on PoCL's CPU device, 2048^2 at 13 x 13: 8 pixels 1.8 s, 4 pixels 2.5 s,
+# 1 pixel 3.5 s under the same load; identical results).
+PROJECT_PX = 8
+
+
 def project_target(lev, big: np.ndarray) -> np.ndarray:
     """The A/B features of the scan's band over a domain, in the kernels' padded layout.
 
@@ -265,8 +271,10 @@ def project_target(lev, big: np.ndarray) -> np.ndarray:
     fb = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(filt))
     out = np.empty((h, w, dab * vw), np.float32)
     ob = cl.Buffer(ctx, mf.WRITE_ONLY, size=out.nbytes)
-    knl = kernel("analogies", "project", _defines(lev))
-    gs = (-(-w // 16) * 16, -(-h // 4) * 4)
+    knl = kernel("analogies", "project", {**_defines(lev), "PX": PROJECT_PX})
+    # PROJECT_PX pixels of a row per work item (the kernel's register blocking).
+    items = -(-w // PROJECT_PX)
+    gs = (-(-items // 16) * 16, -(-h // 4) * 4)
     knl(queue, gs, (16, 4), img, fb, ob, np.int32(h), np.int32(w))
     cl.enqueue_copy(queue, out, ob)
     return out

@@ -238,33 +238,66 @@ __kernel void correct(
 
 /* Features of a fixed image (the scan's band B at a level): out[q] = sum_w filt[w] * img[q + w],
  * img is (h + 2R) x (w + 2R) (the domain and a margin), out (h, w, DAB blocks). Used for the
- * A/B term, once per level. */
+ * A/B term, once per level. A work item computes PX horizontally adjacent pixels, so each
+ * filter tap is loaded once for all of them (every pixel's sum runs over the taps in the same
+ * order as one pixel alone: the result does not depend on PX). */
+#ifndef PX
+#define PX 8
+#endif
 __kernel void project(
     __global const float* restrict img,
     __global const float* restrict filt,
     __global floatv* restrict out,
     const int h, const int w)
 {
-    const int x = (int)get_global_id(0), y = (int)get_global_id(1);
-    if (y >= h || x >= w) return;
+    const int x0 = PX * (int)get_global_id(0), y = (int)get_global_id(1);
+    if (y >= h || x0 >= w) return;
     const int iw = w + 2 * R;
     __global const floatv* fv = (__global const floatv*)filt;
-    floatv a0 = (floatv)(0.0f), a1 = (floatv)(0.0f);
-    int i = 0;
-    for (int dy = 0; dy < N; ++dy) {
-        __global const float* row = img + (size_t)(y + dy) * iw + x;
-        for (int dx = 0; dx < N; ++dx, ++i) {
-            const float v = row[dx];
-            a0 += v * fv[i * DAB];
+    floatv a0[PX], a1[PX];
+    for (int p = 0; p < PX; ++p) { a0[p] = (floatv)(0.0f); a1[p] = (floatv)(0.0f); }
+    /* The last item of a row may hang over the image: it reads the margin's columns (img has
+     * 2R more), or fewer pixels where even those end. */
+    const int np = (w - x0) < PX ? (w - x0) : PX;
+    if (np == PX && x0 + PX - 1 + N - 1 < iw) {
+        int i = 0;
+        for (int dy = 0; dy < N; ++dy) {
+            __global const float* row = img + (size_t)(y + dy) * iw + x0;
+            for (int dx = 0; dx < N; ++dx, ++i) {
+                const floatv f0 = fv[i * DAB];
 #if DAB > 1
-            a1 += v * fv[i * DAB + 1];
+                const floatv f1 = fv[i * DAB + 1];
 #endif
+                for (int p = 0; p < PX; ++p) {
+                    const float v = row[dx + p];
+                    a0[p] += v * f0;
+#if DAB > 1
+                    a1[p] += v * f1;
+#endif
+                }
+            }
+        }
+    } else {
+        for (int p = 0; p < np; ++p) {
+            int i = 0;
+            for (int dy = 0; dy < N; ++dy) {
+                __global const float* row = img + (size_t)(y + dy) * iw + x0 + p;
+                for (int dx = 0; dx < N; ++dx, ++i) {
+                    const float v = row[dx];
+                    a0[p] += v * fv[i * DAB];
+#if DAB > 1
+                    a1[p] += v * fv[i * DAB + 1];
+#endif
+                }
+            }
         }
     }
-    out[((size_t)y * w + x) * DAB] = a0;
+    for (int p = 0; p < np; ++p) {
+        out[((size_t)y * w + x0 + p) * DAB] = a0[p];
 #if DAB > 1
-    out[((size_t)y * w + x) * DAB + 1] = a1;
+        out[((size_t)y * w + x0 + p) * DAB + 1] = a1[p];
 #endif
+    }
 }
 
 /* B' from the source map with the 3x3 seam vote (analogies.render_band): coords over a domain
