@@ -26,14 +26,32 @@ from services.measure import plan_measurement
 from services.measure.layers import ANALYSER_TRANSMISSION
 from services.session import Session, load_session
 
-__all__ = ["CHECK_SCHEMA", "check_exemplar", "exemplar_gain", "frame_noise_variance", "render_frames"]
+__all__ = ["CHECK_MAX_PIXELS", "CHECK_SCHEMA", "check_exemplar", "check_window", "exemplar_gain", "frame_noise_variance",
+           "render_frames"]
 
 CHECK_SCHEMA = "microgeo.exemplar-check/1"
 _MAPS = {"normals": 3, "diffuse_normals": 3, "specular_albedo": 1, "single_scatter_albedo": 1,
          "diffuse_albedo": 3}
 
 
-def _read_maps(folder: Path) -> dict[str, np.ndarray]:
+CHECK_MAX_PIXELS = 1 << 20
+"""A session larger than this is checked on a central window of about this many pixels: the
+check is per pixel, and a full-size session (3430 x 2290, 16 frames) in float64 would need
+some 18 GB."""
+
+
+def check_window(height: int, width: int, max_pixels: int | None = CHECK_MAX_PIXELS) -> tuple[slice, slice]:
+    """Rows and columns of the central window of at most ``max_pixels`` pixels (the frame's
+    aspect) that :func:`check_exemplar` compares; the whole frame when it is small enough."""
+    if max_pixels is None or height * width <= max_pixels:
+        return slice(0, height), slice(0, width)
+    s = math.sqrt(max_pixels / (height * width))
+    wh, ww = max(int(height * s), 16), max(int(width * s), 16)
+    y0, x0 = (height - wh) // 2, (width - ww) // 2
+    return slice(y0, y0 + wh), slice(x0, x0 + ww)
+
+
+def _read_maps(folder: Path, window: tuple[slice, slice] | None = None) -> dict[str, np.ndarray]:
     report = folder / "report.json"
     if report.is_file() and json.loads(report.read_text(encoding="utf-8")).get("not_measured"):
         raise ValueError(f"exemplar {folder}: measured from an unpolarized session (photometric stereo): no "
@@ -43,7 +61,8 @@ def _read_maps(folder: Path) -> dict[str, np.ndarray]:
         path = folder / f"{name}.exr"
         if not path.is_file():
             raise ValueError(f"exemplar {folder}: no {name}.exr")
-        px = np.asarray(read_image(path).pixels, np.float64)
+        px = read_image(path).pixels
+        px = np.asarray(px if window is None else px[window], np.float64)
         if ch == 1:
             maps[name] = px[..., 0] if px.ndim == 3 else px
         else:
@@ -250,7 +269,8 @@ def _stats(resid: np.ndarray, photo: np.ndarray, var: np.ndarray | None, mask: n
 
 def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLike, *,
                    out_dir: str | os.PathLike | None = None, border_px: int = 2,
-                   maps: dict[str, np.ndarray] | None = None, previews: str = "panel") -> dict[str, Any]:
+                   maps: dict[str, np.ndarray] | None = None, previews: str = "panel",
+                   max_pixels: int | None = CHECK_MAX_PIXELS) -> dict[str, Any]:
     """Re-render an exemplar under its session's conditions and compare with the frames.
 
     Parameters
@@ -266,6 +286,9 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         ``<stem>/photograph.png``, ``render.png``, ``difference.png`` per frame and per
         condition's polarization difference (stem ``<condition>_polarization_difference``),
         named in each entry's ``previews`` (:func:`services.check_report.write_check_images`).
+    max_pixels : a larger session is compared on its central window of about this many
+        pixels (:func:`check_window`; recorded as ``window``), each frame cropped as it is read,
+        so the check's memory does not grow with the frame size. None: the whole frame.
 
     Returns
     -------
@@ -293,13 +316,22 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         raise ValueError(f"previews must be 'panel' or 'separate', got {previews!r}")
     ex, root = Path(exemplar_dir), Path(session_dir)
     sess = load_session(root)
-    maps = dict(maps) if maps is not None else _read_maps(ex)
+    win = check_window(sess.height, sess.width, max_pixels)
+    if maps is not None:
+        maps = {k: np.asarray(v)[win] for k, v in maps.items()}
+    else:
+        maps = _read_maps(ex, win)
     b = brdf.load_brdf(ex / "brdf.json")
     lobes, eta = b["lobes"], float(b.get("eta", brdf.DEFAULT_ETA))
-    h, w = sess.height, sess.width
+    h, w = win[0].stop - win[0].start, win[1].stop - win[1].start
     if maps["normals"].shape[:2] != (h, w):
-        raise ValueError(f"exemplar {ex}: maps are {maps['normals'].shape[:2]}, the session's frames {(h, w)}")
-    frames = {f.file: sess.pixels(f)[..., :3].astype(np.float64) for f in sess.frames}
+        raise ValueError(f"exemplar {ex}: maps are {maps['normals'].shape[:2]}, the session's frames "
+                         f"{(sess.height, sess.width)}")
+    frames = {}
+    for f in sess.frames:  # cropped as read: only the window stays in memory
+        frames[f.file] = sess.pixels(f)[win][..., :3].astype(np.float64)
+        sess.release()
+    saturated = {k: v[win] for k, v in sess.saturated.items()}
     ref_p, ref_c = sess.frame("full_on", "parallel"), sess.frame("full_on", "cross")
     weights = photometry.channel_weights(frames[ref_p.file], frames[ref_c.file]) if ref_p and ref_c else None
     # the gain the exemplar's albedos were divided by: its report's, else (a folder fetched
@@ -314,6 +346,8 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
                               "rig": {"id": sess.rig_id, "kind": sess.rig_kind}, "lobes": lobes, "eta": eta,
                               "camera_noise": cam, "border_px": bp, "units": "full scale per second",
                               "albedo_gain": None if gain is None else [float(g) for g in gain],
+                              "window": None if (h, w) == (sess.height, sess.width) else
+                              {"x0": win[1].start, "y0": win[0].start, "width": w, "height": h},
                               "frames": [], "differences": [], "skipped": []}
     noisy = cam is not None and cam.get("noise") != "none"
     var: dict[str, np.ndarray] = {}
@@ -327,7 +361,7 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         if f.file not in rendered:
             report["skipped"].append({"file": f.file, "reason": "olat frames are not rendered"})
             continue
-        mask = base & ~sess.saturated.get(f.file, np.zeros((h, w), bool))
+        mask = base & ~saturated.get(f.file, np.zeros((h, w), bool))
         m3 = np.repeat(mask[..., None], 3, axis=-1)
         resid = rendered[f.file] - frames[f.file]
         entry = {"file": f.file, "condition": f.condition, "polarization": f.polarization}
@@ -343,7 +377,7 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         c = sess.frame(f.condition, "cross", light=f.light) if f.polarization == "parallel" else None
         if c is None or f.file not in rendered:
             continue
-        mask = base & ~sess.saturated.get(f.file, np.zeros((h, w), bool)) & ~sess.saturated.get(
+        mask = base & ~saturated.get(f.file, np.zeros((h, w), bool)) & ~saturated.get(
             c.file, np.zeros((h, w), bool))
         m3 = np.repeat(mask[..., None], 3, axis=-1)
         photo = frames[f.file] - frames[c.file]

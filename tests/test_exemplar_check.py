@@ -61,6 +61,27 @@ def test_check_exemplar_residual_is_the_camera_noise(measured):
     assert (root / "out" / "grad_x_par.png").stat().st_size > 1000
 
 
+def test_a_large_session_is_checked_on_its_central_window(measured):
+    """Above ``max_pixels`` the check compares a central window (a full-size session would
+    need some 18 GB in float64): the same per-pixel residuals on fewer pixels."""
+    from services.measure_check import check_window
+
+    assert check_window(2290, 3430) == (slice(727, 1563), slice(1088, 2341))  # 836 x 1253 ~ 2^20
+    assert check_window(64, 64) == (slice(0, 64), slice(0, 64))
+    ex, sess, _ = measured
+    whole = _by_file(check_exemplar(ex, sess))
+    rep = check_exemplar(ex, sess, max_pixels=32 * 32)
+    assert rep["window"] == {"x0": 16, "y0": 16, "width": 32, "height": 32}
+    frames = _by_file(rep)
+    assert len(frames) == 16
+    for name, e in frames.items():
+        if name.startswith(("full_on", "point")):
+            continue
+        # the noise per pixel is the same; the window's ratio follows the whole frame's
+        assert e["ratio_to_expected"] == pytest.approx(whole[name]["ratio_to_expected"], rel=0.2), name
+        assert e["rms"] != whole[name]["rms"]
+
+
 def test_check_exemplar_spoiled_normals_give_a_larger_residual(measured):
     ex, sess, _ = measured
     good = check_exemplar(ex, sess)
