@@ -103,8 +103,13 @@ class SimulatedCamera:
     # -- manifest --------------------------------------------------------------------------
     def info(self) -> dict[str, Any]:
         h, w = self.height_um.shape
-        return {"pixel_size_um": self.pixel_size_um, "width": int(w), "height": int(h),
+        info = {"pixel_size_um": self.pixel_size_um, "width": int(w), "height": int(h),
                 "black_level": 0.0, "white_level": 1.0, "view": [0.0, 0.0, 1.0]}
+        if self.noise == "realistic":  # the sensor's noise, as a rig declares it from its camera's
+            cam = self.camera_model  # data sheet (the exemplar check's noise model)
+            info.update(full_well_e=float(cam.full_well_e), read_noise_e=float(cam.read_noise_e),
+                        bits=int(cam.bits), averaged_shots=int(cam.averaged_shots))
+        return info
 
     def describe(self) -> str:
         return f"simulated ({self.noise} noise, sensitivity {self.camera_model.sensitivity:.4g})"

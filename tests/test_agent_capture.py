@@ -106,6 +106,13 @@ def test_capture_dome12_session_is_valid(tmp_path, dome12):
         point = sess.frame("point", "parallel")
         assert point.direction == pytest.approx(dome12.point_light.direction)
         assert manifest["capture"]["dome"]["serial"] == "SIM-0001"
+        # the sensor's noise is declared (the exemplar check's noise model reads it)
+        from services.measure_check import _camera_model
+
+        assert _camera_model(sess) == {"source": "session.json camera", "noise": "realistic",
+                                       "full_well_e": camera.camera_model.full_well_e,
+                                       "read_noise_e": camera.camera_model.read_noise_e, "bits": 14,
+                                       "averaged_shots": 1}
         # Polarization difference is positive under full-on; the x gradient is brighter on
         # normals facing +x (specular reflection moves with the normal).
         par, cross = sess.pixels(sess.frame("full_on", "parallel")), sess.pixels(sess.frame("full_on", "cross"))
