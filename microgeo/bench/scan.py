@@ -18,6 +18,8 @@ Imports Lee Perry-Smith from its GLB, tangent-space normal map and 8-bit JPEG di
   below 16 texels, mid band 2 to 16 texels, inside the face regions).
 - ``world_roundtrip``: the tangent normals taken to world space with the mesh's frames and
   imported again as a world-space map: the largest angular change (degrees).
+- ``landmark_regions``: the region mask found from facial landmarks against the hand-made one
+  (:func:`landmark_figures`).
 
 Skipped, with the reason, where ``../shared/data/lee-perry-smith`` is absent.
 """
@@ -134,8 +136,32 @@ def lps_figures(*, crossover_px: float = 48.0, regions: tuple[int, ...] = (1, 2,
         dots = np.clip((r2["tangent_normals"] * r["tangent_normals"]).sum(2), -1, 1)
         err = np.degrees(np.arccos(dots))[frames.mask]
         out["world_roundtrip"] = {"max_deg": float(err.max()), "p99_deg": float(np.percentile(err, 99))}
+    out["landmark_regions"] = landmark_figures(d, r["displacement_um"].shape)
     out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     return out
+
+
+def landmark_figures(d: Path, shape: tuple[int, int]) -> dict[str, Any]:
+    """Region masks from facial landmarks (issue 17, item 3; ``services.landmarks``) on the
+    scan's mesh and colour map, against the hand-made mask (``services/data/lps_regions.json``)
+    at the displacement's size: per-region IoU and recall, the labelled agreement, the model's
+    face score and the stage times. Skipped, with the reason, where the model is not installed."""
+    import cv2
+
+    from services import landmarks
+    from services import scan as lps
+    from services.scan_mesh import load_mesh
+
+    if not landmarks.default_model_path().is_file():
+        return {"skipped": f"no face-landmark model at {landmarks.default_model_path()} (make setup installs it)"}
+    t0 = time.perf_counter()
+    mesh = load_mesh(d / lps.MESH_FILE)
+    albedo = cv2.imread(str(d / lps.COLOUR_FILE))[..., ::-1].copy()
+    labels, report, _, _ = landmarks.landmark_region_mask(mesh, albedo, shape, uv_origin="top")
+    agree = landmarks.region_agreement(labels, lps.region_mask(shape))
+    return {"size": list(shape), "wall_s": time.perf_counter() - t0, "face_score": report["face_score"],
+            "landmarks_on_mesh": report["landmarks_on_mesh"], "view": report["view"],
+            "timings_s": report.get("timings_s"), "agreement_with_hand_mask": agree}
 
 
 def run(args: argparse.Namespace) -> dict:
