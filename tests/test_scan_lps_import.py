@@ -19,7 +19,7 @@ def figures():
             "real data not available: ../shared/data/lee-perry-smith is absent "
             "(a clone outside the workplace; set MICROGEO_SHARED_DATA)"
         )
-    return lps_figures(regions=(4,), roundtrip=False)
+    return lps_figures(regions=(4,), roundtrip=False, landmark_regions=False)  # tests/test_landmarks.py
 
 
 @pytest.mark.shared_data

@@ -66,7 +66,7 @@ def _crop_measures(h, frames, mask, label, *, factor: int = 4) -> dict[str, floa
 
 
 def lps_figures(*, crossover_px: float = 48.0, regions: tuple[int, ...] = (1, 2, 3, 4, 5),
-                roundtrip: bool = True) -> dict[str, Any]:
+                roundtrip: bool = True, landmark_regions: bool = True) -> dict[str, Any]:
     """All figures of this benchmark (the module docstring); raises ``InvalidInput`` without
     the data."""
     import cv2
@@ -136,7 +136,8 @@ def lps_figures(*, crossover_px: float = 48.0, regions: tuple[int, ...] = (1, 2,
         dots = np.clip((r2["tangent_normals"] * r["tangent_normals"]).sum(2), -1, 1)
         err = np.degrees(np.arccos(dots))[frames.mask]
         out["world_roundtrip"] = {"max_deg": float(err.max()), "p99_deg": float(np.percentile(err, 99))}
-    out["landmark_regions"] = landmark_figures(d, r["displacement_um"].shape)
+    if landmark_regions:
+        out["landmark_regions"] = landmark_figures(d, r["displacement_um"].shape)
     out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     return out
 
@@ -170,4 +171,4 @@ def run(args: argparse.Namespace) -> dict:
     if lps.lps_data_dir() is None:
         return {"skipped": "../shared/data/lee-perry-smith is absent (set MICROGEO_SHARED_DATA)"}
     quick = bool(getattr(args, "quick", False))
-    return lps_figures(regions=(4,) if quick else (1, 2, 3, 4, 5), roundtrip=not quick)
+    return lps_figures(regions=(4,) if quick else (1, 2, 3, 4, 5), roundtrip=not quick, landmark_regions=not quick)
