@@ -188,6 +188,13 @@ def _dome(n=9):
             "indices": np.array(idx, np.int64)}
 
 
+def face_meso_normals(meso_path):
+    from services.render import normals_from_displacement
+
+    img = imageio.read_image(meso_path)
+    return normals_from_displacement(img.pixels, pixel_size_um=img.pixel_size_um)
+
+
 def test_face_figures_write_each_figure(tmp_path):
     rng = np.random.default_rng(5)
     import cv2
@@ -226,6 +233,16 @@ def test_face_figures_write_each_figure(tmp_path):
     spec_plus = f12[:, :40] - f12[:, 48:]  # parallel - cross = the specular pass
     assert spec_plus.min() > -1e-3 and spec_plus.max() > 0.01
     assert (tmp_path / "out" / "face_renders.json").is_file()
+    # the maps' orientation (uv_origin) is applied once: the figure's cross-polarized panel is
+    # render_face's diffuse pass of the same mesh and maps, sample for sample
+    rows = np.linspace(0.1, 0.9, 16, dtype=np.float32)[:, None, None] * np.ones((16, 16, 3), np.float32)
+    r2 = face.face_figures(_dome(), tmp_path / "out2", synthesis=synth, meso_displacement=meso,
+                           diffuse_albedo=rows, uv_origin="top", width=40, spp=2,
+                           figures=("fig12_face",), workdir=tmp_path / "work")
+    ref = face.render_face(_dome(), framing="face", diffuse_albedo=rows, uv_origin="top", width=40,
+                           spp=2, passes=("diffuse",), diffuse_normals=face_meso_normals(meso))
+    cross = imageio.read_image(r2["figures"]["fig12_face"]["exr"]).pixels[:, 48:]
+    np.testing.assert_allclose(cross, 0.5 * ref.diffuse, rtol=2e-3, atol=1e-4)  # half floats
 
 
 def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, scan_inputs,  # noqa: F811

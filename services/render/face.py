@@ -628,8 +628,9 @@ def face_figures(
     }
     framings = sorted(needs)
     steps = len(keys) + 1
-    common = {"region_mask": region_mask, "uv_origin": uv_origin, "width": width, "spp": spp,
-                  "workdir": workdir}
+    # ``m`` has its texture coordinates flipped after ``uv_origin`` already
+    common = {"region_mask": region_mask, "uv_origin": "bottom", "width": width, "spp": spp,
+              "workdir": workdir}
     images: dict[tuple[str, str], np.ndarray] = {}
     meta: dict[str, Any] = {}
     for i, key in enumerate(keys):
