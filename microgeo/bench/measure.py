@@ -16,6 +16,9 @@
 - ``integration``: :mod:`microgeo.bench.integrate_bench` (diligent-normals depth errors, 16K
   time and memory, blend error).
 
+``--full-size``: the full-size sessions only (``bench_full_size``); with ``--queue``, a full-size
+dome12 session through the queue instead (:mod:`microgeo.bench._measure_queue`).
+
 ``run(args)`` returns a dict and prints nothing on stdout (progress goes to stderr).
 ``args.quick``: 64 x 64 patches and fewer cases (a smoke run, not the goals).
 """
@@ -51,7 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     come from ``microgeo bench``."""
     parser.add_argument("--full-size", action="store_true",
                         help="measure bench: full-size (3430 x 2290) dome12 and led-sphere sessions, clean and "
-                             "at realistic noise: wall, CPU, peak RSS, per-stage times, normal and BRDF errors")
+                             "at realistic noise: wall, CPU, peak RSS, per-stage times, normal and BRDF errors; "
+                             "with --queue, a full-size dome12 session at realistic noise pushed by the capture "
+                             "agent's uploader through a private stack (measure, render and check jobs)")
 
 
 def _log(msg: str) -> None:
@@ -318,6 +323,10 @@ def run(args: argparse.Namespace) -> dict:
         work = Path(out_dir) / "measure" if out_dir else Path(tempfile.mkdtemp(prefix="measure-bench-"))
         work.mkdir(parents=True, exist_ok=True)
         try:
+            if getattr(args, "queue", False):  # --queue: the flag the synthesis bench registers
+                from microgeo.bench._measure_queue import bench_full_size_queue
+
+                return {"full_size_queue": bench_full_size_queue(work), "cores": os.cpu_count()}
             return {"full_size": bench_full_size(work), "cores": os.cpu_count()}
         finally:
             if not out_dir:
