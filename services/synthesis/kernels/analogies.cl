@@ -8,8 +8,8 @@
  *   K          k-coherence candidates per neighbour
  *   JUMP2      1: a jump-flood ring besides the unit ring (coarsest level)
  *   IDENTITY   1: no PCA; filt holds the diagonal weights of the raw window (N*N floats)
- *   PEN        1: add the occurrence penalty pen[p] (He x We floats) to every candidate's
- *              distance (matching.occurrence_penalty; Kaspar et al. 2015)
+ *   PEN        1: add the usage penalty pen[p] (He x We floats) to every candidate's
+ *              distance (matching.level_penalty: the occurrence and histogram terms)
  *
  * Exemplar features are stored as half floats (the reference rounds them the same way) and
  * decoded into VW-wide vectors. Coordinates are int2 (.x = row, .y = column). A work item is one pixel of the colour class
