@@ -15,7 +15,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import OpenImageIO as oiio
@@ -266,6 +266,80 @@ def read_image(
         source=spec.get_string_attribute("microgeo:source") or None,
         channels=tuple(spec.channelnames),
     )
+
+
+#: Image rows :meth:`RowReader.blocks` decodes at a time by default: a multiple of the 16
+#: scanlines an OpenEXR ZIP chunk holds (and of the usual tile heights).
+ROW_BLOCK = 64
+
+
+class RowReader:
+    """An image read in blocks of whole rows (OpenImageIO ``read_scanlines``, or
+    ``read_tiles`` over full tile rows for a tiled file), so a caller holds one block of the
+    decoded image, not the whole of it.
+
+    The header is read on opening: ``width``, ``height`` and ``nchannels``; an image of more
+    than ``max_pixels`` (default :data:`MAX_DECODE_PIXELS`) is refused before any pixel is
+    decoded. :meth:`blocks` yields ``(y0, pixels)`` with float32 pixels ``(rows, W, C)`` (as
+    :func:`read_image` returns them, EXR as stored), top to bottom. A truncated or corrupt
+    file is an :class:`~services.errors.ImageFileError` at the block that fails.
+
+    Examples
+    --------
+    >>> with RowReader("frame.exr") as r:                     # doctest: +SKIP
+    ...     for y0, block in r.blocks(64):
+    ...         out[y0:y0 + len(block)] = block
+    """
+
+    def __init__(self, path: str | os.PathLike, *, max_pixels: int | None = None) -> None:
+        self.path = Path(path)
+        self._inp = _open(self.path)
+        spec = self._inp.spec()
+        self._spec = spec
+        self.width, self.height, self.nchannels = spec.width, spec.height, spec.nchannels
+        try:
+            if spec.width <= 0 or spec.height <= 0:
+                raise ImageFileError(self.path, "image has no pixels")
+            limit = MAX_DECODE_PIXELS if max_pixels is None else int(max_pixels)
+            if spec.width * spec.height > limit:
+                raise ImageFileError(
+                    self.path, f"is {spec.width} x {spec.height} pixels, above the limit of {limit} pixels"
+                )
+        except ImageFileError:
+            self.close()
+            raise
+
+    def blocks(self, rows: int = ROW_BLOCK):
+        """Yield ``(y0, pixels)`` for consecutive blocks of ``rows`` rows (the last may be
+        shorter; a tiled file's blocks are rounded up to whole tile rows)."""
+        spec, inp = self._spec, self._inp
+        if self._inp is None:
+            raise ValueError(f"{self.path}: reader is closed")
+        rows = max(int(rows), 1)
+        if spec.tile_height > 0:
+            rows = -(-rows // spec.tile_height) * spec.tile_height
+        for y0 in range(0, spec.height, rows):
+            y1 = min(y0 + rows, spec.height)
+            if spec.tile_width > 0:
+                px = inp.read_tiles(0, 0, spec.x, spec.x + spec.width, spec.y + y0, spec.y + y1, 0, 1,
+                                    0, spec.nchannels, "float")
+            else:
+                px = inp.read_scanlines(0, 0, spec.y + y0, spec.y + y1, 0, 0, spec.nchannels, "float")
+            err = inp.geterror()
+            if px is None or err:
+                raise ImageFileError(self.path, f"truncated or corrupt ({(err or 'no pixels').strip()})")
+            yield y0, np.asarray(px, dtype=np.float32).reshape(y1 - y0, spec.width, spec.nchannels)
+
+    def close(self) -> None:
+        if self._inp is not None:
+            self._inp.close()
+            self._inp = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def read_map(path: str | os.PathLike, kind: str, **kwargs: Any) -> Image:

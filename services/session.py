@@ -38,7 +38,7 @@ import numpy as np
 
 from services.errors import ImageFileError, InvalidInput
 from services.files import sha256_file
-from services.imageio import read_image
+from services.imageio import RowReader
 from services.manifest import INTRINSICS_KEYS
 from services.manifest_models import (  # SPEC section 4, once
     CONDITIONS,
@@ -435,27 +435,60 @@ def _parse_intrinsics(value: Any) -> dict[str, float] | None:
     return out
 
 
+#: Rows per block in which a frame is decoded, checked and normalized (:func:`_read_frame`).
+READ_BLOCK_ROWS = 64
+
+
 def _read_frame(sess: Session, frame: Frame) -> np.ndarray:
+    """A frame's normalized float32 pixels (H, W, C), decoded, checked and normalized in
+    blocks of :data:`READ_BLOCK_ROWS` rows into the one output array (the decoded file and
+    its temporaries never exist whole); every check is per pixel or a count, so the result and
+    the messages are those of a whole-frame read."""
     try:  # a frame of more pixels than the camera's is refused from its header, undecoded
-        img = read_image(frame.path, finite=True, max_pixels=sess.width * sess.height)
+        reader = RowReader(frame.path, max_pixels=sess.width * sess.height)
     except ImageFileError as exc:
         camera = f" (the manifest's camera is {sess.width}x{sess.height})" if "above the limit" in exc.problem else ""
         raise _fail(f"frame {frame.file}", exc.problem + camera) from None
-    px = img.pixels if img.pixels.ndim == 3 else img.pixels[:, :, None]
-    if px.shape[:2] != (sess.height, sess.width):
-        raise _fail(
-            f"frame {frame.file}",
-            f"is {px.shape[1]}x{px.shape[0]}, the manifest's camera is {sess.width}x{sess.height}",
-        )
-    if px.shape[2] == 4:
-        px = px[:, :, :3]  # alpha is not radiance
-    if sess.channels and px.shape[2] != sess.channels:
-        raise _fail(f"frame {frame.file}", f"has {px.shape[2]} channels, other frames have {sess.channels}")
-    sess.channels = px.shape[2]
-    scale = sess.white_level - sess.black_level
-    clipped = np.any(px >= sess.white_level - 1e-6 * abs(scale), axis=-1)
-    sat = float(np.count_nonzero(clipped)) / clipped.size
-    if sat > 0:
+    with reader:
+        if (reader.height, reader.width) != (sess.height, sess.width):
+            raise _fail(
+                f"frame {frame.file}",
+                f"is {reader.width}x{reader.height}, the manifest's camera is {sess.width}x{sess.height}",
+            )
+        nch = 3 if reader.nchannels == 4 else reader.nchannels  # alpha is not radiance
+        if sess.channels and nch != sess.channels:
+            raise _fail(f"frame {frame.file}", f"has {nch} channels, other frames have {sess.channels}")
+        scale = sess.white_level - sess.black_level
+        white = sess.white_level - 1e-6 * abs(scale)
+        black, fscale, exposure = np.float32(sess.black_level), np.float32(scale), np.float32(frame.exposure_s)
+        inv_gain = None if sess.gain is None else _inverse_gain(sess.gain, nch)
+        out = np.empty((sess.height, sess.width, nch), np.float32)
+        clipped = None
+        n_bad = n_clipped = n_bright = 0
+        try:
+            for y0, block in reader.blocks(READ_BLOCK_ROWS):
+                px = block[:, :, :3] if reader.nchannels == 4 else block
+                n_bad += int(block.size - np.count_nonzero(np.isfinite(block)))
+                clip = np.any(px >= white, axis=-1)
+                c = int(np.count_nonzero(clip))
+                if c:
+                    if clipped is None:
+                        clipped = np.zeros((sess.height, sess.width), bool)
+                    clipped[y0:y0 + len(px)] = clip
+                    n_clipped += c
+                norm = (px - black) / fscale
+                n_bright += int(np.count_nonzero(norm >= np.float32(sess.min_signal)))
+                dst = out[y0:y0 + len(px)]
+                np.divide(norm, exposure, out=dst)
+                if inv_gain is not None:
+                    dst *= inv_gain
+        except ImageFileError as exc:
+            raise _fail(f"frame {frame.file}", exc.problem) from None
+    if n_bad:
+        raise _fail(f"frame {frame.file}", f"contains {n_bad} NaN or Inf values where data must be finite")
+    sess.channels = nch
+    sat = n_clipped / (sess.height * sess.width)
+    if clipped is not None:
         sess.saturated[frame.file] = clipped
     if sat > sess.max_saturated_fraction:
         raise _fail(
@@ -463,21 +496,29 @@ def _read_frame(sess: Session, frame: Frame) -> np.ndarray:
             f"saturated: {100 * sat:.1f}% of pixels at the white level {sess.white_level:g} "
             f"(at most {100 * sess.max_saturated_fraction:.1f}% allowed); lower the exposure",
         )
-    norm = (px.astype(np.float32) - np.float32(sess.black_level)) / np.float32(scale)
     # More than 0.5 % of the values at or above min_signal puts the 99.5th percentile there
     # too: the exact percentile (a partition of every value) only for frames that may fail.
-    bright = np.count_nonzero(norm >= np.float32(sess.min_signal))
-    p995 = float(np.percentile(norm, 99.5)) if bright <= 0.005 * norm.size + 2 else float(sess.min_signal)
-    if p995 < sess.min_signal:
-        raise _fail(
-            f"frame {frame.file}",
-            f"black frame: its 99.5th percentile is {p995:.2g} of full scale above the black "
-            f"level {sess.black_level:g} (at least {sess.min_signal:.2g} needed; did the light fire?)",
-        )
-    out = (norm / np.float32(frame.exposure_s)).astype(np.float32)
-    if sess.gain is not None:
-        out *= _inverse_gain(sess.gain, out.shape[-1])
+    if n_bright <= 0.005 * out.size + 2:
+        exact = frame.exposure_s == 1 and inv_gain is None  # then ``out`` holds those values
+        p995 = float(np.percentile(out if exact else _normalized(sess, frame, nch), 99.5))
+        if p995 < sess.min_signal:
+            raise _fail(
+                f"frame {frame.file}",
+                f"black frame: its 99.5th percentile is {p995:.2g} of full scale above the black "
+                f"level {sess.black_level:g} (at least {sess.min_signal:.2g} needed; did the light fire?)",
+            )
     return out
+
+
+def _normalized(sess: Session, frame: Frame, nch: int) -> np.ndarray:
+    """The frame in full scale above black, before exposure and gain (for the black check's
+    exact percentile; read again, block by block)."""
+    black, fscale = np.float32(sess.black_level), np.float32(sess.white_level - sess.black_level)
+    norm = np.empty((sess.height, sess.width, nch), np.float32)
+    with RowReader(frame.path) as reader:
+        for y0, block in reader.blocks(READ_BLOCK_ROWS):
+            norm[y0:y0 + len(block)] = (block[:, :, :nch] - black) / fscale
+    return norm
 
 
 def _check_files(sess: Session, check_hashes: bool) -> None:

@@ -18,17 +18,30 @@ from services.session import Session
 __all__ = ["fit_mask", "gradient_images", "grey", "polarization_images"]
 
 
-def grey(img: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """``img @ weights`` (float32) for a colour image, the image itself for a grey one."""
-    if img.ndim == 3:
-        w = weights if img.shape[-1] == len(weights) else np.full(img.shape[-1], 1.0 / img.shape[-1])
-        return (img @ w.astype(np.float32)).astype(np.float32)
-    return img.astype(np.float32)
+#: Image rows per block of :func:`grey` (its temporaries are one block of the colour frames).
+GREY_BLOCK_ROWS = 64
+
+
+def grey(img: np.ndarray, weights: np.ndarray, minus: np.ndarray | None = None) -> np.ndarray:
+    """``img @ weights`` (float32) for a colour image, the image itself for a grey one;
+    ``(img - minus) @ weights`` with ``minus``. Computed in blocks of
+    :data:`GREY_BLOCK_ROWS` rows into the one output (each pixel's value is that of the
+    whole-image expression: the difference and the weighted sum are per pixel)."""
+    if img.ndim != 3:
+        return (img if minus is None else img - minus).astype(np.float32)
+    w = weights if img.shape[-1] == len(weights) else np.full(img.shape[-1], 1.0 / img.shape[-1])
+    w = w.astype(np.float32)
+    out = np.empty(img.shape[:2], np.float32)
+    for r in range(0, img.shape[0], GREY_BLOCK_ROWS):
+        part = img[r:r + GREY_BLOCK_ROWS] if minus is None else img[r:r + GREY_BLOCK_ROWS] - minus[r:r + GREY_BLOCK_ROWS]
+        out[r:r + GREY_BLOCK_ROWS] = part @ w
+    return out
 
 
 def gradient_images(sess: Session, al: dict[str, np.ndarray], plan: MeasurementPlan, weights: np.ndarray):
-    """Grey polarization-difference and cross images per condition (gradient sessions), or
-    synthesized from OLAT frames (with complements); and the cross-polarized full-on RGB."""
+    """Grey polarization-difference images (over the sphere's radiance ``plan.radiance``) and
+    cross images per condition (gradient sessions), or synthesized from OLAT frames (with
+    complements); and the cross-polarized full-on RGB."""
     out_s: dict[str, np.ndarray] = {}
     out_c: dict[str, np.ndarray] = {}
     if plan.mode == "gradient":
@@ -37,7 +50,7 @@ def gradient_images(sess: Session, al: dict[str, np.ndarray], plan: MeasurementP
             conds += [f"gradient_{k}_inv" for k in "xyz"]
         for c in conds:
             par, cro = al[sess.frame(c, "parallel").file], al[sess.frame(c, "cross").file]
-            out_s[c] = grey(par - cro, weights)
+            out_s[c] = grey(par, weights, cro)
             out_c[c] = grey(cro, weights)
         cross_full_rgb = al[sess.frame("full_on", "cross").file]
     else:
@@ -45,11 +58,14 @@ def gradient_images(sess: Session, al: dict[str, np.ndarray], plan: MeasurementP
         lights = [f.light for f in par]
         cro = [sess.frame("olat", "cross", light=i) for i in lights]
         dirs = np.array([f.direction for f in par])
-        s_stack = np.stack([grey(al[p.file] - al[c.file], weights) for p, c in zip(par, cro)])
+        s_stack = np.stack([grey(al[p.file], weights, al[c.file]) for p, c in zip(par, cro)])
         c_stack = np.stack([grey(al[c.file], weights) for c in cro])
         out_s = photometry.olat_to_gradients(s_stack, dirs)
         out_c = photometry.olat_to_gradients(c_stack, dirs)
         cross_full_rgb = np.sum([al[c.file] for c in cro], axis=0)
+    if plan.radiance != 1.0:  # the polarization differences in the rig model's radiance units, once
+        for img in out_s.values():
+            img /= plan.radiance
     return out_s, out_c, cross_full_rgb
 
 
@@ -71,7 +87,7 @@ def polarization_images(m, progress: Progress) -> None:
     if not plan.point:
         return
     point_par, point_cross = sess.frame("point", "parallel"), sess.frame("point", "cross")
-    m.s_point = grey(al[point_par.file] - al[point_cross.file], m.weights)
+    m.s_point = grey(al[point_par.file], m.weights, al[point_cross.file])
     fit_mask(m)
 
 

@@ -31,13 +31,11 @@ def specular_layers(m, cal: photometry.RigCalibration, pixels: np.ndarray | None
     the flat indices ``pixels`` if given (gradient sessions; the maps are then 1-D)."""
     if m.plan.mode == "olat":
         return _olat_layers(m, cal)
-    s_img, radiance = m.s_img, m.plan.radiance
+    s_img = m.s_img  # in the rig model's radiance units
     grads = [s_img[f"gradient_{k}"] for k in "xyz"]
     comps = [s_img[f"gradient_{k}_inv"] for k in "xyz"] if m.plan.complements else None
-    return photometry.separate_specular(
-        s_img["full_on"] / radiance, [g / radiance for g in grads],
-        complements=None if comps is None else [c / radiance for c in comps],
-        calibration=cal, smooth_sigma_px=m.plan.single_scatter_sigma_px, pixels=pixels)
+    return photometry.separate_specular(s_img["full_on"], grads, complements=comps, calibration=cal,
+                                        smooth_sigma_px=m.plan.single_scatter_sigma_px, pixels=pixels)
 
 
 def _olat_layers(m, cal) -> photometry.SpecularLayers:
@@ -52,7 +50,7 @@ def _olat_layers(m, cal) -> photometry.SpecularLayers:
     sess, al, weights = m.sess, m.aligned, m.weights
     par = sess.olat_frames("parallel")
     cro = [sess.frame("olat", "cross", light=f.light) for f in par]
-    stack = np.stack([grey(al[p.file] - al[c.file], weights) for p, c in zip(par, cro)])
+    stack = np.stack([grey(al[p.file], weights, al[c.file]) for p, c in zip(par, cro)])
     dirs = np.array([p.direction for p in par])
     irr = []
     for p in par:
@@ -115,7 +113,8 @@ def diffuse(m, progress: Progress) -> None:
             n_diff = photometry.diffuse_normals(c_img["full_on"], [c_img[f"gradient_{k}"] for k in "xyz"],
                                                 complements=d_comps, calibration=cal)
         m.n_diff = n_diff
-        m.rho_d = photometry.diffuse_albedo(m.cross_full_rgb / plan.radiance, n_diff, cal,
+        cross = m.cross_full_rgb if plan.radiance == 1.0 else m.cross_full_rgb / plan.radiance  # x / 1 is x
+        m.rho_d = photometry.diffuse_albedo(cross, n_diff, cal,
                                             transmission=ANALYSER_TRANSMISSION)
 
 
@@ -132,7 +131,7 @@ def albedos(m, progress: Progress) -> None:
     plan, layers, cal = m.plan, m.layers, m.cal
     m.spec_alb = np.maximum(layers.specular_albedo, 0.0).astype(np.float32)
     white = float(photometry.LUMA @ cal.white) if cal.white.size == 3 else float(np.mean(cal.white))
-    m.r_pp = r_pp = m.s_img["full_on"] / plan.radiance / max(white, 1e-12)
+    m.r_pp = r_pp = m.s_img["full_on"] / max(white, 1e-12)
     if plan.sc_constant == "model":
         m.ss_map = layers.single_scatter_albedo.astype(np.float32)
         m.sc_used = "model"

@@ -251,7 +251,7 @@ def register_point(m) -> np.ndarray:
     cross_key = sess.frame("point", "cross").file
     if not (_pending(m, point_frame.file) or (m.motion_report.get("frames") or {}).get(point_frame.file, {}).get(
             "method") == RENDERED):
-        return grey(al[point_frame.file] - al[cross_key], weights)  # registered in colour (phase motion)
+        return grey(al[point_frame.file], weights, al[cross_key])  # registered in colour (phase motion)
     pred = FlashPrediction(layers.normals, layers.specular_albedo, layers.single_scatter_albedo,
                            grey(al[cross_key], weights), light=point_frame.direction, view=m.plan.view_vector,
                            lobes=m.lobes, eta=m.plan.eta, irradiance=m.plan.flash_irradiance)
@@ -261,4 +261,4 @@ def register_point(m) -> np.ndarray:
     al[point_frame.file] = aligned
     _note_registration(m, point_frame.file, reg, RENDERED)
     fit_mask(m)  # the border a shift filled with mirrored content stays out of the BRDF fit
-    return grey(aligned - al[cross_key], weights)
+    return grey(aligned, weights, al[cross_key])

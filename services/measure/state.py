@@ -33,7 +33,8 @@ class Measurement:
     frames: dict[str, np.ndarray] = field(default_factory=dict)
     aligned: dict[str, np.ndarray] = field(default_factory=dict)
     motion_report: dict[str, Any] = field(default_factory=lambda: {"compensated": False})
-    # grey images (section 3.1): channel weights, polarization difference and cross per condition
+    # grey images (section 3.1): channel weights, polarization difference (over the sphere's
+    # radiance: the rig model's units) and cross per condition
     weights: np.ndarray | None = None
     s_img: dict[str, np.ndarray] = field(default_factory=dict)
     c_img: dict[str, np.ndarray] = field(default_factory=dict)

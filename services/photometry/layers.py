@@ -264,12 +264,23 @@ def diffuse_albedo(
     transmission ``t`` of depolarized light.
     """
     full = np.asarray(full)
-    rel = calibration.full_response(normals, "diffuse") / max(
-        float(calibration.full_response(np.array([0.0, 0.0, 1.0]), "diffuse")), _EPS
-    )
-    denom = np.maximum(rel * transmission, _EPS)
-    if full.ndim == 3:
+    normals = np.asarray(normals)
+    face = max(float(calibration.full_response(np.array([0.0, 0.0, 1.0]), "diffuse")), _EPS)
+    colour = full.ndim == 3
+    if colour:
         white = calibration.white[: full.shape[-1]] if full.shape[-1] == 3 else np.full(
             full.shape[-1], float(LUMA @ calibration.white))
-        return (full / (denom[..., None] * white)).astype(_float_dtype(full))
-    return (full / (denom * float(LUMA @ calibration.white))).astype(_float_dtype(full))
+    else:
+        white = float(LUMA @ calibration.white)
+    dtype = _float_dtype(full)
+    if full.ndim < 2 or normals.shape[:2] != full.shape[:2]:  # not an image: in one piece
+        denom = np.maximum(calibration.full_response(normals, "diffuse") / face * transmission, _EPS)
+        return (full / ((denom[..., None] if colour else denom) * white)).astype(dtype)
+    # per block of rows (every step is per pixel: the values of the whole-image expression)
+    out = np.empty(full.shape, dtype)
+    rows = max(int(calibration.block_pixels) // max(full.shape[1], 1), 1)
+    for r in range(0, full.shape[0], rows):
+        rel = calibration.full_response(normals[r:r + rows], "diffuse") / face
+        denom = np.maximum(rel * transmission, _EPS)
+        out[r:r + rows] = full[r:r + rows] / ((denom[..., None] if colour else denom) * white)
+    return out
