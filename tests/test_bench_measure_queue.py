@@ -21,7 +21,7 @@ W, H = 64, 48
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     work = tmp_path_factory.mktemp("measure-queue")
-    out = bench_full_size_queue(work, size=(W, H), timeout_s=240)
+    out = bench_full_size_queue(work, size=(W, H), cases=(("dome12", "realistic"),), timeout_s=240)
     out["_work"] = work
     return out
 
@@ -48,6 +48,7 @@ def test_session_goes_through_the_queue_end_to_end(result):
     # the worker's tree (the Celery parent and its prefork child) was sampled while it measured
     mem = row["measure_job"]["memory"]
     assert mem["samples"] > 0 and mem["processes"] >= 2 and mem["peak_process_hwm_gib"] > 0.05
+    assert 0 < row["measure_job"]["worker_cpu_s"] < 2 * row["measure_job"]["wall_s"] + 5
     e2e = row["end_to_end_s"]
     assert row["push"]["wall_s"] < e2e["push_start_to_exemplar"] <= e2e["push_start_to_render_done"]
     assert e2e["push_start_to_render_done"] <= e2e["push_start_to_all_done"]

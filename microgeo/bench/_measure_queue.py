@@ -103,6 +103,22 @@ def _job_times(job: dict) -> dict:
             "error": job.get("error") if job["state"] != "succeeded" else None}
 
 
+def tree_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of ``pid`` and its descendants so far, reaped children
+    included (``/proc/<pid>/stat`` utime, stime, cutime, cstime)."""
+    from microgeo.bench._proctree import tree
+
+    ticks = 0
+    for p in tree(pid):
+        try:
+            with open(f"/proc/{p}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+        except OSError:
+            continue
+        ticks += sum(int(x) for x in fields[11:15])  # fields 14-17 of proc(5)
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
 def _mem(sampler: TreeSampler) -> dict:
     return {k: round(v, 3) if isinstance(v, float) else v for k, v in sampler.stop().items()}
 
@@ -146,6 +162,7 @@ def _drive(stack, session: Path, manifest: dict, frames_bytes: int, work: Path, 
         s = spool_session(spool, session)
         _log(f"pushing {len(manifest['frames'])} frames, {frames_bytes / 1e6:.0f} MB (tus, "
              f"{settings.chunk_bytes >> 20} MiB chunks)")
+        cpu_idle = tree_cpu_s(worker_pid)
         t_push = time.time()
         up_sampler = TreeSampler(api_pid)  # the API receives the bytes
         up_sampler.start()
@@ -165,8 +182,12 @@ def _drive(stack, session: Path, manifest: dict, frames_bytes: int, work: Path, 
     m_sampler = TreeSampler(worker_pid)
     m_sampler.start()
     measure = _wait(staff, pushed.job_id, timeout_s=timeout_s, label="measure", t0=t_push)
+    cpu_measured = tree_cpu_s(worker_pid)
     res["measure_job"] = _job_times(measure)
     res["measure_job"]["memory"] = _mem(m_sampler)
+    # the worker tree's CPU from the push's start (it idles during the push) to the poll that saw
+    # the measure job end (the render it queued may have run up to a second of it)
+    res["measure_job"]["worker_cpu_s"] = round(cpu_measured - cpu_idle, 2)
     if measure["state"] != "succeeded":
         res["error"] = f"measure job {measure['state']}: {measure.get('error')}"
         res["worker_log_tail"] = (home / "worker0.log").read_text(errors="replace")[-2000:]
@@ -189,6 +210,7 @@ def _drive(stack, session: Path, manifest: dict, frames_bytes: int, work: Path, 
         after[kind] = _job_times(job)
     t_end = time.time()
     mem_after = _mem(r_sampler)
+    res["render_and_check_worker_cpu_s"] = round(tree_cpu_s(worker_pid) - cpu_measured, 2)
     res["render_job"] = after["render"]
     res["check_job"] = after["exemplar_check"]
     res["render_and_check_memory"] = mem_after
@@ -225,7 +247,7 @@ def _exemplar_errors(api, ex: dict, session: Path, dest: Path) -> dict:
 
 
 def bench_full_size_queue(work: Path, *, size: tuple[int, int] | None = None,
-                          cases: tuple[tuple[str, str], ...] = (("dome12", "realistic"),),
+                          cases: tuple[tuple[str, str], ...] = (("dome12", "realistic"), ("led-sphere", "realistic")),
                           timeout_s: float = 3600) -> dict:
     """Each (rig, noise) case simulated once at ``size`` (default the paper's 3430 x 2290; the
     session cached under ``work/sessions`` where ``bench_full_size`` keeps it) and pushed

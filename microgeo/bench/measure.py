@@ -16,8 +16,8 @@
 - ``integration``: :mod:`microgeo.bench.integrate_bench` (diligent-normals depth errors, 16K
   time and memory, blend error).
 
-``--full-size``: the full-size sessions only (``bench_full_size``); with ``--queue``, a full-size
-dome12 session through the queue instead (:mod:`microgeo.bench._measure_queue`).
+``--full-size``: the full-size sessions only (``bench_full_size``); with ``--queue``, full-size
+dome12 and LED sphere sessions at realistic noise through the queue instead (:mod:`microgeo.bench._measure_queue`).
 
 ``run(args)`` returns a dict and prints nothing on stdout (progress goes to stderr).
 ``args.quick``: 64 x 64 patches and fewer cases (a smoke run, not the goals).
@@ -55,8 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--full-size", action="store_true",
                         help="measure bench: full-size (3430 x 2290) dome12 and led-sphere sessions, clean and "
                              "at realistic noise: wall, CPU, peak RSS, per-stage times, normal and BRDF errors; "
-                             "with --queue, a full-size dome12 session at realistic noise pushed by the capture "
-                             "agent's uploader through a private stack (measure, render and check jobs)")
+                             "with --queue, full-size dome12 and led-sphere sessions at realistic noise pushed by "
+                             "the capture agent's uploader through a private stack (measure, render and check jobs)")
 
 
 def _log(msg: str) -> None:
