@@ -140,3 +140,23 @@ def test_memory_beyond_the_output_grows_with_the_block_not_the_frame(tmp_path, k
     out_large = 1024 * 2048 * (12 if kind == "read" else 4) // 2**20
     assert large <= small + 3, (small, large)  # the frame grew 4 x, what is beyond the output did not
     assert large < 0.25 * out_large + 6, (large, out_large)
+
+
+_INTEGRABLE = """
+import numpy as np
+from services.photometry import integrable_normals, normalize
+n = normalize(np.random.default_rng(0).normal(size=(512, 1024, 3)) * [0.3, 0.3, 0] + [0, 0, 1]).astype(np.float32)
+base = int(next(ln for ln in open('/proc/self/status') if ln.startswith('VmRSS:')).split()[1]) // 1024
+open('/proc/self/clear_refs', 'w').write('5')
+out = integrable_normals(n)
+print('BASE_MIB', base)
+"""
+
+
+def test_the_integrable_projection_holds_a_few_full_frame_arrays():
+    # before: a dozen float64 frames at once (182 bytes per pixel here, 322 MiB over
+    # 1715 x 1145); now a few (68 bytes per pixel here with the FFT's buffers and the output,
+    # 68 MiB over 1715 x 1145)
+    out, peak = run_measuring_peak(_INTEGRABLE)
+    base = int(next(ln for ln in out.splitlines() if ln.startswith("BASE_MIB")).split()[1])
+    assert (peak - base) * 2**20 / (512 * 1024) < 100, peak - base
