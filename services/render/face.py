@@ -130,8 +130,8 @@ def face_camera(positions: np.ndarray, *, framing: str = "face", width: int = 1,
     """Frame a head seen from +z (the face towards +z, +y up).
 
     ``framing``: ``face`` (a bust's head: the top 62% of the mesh's height, the Lee Perry-Smith
-    scan down to the chin), ``closeup`` (brows to chin, the middle half of the head's width)
-    or ``mesh`` (everything). ``positions`` (n, 3) in the mesh's units. The light is
+    scan down to the chin), ``closeup`` (eyes to mouth across the middle 44% of the head's
+    width: cheeks and nose) or ``mesh`` (everything). ``positions`` (n, 3) in the mesh's units. The light is
     ``light_offset_deg`` above the lens, both aimed at the box's centre (on the front quarter
     of its depth); the point light's irradiance is 1 at normal incidence there.
     """
@@ -145,10 +145,12 @@ def face_camera(positions: np.ndarray, *, framing: str = "face", width: int = 1,
         # a head and shoulders bust: the head is the top 62% (chin down to ~0.6 of the height)
         sel = p[p[:, 1] > hi[1] - 0.62 * tall]
     if framing == "closeup":
-        # the face from the brows to the chin, the middle half of the head's width
+        # eyes to mouth (a quarter of a bust's height below its top to a half), the middle of
+        # the head's width: cheeks and nose, where the glints show the microstructure
         xc = 0.5 * (sel[:, 0].min() + sel[:, 0].max())
         wid = sel[:, 0].max() - sel[:, 0].min()
-        sel = sel[(sel[:, 1] < hi[1] - 0.2 * tall) & (np.abs(sel[:, 0] - xc) < 0.25 * wid)]
+        y = sel[:, 1]
+        sel = sel[(y < hi[1] - 0.24 * tall) & (y > hi[1] - 0.5 * tall) & (np.abs(sel[:, 0] - xc) < 0.22 * wid)]
     blo, bhi = sel.min(0), sel.max(0)
     centre = 0.5 * (blo + bhi)
     half = 0.5 * (bhi - blo)[:2] * 1.05
