@@ -167,10 +167,13 @@ class Session:
         for px in self._cache.values():
             px *= _inverse_gain(g, px.shape[-1])
 
-    def release(self, keep: set[str] | frozenset[str] = frozenset()) -> None:
-        """Drop the cached pixels of every frame not in ``keep`` (file names); a later
-        :meth:`pixels` reads the frame again."""
-        for name in [k for k in self._cache if k not in keep]:
+    def release(self, keep: set[str] | frozenset[str] = frozenset(), *,
+                only: set[str] | frozenset[str] | None = None) -> None:
+        """Drop the cached pixels of every frame not in ``keep`` (file names), or with
+        ``only`` of just those frames; a later :meth:`pixels` reads the frame again."""
+        names = [k for k in self._cache if k not in keep] if only is None else [k for k in only
+                                                                                   if k in self._cache]
+        for name in names:
             del self._cache[name]
 
     def camera_matrix(self) -> np.ndarray | None:

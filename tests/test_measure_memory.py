@@ -160,3 +160,30 @@ def test_the_integrable_projection_holds_a_few_full_frame_arrays():
     out, peak = run_measuring_peak(_INTEGRABLE)
     base = int(next(ln for ln in out.splitlines() if ln.startswith("BASE_MIB")).split()[1])
     assert (peak - base) * 2**20 / (512 * 1024) < 100, peak - base
+
+
+def test_moved_frames_keep_one_copy_with_the_same_aligned_pixels(tmp_path):
+    from services import simulate, skin
+    from services.measure.plan import plan_measurement
+    from services.measure.registration import register_frames
+    from services.session import load_session
+
+    h = skin.generate_skin(96, region="forehead", seed=4)
+    s = simulate.simulate_session(h, rig="dome12", out_dir=tmp_path / "s", noise="none", seed=4,
+                                  motion_px=1.5).parent
+    runs = {}
+    for keep in (True, False):
+        sess = load_session(s)
+        plan = plan_measurement(sess, sc_constant="model", compensate_motion=True, brdf_iterations=1,
+                                integrable=True, eta=1.33, single_scatter_sigma_px=24.0)
+        frames = {f.file: sess.pixels(f) for f in sess.frames}
+        aligned, regs = register_frames(sess, frames, plan, None, keep_captured=keep)
+        runs[keep] = (sess, frames, aligned, regs)
+    sess, frames, aligned, regs = runs[False]
+    moved = {k for k, r in regs.items() if r.status == "applied"}
+    assert len(moved) >= 8, {k: r.status for k, r in regs.items()}
+    assert set(frames) == set(aligned) - moved and not moved & set(sess._cache)
+    assert all(aligned[k] is frames[k] for k in frames)  # not moved: the captured frame itself
+    for k in aligned:
+        np.testing.assert_array_equal(aligned[k], runs[True][2][k])
+    assert set(runs[True][1]) == set(aligned)

@@ -54,7 +54,7 @@ def compensate(m, progress: Progress) -> None:
     """Phase ``motion``: register the frames; note each frame's shift, correlation and status."""
     th = thresholds(m.plan)
     with m.timer("motion"):
-        m.aligned, regs = register_frames(m.sess, m.frames, m.plan, progress, th)
+        m.aligned, regs = register_frames(m.sess, m.frames, m.plan, progress, th, keep_captured=False)
     m.motion_report = {
         "compensated": True,
         "model": "translation",
@@ -67,8 +67,13 @@ def compensate(m, progress: Progress) -> None:
 
 
 def register_frames(sess: Session, frames: dict[str, np.ndarray], plan: MeasurementPlan, progress: Progress,
-                    th: motion.Thresholds | None = None):
-    """Frames aligned onto the reference and their registrations (gated; see the module)."""
+                    th: motion.Thresholds | None = None, *, keep_captured: bool = True):
+    """Frames aligned onto the reference and their registrations (gated; see the module).
+
+    ``keep_captured=False``: a frame that is moved and not left for a later registration
+    (status ``pending``) is dropped from ``frames`` and from the session's cache as soon as
+    its aligned copy exists, so a session with subject motion holds one copy of each frame,
+    not two (1.5 GB at full size)."""
     th = th or thresholds(plan)
     ref = sess.frame("full_on", "parallel") if plan.mode == "gradient" else None
     if ref is None:
@@ -104,7 +109,12 @@ def register_frames(sess: Session, frames: dict[str, np.ndarray], plan: Measurem
     for k in unregistered | {k for k, r in regs.items() if r.status == "pending" and not plan.point}:
         regs[k] = motion.Registration(np.eye(2, 3), float("nan"), status="refused", reason=NO_RENDERING)
     regs = {k: regs[k] for k in frames if k in regs}  # the session's order
-    aligned = {k: motion.warp_to_reference(v, regs[k].warp) for k, v in frames.items()}
+    aligned = {}
+    for k in list(frames):
+        aligned[k] = motion.warp_to_reference(frames[k], regs[k].warp)
+        if not keep_captured and aligned[k] is not frames[k] and regs[k].status != "pending":
+            del frames[k]
+            sess.release(only={k})
     return aligned, regs
 
 

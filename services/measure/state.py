@@ -29,7 +29,9 @@ class Measurement:
     tmp: Path  #: the temporary exemplar folder (renamed into place at the end)
     phases: PhaseProgress
     warnings: list[str] = field(default_factory=list)
-    # frames: {file: float32 pixels} as captured, and aligned onto the reference
+    # frames: {file: float32 pixels} as captured (after phase motion only those still to be
+    # registered or not moved: a moved frame's captured copy is dropped), and aligned onto
+    # the reference
     frames: dict[str, np.ndarray] = field(default_factory=dict)
     aligned: dict[str, np.ndarray] = field(default_factory=dict)
     motion_report: dict[str, Any] = field(default_factory=lambda: {"compensated": False})
