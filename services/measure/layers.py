@@ -126,10 +126,34 @@ def integrable(m, progress: Progress) -> None:
         m.normals = photometry.integrable_normals(m.normals_raw) if m.plan.integrable else m.normals_raw
 
 
+def _written_normals_albedo(m) -> np.ndarray:
+    """``rho_s`` normalized with the normals the exemplar is written with.
+
+    The layered separation (section 3.3) gives ``rho_s = (S_c - rho_ss A_d(n)) / A_s(n)`` at
+    its per-pixel normal ``n``; ``normals.exr`` holds their integrable projection, which at
+    steep tilts near the calibration's limit can differ by tens of degrees (0.13 to 0.55 % of a
+    256^2 dome12 patch at realistic noise), and an albedo normalized at the other normal then
+    does not go with the written one (docs/exemplar-check.md). The same expression at the
+    written normal keeps ``specular_albedo.exr`` consistent with ``normals.exr``: a render of
+    the two reproduces the full-on polarization difference. Per block of rows, per pixel."""
+    cal, s_c, ss, n = m.cal, m.s_img["full_on"], m.layers.single_scatter_albedo, m.normals
+    h, w = n.shape[:2]
+    out = np.empty((h, w), np.float32)
+    rows = max(int(cal.block_pixels) // max(w, 1), 1)
+    for r in range(0, h, rows):
+        nb = np.asarray(n[r:r + rows], np.float64)
+        fs = cal.full_response(nb, "specular")
+        fd = cal.full_response(nb, "diffuse")
+        out[r:r + rows] = (np.asarray(s_c[r:r + rows], np.float64) - ss[r:r + rows] * fd) / np.maximum(fs, 1e-12)
+    return out
+
+
 def albedos(m, progress: Progress) -> None:
     """Phase ``albedos``: ``rho_s`` (clipped at 0) and the single-scattering map (SPEC section 5)."""
     plan, layers, cal = m.plan, m.layers, m.cal
-    m.spec_alb = np.maximum(layers.specular_albedo, 0.0).astype(np.float32)
+    rho_s = _written_normals_albedo(m) if plan.mode == "gradient" and m.normals is not m.normals_raw \
+        else layers.specular_albedo
+    m.spec_alb = np.maximum(rho_s, 0.0).astype(np.float32)
     white = float(photometry.LUMA @ cal.white) if cal.white.size == 3 else float(np.mean(cal.white))
     m.r_pp = r_pp = m.s_img["full_on"] / max(white, 1e-12)
     if plan.sc_constant == "model":
