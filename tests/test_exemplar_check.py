@@ -61,6 +61,30 @@ def test_check_exemplar_residual_is_the_camera_noise(measured):
     assert (root / "out" / "grad_x_par.png").stat().st_size > 1000
 
 
+def test_the_specular_albedo_goes_with_the_written_normals(measured):
+    """``specular_albedo.exr`` is normalized at ``normals.exr``'s normal (the integrable
+    projection): rendered with the exemplar's own single scattering, the grey full-on
+    polarization difference the measurement divided is reproduced exactly (the colour frames
+    keep their per-channel noise); normalized at the separation's own per-pixel normal it was
+    not (docs/measurement.md section 3.5)."""
+    from services.measure_check import _read_maps, exemplar_gain, render_frames
+    from services.session import load_session
+
+    _, session_dir, root = measured
+    ex = root / "exemplar_model_ss"  # the layered model's rho_ss written beside it (section 3.5)
+    process_session(session_dir, ex, brdf_iterations=1, sc_constant="model", progress=None)
+    sess = load_session(session_dir)
+    b = json.loads((ex / "brdf.json").read_text())
+    w = np.asarray(json.loads((ex / "report.json").read_text())["channel_weights"])
+    gain = exemplar_gain(ex)
+    r = render_frames(_read_maps(ex), sess, lobes=b["lobes"], eta=b["eta"], weights=w, gain=gain)
+    par, cross = sess.frame("full_on", "parallel"), sess.frame("full_on", "cross")
+    grey_render = ((r[par.file] - r[cross.file]) / gain) @ w
+    grey_photo = ((sess.pixels(par)[..., :3] - sess.pixels(cross)[..., :3]) / gain) @ w
+    rel = np.sqrt(np.mean((grey_render - grey_photo) ** 2) / np.mean(grey_photo**2))
+    assert rel < 1e-5  # measured 5e-7
+
+
 def test_a_large_session_is_checked_on_its_central_window(measured):
     """Above ``max_pixels`` the check compares a central window (a full-size session would
     need some 18 GB in float64): the same per-pixel residuals on fewer pixels."""
