@@ -145,8 +145,8 @@ def build_report(m) -> dict[str, Any]:
             "tilt_deg": _stats(tilt),
             "rms_slope": float(np.sqrt(np.mean((normals[..., 0] ** 2 + normals[..., 1] ** 2)
                                                / np.maximum(normals[..., 2], 1e-6) ** 2))),
-            "raw_vs_integrable_deg": _stats(photometry.angular_error_deg(m.normals_raw, normals)),
-            "specular_vs_diffuse_deg": _stats(photometry.angular_error_deg(normals, m.n_diff)),
+            "raw_vs_integrable_deg": _stats(_angles_deg(m.normals_raw, normals)),
+            "specular_vs_diffuse_deg": _stats(_angles_deg(normals, m.n_diff)),
             "beyond_calibrated_tilt": float(np.mean(_tilt_deg(m.normals_raw) > cal.valid_tilt_deg("specular"))),
         },
         "camera": m.camera_model,
@@ -206,7 +206,7 @@ def _unpolarized_report(m) -> dict[str, Any]:
             "tilt_deg": _stats(_tilt_deg(normals)),
             "rms_slope": float(np.sqrt(np.mean((normals[..., 0] ** 2 + normals[..., 1] ** 2)
                                                / np.maximum(normals[..., 2], 1e-6) ** 2))),
-            "raw_vs_integrable_deg": _stats(photometry.angular_error_deg(m.normals_raw, normals)),
+            "raw_vs_integrable_deg": _stats(_angles_deg(m.normals_raw, normals)),
         },
         "camera": m.camera_model,
         "displacement": {"units": "um", "meaning": DISPLACEMENT_MEANING[m.camera_model["model"]],
@@ -225,9 +225,28 @@ def _unpolarized_report(m) -> dict[str, Any]:
 
 
 def _stats(values: np.ndarray) -> dict[str, float]:
-    v = np.asarray(values, dtype=np.float64).ravel()
-    return {"mean": float(v.mean()), "median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
-            "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+    """Mean, median, 90th and 99th percentile and maximum: the order statistics partition one
+    float64 copy in place (the same values as from separate copies; one copy of the frame)."""
+    v = np.array(values, dtype=np.float64).ravel()
+    mean, top = float(v.mean()), float(v.max())
+    median = float(np.median(v, overwrite_input=True))
+    p90 = float(np.percentile(v, 90, overwrite_input=True))
+    p99 = float(np.percentile(v, 99, overwrite_input=True))
+    return {"mean": mean, "median": median, "p90": p90, "p99": p99, "max": top}
+
+
+#: Image rows per block of the report's per-pixel maps (angles between normal maps).
+REPORT_BLOCK_ROWS = 64
+
+
+def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`services.photometry.angular_error_deg` of two normal maps, per block of rows
+    (per pixel: the same values; its float64 temporaries are one block)."""
+    if a.ndim != 3 or a.shape != b.shape:
+        return photometry.angular_error_deg(a, b)
+    parts = [photometry.angular_error_deg(a[r:r + REPORT_BLOCK_ROWS], b[r:r + REPORT_BLOCK_ROWS])
+             for r in range(0, a.shape[0], REPORT_BLOCK_ROWS)]
+    return np.concatenate(parts, axis=0)
 
 
 def _tilt_deg(n: np.ndarray) -> np.ndarray:
