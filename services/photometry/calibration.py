@@ -483,6 +483,7 @@ def calibrate_rig(
 
     Examples
     --------
+    >>> from services.photometry import angular_error_deg
     >>> cal = calibrate_rig(grid=9)
     >>> n = np.array([[[0.2, 0.1, math.sqrt(0.95)]]])
     >>> bool(angular_error_deg(cal.correct(n, "diffuse"), n).max() < 0.01)

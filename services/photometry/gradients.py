@@ -184,6 +184,7 @@ def integrable_normals(normals: np.ndarray) -> np.ndarray:
 
     Examples
     --------
+    >>> from services.photometry import angular_error_deg
     >>> rng = np.random.default_rng(0)
     >>> n = normalize(rng.normal(size=(16, 12, 3)) * [0.2, 0.2, 0] + [0, 0, 1])
     >>> once = integrable_normals(n)  # a projection: applying it again changes nothing

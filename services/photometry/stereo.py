@@ -178,6 +178,7 @@ def robust_photometric_stereo(
 
     Examples
     --------
+    >>> from services.photometry import angular_error_deg
     >>> rng = np.random.default_rng(0)
     >>> L = normalize(rng.normal(size=(20, 3)) * [1, 1, 0.3] + [0, 0, 1])
     >>> n = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])

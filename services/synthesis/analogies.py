@@ -461,7 +461,7 @@ def synthesize(
     Examples
     --------
     >>> res = synthesize(b, 60.0, a_prime, 7.0, params=SynthesisParams(scale=4))  # doctest: +SKIP
-    >>> res.displacement.shape
+    >>> res.displacement.shape  # doctest: +SKIP
     (4 * H, 4 * W)
     """
     b = np.asarray(meso_b, dtype=np.float32)
