@@ -123,6 +123,13 @@ def write_exemplar(m, progress: Progress) -> None:
         _write_previews(m.tmp / "previews", maps)
 
 
+def _report_head(m) -> dict[str, Any]:
+    """The fields every ``report.json`` starts with."""
+    sess = m.sess
+    return {"schema": REPORT_SCHEMA, "session": _session_record(m), "inputs_sha256": m.inputs_sha256,
+            "pixel_size_um": sess.pixel_size_um, "width": sess.width, "height": sess.height}
+
+
 def build_report(m) -> dict[str, Any]:
     """``report.json`` (``microgeo.exemplar-report/1``) without its ``timings``."""
     if not m.plan.polarized:
@@ -131,12 +138,7 @@ def build_report(m) -> dict[str, Any]:
     doc, rho_d, disp, layers = m.brdf_doc, m.rho_d, m.disp, m.layers
     tilt = _tilt_deg(normals)
     return {
-        "schema": REPORT_SCHEMA,
-        "session": _session_record(m),
-        "inputs_sha256": m.inputs_sha256,
-        "pixel_size_um": sess.pixel_size_um,
-        "width": sess.width,
-        "height": sess.height,
+        **_report_head(m),
         "channel_weights": [round(float(w), 5) for w in m.weights],
         "saturated_fraction": {k: round(float(v.mean()), 5) for k, v in sess.saturated.items()},
         "motion": m.motion_report,
@@ -187,12 +189,7 @@ def _unpolarized_report(m) -> dict[str, Any]:
 
     sess, plan, normals, rho_d, disp = m.sess, m.plan, m.normals, m.rho_d, m.disp
     return {
-        "schema": REPORT_SCHEMA,
-        "session": _session_record(m),
-        "inputs_sha256": m.inputs_sha256,
-        "pixel_size_um": sess.pixel_size_um,
-        "width": sess.width,
-        "height": sess.height,
+        **_report_head(m),
         "saturated_fraction": {k: round(float(v.mean()), 5) for k, v in sess.saturated.items()},
         "motion": m.motion_report,
         "method": "robust photometric stereo (Woodham 1980; each pixel's darkest 30 % and brightest 20 % "
