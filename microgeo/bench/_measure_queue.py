@@ -225,7 +225,7 @@ def _drive(stack, session: Path, manifest: dict, frames_bytes: int, work: Path, 
 
 def _exemplar_errors(api, ex: dict, session: Path, dest: Path) -> dict:
     """The stored exemplar's normals and lobes against the simulator's ground truth."""
-    from microgeo.bench.measure import _errors
+    from microgeo.bench._measure_common import _errors
 
     shutil.rmtree(dest, ignore_errors=True)
     dest.mkdir(parents=True)
@@ -252,7 +252,7 @@ def bench_full_size_queue(work: Path, *, size: tuple[int, int] | None = None,
     """Each (rig, noise) case simulated once at ``size`` (default the paper's 3430 x 2290; the
     session cached under ``work/sessions`` where ``bench_full_size`` keeps it) and pushed
     through a fresh private stack (:func:`run_measure_queue`); the load average around each."""
-    from microgeo.bench.measure import _SIM_CHILD, FULL_SIZE, _child
+    from microgeo.bench._measure_common import _SIM_CHILD, FULL_SIZE, _child
 
     w, h = size or FULL_SIZE
     out: dict = {"size_px": [w, h]}

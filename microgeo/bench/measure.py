@@ -36,17 +36,23 @@ from pathlib import Path
 
 import numpy as np
 
+from microgeo.bench._measure_common import (  # shared with _measure_queue
+    _CHILD,
+    _SIM_CHILD,
+    FULL_SIZE,
+    FULL_SIZE_GOALS,
+    _child,
+    _errors,
+)
+
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO.parent / "shared" / "data"
 BALL = DATA / "diligent" / "ballPNG"
 TABLE1 = {"forehead": (0.150, 0.050, 0.88), "cheek": (0.150, 0.125, 0.60),
           "nose": (0.100, 0.075, 0.80), "chin": (0.125, 0.100, 0.90)}
-SLOPE_BINS = ((0, 10), (10, 20), (20, 30), (30, 90))
 GOALS = {"led-sphere/none": 0.5, "led-sphere/realistic": 1.5, "dome12/none": 2.0, "dome12/realistic": 2.0}
 
 
-FULL_SIZE = (3430, 2290)  # the paper's patch: 24 mm x 16 mm at 7 um per pixel (width, height)
-FULL_SIZE_GOALS = {"wall_s": 180.0, "peak_rss_gib": 4.0}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,26 +85,6 @@ def _session(root: Path, rig: str, noise: str, size: int, *, region: str = "fore
                          seed=seed, region=region, motion_px=motion_px, **kw)
     return out
 
-
-def _errors(session: Path, exemplar: Path) -> dict:
-    from services.imageio import read_image
-    from services.photometry import angular_error_deg
-
-    gt = read_image(session / "ground_truth" / "normals.exr").pixels
-    n = read_image(exemplar / "normals.exr").pixels
-    err = angular_error_deg(n, gt)
-    tilt = np.degrees(np.arccos(np.clip(gt[..., 2], -1, 1)))
-    m = 8 if min(err.shape) > 32 else 2
-    bins = {}
-    for lo, hi in SLOPE_BINS:
-        sel = (tilt >= lo) & (tilt < hi)
-        bins[f"{lo}-{hi}"] = {"mean_deg": round(float(err[sel].mean()), 4) if sel.any() else None,
-                              "fraction": round(float(sel.mean()), 4)}
-    rs = read_image(session / "ground_truth" / "specular_albedo.exr").pixels
-    es = read_image(exemplar / "specular_albedo.exr").pixels
-    return {"mean_deg": round(float(err.mean()), 4), "median_deg": round(float(np.median(err)), 4),
-            "interior_mean_deg": round(float(err[m:-m, m:-m].mean()), 4), "by_tilt_deg": bins,
-            "specular_albedo_median_rel_err": round(float(np.median(es / np.maximum(rs, 1e-6) - 1)), 4)}
 
 
 def _measure(session: Path, work: Path, **kwargs) -> tuple[dict, Path]:
@@ -235,41 +221,6 @@ def bench_diligent() -> dict:
     out["meets_goals"] = {"least_squares_within_0.2_of_4.10": abs(out["least_squares_deg"] - 4.10) <= 0.2,
                           "robust_at_most_2.5": out["robust_deg"] <= 2.5}
     return out
-
-
-_CHILD = """
-import json, sys, time
-from services.measure import process_session
-t0 = time.perf_counter()
-process_session(sys.argv[1], sys.argv[2], progress=None)
-print(json.dumps({"wall_s": time.perf_counter() - t0}))
-"""
-
-_SIM_CHILD = """
-import sys
-from services.simulate import simulate_session
-from services.skin import generate_skin
-w, h, rig, noise = int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5]
-simulate_session(generate_skin((h, w), region="forehead", seed=7), rig=rig, out_dir=sys.argv[1],
-                 noise=noise, seed=7, region="forehead")
-"""
-
-
-def _child(code: str, *argv: str) -> dict:
-    """Run ``code`` in a fresh interpreter; its wall, CPU (user + system) and peak RSS from
-    the kernel's accounting of that process (``wait4``)."""
-    import os
-    import subprocess
-
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", code, *argv], stdout=subprocess.PIPE, text=True)
-    _, status, usage = os.wait4(proc.pid, 0)
-    out = proc.stdout.read() if proc.stdout else ""
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise RuntimeError(f"child failed with exit status {proc.returncode}")
-    return {"wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
-            "peak_rss_gib": round(usage.ru_maxrss * 1024 / 2**30, 3), "stdout": out}
 
 
 def bench_full_size(work: Path) -> dict:

@@ -31,8 +31,9 @@ Large maps are shaded in tiles with a halo (the slope stencil and the diffuse bl
 neighbours, so tiles have no seams) and averaged over ``factor x factor`` pixel blocks in
 linear space (a box area filter) as they are made; memory stays bounded by the tile size.
 
-Faces: ``face`` renders the scan's mesh with the synthesized maps in Mitsuba 3
-(``render_face``, ``face_figures``: the paper's Figs. 8-10 and 12; docs/render.md).
+Faces: ``services.render.face`` renders the scan's mesh with the synthesized maps in Mitsuba 3
+(``render_face``, ``face_figures``: the paper's Figs. 8-10 and 12; docs/render.md). It is not
+imported here: its figures use ``services.preview``, which uses this package.
 
 Modules: ``lobes`` (lobe sets, the directional albedo table), ``geometry`` (vectors, normals;
 slopes and border padding from ``services.surfaces``), ``inputs`` (maps read block by block),
@@ -54,7 +55,6 @@ References
 
 from services.render.cl import opencl_available
 from services.render.entry import render, render_downsampled
-from services.render.face import face_figures, render_face
 from services.render.geometry import normals_from_displacement
 from services.render.lobes import _albedo_table, specular_directional_albedo  # noqa: F401
 from services.render.setup import (
@@ -69,11 +69,9 @@ __all__ = [
     "DEFAULT_DIFFUSE_SIGMA_PX",
     "DEFAULT_LIGHT",
     "POLARIZATIONS",
-    "face_figures",
     "normals_from_displacement",
     "opencl_available",
     "render",
     "render_downsampled",
-    "render_face",
     "specular_directional_albedo",
 ]
