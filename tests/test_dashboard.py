@@ -1053,6 +1053,8 @@ def test_simulated_capture_becomes_an_exemplar_with_its_thumbnail(
                  .every(i => i.complete && i.naturalWidth > 0)"""
     )
     expect(page.locator("#zoom-section .zoom-status").first).to_contain_text("EXR 64 × 64")
+    # the BRDF card says whether the data resolve two lobes (brdf.json's resolution)
+    expect(page.locator("section[aria-labelledby=ex-brdf-h]")).to_contain_text(re.compile(r"Two lobes(resolved|ambiguous|not resolved): "))
     shot(page, "e2e-exemplar-detail")
 
 

@@ -342,7 +342,9 @@ export async function exemplarPage(ctx) {
       h("section", { class: "card", "aria-labelledby": "ex-brdf-h" }, h("h2", { id: "ex-brdf-h" }, "Specular BRDF"),
         brdfTable([e], "Fitted two-lobe Beckmann BRDF (as in Table 1 of Graham et al. 2013)", "exemplar-brdf"),
         defList([["η (index of refraction)", fmtNumber(l.eta)],
-          ["Specular lobe", (e.brdf && e.brdf.lobes ? e.brdf.lobes : []).map((x) => `${fmtNumber(x.weight)} × D(m = ${fmtNumber(x.m)})`).join(" + ")]]))),
+          ["Specular lobe", (e.brdf && e.brdf.lobes ? e.brdf.lobes : []).map((x) => `${fmtNumber(x.weight)} × D(m = ${fmtNumber(x.m)})`).join(" + ")],
+          // brdf_fit.lobe_resolution: whether the data resolve two lobes (docs/measurement.md section 4)
+          ...(e.brdf && e.brdf.resolution ? [["Two lobes", `${{ two_lobes: "resolved", ambiguous: "ambiguous", one_lobe: "not resolved" }[e.brdf.resolution.verdict] || e.brdf.resolution.verdict}: ${e.brdf.resolution.reason}`]] : [])]))),
     h("section", { class: "card", "aria-labelledby": "maps-h" }, h("h2", { id: "maps-h" }, "Maps side by side"),
       sources.length ? figures : notice("info", "No maps or previews yet.")),
     zoomOptions.length ? zoomBox : null,
