@@ -176,15 +176,21 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
                 break
             time.sleep(0.05)
         assert second is not None, "the second synthesis was not submitted"
-        assert staff.post(f"/v1/jobs/{second['id']}/cancel").status_code == 200
+        cancel = staff.post(f"/v1/jobs/{second['id']}/cancel")
+        # 409: it ended before the cancel reached it (on a quiet machine a 2x synthesis can)
+        assert cancel.status_code in (200, 409), cancel.text
         out_, err_ = waiting.communicate(timeout=120)
     finally:
         waiting.kill()
     final = staff.get(f"/v1/jobs/{second['id']}").json()
-    # Cancelled, as asked; once, under load, the job ended failed instead (the runtime's state,
-    # not the CLI's: see the report of issue 15). The command names the state and exits 1.
-    assert final["state"] in ("cancelled", "failed") and waiting.returncode == 1, (final, err_)
-    assert f"job {second['id']} {final['state']}" in err_ and second["id"] not in out_
+    if cancel.status_code == 409 and final["state"] == "succeeded":
+        # it ended first: the waiting command reports success (exit 0) and names the job
+        assert waiting.returncode == 0 and second["id"] in out_, (final, err_)
+    else:
+        # Cancelled, as asked; once, under load, the job ended failed instead (the runtime's
+        # state, not the CLI's: see the report of issue 15). The command names the state, exits 1.
+        assert final["state"] in ("cancelled", "failed") and waiting.returncode == 1, (final, err_)
+        assert f"job {second['id']} {final['state']}" in err_ and second["id"] not in out_
 
     # Refusals: the problem's detail, exit 2; a finished job cannot be cancelled (409).
     r = cli("submit", "synthesis", "--scan", "nope", "--exemplar", f"forehead={ex_id}", "--wait")

@@ -247,6 +247,13 @@ def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, go
             if job["state"] != "succeeded":
                 res["error"] = job.get("error") or job.get("message")
             kids = api.children(job_id)
+            # The stitch ends its parent from inside its own body and is itself marked finished
+            # a moment later: wait for every child's end before reading their times.
+            t = time.time()
+            while (job["state"] == "succeeded" and any(k.get("finished_at") is None for k in kids)
+                   and time.time() - t < 60):
+                time.sleep(0.5)
+                kids = api.children(job_id)
             tiles = [k for k in kids if k["kind"] == "synthesis_tile"]
             stitch = [k for k in kids if k["kind"] == "synthesis_stitch"]
             render = None
