@@ -211,6 +211,10 @@ def test_each_kind_reaches_its_own_queue_only_on_redis(workspace, redis_url, mon
     reset_settings()
     settings = get_settings()
     redis.Redis.from_url(redis_url).flushdb()
+    # Redis deletes a queue's key with its last message: an empty queue is empty, not unknown
+    # (the reaper sends stranded jobs again only into an empty queue).
+    assert {q: queue_depth(q) for q in ("measure", "synthesis", "render")} == {
+        "measure": 0, "synthesis": 0, "render": 0}
     sent = {}
     for kind in ("probe", "synthesis_tile", "render"):
         enqueue(f"no-such-job-{kind}", kind)

@@ -86,11 +86,20 @@ def reset_for_retry(db: Session, job: Job) -> Job:
 
 
 def queue_depth(queue: str) -> int | None:
-    """Messages waiting in ``queue`` on the broker (not those a worker holds); None if unknown."""
+    """Messages waiting in ``queue`` on the broker (not those a worker holds); None if unknown.
+
+    A queue the broker does not know holds nothing: Redis keeps a queue as a list and deletes
+    the key with its last message, so a passive declare of an empty queue answers NOT_FOUND.
+    """
+    from kombu.exceptions import ChannelError
+
     from workers.app import get_app
 
     try:
         with get_app().connection_for_write() as conn:
-            return int(conn.default_channel.queue_declare(queue=queue, passive=True).message_count)
+            try:
+                return int(conn.default_channel.queue_declare(queue=queue, passive=True).message_count)
+            except ChannelError:  # NOT_FOUND: no such queue, so no message waits in it
+                return 0
     except Exception:  # noqa: BLE001 - an unreachable broker: the caller does nothing this round
         return None
