@@ -225,6 +225,31 @@ def test_each_kind_reaches_its_own_queue_only_on_redis(workspace, redis_url, mon
     assert sent == {"measure": 1, "synthesis": 1, "render": 1}
 
 
+def test_a_stranded_job_is_sent_again_into_an_empty_redis_queue(workspace, redis_url, monkeypatch):
+    """On Redis too (where an empty queue has no key at all), a job queued past its lease with
+    no message waiting is sent again, exactly once, and its message is then on the broker."""
+    from datetime import datetime, timedelta
+
+    import redis
+
+    from services.settings import get_settings, reset_settings
+    from workers.dispatch import queue_depth
+    from workers.runtime import resend_stranded
+
+    monkeypatch.setenv("MICROGEO_BROKER_URL", redis_url)
+    reset_settings()
+    settings = get_settings()
+    redis.Redis.from_url(redis_url).flushdb()
+    with session_scope(settings.database_url) as db:
+        job = create_job(db, kind="probe", params={})
+        job.heartbeat_at = datetime.now(UTC) - timedelta(seconds=settings.job_lease_s + 5)
+        jid = job.id
+    assert queue_depth("measure") == 0
+    assert resend_stranded(settings) == [jid]
+    assert queue_depth("measure") == 1
+    assert resend_stranded(settings) == []  # sent just now, and the queue holds it
+
+
 def test_the_reaper_removes_unreferenced_store_objects_past_the_grace(workspace):
     """Each worker's reaper runs the garbage collector every ``gc_interval_s``: an object no row
     names and older than the grace (an hour) goes; one a row names, or a young one, stays."""
