@@ -35,7 +35,7 @@ from services.files import sha256_file
 
 Json = dict[str, Any]
 FINISHED = ("succeeded", "failed", "cancelled")
-_RETRY_CONNECT = 3  # a POST with an Idempotency-Key is safe to send again
+_RETRY_CONNECT = 3  # a GET, or a POST with an Idempotency-Key, is safe to send again
 
 
 class ApiError(Exception):
@@ -94,7 +94,7 @@ class Client:
     # --- plumbing ---------------------------------------------------------------------------
 
     def _request(self, method: str, path: str, *, idempotent: bool = False, **kw: Any) -> httpx.Response:
-        attempts = _RETRY_CONNECT if idempotent else 1
+        attempts = _RETRY_CONNECT if idempotent or method == "GET" else 1
         for attempt in range(attempts):
             try:
                 r = self._http.request(method, path, **kw)
@@ -171,13 +171,17 @@ class Client:
         job_id: str,
         *,
         on_progress: Callable[[float, str], None] | None = None,
+        on_poll: Callable[[Json], None] | None = None,
         poll_s: float = 0.5,
         timeout_s: float | None = None,
     ) -> Json:
-        """Poll a job until it ends; returns its last state (whatever it is)."""
+        """Poll a job until it ends; returns its last state (whatever it is). ``on_progress``
+        gets each poll's progress and message, ``on_poll`` the whole job."""
         t0 = time.monotonic()
         while True:
             job = self.job(job_id)
+            if on_poll is not None:
+                on_poll(job)
             if on_progress is not None:
                 on_progress(float(job.get("progress") or 0.0), job.get("message") or "")
             if job["state"] in FINISHED:

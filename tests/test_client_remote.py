@@ -133,6 +133,13 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
         for a in arts:
             assert hashlib.sha256(zf.read(a["name"])).hexdigest() == a["sha256"], a["name"]
 
+    # wait hands each poll's whole job to on_poll (a finished job: one poll)
+    polls = []
+    with Client(api_server, staff_token) as c:
+        got = c.wait(job_id, on_poll=polls.append, on_progress=lambda p, m: polls.append((p, m)))
+    assert got["state"] == "succeeded" and polls[0]["id"] == job_id and polls[1] == (1.0, got["message"] or "")
+    assert len(polls) == 2
+
     # jobs show / list / logs
     r = cli("jobs", "show", job_id, "--json")
     assert r.returncode == 0 and '"state": "succeeded"' in r.stdout
@@ -239,3 +246,38 @@ def test_submit_synthesis_wait_download(workspace, api_server, worker, staff_tok
     monkeypatch.setenv("MICROGEO_TOKEN", "mg_wrong")
     r = cli("jobs", "list")
     assert r.returncode == 2 and "HTTP 401" in r.stderr
+
+
+def test_a_get_is_sent_again_after_a_dropped_connection():
+    """The client sends a GET again when the server drops the connection without an answer
+    (an API restarting under load); a POST without an Idempotency-Key is not sent twice."""
+    import socket
+    import threading
+
+    from microgeo.client import ApiError, Client
+
+    srv = socket.create_server(("127.0.0.1", 0))
+    seen: list[bytes] = []
+
+    def serve():
+        for i in range(3):
+            conn, _ = srv.accept()
+            with conn:
+                seen.append(conn.recv(65536).split(b"\r\n", 1)[0])
+                if i in (0, 2):  # the first GET and the POST: dropped without a byte
+                    continue
+                body = b'{"status": "ok"}'
+                conn.sendall(b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+                             b"Content-Length: %d\r\nConnection: close\r\n\r\n%s" % (len(body), body))
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    url = f"http://127.0.0.1:{srv.getsockname()[1]}"
+    with Client(url, "token", timeout=10) as c:
+        assert c.health() == {"status": "ok"}
+        with pytest.raises(ApiError) as err:
+            c.cancel("j1")
+    t.join(10)
+    srv.close()
+    assert err.value.status == 0
+    assert seen == [b"GET /v1/health HTTP/1.1", b"GET /v1/health HTTP/1.1", b"POST /v1/jobs/j1/cancel HTTP/1.1"]

@@ -20,40 +20,27 @@ import signal
 import subprocess
 import sys
 import time
-from datetime import datetime
 from pathlib import Path
 
 from microgeo.bench._face import face_inputs, region_figures
+from microgeo.bench._jobs import follow_up, span, stamp, wait_logged
 from microgeo.bench._proctree import TreeSampler
 from microgeo.client import Client
-
-TERMINAL = ("succeeded", "failed", "cancelled")
 
 
 def _log(msg: str) -> None:
     print(f"[bench synthesis] {msg}", file=sys.stderr, flush=True)
 
 
-# --------------------------------------------------------------------------------------------
-
-
-def _t(value: str | None) -> float | None:
-    return datetime.fromisoformat(value).timestamp() if value else None
-
-
-def _span(a: float | None, b: float | None) -> float | None:
-    return None if a is None or b is None else b - a
-
-
 class _Api(Client):
-    """``microgeo.client.Client`` with a long timeout, GETs retried on a dropped connection
-    (the API shares 2 cores with the worker), plain ``get``/``post`` and a job's children."""
+    """``microgeo.client.Client`` with a long timeout (the API shares 2 cores with the worker),
+    plain ``get``/``post`` and a job's children."""
 
     def __init__(self, url: str, token: str):
         super().__init__(url, token, timeout=600)
 
     def get(self, path: str, **kw) -> dict:
-        return self._json("GET", path, idempotent=True, **kw)
+        return self._json("GET", path, **kw)
 
     def post(self, path: str, **kw) -> dict:
         return self._json("POST", path, **kw)
@@ -99,35 +86,6 @@ def _import_exemplars(
             raise RuntimeError(f"exemplar import {region}: {r.stderr.strip()[-500:]}")
         ids[region] = r.stdout.strip().splitlines()[-1]
     return ids, time.perf_counter() - t0
-
-
-def _wait(
-    api: _Api,
-    job_id: str,
-    *,
-    timeout_s: float,
-    label: str,
-    t_submit: float,
-    seen: list | None = None,
-) -> dict:
-    """Poll a job to its end; ``seen`` collects each poll's ``worker``."""
-    last = None
-    t0 = time.time()
-    while time.time() - t0 < timeout_s:
-        job = api.get(f"/v1/jobs/{job_id}")
-        if seen is not None and job.get("worker"):
-            seen.append(job["worker"])
-        msg = (job["state"], job.get("message") or "")
-        if msg != last:
-            _log(
-                f"{label} +{time.time() - t_submit:6.1f} s {job['state']} {float(job.get('progress') or 0) * 100:5.1f}% "
-                f"{msg[1]}"
-            )
-            last = msg
-        if job["state"] in TERMINAL:
-            return job
-        time.sleep(1.0)
-    raise TimeoutError(f"{label} job {job_id} did not finish in {timeout_s:.0f} s")
 
 
 def _submit(
@@ -241,7 +199,7 @@ def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, go
             ex_ids, res["import_s"] = _import_exemplars(stack.env, exemplars)
             _log(f"queue: imported {len(ex_ids)} exemplars in {res['import_s']:.1f} s")
             job_id, t_submit = _submit(api, meso, mask, ex_ids, res)
-            job = _wait(api, job_id, timeout_s=timeout_s, label="synthesis", t_submit=t_submit)
+            job = wait_logged(api, job_id, timeout_s=timeout_s, label="synthesis", t0=t_submit, log=_log)
             t_stitched = time.time()
             res["state"] = job["state"]
             if job["state"] != "succeeded":
@@ -258,16 +216,10 @@ def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, go
             stitch = [k for k in kids if k["kind"] == "synthesis_stitch"]
             render = None
             if job["state"] == "succeeded":
-                t = time.time()
-                while render is None and time.time() - t < 120:
-                    for j in api.get("/v1/jobs", params={"kind": "render", "limit": 50})["items"]:
-                        if (j.get("params") or {}).get("job_id") == job_id:
-                            render = j
-                    if render is None:
-                        time.sleep(1)
+                render = follow_up(api, "render", "job_id", job_id, timeout_s=120)
                 if render is not None:
-                    render = _wait(
-                        api, render["id"], timeout_s=timeout_s, label="render", t_submit=t_submit
+                    render = wait_logged(
+                        api, render["id"], timeout_s=timeout_s, label="render", t0=t_submit, log=_log
                     )
             t_end = time.time()
         finally:
@@ -281,32 +233,32 @@ def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, go
             else None
         )
     p_created, p_started, p_finished = (
-        _t(job.get(k)) for k in ("created_at", "started_at", "finished_at")
+        stamp(job.get(k)) for k in ("created_at", "started_at", "finished_at")
     )
-    tile_created = [_t(k["created_at"]) for k in tiles]
-    tile_start = [_t(k["started_at"]) for k in tiles if k.get("started_at")]
-    tile_end = [_t(k["finished_at"]) for k in tiles if k.get("finished_at")]
+    tile_created = [stamp(k["created_at"]) for k in tiles]
+    tile_start = [stamp(k["started_at"]) for k in tiles if k.get("started_at")]
+    tile_end = [stamp(k["finished_at"]) for k in tiles if k.get("finished_at")]
     tile_dur = sorted(
-        _span(_t(k.get("started_at")), _t(k.get("finished_at")))
+        span(stamp(k.get("started_at")), stamp(k.get("finished_at")))
         for k in tiles
         if k.get("started_at") and k.get("finished_at")
     )
     st = stitch[0] if stitch else {}
     stages = {
-        "queue_wait_s": _span(p_created, p_started),
-        "plan_coarse_s": _span(p_started, min(tile_created) if tile_created else None),
-        "tiles_s": _span(
+        "queue_wait_s": span(p_created, p_started),
+        "plan_coarse_s": span(p_started, min(tile_created) if tile_created else None),
+        "tiles_s": span(
             min(tile_start) if tile_start else None, max(tile_end) if tile_end else None
         ),
-        "stitch_s": _span(_t(st.get("started_at")), _t(st.get("finished_at"))),
-        "last_tile_to_stitch_start_s": _span(
-            max(tile_end) if tile_end else None, _t(st.get("started_at"))
+        "stitch_s": span(stamp(st.get("started_at")), stamp(st.get("finished_at"))),
+        "last_tile_to_stitch_start_s": span(
+            max(tile_end) if tile_end else None, stamp(st.get("started_at"))
         ),
     }
     if render:
-        stages["render_s"] = _span(_t(render.get("started_at")), _t(render.get("finished_at")))
-        stages["stitch_end_to_render_start_s"] = _span(
-            _t(st.get("finished_at")), _t(render.get("started_at"))
+        stages["render_s"] = span(stamp(render.get("started_at")), stamp(render.get("finished_at")))
+        stages["stitch_end_to_render_start_s"] = span(
+            stamp(st.get("finished_at")), stamp(render.get("started_at"))
         )
     res["stages_s"] = stages
     res["tiles"] = {
@@ -318,9 +270,9 @@ def _run_stack(out, home, res, meso, mask, exemplars, *, concurrency, goal_s, go
         "duration_max_s": tile_dur[-1] if tile_dur else None,
         "duration_sum_s": sum(tile_dur) if tile_dur else None,
     }
-    res["wall_submit_to_stitch_done_s"] = _span(t_submit, p_finished) or (t_stitched - t_submit)
+    res["wall_submit_to_stitch_done_s"] = span(t_submit, p_finished) or (t_stitched - t_submit)
     res["wall_submit_to_render_done_s"] = (
-        _span(t_submit, _t(render.get("finished_at"))) if render else None
+        span(t_submit, stamp(render.get("finished_at"))) if render else None
     )
     res["render_state"] = render["state"] if render else None
     res["wall_submit_to_all_done_s"] = t_end - t_submit
@@ -377,7 +329,7 @@ def cluster_figures(
         planner = next(iter(pid_machine.values()))
     per: dict[str, list[tuple[float, float, float | None]]] = {}
     for k in tiles:
-        start, end = _t(k.get("started_at")), _t(k.get("finished_at"))
+        start, end = stamp(k.get("started_at")), stamp(k.get("finished_at"))
         if start is None or end is None:
             continue
         m = _machine(k, [], pid_machine) or "unknown"
@@ -428,8 +380,8 @@ def _cluster_run(
         _log(f"cluster: imported {len(ex_ids)} exemplars in {res['import_s']:.1f} s")
         job_id, t_submit = _submit(api, meso, mask, ex_ids, res)
         seen: list[str] = []
-        job = _wait(
-            api, job_id, timeout_s=timeout_s, label=f"synthesis N={n}", t_submit=t_submit, seen=seen
+        job = wait_logged(
+            api, job_id, timeout_s=timeout_s, label=f"synthesis N={n}", t0=t_submit, log=_log, seen=seen
         )
         t_stitched = time.time()
         pid_machine = {
@@ -448,7 +400,7 @@ def _cluster_run(
             res["worker_log_tails"] = {
                 m: cluster.worker_log(i)[-1500:] for i, m in enumerate(cluster.machines(), 1)
             }
-    res["submit_to_stitched_s"] = _span(t_submit, _t(job.get("finished_at"))) or (
+    res["submit_to_stitched_s"] = span(t_submit, stamp(job.get("finished_at"))) or (
         t_stitched - t_submit
     )
     tiles = [k for k in kids if k["kind"] == "synthesis_tile"]

@@ -25,24 +25,14 @@ import os
 import shutil
 import sys
 import time
-from datetime import datetime
 from pathlib import Path
 
-from microgeo.bench._proctree import TreeSampler
-
-TERMINAL = ("succeeded", "failed", "cancelled")
+from microgeo.bench._jobs import follow_up, span, stamp, wait_logged
+from microgeo.bench._proctree import TreeSampler, tree_cpu_s
 
 
 def _log(msg: str) -> None:
     print(f"[measure bench queue] {msg}", file=sys.stderr, flush=True)
-
-
-def _t(value: str | None) -> float | None:
-    return datetime.fromisoformat(value).timestamp() if value else None
-
-
-def _span(a: float | None, b: float | None) -> float | None:
-    return None if a is None or b is None else round(b - a, 2)
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -68,55 +58,16 @@ def spool_session(spool, session: Path):
         raise
 
 
-def _wait(api, job_id: str, *, timeout_s: float, label: str, t0: float) -> dict:
-    last = None
-    t_start = time.time()
-    while True:
-        job = api.job(job_id)
-        msg = (job["state"], job.get("message") or "")
-        if msg != last:
-            _log(f"{label} +{time.time() - t0:6.1f} s {job['state']} "
-                 f"{float(job.get('progress') or 0) * 100:5.1f}% {msg[1]}")
-            last = msg
-        if job["state"] in TERMINAL:
-            return job
-        if time.time() - t_start > timeout_s:
-            raise TimeoutError(f"{label} job {job_id} is still {job['state']} after {timeout_s:.0f} s")
-        time.sleep(1.0)
-
-
-def _follow_up(api, kind: str, exemplar_id: str, timeout_s: float = 120) -> dict | None:
-    """The ``kind`` job the measure job queued for ``exemplar_id``."""
-    t = time.time()
-    while time.time() - t < timeout_s:
-        for j in api.jobs(kind=kind, limit=50)["items"]:
-            if (j.get("params") or {}).get("exemplar_id") == exemplar_id:
-                return j
-        time.sleep(1.0)
-    return None
+def _span(a: float | None, b: float | None) -> float | None:
+    d = span(a, b)
+    return None if d is None else round(d, 2)
 
 
 def _job_times(job: dict) -> dict:
-    created, started, finished = (_t(job.get(k)) for k in ("created_at", "started_at", "finished_at"))
+    created, started, finished = (stamp(job.get(k)) for k in ("created_at", "started_at", "finished_at"))
     return {"id": job["id"], "state": job["state"], "attempts": job.get("attempts"),
             "queue_wait_s": _span(created, started), "wall_s": _span(started, finished),
             "error": job.get("error") if job["state"] != "succeeded" else None}
-
-
-def tree_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of ``pid`` and its descendants so far, reaped children
-    included (``/proc/<pid>/stat`` utime, stime, cutime, cstime)."""
-    from microgeo.bench._proctree import tree
-
-    ticks = 0
-    for p in tree(pid):
-        try:
-            with open(f"/proc/{p}/stat", "rb") as f:
-                fields = f.read().rsplit(b")", 1)[1].split()
-        except OSError:
-            continue
-        ticks += sum(int(x) for x in fields[11:15])  # fields 14-17 of proc(5)
-    return ticks / os.sysconf("SC_CLK_TCK")
 
 
 def _mem(sampler: TreeSampler) -> dict:
@@ -181,7 +132,7 @@ def _drive(stack, session: Path, manifest: dict, frames_bytes: int, work: Path, 
         return
     m_sampler = TreeSampler(worker_pid)
     m_sampler.start()
-    measure = _wait(staff, pushed.job_id, timeout_s=timeout_s, label="measure", t0=t_push)
+    measure = wait_logged(staff, pushed.job_id, timeout_s=timeout_s, label="measure", t0=t_push, log=_log)
     cpu_measured = tree_cpu_s(worker_pid)
     res["measure_job"] = _job_times(measure)
     res["measure_job"]["memory"] = _mem(m_sampler)
@@ -202,11 +153,11 @@ def _drive(stack, session: Path, manifest: dict, frames_bytes: int, work: Path, 
     r_sampler.start()
     after = {}
     for kind in ("render", "exemplar_check"):
-        job = _follow_up(staff, kind, exemplar_id)
+        job = follow_up(staff, kind, "exemplar_id", exemplar_id, timeout_s=120)
         if job is None:
             after[kind] = {"state": "not queued"}
             continue
-        job = _wait(staff, job["id"], timeout_s=timeout_s, label=kind, t0=t_push)
+        job = wait_logged(staff, job["id"], timeout_s=timeout_s, label=kind, t0=t_push, log=_log)
         after[kind] = _job_times(job)
     t_end = time.time()
     mem_after = _mem(r_sampler)
@@ -216,8 +167,8 @@ def _drive(stack, session: Path, manifest: dict, frames_bytes: int, work: Path, 
     res["render_and_check_memory"] = mem_after
     render_end = None
     if "id" in res["render_job"]:
-        render_end = _t(staff.job(res["render_job"]["id"]).get("finished_at"))
-    res["end_to_end_s"] = {"push_start_to_exemplar": _span(t_push, _t(measure.get("finished_at"))),
+        render_end = stamp(staff.job(res["render_job"]["id"]).get("finished_at"))
+    res["end_to_end_s"] = {"push_start_to_exemplar": _span(t_push, stamp(measure.get("finished_at"))),
                            "push_start_to_render_done": _span(t_push, render_end),
                            "push_start_to_all_done": _span(t_push, t_end)}
     res["errors"] = _exemplar_errors(staff, ex, session, work / "exemplar")

@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 import threading
 
-__all__ = ["TreeSampler", "tree"]
+__all__ = ["TreeSampler", "tree", "tree_cpu_s"]
 
 
 def _children_map() -> dict[int, list[int]]:
@@ -34,6 +34,20 @@ def tree(pid: int) -> list[int]:
         out.append(p)
         todo.extend(kids.get(p, []))
     return out
+
+
+def tree_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of ``pid`` and its descendants so far, reaped children
+    included (``/proc/<pid>/stat`` utime, stime, cutime, cstime)."""
+    ticks = 0
+    for p in tree(pid):
+        try:
+            with open(f"/proc/{p}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+        except OSError:
+            continue
+        ticks += sum(int(x) for x in fields[11:15])  # fields 14-17 of proc(5)
+    return ticks / os.sysconf("SC_CLK_TCK")
 
 
 def _status_kib(pid: int, fields=("VmRSS", "VmHWM")) -> dict[str, int]:
