@@ -204,6 +204,20 @@ def test_cli_synthesize_reports_bad_input_in_one_line(inputs, capsys, tmp_path):
     assert exc.value.code == 2
 
 
+def test_cli_synthesize_takes_paths_relative_to_the_current_folder(inputs, monkeypatch, capsys):
+    """Inputs named relative to where the command runs are found by every stage, the region
+    reports at the end included (they read the exemplars from the plan, not from the cwd)."""
+    monkeypatch.chdir(inputs["dir"])
+    rc = cli.main(["synthesize", "--meso", "meso.exr", "--mask", "mask.png",
+                   "--exemplar", "forehead=ex_forehead", "--exemplar", "cheeks=cheek.exr",
+                   "--out", "relative-out", "--tile", "128", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    rep = json.loads((inputs["dir"] / "relative-out" / "report.json").read_text())
+    assert {r["exemplar"] for r in rep["regions"].values()} >= {"forehead", "cheeks"}
+    for e in rep["exemplars"].values():
+        assert e["displacement"].startswith(str(inputs["dir"].resolve()))
+
+
 def test_face_report_gives_the_cutoff_chosen_from_the_scan(result):
     # The procedural face mesostructure is float (no lattice) and smooth at its finest band,
     # so the cut-off is the resolution cut-off, 3.77 scan pixels (issue 14).

@@ -62,8 +62,12 @@ class ExemplarSource:
 
 
 def resolve_exemplar(path: str | os.PathLike) -> ExemplarSource:
-    """Find an exemplar's maps and read its header (size, pitch); raises ``InvalidInput``."""
-    p = Path(path)
+    """Find an exemplar's maps and read its header (size, pitch); raises ``InvalidInput``.
+
+    The paths are made absolute: the plan records them and later stages read them from the
+    plan's work folder, not from the caller's current folder.
+    """
+    p = Path(path).absolute()
     if p.is_dir():
         disp = p / "displacement.exr"
         if not disp.exists():
