@@ -45,7 +45,11 @@ def inputs(tmp_path_factory):
     tiny = imageio.write_exr(
         d / "tiny.exr", cheek[:40, :40], kind="displacement", pixel_size_um=EX_PITCH
     )
+    small = imageio.write_exr(
+        d / "small.exr", cheek[:160, :160], kind="displacement", pixel_size_um=EX_PITCH
+    )
     return {
+        "small": small,
         "dir": d,
         "meso": meso,
         "mask": mask_png,
@@ -130,8 +134,13 @@ def _expect(exc_match, **over):
     "case",
     [
         _expect(
-            "smaller than twice its",
+            "smaller than twice its 5x5 window; give a larger exemplar",
             exemplars=lambda i: {"forehead": i["exemplars"]["forehead"], "cheeks": i["tiny"]},
+        ),
+        _expect(  # 160^2 at 7 um is 9^2 at the coarsest 120 um: three levels fit it
+            r"is 9x9 px at 120 um/px: smaller than twice its 5x5 window; at most 3 pyramid "
+            r"levels fit it \(levels=3\)",
+            exemplars=lambda i: {"forehead": i["exemplars"]["forehead"], "cheeks": i["small"]},
         ),
         _expect("mask is 32x32", mask=lambda i: i["mask_array"][:32, :32]),
         _expect(

@@ -9,7 +9,7 @@ finds an exemplar's maps and reads its header (``ExemplarSource``).
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +98,17 @@ def resolve_exemplar(path: str | os.PathLike) -> ExemplarSource:
     except ValueError as exc:
         raise ImageFileError(disp, str(exc)) from None
     return ExemplarSource(p, disp, alb, pitch, (info["height"], info["width"]))
+
+
+def _too_small(src: ExemplarSource, plan) -> tuple[int, int, float, int] | None:
+    """The first pyramid level (coarsest first) at which the exemplar is smaller than twice
+    the level's window plus two pixels: (width, height, pitch, window); None if none."""
+    for p, n in zip(plan.pitches_um, plan.windows, strict=True):
+        f = src.pitch_um / p
+        hh, ww = int(src.shape[0] * f), int(src.shape[1] * f)
+        if min(hh, ww) < 2 * n + 2:
+            return ww, hh, p, n
+    return None
 
 
 @dataclass
@@ -237,14 +248,17 @@ def validate_inputs(
     plan = params.plan(pitch)
     for name in sorted(set(used.values())):
         src = srcs[name]
-        for p, n in zip(plan.pitches_um, plan.windows, strict=True):
-            f = src.pitch_um / p
-            hh, ww = int(src.shape[0] * f), int(src.shape[1] * f)
-            if min(hh, ww) < 2 * n + 2:
-                raise InvalidInput(
-                    f"exemplar for {name} ({src.shape[1]}x{src.shape[0]} px at {src.pitch_um} um) is "
-                    f"{ww}x{hh} px at {p:g} um/px: smaller than twice its {n}x{n} window"
-                )
+        small = _too_small(src, plan)
+        if small:
+            ww, hh, p, n = small
+            fit = next((k for k in range(plan.n_levels - 1, 0, -1)
+                        if not _too_small(src, replace(params, levels=k).plan(pitch))), None)
+            advice = (f"at most {fit} pyramid levels fit it (levels={fit}), or give a larger exemplar"
+                      if fit else "give a larger exemplar")
+            raise InvalidInput(
+                f"exemplar for {name} ({src.shape[1]}x{src.shape[0]} px at {src.pitch_um} um) is "
+                f"{ww}x{hh} px at {p:g} um/px: smaller than twice its {n}x{n} window; {advice}"
+            )
         disp, _ = src.load()
         bad = int(np.count_nonzero(~np.isfinite(disp)))
         if bad:
