@@ -6,7 +6,7 @@ its settings (``MICROGEO_OPENCL_DEVICE``); nothing here reads the environment. A
 (``pocl:0``, ``nvidia:0``, ``intel:1``), or ``gpu`` / ``cpu`` for the first device of that
 type; empty: the first GPU, else the first CPU device. The context is made on first use, once
 per process, and logged. Each area builds its own kernels (``synthesis/kernels``,
-``render/kernels``) on this context.
+``render/kernels``) on this context with ``build_program``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import threading
 
 log = logging.getLogger(__name__)
 
-__all__ = ["available", "configure", "describe", "device_spec", "get_context"]
+__all__ = ["available", "build_program", "configure", "describe", "device_spec", "get_context"]
 
 _lock = threading.Lock()
 _state: dict = {}
@@ -101,6 +101,27 @@ def get_context(spec: str | None = None):
             )
             log.info("OpenCL device: %s (requested %r)", _state["desc"], _spec[0] or "default")
         return _state["ctx"], _state["queue"], _state["device"]
+
+
+def build_program(source: str, options: list[str]):
+    """Build ``source`` on the process's context with ``options`` and ``-w``: the compiler's
+    warnings (PoCL's notes on float16 vector ABIs on every build) are not printed to the
+    user's terminal, and any other output of a successful build goes to the log at DEBUG; a
+    failed build raises with its log, as PyOpenCL does."""
+    import warnings
+
+    import pyopencl as cl
+
+    ctx, _, _ = get_context()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", cl.CompilerWarning)
+        prg = cl.Program(ctx, source).build(options=[*options, "-w"])
+    for w in caught:
+        if issubclass(w.category, cl.CompilerWarning):
+            log.debug("OpenCL build said: %s", w.message)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return prg
 
 
 def describe() -> str:

@@ -111,3 +111,28 @@ def test_device_spec_from_settings(monkeypatch):
         opencl._pick("no-such-platform:3")
     platform, device = opencl._pick("")  # the default: first GPU, else the first device
     assert device is not None and platform is not None
+
+
+def test_a_build_is_quiet_when_it_succeeds_and_names_the_error_when_it_fails(device):
+    """``opencl.build_program``: no CompilerWarning for a kernel the compiler warns about (a
+    float16 helper: PoCL's vector-ABI note, as the synthesis kernels get; an implicit pointer
+    conversion), and a kernel that does not compile raises with the compiler's log."""
+    import warnings
+
+    import pyopencl as cl
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        prg = opencl.build_program(
+            "float16 twice(float16 a) { return a + a; }\n"
+            "kernel void k(global float *x) { global int *p = x; float16 v = twice((float16)(0.5f));"
+            " x[0] = v.s3; (void)p; }", [])
+    assert not [w for w in caught if issubclass(w.category, cl.CompilerWarning)]
+    ctx, queue, _ = opencl.get_context()
+    buf = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4)
+    prg.k(queue, (1,), None, buf)
+    out = np.zeros(1, np.float32)
+    cl.enqueue_copy(queue, out, buf)
+    assert out[0] == 1.0
+    with pytest.raises(cl.RuntimeError, match="no_such_name"):
+        opencl.build_program("kernel void k(global float *x) { x[0] = no_such_name; }", [])

@@ -37,7 +37,7 @@ def opencl_available() -> bool:
 
 def _cl_program(config: tuple[tuple[str, int], ...] = ()):
     """(context, queue, kernel) for one configuration, built once per context."""
-    from services.opencl import get_context  # the one place that picks the device
+    from services.opencl import build_program, get_context  # the one place that picks the device
 
     ctx, queue, _ = get_context()
     key = (id(ctx), config)
@@ -51,7 +51,7 @@ def _cl_program(config: tuple[tuple[str, int], ...] = ()):
                        **dict(config)}
             # fast-relaxed-math: 30 % less time on PoCL; agreement with NumPy stays ~1e-6 (tested)
             opts = [f"-D{k}={int(v)}" for k, v in sorted(defines.items())] + ["-cl-fast-relaxed-math"]
-            prg = cl.Program(ctx, _CL_SOURCE.read_text()).build(options=opts)
+            prg = build_program(_CL_SOURCE.read_text(), opts)
             kernel = _cl_programs[key] = cl.Kernel(prg, "shade")
     return ctx, queue, kernel  # set_args and enqueue under _cl_lock
 

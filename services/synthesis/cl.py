@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.opencl import get_context
+from services.opencl import build_program, get_context
 from services.synthesis.params import SUBPASSES
 from services.synthesis.passes import pass_config
 from services.synthesis.rng import pass_key
@@ -50,7 +50,7 @@ def kernel(name: str, entry: str, defines: dict[str, int]):
         if knl is None:
             src = (_KERNELS / f"{name}.cl").read_text()
             opts = [f"-D{k}={int(v)}" for k, v in sorted(defines.items())]
-            prg = cl.Program(ctx, src).build(options=opts)
+            prg = build_program(src, opts)
             knl = _programs[key] = cl.Kernel(prg, entry)
         return knl
 
