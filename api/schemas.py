@@ -29,6 +29,7 @@ from services.manifest_models import (
     Manifest,  # noqa: F401  (the OpenAPI body of POST /v1/sessions)
 )
 from services.regions import REGIONS
+from services.render.face import FIGURES as FACE_FIGURES
 
 
 def _utc(dt: datetime) -> datetime:
@@ -428,9 +429,15 @@ class RenderRequest(BaseModel):
     )
     face_width: int = Field(1024, ge=16, le=4096, description="face figures: pixels per panel side")
     face_spp: int = Field(16, ge=1, le=1024, description="face figures: samples per pixel")
+    face_figures: list[Literal[tuple(FACE_FIGURES)]] | None = Field(  # type: ignore[valid-type]
+        None, min_length=1, max_length=len(FACE_FIGURES),
+        description="face figures: which (all by default); Fig. 9 (fig09_alpha) without "
+        "compare_job_id first runs the alpha 1.0 synthesis as a child job",
+    )
     compare_job_id: Text | None = Field(
         None, min_length=1, max_length=64,
-        description="face figures: an alpha 1.0 synthesis of the same scan, for Fig. 9",
+        description="face figures: an alpha 1.0 synthesis of the same scan, for Fig. 9 (without "
+        "it the render queues one: the rendered synthesis' parameters with alpha 1.0)",
     )
 
 

@@ -245,23 +245,16 @@ def test_face_figures_write_each_figure(tmp_path):
     np.testing.assert_allclose(cross, 0.5 * ref.diffuse, rtol=2e-3, atol=1e-4)  # half floats
 
 
-def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, scan_inputs,  # noqa: F811
-                                         tmp_path):
-    """A scan imported as mesh + maps (the cylinder patch of tests/test_api_scan_import.py), a
-    finished synthesis' stored 4x maps, then ``POST /v1/renders {"face": true}``: the render
-    job's real body stores each figure (EXR + PNG) and names them on the synthesis job."""
+def _stored_synthesis(client, workspace, staff, scan_inputs, tmp_path):  # noqa: F811
+    """A scan imported as mesh + maps (the cylinder patch of tests/test_api_scan_import.py) and a
+    finished alpha 0.5 synthesis' stored 4x maps (as a stitch would store them): (its job id,
+    the scan's pitch)."""
     from services.db.models import FaceScan, JobState
     from services.db.session import session_scope
-    from services.render import normals_from_displacement
     from services.storage import open_store
-    from tests.api_fixtures import assert_problem, bearer
-    from workers.artifacts import store_file
     from workers.dispatch import create_job
-    from workers.jobs_render import render
-    from workers.runtime import run_job
 
     files, h, _ = scan_inputs
-    staff = tokens["staff"]
     r = _post(client, staff, {"mesh": files["glb"], "normals": files["tangent"], "mask": files["mask"],
                               "displacement": files["disp8"], "specular_albedo": files["spec8"],
                               "diffuse_albedo": files["diffuse8"]}, normal_space="tangent")
@@ -270,39 +263,69 @@ def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, sc
     with session_scope(workspace.database_url) as db:
         scan = db.query(FaceScan).one()
         scan_id, pitch = scan.id, scan.pixel_size_um
-    # the synthesis' outputs at 4x (stored as a stitch would store them)
-    rng = np.random.default_rng(3)
+    out = _synthesis_maps(tmp_path / "synth", h, pitch, seed=3)
+    store = open_store(workspace.store_url)
+    with session_scope(workspace.database_url) as db:
+        job = create_job(db, kind="synthesis", params={"scan_id": scan_id, "alpha": 0.5, "seed": 3,
+                                                       "scale": 4, "exemplars": {}})
+        _store_maps(db, store, out, job.id)
+        job.state, job.progress, job.result = JobState.succeeded, 1.0, {"artifacts": {}}
+        return job.id, pitch
+
+
+def _synthesis_maps(out, h, pitch, *, seed):
+    """A synthesis' ``displacement``, ``normals`` and ``specular_albedo`` at 4x the scan's pitch:
+    the scan's heights upsampled with a seeded microstructure."""
+    from services.render import normals_from_displacement
+
+    rng = np.random.default_rng(seed)
     fine = np.kron(h.astype(np.float32), np.ones((4, 4), np.float32)) * 2.0
     fine += rng.normal(0, 0.5, fine.shape).astype(np.float32)
-    out = tmp_path / "synth"
     imageio.write_exr(out / "displacement.exr", fine, kind="displacement", pixel_size_um=pitch / 4, units="um")
     imageio.write_exr(out / "normals.exr", normals_from_displacement(fine, pixel_size_um=pitch / 4),
                       kind="normal", pixel_size_um=pitch / 4)
     imageio.write_exr(out / "specular_albedo.exr", np.full(fine.shape, 0.9, np.float32),
                       kind="specular_albedo", half=True, pixel_size_um=pitch / 4)
-    store = open_store(workspace.store_url)
-    with session_scope(workspace.database_url) as db:
-        job = create_job(db, kind="synthesis", params={"scan_id": scan_id, "alpha": 0.5, "exemplars": {}})
-        for name, kind in (("displacement.exr", "displacement"), ("normals.exr", "normal"),
-                           ("specular_albedo.exr", "specular_albedo")):
-            store_file(db, store, out / name, name=name, kind=kind, job_id=job.id)
-        job.state, job.progress, job.result = JobState.succeeded, 1.0, {"artifacts": {}}
-        synth_id = job.id
+    return out
+
+
+def _store_maps(db, store, out, job_id):
+    from workers.artifacts import store_file
+
+    for name, kind in (("displacement.exr", "displacement"), ("normals.exr", "normal"),
+                       ("specular_albedo.exr", "specular_albedo")):
+        store_file(db, store, out / name, name=name, kind=kind, job_id=job_id)
+
+
+def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, scan_inputs,  # noqa: F811
+                                         tmp_path):
+    """``POST /v1/renders {"face": true}`` on a finished synthesis: the render job's real body
+    stores each figure asked for (EXR + PNG) and names them on the synthesis job."""
+    from tests.api_fixtures import assert_problem, bearer
+    from workers.jobs_render import render
+    from workers.runtime import run_job
+
+    staff = tokens["staff"]
+    synth_id, _ = _stored_synthesis(client, workspace, staff, scan_inputs, tmp_path)
     s = bearer(staff)
     assert_problem(client.post("/v1/renders", json={"exemplar_id": "x", "face": True}, headers=s), 422)
     assert_problem(client.post("/v1/renders", json={"job_id": synth_id, "face": True,
                                                     "compare_job_id": "nope"}, headers=s), 422)
+    assert_problem(client.post("/v1/renders", json={"job_id": synth_id, "face": True,
+                                                    "face_figures": ["fig11"]}, headers=s), 422)
+    asked = ["fig08_meso_vs_synthesized", "fig10_brdf_scales", "fig12_face"]
     r = client.post("/v1/renders", json={"job_id": synth_id, "face": True, "face_width": 32,
-                                         "face_spp": 2}, headers=s)
+                                         "face_spp": 2, "face_figures": asked}, headers=s)
     assert r.status_code == 202, r.text
     rj = r.json()
     assert rj["params"]["face"] is True and rj["params"]["face_width"] == 32
     assert run_job(rj["id"], render, settings=workspace) == "succeeded"
     done = client.get(f"/v1/jobs/{rj['id']}", headers=s).json()
-    assert done["progress"] == 1.0
+    assert done["progress"] == 1.0 and done["children"] == []  # no Fig. 9: no alpha 1.0 synthesis
     res = done["result"]
-    assert res["face_figures"] == ["fig08_meso_vs_synthesized", "fig10_brdf_scales", "fig12_face"]
-    assert res["variant"] == "scalar_rgb" and res["spp"] == 2 and "fig09_alpha" in res["skipped"]
+    assert res["face_figures"] == asked
+    assert res["variant"] == "scalar_rgb" and res["spp"] == 2
+    assert res["skipped"] == {"fig09_alpha": "not asked for"}
     synth = client.get(f"/v1/jobs/{synth_id}", headers=s).json()
     named = synth["result"]["face_renders"]
     for stem in res["face_figures"]:
@@ -311,6 +334,155 @@ def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, sc
     exr.write_bytes(client.get(f"/v1/artifacts/{named['face/fig12_face.exr']}/content", headers=s).content)
     img = imageio.read_image(exr).pixels
     assert img.shape == (32, 72, 3) and img[:, :32].max() > 0  # the cylinder is lit
+
+
+def test_fig9_alpha_1_child_fails_then_retries_only_what_is_missing(client, workspace, tokens, enqueued,
+                                                                     scan_inputs, tmp_path):  # noqa: F811
+    """A face render asked for Fig. 9 without ``compare_job_id`` fans out to the alpha 1.0
+    synthesis (same parameters, alpha 1.0) and waits; the child's failure fails the render,
+    naming it; a retry re-queues that child, not a second one; once it has succeeded, a failed
+    figures step is all that a second retry runs."""
+    from services.db.models import Artifact, Job, JobState
+    from services.db.session import session_scope
+    from services.storage import open_store
+    from tests.api_fixtures import bearer
+    from workers.jobs_render import render
+    from workers.jobs_synthesis import synthesis
+    from workers.runtime import CHILDREN, complete_parent, run_job
+
+    staff = tokens["staff"]
+    s = bearer(staff)
+    synth_id, pitch = _stored_synthesis(client, workspace, staff, scan_inputs, tmp_path)
+    r = client.post("/v1/renders", json={"job_id": synth_id, "face": True, "face_width": 24,
+                                         "face_spp": 1, "face_figures": ["fig09_alpha"]}, headers=s)
+    assert r.status_code == 202, r.text
+    rid = r.json()["id"]
+    assert run_job(rid, render, settings=workspace) == "waiting"
+    waiting = client.get(f"/v1/jobs/{rid}", headers=s).json()
+    (child_id,) = waiting["children"]
+    child = client.get(f"/v1/jobs/{child_id}", headers=s).json()
+    source = client.get(f"/v1/jobs/{synth_id}", headers=s).json()
+    assert child["kind"] == "synthesis" and child["parent_id"] == rid
+    assert child["params"] == {**source["params"], "alpha": 1.0, "compare_index": 0}
+    assert waiting["state"] == "running" and child_id in waiting["message"]
+    assert waiting["result"]["compare_job_id"] == child_id
+    with session_scope(workspace.database_url) as db:
+        assert db.get(Job, child_id).owner_token_id == db.get(Job, rid).owner_token_id is not None
+    # The child's plan fails (the stored synthesis has no exemplars): so does the face render.
+    assert run_job(child_id, synthesis, settings=workspace) == "failed"
+    failed = client.get(f"/v1/jobs/{rid}", headers=s).json()
+    assert failed["state"] == "failed" and f"synthesis {child_id} failed" in failed["message"]
+    # A retry re-queues the failed child; no second synthesis.
+    assert client.post(f"/v1/jobs/{rid}/retry", headers=s).status_code == 202
+    assert run_job(rid, render, settings=workspace) == "waiting"
+    again = client.get(f"/v1/jobs/{rid}", headers=s).json()
+    assert again["children"] == [child_id]
+    assert client.get(f"/v1/jobs/{child_id}", headers=s).json()["state"] == "queued"
+    assert "0 created, 1 re-queued, 0 kept" in client.get(f"/v1/jobs/{rid}/logs", headers=s).text
+    # The child succeeds as a stitch ends it (different microstructure: seed 4) without its
+    # normals: the figures step fails, and so does the face render.
+    _, h, _ = scan_inputs
+    store = open_store(workspace.store_url)
+    with session_scope(workspace.database_url) as db:
+        job = db.get(Job, child_id)
+        job.state, job.worker = JobState.running, CHILDREN
+        _store_maps(db, store, _synthesis_maps(tmp_path / "alpha1", h, pitch, seed=4), child_id)
+        db.query(Artifact).filter(Artifact.job_id == child_id, Artifact.name == "normals.exr").delete()
+    complete_parent(child_id, workspace, state=JobState.succeeded, message="stitched")
+    kids = client.get("/v1/jobs", params={"parent": rid}, headers=s).json()["items"]
+    (step,) = [k for k in kids if k["kind"] == "render"]
+    assert step["params"] == {"root_job_id": rid} and step["state"] == "queued"
+    assert run_job(step["id"], render, settings=workspace) == "failed"
+    failed = client.get(f"/v1/jobs/{rid}", headers=s).json()
+    assert failed["state"] == "failed" and f"render {step['id']} failed" in failed["message"]
+    assert "normals.exr" in failed["error"]
+    # The normals back, a second retry keeps the child and runs the figures step alone.
+    with session_scope(workspace.database_url) as db:
+        _store_maps(db, store, tmp_path / "alpha1", child_id)
+    assert client.post(f"/v1/jobs/{rid}/retry", headers=s).status_code == 202
+    assert run_job(rid, render, settings=workspace) == "waiting"
+    assert "0 created, 0 re-queued, 1 kept" in client.get(f"/v1/jobs/{rid}/logs", headers=s).text
+    assert client.get(f"/v1/jobs/{step['id']}", headers=s).json()["state"] == "queued"
+    assert run_job(step["id"], render, settings=workspace) == "succeeded"
+    done = client.get(f"/v1/jobs/{rid}", headers=s).json()
+    assert done["state"] == "succeeded" and done["progress"] == 1.0
+    assert done["result"]["face_figures"] == ["fig09_alpha"]
+    assert done["result"]["compare_job_id"] == child_id
+    arts = {a["name"]: a["id"] for a in client.get(f"/v1/jobs/{rid}/artifacts", headers=s).json()["items"]}
+    exr = tmp_path / "fig09.exr"
+    exr.write_bytes(client.get(f"/v1/artifacts/{arts['face/fig09_alpha.exr']}/content", headers=s).content)
+    img = imageio.read_image(exr).pixels
+    assert img.shape == (24, 56, 3)
+    assert not np.allclose(img[:, :24], img[:, 32:], rtol=0.05)  # alpha 1.0 | alpha 0.5
+
+
+@pytest.mark.slow
+def test_fig9_from_one_face_render_job_on_a_worker(workspace, api_server, worker, staff_token, scan_inputs,  # noqa: F811
+                                                   tmp_path):
+    """The whole story on real parts (a ``microgeo serve`` process, a ``microgeo worker``
+    process): a scan imported as mesh + maps, a real alpha 0.5 synthesis, then one face render
+    job with no ``compare_job_id``. It queues the alpha 1.0 synthesis as its child (every
+    parameter of the rendered one, alpha 1.0: a normal synthesis with its tiles and its own
+    outputs), waits for it, and renders every figure; Fig. 9's halves differ."""
+    import httpx
+
+    from services.exemplar_import import import_exemplar
+    from services.imageio import write_exr
+    from services.skin import generate_skin
+    from tests.api_fixtures import bearer
+    from tests.conftest import wait_job
+
+    files, _, _ = scan_inputs
+    api = httpx.Client(base_url=api_server, headers=bearer(staff_token), timeout=60)
+    r = _post(api, staff_token, {"mesh": files["glb"], "normals": files["tangent"], "mask": files["mask"],
+                                 "displacement": files["disp8"], "specular_albedo": files["spec8"],
+                                 "diffuse_albedo": files["diffuse8"]}, normal_space="tangent")
+    assert r.status_code == 202, r.text
+    imp = wait_job(workspace, r.json()["id"], timeout=120)
+    assert imp.state.value == "succeeded", (imp.error, worker.log()[-3000:])
+    ex = tmp_path / "exemplar"
+    disp = 6.0 * generate_skin((128, 128), region="forehead", pixel_size_um=30.0, seed=4)  # rough: glints
+    write_exr(ex / "displacement.exr", disp, kind="displacement", units="um", pixel_size_um=30.0)
+    write_exr(ex / "specular_albedo.exr", np.full(disp.shape, 0.8, np.float32), kind="specular_albedo",
+              pixel_size_um=30.0, half=True)
+    ex_id = import_exemplar(ex, region="forehead", settings=workspace)["id"]
+    r = api.post("/v1/synthesis", json={"scan_id": imp.result["scan_id"], "alpha": 0.5, "seed": 3, "scale": 2,
+                                        "exemplars": {"forehead": ex_id, "nose": ex_id}})
+    assert r.status_code == 202, r.text
+    synth = wait_job(workspace, r.json()["id"], timeout=240)
+    assert synth.state.value == "succeeded", (synth.error, synth.message, worker.log()[-3000:])
+
+    r = api.post("/v1/renders", json={"job_id": synth.id, "face": True, "face_width": 24, "face_spp": 1})
+    assert r.status_code == 202, r.text
+    rid = r.json()["id"]
+    done = wait_job(workspace, rid, timeout=300)
+    assert done.state.value == "succeeded", (done.error, done.message, worker.log()[-3000:])
+    job = api.get(f"/v1/jobs/{rid}").json()
+    kids = {k["kind"]: k for k in api.get("/v1/jobs", params={"parent": rid}).json()["items"]}
+    assert set(kids) == {"synthesis", "render"} and len(job["children"]) == 2
+    child = kids["synthesis"]
+    assert child["params"] == {**synth.params, "alpha": 1.0, "compare_index": 0}
+    assert child["state"] == "succeeded" and job["result"]["compare_job_id"] == child["id"]
+    assert kids["render"]["params"] == {"root_job_id": rid}
+    tiles = api.get("/v1/jobs", params={"parent": child["id"]}).json()["items"]
+    assert {t["kind"] for t in tiles} == {"synthesis_tile", "synthesis_stitch"}
+    own = {a["name"] for a in api.get(f"/v1/jobs/{child['id']}/artifacts").json()["items"]}
+    assert {"normals.exr", "specular_albedo.exr", "displacement.exr"} <= own
+    assert f"alpha 1.0 synthesis {child['id']} for Fig. 9: 1 created" in api.get(f"/v1/jobs/{rid}/logs").text
+    res = job["result"]
+    assert res["face_figures"] == sorted(["fig08_meso_vs_synthesized", "fig09_alpha", "fig10_brdf_scales",
+                                          "fig12_face"])
+    assert res["skipped"] == {} and job["progress"] == 1.0
+    arts = {a["name"]: a["id"] for a in api.get(f"/v1/jobs/{rid}/artifacts").json()["items"]}
+    assert {"face/fig09_alpha.png", "face/fig09_alpha_alpha1.png", "face/fig09_alpha_synth.png"} <= set(arts)
+    exr = tmp_path / "fig09.exr"
+    exr.write_bytes(api.get(f"/v1/artifacts/{arts['face/fig09_alpha.exr']}/content").content)
+    img = imageio.read_image(exr).pixels
+    assert img.shape == (24, 56, 3) and img[:, :24].max() > 0
+    left, right = img[:, :24], img[:, 32:]  # alpha 1.0 | alpha 0.5: the same diffuse, other glints
+    assert not np.allclose(left, right, rtol=0.05) and np.abs(left - right).mean() > 0.01 * img.mean()
+    assert api.get(f"/v1/jobs/{synth.id}").json()["result"]["face_renders"]["face/fig09_alpha.exr"] == \
+        arts["face/fig09_alpha.exr"]
 
 
 def test_cli_render_face(tmp_path, capsys):

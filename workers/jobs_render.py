@@ -1,6 +1,12 @@
 """Render job body: previews of an exemplar or a finished synthesis (issue 5), and the paper's
 face figures of a synthesis rendered with Mitsuba 3 (``face: true``; issue 17, item 4).
 
+Fig. 9 sets the synthesis against an alpha 1.0 one of the same scan. Without ``compare_job_id``
+the face render fans out to that synthesis itself (``ALPHA_1``: one child ``synthesis`` job with
+every parameter of the rendered one but alpha 1.0, queued through ``workers.runtime.FanOut``),
+waits for it without holding a worker, and its follow-up, a ``render`` job with
+``{"root_job_id"}``, renders the figures from both and ends the face render.
+
 Renders land in a fresh folder and are stored as new artifacts; earlier previews stay until
 the new ones are complete, so a failed render never replaces a good preview.
 """
@@ -10,15 +16,21 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from services.db.models import Artifact, Exemplar, FaceScan, Job
+from services.db.models import Artifact, Exemplar, FaceScan, Job, JobState
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
 from services.progress import scaled
+from services.render.face import FIGURES as FACE_FIGURES
 from workers.artifacts import fetch, store_folder
 from workers.inputs import exemplar_folder, job_outputs, scan_files
-from workers.runtime import JobContext
+from workers.runtime import FanOut, JobContext, complete_parent, spawn_children
 
-__all__ = ["render"]
+__all__ = ["ALPHA_1", "render"]
+
+#: Fig. 9's alpha 1.0 synthesis, a child of the face render (a synthesis users see: owned);
+#: its follow-up renders the figures and ends the face render.
+ALPHA_1 = FanOut(child_kind="synthesis", key="compare_index", then_kind="render", owned=True)
+FIG9 = "fig09_alpha"
 
 
 def _synthesis_context(ctx: JobContext, job_id: str, dest: Path) -> dict[str, Any]:
@@ -61,18 +73,82 @@ def _outputs(ctx: JobContext, job_id: str, names: tuple[str, ...], dest: Path) -
 
 
 def _face(ctx: JobContext) -> dict[str, Any]:
-    """The face figures of a synthesis job (``services.render.face.face_figures``): the scan's
-    mesh, 4K mesostructure and diffuse albedo, the synthesis' 16K normals and specular albedo,
-    its per-region lobes; Fig. 9 from ``compare_job_id`` (an alpha 1.0 synthesis)."""
-    from services.render.face import face_figures
+    """A face render job: the figures at once, or first Fig. 9's alpha 1.0 synthesis.
+
+    With Fig. 9 asked for, no ``compare_job_id`` and a synthesis whose alpha is not 1.0, the
+    alpha 1.0 synthesis is fanned out (``ALPHA_1``; on a retry only what is missing runs: a
+    succeeded child is kept and the figures alone rendered again) and the job waits on it."""
+    from services.synthesis.params import SynthesisParams
 
     params = ctx.params
-    job_id = params["job_id"]
+    figures = list(params.get("face_figures") or FACE_FIGURES)
+    skipped = {}
+    if FIG9 in figures and not params.get("compare_job_id"):
+        sp = _synthesis_params(ctx, params["job_id"])
+        if SynthesisParams.from_mapping(sp).alpha == 1.0:
+            figures.remove(FIG9)
+            skipped[FIG9] = "this synthesis is alpha 1.0: there is nothing to compare it with"
+        else:
+            counts = spawn_children(ctx, ALPHA_1, 1, {"root_job_id": ctx.job_id},
+                                    child_params={**sp, "alpha": 1.0})
+            with session_scope(ctx.db_url) as db:
+                child = _alpha_1_child(db, ctx.job_id)
+            ctx.log(f"alpha 1.0 synthesis {child.id} for Fig. 9: {counts['created']} created, "
+                    f"{counts['requeued']} re-queued, {counts['kept']} kept")
+            ctx.progress(0.02, f"waiting for the alpha 1.0 synthesis {child.id} (Fig. 9)", force=True)
+            return {"compare_job_id": child.id}
+    return _face_figures(ctx, params, figures=figures, compare_id=params.get("compare_job_id"),
+                         skipped=skipped)
+
+
+def _alpha_1_child(db, render_id: str) -> Job:
+    child = db.query(Job).filter(Job.parent_id == render_id, Job.kind == ALPHA_1.child_kind).first()
+    if child is None:
+        raise InvalidInput(f"face render {render_id} has no alpha 1.0 synthesis; retry the face render")
+    return child
+
+
+def _synthesis_params(ctx: JobContext, job_id: str) -> dict[str, Any]:
     with session_scope(ctx.db_url) as db:
         job = db.get(Job, job_id)
         if job is None or job.kind != "synthesis":
             raise InvalidInput(f"job {job_id}: face renders are made of a synthesis job")
-        sp = dict(job.params or {})
+        return dict(job.params or {})
+
+
+def _face_after_alpha_1(ctx: JobContext) -> dict[str, Any]:
+    """The follow-up of a face render whose alpha 1.0 synthesis has succeeded: the figures,
+    stored as the face render's artifacts, then the face render ended (its progress follows
+    this job's)."""
+    root = ctx.params["root_job_id"]
+    with session_scope(ctx.db_url) as db:
+        job = db.get(Job, root)
+        if job is None or job.kind != "render":
+            raise NotFound(f"face render {root} no longer exists")
+        params = dict(job.params or {})
+        child = _alpha_1_child(db, root)
+        if child.state != JobState.succeeded:
+            raise InvalidInput(f"alpha 1.0 synthesis {child.id} is {child.state.value}, not succeeded")
+        compare_id = child.id
+    ctx.shown_on = root
+    result = _face_figures(ctx, params, figures=list(params.get("face_figures") or FACE_FIGURES),
+                           compare_id=compare_id, owner=root)
+    complete_parent(root, ctx.settings, state=JobState.succeeded, result=result,
+                    message=f"{len(result['face_figures'])} face figures")
+    return {"rendered_for": root, "compare_job_id": compare_id, "face_figures": result["face_figures"]}
+
+
+def _face_figures(ctx: JobContext, params: dict[str, Any], *, figures: list[str], compare_id: str | None,
+                  skipped: dict[str, str] | None = None, owner: str | None = None) -> dict[str, Any]:
+    """The face figures of synthesis ``params["job_id"]`` (``services.render.face.face_figures``):
+    the scan's mesh, 4K mesostructure and diffuse albedo, the synthesis' 16K normals and
+    specular albedo, its per-region lobes; Fig. 9 from ``compare_id`` (an alpha 1.0
+    synthesis). Stored as artifacts of ``owner`` (this job by default)."""
+    from services.render.face import face_figures
+
+    job_id = params["job_id"]
+    sp = _synthesis_params(ctx, job_id)
+    with session_scope(ctx.db_url) as db:
         scan = db.get(FaceScan, sp.get("scan_id"))
         if scan is None:
             raise NotFound(f"face scan {sp.get('scan_id')} no longer exists")
@@ -93,9 +169,7 @@ def _face(ctx: JobContext) -> dict[str, Any]:
     context = _synthesis_context(ctx, job_id, dest / "scan")
     names = ("normals.exr", "specular_albedo.exr", "displacement.exr")
     synth = _outputs(ctx, job_id, names, dest / "synthesis")
-    compare = None
-    if params.get("compare_job_id"):
-        compare = _outputs(ctx, params["compare_job_id"], names[:2], dest / "compare")
+    compare = _outputs(ctx, compare_id, names[:2], dest / "compare") if compare_id and FIG9 in figures else None
     ctx.progress(0.08, "rendering the face figures (Mitsuba 3)")
     out = ctx.workdir / "render"
     result = face_figures(
@@ -103,17 +177,21 @@ def _face(ctx: JobContext) -> dict[str, Any]:
         or scan_files(ctx, scan_id, dest / "scan", only=("displacement",))["displacement"],
         compare=compare, alpha=sp.get("alpha"), diffuse_albedo=diffuse,
         region_mask=context.get("region_mask"), region_brdfs=context.get("region_brdfs"),
-        uv_origin=uv_origin, width=int(params.get("face_width") or 1024),
+        uv_origin=uv_origin, figures=figures, width=int(params.get("face_width") or 1024),
         spp=int(params.get("face_spp") or 16), workdir=dest / "textures",
         progress=scaled(ctx.progress, 0.08, 0.95))
+    result["skipped"] = {**{f: "not asked for" for f in FACE_FIGURES if f not in figures},
+                         **(skipped or {}), **result["skipped"]}
     ctx.progress(0.95, f"storing {len(result['figures'])} face figures")
     with session_scope(ctx.db_url) as db:
-        stored = store_folder(db, ctx.store, out, job_id=ctx.job_id, meta={"rendered_for": job_id})
+        stored = store_folder(db, ctx.store, out, job_id=owner or ctx.job_id, meta={"rendered_for": job_id})
         target = db.get(Job, job_id)
         if target is not None:
             target.result = {**(target.result or {}), "face_renders": stored}
     summary = {k: result.get(k) for k in ("variant", "spp", "width", "height", "skipped",
                                           "micro_rms_slope", "seconds")}
+    if compare:
+        summary["compare_job_id"] = compare_id
     return {"artifacts": stored, "face_figures": sorted(result["figures"]), **summary}
 
 
@@ -121,6 +199,8 @@ def render(ctx: JobContext) -> dict[str, Any]:
     from services.preview import folder_previews
 
     params = ctx.params
+    if params.get("root_job_id"):
+        return _face_after_alpha_1(ctx)
     if params.get("face"):
         if not params.get("job_id"):
             raise InvalidInput("face renders need job_id (a synthesis job)")

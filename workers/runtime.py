@@ -105,6 +105,9 @@ class JobContext:
     _stage_key: str | None = None
     _stage_last: str = ""
     _stage_t0: float = 0.0
+    #: a running job whose progress and message follow this job's (a follow-up that ends its
+    #: parent shows its work on the job the user waits on)
+    shown_on: str | None = None
 
     @property
     def db_url(self) -> str:
@@ -140,6 +143,10 @@ class JobContext:
             if message:
                 job.message = message
             job.heartbeat_at = _now()
+            shown = db.get(Job, self.shown_on) if self.shown_on else None
+            if shown is not None and shown.state == JobState.running:
+                shown.progress = max(shown.progress or 0.0, min(job.progress, 0.99))
+                shown.message = job.message
             if self._log:
                 job.log = (job.log or "") + "\n".join(self._log) + "\n"
                 self._log.clear()
@@ -298,11 +305,13 @@ def _wait_for_children(job_id: str, settings: Settings, result: dict, log: list[
 
 def complete_parent(parent_id: str, settings: Settings, *, state: JobState, result: dict | None = None,
                     message: str = "", error: str | None = None) -> None:
-    """End a job that was waiting on its children, and tell its webhooks."""
+    """End a job that was waiting on its children, tell its webhooks, and tell its own parent
+    where it is itself a fanned-out child (``_tell_parent``: a synthesis a render waits on)."""
     with session_scope(settings.database_url) as db:
         job = db.execute(select(Job).where(Job.id == parent_id).with_for_update()).scalar_one_or_none()
         if job is None or job.state != JobState.running:
             return
+        kind = job.kind
         job.state = state
         job.finished_at = _now()
         job.result = {**(job.result or {}), **(result or {})}
@@ -316,6 +325,32 @@ def complete_parent(parent_id: str, settings: Settings, *, state: JobState, resu
     from workers import webhooks
 
     webhooks.job_finished(parent_id, settings)
+    _tell_parent(parent_id, kind, state, settings, deferred=True)
+
+
+def _tell_parent(job_id: str, kind: str, state: JobState, settings: Settings, *, deferred: bool) -> None:
+    """A child job has ended: tell the parent waiting on it (``worker == CHILDREN``).
+
+    A failed or cancelled child ends its parent so, the message naming the child. A succeeded
+    ``deferred`` child (one that waited on children of its own and was ended by
+    ``complete_parent``, so no ``child_done`` of its body counts it) is counted done in the
+    parent's fan-out (``_mark_done``); the last one queues the parent's follow-up.
+    """
+    with session_scope(settings.database_url) as db:
+        job = db.get(Job, job_id)
+        parent = db.get(Job, job.parent_id) if job is not None and job.parent_id else None
+        if parent is None or parent.worker != CHILDREN:
+            return
+        parent_id, error, params = parent.id, job.error, dict(job.params or {})
+        fan = dict((parent.result or {}).get("fan_out") or {})
+    if state in (JobState.failed, JobState.cancelled):
+        complete_parent(parent_id, settings, state=state,
+                        message=f"{kind} {job_id} {state.value}: {error or ''}".strip(), error=error)
+    elif (state == JobState.succeeded and deferred and fan.get("child_kind") == kind
+          and params.get(fan.get("key")) is not None):
+        _mark_done(settings.database_url, parent_id, FanOut(kind, fan["key"], fan["then_kind"]),
+                   int(params[fan["key"]]), dict(fan.get("then_params") or {}), progress=None,
+                   message=f"{kind} {job_id} succeeded")
 
 
 def _after(job_id: str, state: JobState, ctx: JobContext, settings: Settings) -> None:
@@ -337,14 +372,7 @@ def _after(job_id: str, state: JobState, ctx: JobContext, settings: Settings) ->
             enqueue(cid, kind)
     webhooks.job_finished(job_id, settings)
     if state in (JobState.failed, JobState.cancelled):
-        with session_scope(settings.database_url) as db:
-            job = db.get(Job, job_id)
-            parent_id = job.parent_id if job is not None else None
-            error = job.error if job is not None else None
-            waiting = parent_id and db.get(Job, parent_id).worker == CHILDREN
-        if waiting:
-            complete_parent(parent_id, settings, state=state,
-                            message=f"{ctx.kind} {job_id} {state.value}: {error or ''}".strip(), error=error)
+        _tell_parent(job_id, ctx.kind, state, settings, deferred=False)
 
 
 def requeue_stale(settings: Settings | None = None) -> list[str]:
@@ -402,21 +430,29 @@ def resend_stranded(settings: Settings | None = None) -> list[str]:
 @dataclass(frozen=True)
 class FanOut:
     """A job that fans out to ``child_kind`` jobs keyed ``0..total-1`` by the param ``key``,
-    then, once every child has succeeded, to one ``then_kind`` job that finishes the parent."""
+    then, once every child has succeeded, to one ``then_kind`` job that finishes the parent.
+
+    A child either marks itself done from its body (``child_done``: a synthesis' tiles) or, if
+    it waits on children of its own, is counted when ``complete_parent`` ends it (a synthesis a
+    face render fans out to). ``owned``: the children are jobs users see in their own right,
+    with the parent's owner and subject (not steps of it, like tiles)."""
 
     child_kind: str
     key: str
     then_kind: str
+    owned: bool = False
 
 
-def spawn_children(ctx: JobContext, fan: FanOut, total: int, params: dict[str, Any]) -> dict[str, int]:
+def spawn_children(ctx: JobContext, fan: FanOut, total: int, params: dict[str, Any], *,
+                   child_params: dict[str, Any] | None = None) -> dict[str, int]:
     """Create the parent's children, or on a retry re-queue exactly what is missing.
 
     Succeeded and running children are kept; failed or cancelled ones are reset, queued ones
     sent again (their message may be lost; a duplicate is skipped at claim); missing ones are
-    created with ``{**params, fan.key: i}``. When every child has already succeeded (a retry
-    after a failed follow-up) the follow-up is queued instead. The parent then waits on its
-    children (``defer_to_children``). Returns counts for the log.
+    created with ``{**params, fan.key: i}`` (``child_params`` instead of ``params`` where the
+    children's differ from the follow-up's). When every child has already succeeded (a retry
+    after a failed follow-up) the follow-up (``params``) is queued instead. The parent then
+    waits on its children (``defer_to_children``). Returns counts for the log.
     """
     from workers.dispatch import create_job, enqueue, reset_for_retry
 
@@ -432,7 +468,9 @@ def spawn_children(ctx: JobContext, fan: FanOut, total: int, params: dict[str, A
         for i in range(total):
             child = by_key.get(i)
             if child is None:
-                child = create_job(db, kind=fan.child_kind, parent_id=ctx.job_id, params={**params, fan.key: i})
+                owner = {"owner_token_id": parent.owner_token_id, "subject_id": parent.subject_id} if fan.owned else {}
+                child = create_job(db, kind=fan.child_kind, parent_id=ctx.job_id,
+                                   params={**(params if child_params is None else child_params), fan.key: i}, **owner)
                 send.append((child.id, fan.child_kind))
                 counts["created"] += 1
             elif child.state in (JobState.failed, JobState.cancelled):
@@ -447,8 +485,8 @@ def spawn_children(ctx: JobContext, fan: FanOut, total: int, params: dict[str, A
                 if child.state == JobState.succeeded:
                     done.append(i)
         parent.result = {**(parent.result or {}),
-                         "fan_out": {"child_kind": fan.child_kind, "then_kind": fan.then_kind,
-                                     "total": total, "done": done}}
+                         "fan_out": {"child_kind": fan.child_kind, "key": fan.key, "then_kind": fan.then_kind,
+                                     "then_params": params, "total": total, "done": done}}
         parent.worker = CHILDREN  # now, not when the body returns: a child may end first
         if len(done) == total:
             then = _follow_up_job(db, ctx.job_id, fan, params)
@@ -481,10 +519,16 @@ def child_done(ctx: JobContext, fan: FanOut, params: dict[str, Any], *, progress
     the children's states: two children finishing together each see the other's mark. Moves the
     parent's progress within ``progress``. Returns True when this call queued the follow-up.
     """
-    root = ctx.params["root_job_id"]
-    key = int(ctx.params[fan.key])
+    return _mark_done(ctx.db_url, ctx.params["root_job_id"], fan, int(ctx.params[fan.key]), params,
+                      progress=progress)
+
+
+def _mark_done(db_url: str, root: str, fan: FanOut, key: int, params: dict[str, Any], *,
+               progress: tuple[float, float] | None, message: str | None = None) -> bool:
+    """``child_done``'s count: child ``key`` of ``root`` is done (``progress`` None: leave the
+    parent's progress; ``message`` instead of ``done/total``)."""
     then_id = None
-    with session_scope(ctx.db_url) as db:
+    with session_scope(db_url) as db:
         parent = db.execute(select(Job).where(Job.id == root).with_for_update()).scalar_one_or_none()
         if parent is None or parent.state != JobState.running:
             return False  # failed or cancelled meanwhile: a retry decides what runs
@@ -494,9 +538,10 @@ def child_done(ctx: JobContext, fan: FanOut, params: dict[str, Any], *, progress
         done = sorted(set(state.get("done", [])) | {key})
         state["done"] = done
         parent.result = {**result, "fan_out": state}
-        lo, hi = progress
-        parent.progress = max(parent.progress or 0.0, min(hi, lo + (hi - lo) * len(done) / max(total, 1)))
-        parent.message = f"{len(done)}/{total} {fan.child_kind.split('_')[-1]}s"
+        if progress is not None:
+            lo, hi = progress
+            parent.progress = max(parent.progress or 0.0, min(hi, lo + (hi - lo) * len(done) / max(total, 1)))
+        parent.message = message or f"{len(done)}/{total} {fan.child_kind.split('_')[-1]}s"
         if total and len(done) >= total:
             then = _follow_up_job(db, root, fan, params)
             then_id = then.id if then is not None else None

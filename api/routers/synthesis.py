@@ -169,6 +169,8 @@ def _render_job(body: RenderRequest, db, token, idem: Idempotency) -> Job:
             raise Problem(422, "face: face renders are made of a synthesis job (job_id)",
                           errors=[{"field": "face", "message": "needs a synthesis job_id"}])
         params.update(face=True, face_width=body.face_width, face_spp=body.face_spp)
+        if body.face_figures is not None:
+            params["face_figures"] = list(dict.fromkeys(body.face_figures))
         if body.compare_job_id is not None:
             other = db.get(Job, body.compare_job_id)
             if other is None or other.kind != "synthesis" or other.state != JobState.succeeded:
