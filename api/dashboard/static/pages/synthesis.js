@@ -444,7 +444,7 @@ function renderFace(ctx, body, job, named) {
   if (job.state === "succeeded") {
     const width = h("select", { id: "face-width" }, ...["256", "512", "1024", "2048"].map((v) => h("option", { value: v, selected: v === "1024" }, `${v} px`)));
     const spp = h("select", { id: "face-spp" }, ...["4", "16", "64"].map((v) => h("option", { value: v, selected: v === "16" }, `${v} spp`)));
-    const compare = h("input", { id: "face-compare", type: "text", size: "34", autocomplete: "off", placeholder: "job id (optional)" });
+    const compare = h("input", { id: "face-compare", type: "text", size: "34", autocomplete: "off", placeholder: "empty: the render queues one" });
     const go = h("button", { type: "button", id: "face-render", onclick: async () => {
       go.disabled = true;
       try {
