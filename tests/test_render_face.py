@@ -416,6 +416,43 @@ def test_fig9_alpha_1_child_fails_then_retries_only_what_is_missing(client, work
     assert not np.allclose(img[:, :24], img[:, 32:], rtol=0.05)  # alpha 1.0 | alpha 0.5
 
 
+def test_a_failed_tile_of_the_alpha_1_synthesis_fails_the_face_render(client, workspace, tokens, enqueued,
+                                                                      scan_inputs, tmp_path):  # noqa: F811
+    """Two levels down: a tile of the alpha 1.0 synthesis fails, which ends that synthesis
+    (it waits on its tiles) and, through it, the face render waiting on it, naming the child."""
+    from services.db.models import Job, JobState
+    from services.db.session import session_scope
+    from services.errors import InvalidInput
+    from tests.api_fixtures import bearer
+    from workers.dispatch import create_job
+    from workers.jobs_render import render
+    from workers.runtime import CHILDREN, run_job
+
+    s = bearer(tokens["staff"])
+    synth_id, _ = _stored_synthesis(client, workspace, tokens["staff"], scan_inputs, tmp_path)
+    r = client.post("/v1/renders", json={"job_id": synth_id, "face": True, "face_width": 16, "face_spp": 1},
+                    headers=s)
+    rid = r.json()["id"]
+    assert run_job(rid, render, settings=workspace) == "waiting"
+    (child_id,) = client.get(f"/v1/jobs/{rid}", headers=s).json()["children"]
+    with session_scope(workspace.database_url) as db:  # the child planned and fanned out its tile
+        child = db.get(Job, child_id)
+        child.state, child.worker = JobState.running, CHILDREN
+        child.result = {"fan_out": {"child_kind": "synthesis_tile", "key": "tile_index", "total": 1, "done": []}}
+        tile_id = create_job(db, kind="synthesis_tile", parent_id=child_id,
+                             params={"root_job_id": child_id, "tile_index": 0}).id
+
+    def broken(ctx):
+        raise InvalidInput("the tile's plan file is unreadable")
+
+    assert run_job(tile_id, broken, settings=workspace) == "failed"
+    child = client.get(f"/v1/jobs/{child_id}", headers=s).json()
+    assert child["state"] == "failed" and f"synthesis_tile {tile_id} failed" in child["message"]
+    done = client.get(f"/v1/jobs/{rid}", headers=s).json()
+    assert done["state"] == "failed" and done["message"] == (
+        f"synthesis {child_id} failed: the tile's plan file is unreadable")
+
+
 @pytest.mark.slow
 def test_fig9_from_one_face_render_job_on_a_worker(workspace, api_server, worker, staff_token, scan_inputs,  # noqa: F811
                                                    tmp_path):
