@@ -16,7 +16,15 @@ import threading
 
 log = logging.getLogger(__name__)
 
-__all__ = ["available", "build_program", "configure", "describe", "device_spec", "get_context"]
+__all__ = [
+    "available",
+    "build_program",
+    "configure",
+    "describe",
+    "device_spec",
+    "get_context",
+    "resolve_backend",
+]
 
 _lock = threading.Lock()
 _state: dict = {}
@@ -140,3 +148,20 @@ def available() -> bool:
         return True
     except Exception:  # noqa: BLE001
         return False
+
+
+def resolve_backend(backend: str, *, fp64: bool = False) -> str:
+    """``auto``: ``opencl`` where a device can be opened (and, with ``fp64``, does double
+    precision: ``cl_khr_fp64``), else ``numpy``; ``numpy`` and ``opencl`` as given (``opencl``
+    with ``fp64`` on a device without it raises, naming it)."""
+    if backend not in ("auto", "numpy", "opencl"):
+        raise ValueError(f"backend must be auto, numpy or opencl, got {backend!r}")
+    if backend == "numpy" or (backend == "auto" and not available()):
+        return "numpy"
+    if fp64:
+        _, _, device = get_context()
+        if "cl_khr_fp64" not in device.extensions.split():
+            if backend == "auto":
+                return "numpy"
+            raise RuntimeError(f"OpenCL device {_state['desc']} has no double precision (cl_khr_fp64)")
+    return "opencl"

@@ -28,8 +28,8 @@ scattering keeps polarization). ``docs/measurement.md`` has the details.
 
 Modules: ``stereo`` (photometric stereo, OLAT to gradients), ``gradients`` (gradient
 estimators, channel weights, integrable projection), ``calibration`` (the rig's forward tables
-and their inversion), ``layers`` (specular/single-scattering separation, albedos),
-``_common`` (grey, unit vectors, angular error). Every name is importable from
+and their inversion), ``layers`` (specular/single-scattering separation, albedos), ``cl``
+(the layered Newton solve as an OpenCL kernel, ``kernels/layered_newton.cl``), ``_common`` (grey, unit vectors, angular error). Every name is importable from
 ``services.photometry``.
 
 Dtype policy: float32 images give float32 maps; anything else computes in float64.

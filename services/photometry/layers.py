@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.opencl import resolve_backend
 from services.photometry._common import _EPS, LUMA, _float_dtype, normalize
 from services.photometry.calibration import RigCalibration, pixel_blocks
 from services.photometry.gradients import gradient_vectors
@@ -27,9 +28,24 @@ class SpecularLayers:
     iterations: int
 
 
+def _newton_table(cal: RigCalibration) -> np.ndarray:
+    """(G, G, 6): the specular and diffuse gradient tables ``F_s,g``, ``F_d,g`` side by side
+    (built once per calibration)."""
+    if "newton" not in cal._cache:
+        cal._cache["newton"] = np.ascontiguousarray(np.concatenate(
+            [cal.tables["specular"][..., 1:], cal.tables["diffuse"][..., 1:]], axis=-1))
+    return cal._cache["newton"]
+
+
 def _layered_newton(cal: RigCalibration, g: np.ndarray, b: np.ndarray, n0: np.ndarray,
-                    iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_layered_newton_block` over blocks of ``cal.block_pixels`` pixels."""
+                    iterations: int = 10, backend: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_layered_newton_block` over blocks of ``cal.block_pixels`` pixels; with
+    ``backend`` ``opencl`` (``auto``: where the process's device has double precision) the
+    same solve per pixel in the kernel of :mod:`services.photometry.cl`."""
+    if resolve_backend(backend, fp64=True) == "opencl":
+        from services.photometry import cl
+
+        return cl.layered_newton(cal, _newton_table(cal), g, b, n0, iterations)
     n = np.empty((len(g), 3))
     a = np.empty(len(g))
     for sl in pixel_blocks(len(g), cal.block_pixels):
@@ -49,10 +65,7 @@ def _layered_newton_block(cal: RigCalibration, g: np.ndarray, b: np.ndarray, n0:
     iteration, 3 to 5 iterations from a warm start.
     """
     key = "newton"
-    if key not in cal._cache:
-        cal._cache[key] = np.ascontiguousarray(np.concatenate(
-            [cal.tables["specular"][..., 1:], cal.tables["diffuse"][..., 1:]], axis=-1))
-    table = cal._cache[key]
+    table = _newton_table(cal)
     lim = math.sin(math.radians(cal.max_tilt_deg)) * 0.999
     x = n0[:, 0].astype(np.float64)
     y = n0[:, 1].astype(np.float64)
@@ -113,6 +126,7 @@ def separate_specular(
     candidates: int = 25,
     max_samples: int = 40000,
     pixels: np.ndarray | None = None,
+    backend: str = "auto",
 ) -> SpecularLayers:
     """Specular normals and albedo with the single-scattering layer taken out.
 
@@ -136,6 +150,10 @@ def separate_specular(
         Flat indices of the pixels to solve (the single-scattering layer is still estimated
         from the whole image); the layers' maps are then (P,) and (P, 3) in that order. Each
         pixel's result is the same as in the whole-image solve.
+    backend : str
+        Where the per-pixel Newton solve runs: ``numpy``, ``opencl`` (the process's device,
+        double precision) or ``auto`` (OpenCL where the device has double precision). Both
+        give the same values to about 1e-12.
 
     Returns
     -------
@@ -182,6 +200,7 @@ def separate_specular(
     def start(gv: np.ndarray) -> np.ndarray:  # the corrected Ma estimate, per pixel
         return calibration.correct(normalize(normalize(gv) + v), "specular").reshape(-1, 3)
 
+    backend = resolve_backend(backend, fp64=True)
     rho_ss = np.zeros((h, w))
     if single_scatter:
         stride = max(1, math.ceil(math.sqrt(h * w / max(int(max_samples), 1))))
@@ -194,7 +213,7 @@ def separate_specular(
         sigma = max(float(smooth_sigma_px) / stride, 0.0)
         pooled, n_b = [], ns
         for b in trials:
-            n_b, a_b = _layered_newton(calibration, gs, np.full(len(gs), b), n_b)
+            n_b, a_b = _layered_newton(calibration, gs, np.full(len(gs), b), n_b, backend=backend)
             m = cs - a_b * calibration.full_response(n_b, "specular") - b * calibration.full_response(
                 n_b, "diffuse")
             m = m.reshape(shape)
@@ -231,7 +250,7 @@ def separate_specular(
     for i0, i1, sel in blocks:
         gb, cb = grads(sel)
         bb = flat_ss[i0:i1]
-        nb, _ = _layered_newton(calibration, gb, bb, start(gb))
+        nb, _ = _layered_newton(calibration, gb, bb, start(gb), backend=backend)
         fs_c = calibration.full_response(nb, "specular")
         fd_c = calibration.full_response(nb, "diffuse")
         n_out[i0:i1], s_out[i0:i1], b_out[i0:i1] = nb, (cb - bb * fd_c) / np.maximum(fs_c, _EPS), bb

@@ -66,8 +66,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services import opencl
 from services.bands import gaussian_lowpass, sigma_for_cutoff
+from services.opencl import resolve_backend
 from services.resampling import resample
 from services.synthesis import cl
 from services.synthesis.bandmatch import (
@@ -274,15 +274,6 @@ def _inherited_penalty(s: np.ndarray, pyr: ExemplarPyramid, l: int, terms: dict)
         _inherited[key] = pen
         weakref.finalize(s, _inherited.pop, key, None)
     return pen
-
-
-def resolve_backend(backend: str) -> str:
-    """``auto``: OpenCL where a device exists, else NumPy."""
-    if backend not in ("auto", "numpy", "opencl"):
-        raise ValueError(f"backend must be auto, numpy or opencl, got {backend!r}")
-    if backend == "auto":
-        return "opencl" if opencl.available() else "numpy"
-    return backend
 
 
 @dataclass
