@@ -453,6 +453,27 @@ def test_a_failed_tile_of_the_alpha_1_synthesis_fails_the_face_render(client, wo
         f"synthesis {child_id} failed: the tile's plan file is unreadable")
 
 
+def test_cancelling_the_alpha_1_synthesis_ends_the_face_render(client, workspace, tokens, enqueued,
+                                                                scan_inputs, tmp_path):  # noqa: F811
+    """The alpha 1.0 synthesis is a job users see and may cancel; the face render waiting on
+    it then ends cancelled, naming it, instead of waiting for ever, and may be retried."""
+    from tests.api_fixtures import bearer
+    from workers.jobs_render import render
+    from workers.runtime import run_job
+
+    s = bearer(tokens["staff"])
+    synth_id, _ = _stored_synthesis(client, workspace, tokens["staff"], scan_inputs, tmp_path)
+    rid = client.post("/v1/renders", json={"job_id": synth_id, "face": True}, headers=s).json()["id"]
+    assert run_job(rid, render, settings=workspace) == "waiting"
+    (child_id,) = client.get(f"/v1/jobs/{rid}", headers=s).json()["children"]
+    assert client.post(f"/v1/jobs/{child_id}/cancel", headers=s).json()["state"] == "cancelled"
+    done = client.get(f"/v1/jobs/{rid}", headers=s).json()
+    assert done["state"] == "cancelled" and done["message"] == f"synthesis {child_id} cancelled"
+    assert client.post(f"/v1/jobs/{rid}/retry", headers=s).status_code == 202
+    assert run_job(rid, render, settings=workspace) == "waiting"
+    assert client.get(f"/v1/jobs/{child_id}", headers=s).json()["state"] == "queued"
+
+
 @pytest.mark.slow
 def test_fig9_from_one_face_render_job_on_a_worker(workspace, api_server, worker, staff_token, scan_inputs,  # noqa: F811
                                                    tmp_path):

@@ -54,7 +54,11 @@ def enqueue(job_id: str, kind: str, *, countdown: float | None = None) -> None:
 
 
 def request_cancel(db: Session, job: Job) -> Job:
-    """Cancel a job: a queued one ends at once, a running one at its next progress report."""
+    """Cancel a job: a queued one ends at once, a running one at its next progress report.
+
+    A child that ends at once here (no runtime will end it) ends the parent waiting on it too,
+    named in the parent's message: a face render whose alpha 1.0 synthesis is cancelled, a
+    synthesis one of whose queued tiles is, would otherwise wait for ever."""
     if job.state.finished:
         return job
     job.cancel_requested = True
@@ -62,6 +66,11 @@ def request_cancel(db: Session, job: Job) -> Job:
         job.message = "cancelled before it started" if job.state == JobState.queued else "cancelled"
         job.state = JobState.cancelled
         job.finished_at = datetime.now(timezone.utc)
+        parent = db.get(Job, job.parent_id) if job.parent_id else None
+        if (parent is not None and parent.worker == "children" and not parent.state.finished
+                and not parent.cancel_requested):
+            request_cancel(db, parent)
+            parent.message = f"{job.kind} {job.id} cancelled"
     else:
         job.message = "cancel requested"
     for child in db.query(Job).filter(Job.parent_id == job.id).all():
