@@ -19,6 +19,11 @@ shading that the subject never made. So:
   limit allows, refined there by Gauss-Newton, then refined independently at full resolution
   on a grid of windows (:data:`WINDOW_PX`). Cost: a few FFTs of the reduced level and a few
   hundred thousand pixels per frame, whatever the frame size.
+- **Frames need not be held.** The estimators read a frame only through its reduced level and
+  its windows (a :class:`Prediction` of one component), so a :class:`FrameSummary` taken
+  while the frame is at hand (about 5 MB at any size) registers it as the whole frame would,
+  bit for bit; :func:`shift_rows` applies a shift to one block of rows with its margin
+  (docs/measurement.md section 8).
 - **Gates.** A shift is applied only if the correlation with the prediction beats
   :data:`MIN_CORRELATION` (on the reduced level and in the windows), the windows agree with
   each other and with the reduced level within :data:`CONSISTENCY_PX`, and the shift is within
@@ -276,7 +281,8 @@ def shift_image(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
     (reflect-101) borders (OpenCV's ``warpAffine`` rounds positions to 1/32 pixel, too coarse
     for registering frames whose differences are the signal). Keeps the dtype and shape;
     computed in float32 for float32 images (the frames; a full-size RGB frame in about a
-    second), else in float64 (``cv2.sepFilter2D`` over a mirrored copy).
+    second), else in float64 (``cv2.sepFilter2D`` over a mirrored copy of each block of
+    :data:`SHIFT_BLOCK_ROWS` rows and its margin, :func:`shift_rows`).
 
     Examples
     --------
@@ -285,17 +291,42 @@ def shift_image(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
     7.0
     """
     img = np.asarray(image)
-    work = np.float32 if img.dtype == np.float32 else np.float64
-    out = img.astype(work, copy=False)
+    if float(dx) == 0.0 and float(dy) == 0.0:
+        return img.astype(np.float32 if img.dtype == np.float32 else np.float64).astype(img.dtype, copy=True)
+    h = img.shape[0]
+    out = None
+    for y0 in range(0, h, SHIFT_BLOCK_ROWS):  # the temporaries are one block's (the values the whole image's)
+        part = shift_rows(lambda lo, hi: img[lo:hi], img.shape, dx, dy, y0, min(y0 + SHIFT_BLOCK_ROWS, h))
+        if out is None:
+            out = np.empty((h,) + part.shape[1:], part.dtype)
+        out[y0:y0 + len(part)] = part
+    return out.astype(img.dtype, copy=False)
+
+
+#: Rows per block of :func:`shift_image`.
+SHIFT_BLOCK_ROWS = 256
+
+
+def shift_rows(rows, shape: tuple[int, ...], dx: float, dy: float, y0: int, y1: int) -> np.ndarray:
+    """Rows ``y0:y1`` of :func:`shift_image` of an image of ``shape`` whose rows ``lo:hi``
+    ``rows(lo, hi)`` returns: the shift applied to one row block, reading only the block and
+    its margin (the 3 rows above and 4 below that the Lanczos taps reach, beyond ``dy``;
+    mirrored at the image's border). The same values as the whole image's, bit for bit (every
+    output pixel is the same separable sum), so a frame can be registered block by block.
+    Float32 rows stay float32, others are computed in float64."""
+    h, w = int(shape[0]), int(shape[1])
     dx, dy = float(dx), float(dy)
-    if dx == 0.0 and dy == 0.0:
-        return out.astype(img.dtype, copy=True)
-    h, w = out.shape[:2]
     bx, tx, lox = _axis_taps(dx)
     by, ty, loy = _axis_taps(dy)
-    ys = _reflect_index(np.arange(by - loy, by - loy + h + len(ty) - 1), h)
+    ys = _reflect_index(np.arange(by - loy + y0, by - loy + y1 + len(ty) - 1), h)
+    lo, hi = int(ys.min()), int(ys.max()) + 1
+    src = np.asarray(rows(lo, hi))
+    work = np.float32 if src.dtype == np.float32 else np.float64
+    src = src.astype(work, copy=False)
+    if dx == 0.0 and dy == 0.0:
+        return np.array(src[y0 - lo:y1 - lo])
     xs = _reflect_index(np.arange(bx - lox, bx - lox + w + len(tx) - 1), w)
-    padded = np.ascontiguousarray(np.take(np.take(out, ys, axis=0), xs, axis=1))
+    padded = np.ascontiguousarray(np.take(np.take(src, ys - lo, axis=0), xs, axis=1))
     if len(tx) == 1 and len(ty) == 1:
         res = padded
     else:
@@ -307,7 +338,7 @@ def shift_image(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
         else:
             res = cv2.sepFilter2D(padded, -1, tx, ty, anchor=(0, 0), borderType=cv2.BORDER_REFLECT_101)
             res = res.reshape(padded.shape)
-    return np.ascontiguousarray(res[:h, :w]).astype(img.dtype, copy=False)
+    return np.ascontiguousarray(res[:y1 - y0, :w])
 
 
 def compose(first: np.ndarray, second: np.ndarray) -> np.ndarray:
@@ -647,20 +678,103 @@ class Prediction:
 
 
 class ArrayPrediction(Prediction):
-    """Components given as (H, W) arrays."""
+    """Components given as (H, W) or (H, W, C) arrays, each the grey image :func:`_grey`
+    makes of it; the grey values are taken only where the estimator looks (a window's crop,
+    the reduced level made in blocks of rows), so no whole grey copy of a frame is made. The
+    values are those of the whole grey image's (every step is per pixel or per f x f block)."""
 
     def __init__(self, *components: np.ndarray) -> None:
-        self.components = [_grey(c) for c in components]
-        shapes = {c.shape for c in self.components}
+        self.components = [np.asarray(c) for c in components]
+        for c in self.components:
+            if c.ndim not in (2, 3):
+                raise ValueError(f"image must be (H, W) or (H, W, C), got shape {c.shape}")
+        shapes = {c.shape[:2] for c in self.components}
         if len(shapes) != 1:
             raise ValueError(f"prediction components differ in size: {sorted(shapes)}")
-        self.shape = self.components[0].shape
+        self.shape = self.components[0].shape[:2]
+        self._reduced: dict[int, np.ndarray] = {}
 
     def region(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
-        return np.stack([crop_region(c, y0, y1, x0, x1) for c in self.components])
+        return np.stack([_grey(crop_region(c, y0, y1, x0, x1)).astype(np.float64) for c in self.components])
 
     def reduced(self, f: int) -> np.ndarray:
-        return np.stack([block_mean(c, f) for c in self.components]).astype(np.float64)
+        if f not in self._reduced:
+            self._reduced[f] = np.stack([reduced_grey(c, f) for c in self.components]).astype(np.float64)
+        return self._reduced[f]
+
+
+#: Rows per block in which :func:`reduced_grey` makes the grey image (rounded to the level's f).
+REDUCE_BLOCK_ROWS = 64
+
+
+def reduced_grey(image: np.ndarray, f: int) -> np.ndarray:
+    """``block_mean(_grey(image), f)``, the grey image made per block of rows (a multiple of
+    ``f``): the same values, with one block's grey copy instead of the frame's."""
+    img = np.asarray(image)
+    h = (img.shape[0] // f) * f
+    step = max(1, REDUCE_BLOCK_ROWS // f) * f
+    out = np.empty((img.shape[0] // f, img.shape[1] // f), np.float32)
+    for r in range(0, h, step):
+        out[r // f:(r + step) // f] = block_mean(_grey(img[r:min(r + step, h)]), f)
+    return out
+
+
+def window_boxes(shape: tuple[int, int], thresholds: Thresholds | None = None, *,
+                 coarse_side: int = COARSE_SIDE_PX, window_px: int = WINDOW_PX) -> list[tuple[int, int, int, int]]:
+    """The extents (y0, y1, x0, x1; beyond the frame where mirrored) of the full-resolution
+    windows that :func:`estimate_shift` and :func:`estimate_complements` read of a moving
+    frame of ``shape``, with the widest margin any estimate within the search reads: the
+    coarse peak within ``ceil(limit / f) + 1`` level pixels, its Gauss-Newton refinement
+    within 1.5 more, half a level pixel, the interpolation's taps and the normalization's
+    context."""
+    th = thresholds or Thresholds()
+    h, w = int(shape[0]), int(shape[1])
+    f = _level_factor((h, w), coarse_side)
+    r_lim = math.ceil(th.max_shift_px / f) + 1
+    q = math.ceil((r_lim + 2) * f) + math.ceil(0.5 * f) + _TAPS + 2 + _PAD
+    edge = math.ceil(th.max_shift_px) + _TAPS + 1
+    return [(y0 - q, y1 + q, x0 - q, x1 + q) for y0, y1, x0, x1 in _windows(h, w, window_px, edge)]
+
+
+class FrameSummary(Prediction):
+    """What the estimators read of one frame, taken while the frame is at hand: its grey
+    reduced level and its grey full-resolution windows with their widest margin
+    (:func:`window_boxes`), so the frame itself need not be held for its registration (about
+    5 MB at any frame size). A region beyond those windows is read with ``read_region(y0, y1,
+    x0, x1)`` (the frame's pixels over those rows and columns, inside the frame), mirrored as
+    :func:`crop_region` does; without a reader it is an error."""
+
+    def __init__(self, image: np.ndarray, thresholds: Thresholds | None = None, *, read_region=None,
+                 coarse_side: int = COARSE_SIDE_PX, window_px: int = WINDOW_PX) -> None:
+        src = ArrayPrediction(image)
+        self.shape = src.shape
+        f = _level_factor(self.shape, coarse_side)
+        self._reduced = {f: src.reduced(f).astype(np.float32)}  # float32 values: kept exactly
+        self._crops = [(box, src.region(*box).astype(np.float32))
+                       for box in window_boxes(self.shape, thresholds, coarse_side=coarse_side, window_px=window_px)]
+        self._read = read_region
+
+    def reduced(self, f: int) -> np.ndarray:
+        if f not in self._reduced:
+            raise ValueError(f"the frame's summary holds the reduced level 1/{min(self._reduced)}, not 1/{f}")
+        return self._reduced[f].astype(np.float64)
+
+    def region(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        for (by0, by1, bx0, bx1), crop in self._crops:
+            if by0 <= y0 and y1 <= by1 and bx0 <= x0 and x1 <= bx1:
+                return crop[:, y0 - by0:y1 - by0, x0 - bx0:x1 - bx0].astype(np.float64)
+        if self._read is None:
+            raise ValueError(f"region y {y0}:{y1}, x {x0}:{x1} is beyond the frame's summary windows")
+        h, w = self.shape
+        ys, xs = _reflect_index(np.arange(y0, y1), h), _reflect_index(np.arange(x0, x1), w)
+        lo, xlo = int(ys.min()), int(xs.min())
+        px = np.asarray(self._read(lo, int(ys.max()) + 1, xlo, int(xs.max()) + 1))
+        return _grey(px[np.ix_(ys - lo, xs - xlo)]).astype(np.float64)[None]
+
+
+def _source(image) -> Prediction:
+    """A frame as the estimators read it: a :class:`Prediction` of one component."""
+    return image if isinstance(image, Prediction) else ArrayPrediction(image)
 
 
 def _nnls_combination(comps: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -712,7 +826,8 @@ def estimate_shift(
 
     Parameters
     ----------
-    moving : (H, W) or (H, W, C) frame.
+    moving : (H, W) or (H, W, C) frame, or its :class:`Prediction` of one component (a
+        :class:`FrameSummary`: the frame need not be held).
     target : the prediction of the frame: an array of the frame's shape (a rendering, a frame
         of the same condition), a sequence of such arrays (components, combined by a
         non-negative least-squares fit to the frame), or a :class:`Prediction`. With
@@ -747,15 +862,15 @@ def estimate_shift(
     the windows' pixels times the iterations, independent of the frame size beyond that.
     """
     th = thresholds or Thresholds()
-    mov = _grey(moving)
+    mov = _source(moving)
     if isinstance(target, Prediction):
         pred = target
     elif isinstance(target, np.ndarray):
         pred = ArrayPrediction(target)
     else:
         pred = ArrayPrediction(*target)
-    if tuple(pred.shape) != mov.shape:
-        raise ValueError(f"moving and target differ in size: {mov.shape} and {tuple(pred.shape)}")
+    if tuple(pred.shape) != tuple(mov.shape):
+        raise ValueError(f"moving and target differ in size: {tuple(mov.shape)} and {tuple(pred.shape)}")
     est = _estimate_single(mov, pred, lighting, th, coarse_side, window_px)
     return _gate(est.d, est.sigma, est.correlation, est.windows, est.reason, th, method)
 
@@ -793,13 +908,13 @@ def _coarse_search(mov_c: np.ndarray, comps_c: np.ndarray, f: int, th: Threshold
     return d * f, val, None
 
 
-def _estimate_single(mov: np.ndarray, pred: Prediction, lighting: bool, th: Thresholds, coarse_side: int,
+def _estimate_single(mov: Prediction, pred: Prediction, lighting: bool, th: Thresholds, coarse_side: int,
                      window_px: int) -> _Estimate:
     h, w = mov.shape
     f = _level_factor((h, w), coarse_side)
     comps_c = pred.reduced(f)
     refit = lighting or comps_c.shape[0] > 1
-    dc, cc, reason = _coarse_search(block_mean(mov, f), comps_c, f, th, lighting)
+    dc, cc, reason = _coarse_search(mov.reduced(f)[0].astype(np.float32), comps_c, f, th, lighting)
     if reason is not None:
         return _Estimate(None, cc, None, None, reason)
     edge = math.ceil(th.max_shift_px) + _TAPS + 1
@@ -808,7 +923,7 @@ def _estimate_single(mov: np.ndarray, pred: Prediction, lighting: bool, th: Thre
     dws, cws, oks, sds = [], [], [], []
     for y0, y1, x0, x1 in wins:
         comps = pred.region(y0 - _PAD, y1 + _PAD, x0 - _PAD, x1 + _PAD)
-        m_ext = crop_region(mov, y0 - _PAD - q, y1 + _PAD + q, x0 - _PAD - q, x1 + _PAD + q)
+        m_ext = mov.region(y0 - _PAD - q, y1 + _PAD + q, x0 - _PAD - q, x1 + _PAD + q)[0]
         lm = _log(m_ext)
         ht, wt = comps.shape[1:]
         d = dc.copy()
@@ -876,12 +991,12 @@ def estimate_complements(
     refused the other has no like-with-like reference and is refused too.
     """
     th = thresholds or Thresholds()
-    a, b, c = _grey(first), _grey(second), _grey(total)
-    if not (a.shape == b.shape == c.shape):
+    a, b, c = _source(first), _source(second), _source(total)
+    if not (tuple(a.shape) == tuple(b.shape) == tuple(c.shape)):
         raise ValueError("first, second and total must have one shape")
     h, w = c.shape
     f = _level_factor((h, w), coarse_side)
-    ac, bc, cc_ = block_mean(a, f), block_mean(b, f), block_mean(c, f)
+    ac, bc, cc_ = (s.reduced(f)[0].astype(np.float32) for s in (a, b, c))
     hc, wc = cc_.shape
     r_lim = math.ceil(th.max_shift_px / f) + 1
     r = int(min(r_lim, max(1, min(hc, wc) // 4)))
@@ -916,9 +1031,9 @@ def estimate_complements(
     q = math.ceil(float(np.max(np.abs(dc)))) + math.ceil(0.5 * f) + _TAPS + 2
     dws, cws, oks, sds = [], [], [], []
     for y0, y1, x0, x1 in wins:
-        cw_ = _highpass(crop_region(c, y0 - _PAD, y1 + _PAD, x0 - _PAD, x1 + _PAD))[_PAD:-_PAD, _PAD:-_PAD]
-        aw = _highpass(crop_region(a, y0 - _PAD - q, y1 + _PAD + q, x0 - _PAD - q, x1 + _PAD + q))[_PAD:-_PAD, _PAD:-_PAD]
-        bw = _highpass(crop_region(b, y0 - _PAD - q, y1 + _PAD + q, x0 - _PAD - q, x1 + _PAD + q))[_PAD:-_PAD, _PAD:-_PAD]
+        cw_ = _highpass(c.region(y0 - _PAD, y1 + _PAD, x0 - _PAD, x1 + _PAD)[0])[_PAD:-_PAD, _PAD:-_PAD]
+        aw = _highpass(a.region(y0 - _PAD - q, y1 + _PAD + q, x0 - _PAD - q, x1 + _PAD + q)[0])[_PAD:-_PAD, _PAD:-_PAD]
+        bw = _highpass(b.region(y0 - _PAD - q, y1 + _PAD + q, x0 - _PAD - q, x1 + _PAD + q)[0])[_PAD:-_PAD, _PAD:-_PAD]
         dd, corr, ok, sd = _gn_pair(aw, bw, cw_, dc, q)
         dws.append(dd)
         cws.append(corr)
@@ -959,7 +1074,9 @@ def compensate_motion(
 
     Parameters
     ----------
-    frames : mapping of key -> (H, W[, C]) image (channels are averaged for registration).
+    frames : mapping of key -> (H, W[, C]) image (channels are averaged for registration), or
+        the frame's :class:`FrameSummary` (a frame not held whole; not the reference pair's
+        frames nor a ``same_condition`` pair's, whose colour combination needs the whole frame).
     reference : key of the reference frame (full-on, parallel).
     cross_reference : key of the cross-polarized full-on frame: registered to the reference
         (the same condition), and the reference of every other cross-polarized frame, under the
@@ -1003,10 +1120,10 @@ def compensate_motion(
         if progress is not None:
             progress(done / total, msg)
 
-    grey = {k: _grey(v) for k, v in frames.items() if k not in skip}
+    grey = {k: _source(v) for k, v in frames.items() if k not in skip}
     base = None
     if cross_reference is not None and cross_reference in frames:
-        mov, tgt, free = specular_free(frames[cross_reference], frames[reference])
+        mov, tgt, free = specular_free(_array(frames, cross_reference), _array(frames, reference))
         base = estimate_shift(mov, tgt, thresholds=th, method="full-on, cross against parallel" + (
             " (specular-free colour combination)" if free else ""))
         regs[cross_reference] = base
@@ -1025,7 +1142,7 @@ def compensate_motion(
                                                   method="complementary pair against the full-on frame")
         tick(f"registered pair {ka}, {kb}")
     for kp, kc in same.items():
-        cross_w, par_w, free = specular_free(frames[kc], frames[kp])
+        cross_w, par_w, free = specular_free(_array(frames, kc), _array(frames, kp))
         if not free:  # grey would compare the reflection's structure: the caller's renderings
             regs[kp] = Registration(np.eye(2, 3), float("nan"), status="pending")
             continue
@@ -1035,6 +1152,13 @@ def compensate_motion(
         regs[kp] = _composed(regs[kc], local, th, "the cross-polarized frame of its condition")
         tick(f"registered {kp}")
     return regs
+
+
+def _array(frames: Mapping, key: Hashable) -> np.ndarray:
+    if isinstance(frames[key], Prediction):
+        raise TypeError(f"frame {key!r} must be given whole (its specular-free colour combination needs the "
+                         "whole frame), not as a summary")
+    return frames[key]
 
 
 def specular_free(cross: np.ndarray, parallel: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:

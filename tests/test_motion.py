@@ -309,3 +309,55 @@ def test_a_frame_of_noise_in_a_session_is_refused_and_warned_about(tmp_path):
     for name, entry in frames.items():
         assert entry["shift_px"] == [0.0, 0.0], (name, entry)
     assert rep["motion"]["thresholds"]["max_shift_px"] == motion.MAX_SHIFT_PX
+
+
+# ---------------------------------------------------------- frames not held (issue 13, streaming)
+
+
+@pytest.mark.parametrize("shape", [(61, 47, 3), (90, 33)])
+def test_a_shift_applied_per_row_block_is_the_whole_frame_shift_bit_for_bit(shape):
+    img = np.random.default_rng(4).random(shape, dtype=np.float32)
+    for dx, dy in [(0.37, -1.61), (-3.2, 2.9), (0.0, 0.4), (1.3, 0.0), (2.0, -1.0)]:
+        whole = motion.shift_rows(lambda lo, hi: img[lo:hi], shape, dx, dy, 0, shape[0])  # one block
+        np.testing.assert_array_equal(motion.shift_image(img, dx, dy), whole)
+        for rows in (1, 5, 16, 64):
+            reads: list[tuple[int, int]] = []
+
+            def read(lo, hi, reads=reads):
+                reads.append((lo, hi))
+                return img[lo:hi]
+
+            parts = [motion.shift_rows(read, shape, dx, dy, y0, min(y0 + rows, shape[0]))
+                     for y0 in range(0, shape[0], rows)]
+            np.testing.assert_array_equal(np.concatenate(parts), whole)
+            # each block reads itself and the interpolation's margin only (3 + 4 rows beyond dy)
+            assert max(hi - lo for lo, hi in reads) <= rows + 7 + 1, (rows, reads)
+
+
+def test_frame_summaries_register_a_session_as_its_whole_frames(tmp_path):
+    s = _session(tmp_path, "m", size=96, seed=4, motion_px=1.5)
+    sess = load_session(s)
+    frames = {f.file: sess.pixels(f) for f in sess.frames}
+    ref, cref = sess.frame("full_on", "parallel").file, sess.frame("full_on", "cross").file
+    same = {sess.frame("point", "parallel").file: sess.frame("point", "cross").file}
+    kw = {"reference": ref, "cross_reference": cref,
+          "cross": {f.file for f in sess.frames if f.polarization == "cross"},
+          "pairs": [(sess.frame(f"gradient_{k}", "parallel").file, sess.frame(f"gradient_{k}_inv", "parallel").file)
+                    for k in "xyz"], "same_condition": same}
+    whole = motion.compensate_motion(frames, **kw)
+    held = {ref, cref, *same, *same.values()}
+    summaries = {k: v if k in held else motion.FrameSummary(v) for k, v in frames.items()}
+    summed = motion.compensate_motion(summaries, **kw)
+    assert sum(r.status == "applied" for r in whole.values()) >= 8
+    for k, r in whole.items():
+        assert np.array_equal(summed[k].warp, r.warp) and summed[k].status == r.status, k
+        assert summed[k].correlation == r.correlation or math.isnan(r.correlation), k
+    # a region beyond the summary's windows is read (mirrored) from the frame
+    key = next(k for k in frames if k not in held)
+    summary = motion.FrameSummary(frames[key], read_region=lambda y0, y1, x0, x1: frames[key][y0:y1, x0:x1])
+    np.testing.assert_array_equal(summary.region(-20, 100, 0, 10)[0],
+                                  motion.crop_region(frames[key].mean(-1), -20, 100, 0, 10))
+    with pytest.raises(ValueError, match="beyond the frame's summary windows"):
+        motion.FrameSummary(frames[key]).region(-20, 100, 0, 10)
+    with pytest.raises(TypeError, match="must be given whole"):
+        motion.compensate_motion({**summaries, cref: summaries[key]}, **kw)
