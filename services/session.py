@@ -155,6 +155,28 @@ class Session:
             self._cache[frame.file] = _read_frame(self, frame)
         return self._cache[frame.file]
 
+    def blocks(self, frame: Frame, rows: int = 64):
+        """Yield ``(y0, pixels)``: the frame's pixels as :meth:`pixels` gives them (float32,
+        normalized, over the exposure and the gain), decoded in blocks of ``rows`` rows and
+        not cached; for a frame already checked (by :meth:`pixels`)."""
+        with RowReader(frame.path) as reader:
+            nch = 3 if reader.nchannels == 4 else reader.nchannels
+            black, fscale, exposure, inv_gain = _scaling(self, frame, nch)
+            for y0, block in reader.blocks(rows):
+                yield y0, _radiance((block[:, :, :nch] - black) / fscale, exposure, inv_gain)
+
+    def region(self, frame: Frame, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """Rows ``y0:y1``, columns ``x0:x1`` of the frame's pixels as :meth:`pixels` gives
+        them, decoding only the scanlines (tiles) they cross (:func:`services.exr_tiles.read_region`)."""
+        from services.exr_tiles import image_info, read_region
+
+        nch = image_info(frame.path)["nchannels"]
+        nch = 3 if nch == 4 else nch
+        px = read_region(frame.path, y0, y1, x0, x1, channels=list(range(nch)))
+        px = px.reshape(px.shape[:2] + (nch,))
+        black, fscale, exposure, inv_gain = _scaling(self, frame, nch)
+        return _radiance((px - black) / fscale, exposure, inv_gain)
+
     def apply_gain(self, gain: np.ndarray) -> None:
         """Divide every frame by the camera's ``gain`` (one per channel, or one for all) from
         now on: the cached frames in place, frames read later as they are read."""
@@ -442,6 +464,22 @@ def _parse_intrinsics(value: Any) -> dict[str, float] | None:
 READ_BLOCK_ROWS = 64
 
 
+def _scaling(sess: Session, frame: Frame, nch: int):
+    """A frame's normalization: black level, full scale and exposure (float32), and the
+    inverse gain per channel (None without a gain)."""
+    inv_gain = None if sess.gain is None else _inverse_gain(sess.gain, nch)
+    return (np.float32(sess.black_level), np.float32(sess.white_level - sess.black_level),
+            np.float32(frame.exposure_s), inv_gain)
+
+
+def _radiance(norm: np.ndarray, exposure, inv_gain, out: np.ndarray | None = None) -> np.ndarray:
+    """Full-scale values ``norm`` over the exposure, times the inverse gain (into ``out``)."""
+    out = np.divide(norm, exposure, out=out)
+    if inv_gain is not None:
+        out *= inv_gain
+    return out
+
+
 def _read_frame(sess: Session, frame: Frame) -> np.ndarray:
     """A frame's normalized float32 pixels (H, W, C), decoded, checked and normalized in
     blocks of :data:`READ_BLOCK_ROWS` rows into the one output array (the decoded file and
@@ -463,8 +501,7 @@ def _read_frame(sess: Session, frame: Frame) -> np.ndarray:
             raise _fail(f"frame {frame.file}", f"has {nch} channels, other frames have {sess.channels}")
         scale = sess.white_level - sess.black_level
         white = sess.white_level - 1e-6 * abs(scale)
-        black, fscale, exposure = np.float32(sess.black_level), np.float32(scale), np.float32(frame.exposure_s)
-        inv_gain = None if sess.gain is None else _inverse_gain(sess.gain, nch)
+        black, fscale, exposure, inv_gain = _scaling(sess, frame, nch)
         out = np.empty((sess.height, sess.width, nch), np.float32)
         clipped = None
         n_bad = n_clipped = n_bright = 0
@@ -481,10 +518,7 @@ def _read_frame(sess: Session, frame: Frame) -> np.ndarray:
                     n_clipped += c
                 norm = (px - black) / fscale
                 n_bright += int(np.count_nonzero(norm >= np.float32(sess.min_signal)))
-                dst = out[y0:y0 + len(px)]
-                np.divide(norm, exposure, out=dst)
-                if inv_gain is not None:
-                    dst *= inv_gain
+                _radiance(norm, exposure, inv_gain, out=out[y0:y0 + len(px)])
         except ImageFileError as exc:
             raise _fail(f"frame {frame.file}", exc.problem) from None
     if n_bad:

@@ -104,3 +104,63 @@ def test_large_session_path_fits_on_a_subset_close_to_the_whole_image(tmp_path, 
     e_ref = float(P.angular_error_deg(read_image(tmp_path / "whole" / "normals.exr").pixels, gt).mean())
     e_sub = float(P.angular_error_deg(read_image(tmp_path / "subset" / "normals.exr").pixels, gt).mean())
     assert e_sub < 0.5 and abs(e_sub - e_ref) < 0.02, (e_ref, e_sub)
+
+
+def test_a_session_with_motion_streamed_per_block_gives_the_outputs_of_whole_frames(tmp_path, monkeypatch):
+    """Frames not held (services.measure.frames): twelve of the sixteen frames are summarized
+    for the motion estimator in phase load and registered block by block in phase images; the
+    outputs are those of holding every frame whole, for any block size."""
+    from services.measure import frames as F
+
+    h = skin.generate_skin(96, region="forehead", seed=4)
+    s = simulate.simulate_session(h, rig="dome12", out_dir=tmp_path / "s", noise="none", seed=4,
+                                  motion_px=1.5).parent
+    widest = []
+    captured = F.StreamedFrame._captured
+
+    def spy(self, lo, hi):
+        out = captured(self, lo, hi)
+        widest.append(len(self._buf))
+        return out
+
+    monkeypatch.setattr(F.StreamedFrame, "_captured", spy)
+    outs = {}
+    for rows in (None, 5, 16):
+        outs[rows] = tmp_path / f"ex-{rows}"
+        process_session(s, outs[rows], brdf_iterations=1, block_rows=rows)
+        assert widest and max(widest) <= (rows or 96) + 7 + F.READ_BLOCK_ROWS, (rows, max(widest))
+        widest.clear()
+    monkeypatch.setattr(F, "streamed", lambda sess, plan: set())  # every frame held whole
+    outs["held"] = tmp_path / "ex-held"
+    process_session(s, outs["held"], brdf_iterations=1)
+    assert not widest
+    for key in (5, 16, "held"):
+        for name in MAPS:
+            assert (outs[key] / name).read_bytes() == (outs[None] / name).read_bytes(), (key, name)
+        for name in ("brdf.json",):
+            assert json.loads((outs[key] / name).read_text()) == json.loads((outs[None] / name).read_text())
+        a = json.loads((outs[key] / "report.json").read_text())["motion"]
+        b = json.loads((outs[None] / "report.json").read_text())["motion"]
+        assert a == b, key
+    assert len(b["applied"]) >= 8, b["applied"]
+
+
+def test_phase_load_holds_only_the_frames_later_stages_read_whole(tmp_path):
+    from services.measure import frames as F
+    from services.measure.plan import plan_measurement
+    from services.session import load_session
+
+    h = skin.generate_skin(64, region="forehead", seed=2)
+    s = simulate.simulate_session(h, rig="dome12", out_dir=tmp_path / "s", noise="none", seed=2).parent
+    sess = load_session(s, read_pixels=False)
+    plan = plan_measurement(sess, sc_constant="model", compensate_motion=True, brdf_iterations=1, integrable=True,
+                            eta=1.33, single_scatter_sigma_px=24.0)
+    got = F.read_frames(sess, plan)
+    held = {k for k, v in got.items() if isinstance(v, np.ndarray)}
+    assert held == set(sess._cache) == {sess.frame(c, p).file for c in ("full_on", "point")
+                                        for p in ("parallel", "cross")}
+    assert len(got) == 16 and all(isinstance(got[k], F.StreamedFrame) for k in set(got) - held)
+    key = sess.frame("gradient_x", "cross").file
+    whole = sess.pixels(sess.frame("gradient_x", "cross"))
+    np.testing.assert_array_equal(np.concatenate([got[key].rows(y, min(y + 7, 64)) for y in range(0, 64, 7)]), whole)
+    np.testing.assert_array_equal(sess.region(sess.frame("gradient_x", "cross"), 5, 30, 10, 41), whole[5:30, 10:41])

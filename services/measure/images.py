@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 from services import photometry
+from services.measure.frames import rows
 from services.measure.plan import MeasurementPlan
 from services.progress import Progress
 from services.session import Session
@@ -40,18 +41,24 @@ def grey(img: np.ndarray, weights: np.ndarray, minus: np.ndarray | None = None) 
 
 def gradient_images(sess: Session, al: dict[str, np.ndarray], plan: MeasurementPlan, weights: np.ndarray):
     """Grey polarization-difference images (over the sphere's radiance ``plan.radiance``) and
-    cross images per condition (gradient sessions), or synthesized from OLAT frames (with
-    complements); and the cross-polarized full-on RGB."""
+    cross images per condition (gradient sessions: made per block of rows, the frames not held
+    read and registered per block, :mod:`services.measure.frames`), or synthesized from OLAT
+    frames (with complements); and the cross-polarized full-on RGB."""
     out_s: dict[str, np.ndarray] = {}
     out_c: dict[str, np.ndarray] = {}
     if plan.mode == "gradient":
         conds = ["full_on", "gradient_x", "gradient_y", "gradient_z"]
         if plan.complements:
             conds += [f"gradient_{k}_inv" for k in "xyz"]
-        for c in conds:
+        h, w = sess.height, sess.width
+        step = max(plan.block_pixels(w) // w, 1)
+        for c in conds:  # block by block: a streamed frame is read and registered per block
             par, cro = al[sess.frame(c, "parallel").file], al[sess.frame(c, "cross").file]
-            out_s[c] = grey(par, weights, cro)
-            out_c[c] = grey(cro, weights)
+            out_s[c], out_c[c] = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
+            for y0 in range(0, h, step):
+                p, q = rows(par, y0, min(y0 + step, h)), rows(cro, y0, min(y0 + step, h))
+                out_s[c][y0:y0 + len(p)] = grey(p, weights, q)
+                out_c[c][y0:y0 + len(q)] = grey(q, weights)
         cross_full_rgb = al[sess.frame("full_on", "cross").file]
     else:
         par = sess.olat_frames("parallel")

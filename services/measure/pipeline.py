@@ -17,7 +17,9 @@ from typing import Any
 import numpy as np
 
 from services import brdf
+from services.errors import InvalidInput
 from services.measure.displacement import integrate
+from services.measure.frames import read_frames
 from services.measure.images import polarization_images
 from services.measure.layers import albedos, diffuse, integrable
 from services.measure.output import (
@@ -55,16 +57,24 @@ PHASES = (
 
 
 def load(session_dir: str | os.PathLike, phases: PhaseProgress, *, check_hashes: bool,
-         **options: Any) -> tuple[Session, MeasurementPlan]:
-    """Phase ``load``: read and validate the session (:func:`services.session.load_session`)
-    and decide the plan; InvalidInput names what is wrong or missing."""
+         **options: Any) -> tuple[Session, MeasurementPlan, dict]:
+    """Phase ``load``: read and validate the session (:func:`services.session.load_session`),
+    decide the plan, and read and check every frame (:func:`services.measure.frames.read_frames`:
+    the frames held and those streamed); InvalidInput names what is wrong or missing."""
     phases.report(0.0, "reading the session")
     with phases.timer("load"):
-        sess = load_session(session_dir, check_hashes=check_hashes)
-        plan = plan_measurement(sess, **options)
+        sess = load_session(session_dir, check_hashes=check_hashes, read_pixels=False)
+        try:
+            plan = plan_measurement(sess, **options)
+        except InvalidInput:  # a frame's own problem is named first (the frames are checked first)
+            for f in sess.frames:
+                sess.pixels(f)
+                sess.release(only={f.file})
+            raise
         if plan.radiometry.gain is not None:  # camera values -> the rig model's radiance units
             sess.apply_gain(np.asarray(plan.radiometry.gain))
-    return sess, plan
+        frames = read_frames(sess, plan)  # every frame checked; some held, the others streamed
+    return sess, plan, frames
 
 
 def process_session(
@@ -133,13 +143,12 @@ def process_session(
     phases = PhaseProgress(progress)
     check_options(sc_constant, brdf_iterations, block_rows=block_rows)
     out_dir = Path(out_dir)
-    sess, plan = load(session_dir, phases, check_hashes=check_hashes, sc_constant=sc_constant,
+    sess, plan, frames = load(session_dir, phases, check_hashes=check_hashes, sc_constant=sc_constant,
                       compensate_motion=compensate_motion, brdf_iterations=brdf_iterations,
                       integrable=integrable, eta=eta, single_scatter_sigma_px=single_scatter_sigma_px,
                       block_rows=block_rows)
     tmp = temporary_folder(out_dir)
     try:
-        frames = {f.file: sess.pixels(f) for f in sess.frames}
         warnings = [plan.motion_note] if plan.motion_note else []
         if plan.radiometry.units == "camera":
             warnings.append(UNCALIBRATED_NOTE)

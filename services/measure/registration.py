@@ -27,6 +27,7 @@ import math
 import numpy as np
 
 from services import brdf, motion
+from services.measure.frames import StreamedFrame
 from services.measure.images import fit_mask, grey
 from services.measure.plan import MeasurementPlan
 from services.progress import Progress
@@ -70,6 +71,10 @@ def register_frames(sess: Session, frames: dict[str, np.ndarray], plan: Measurem
                     th: motion.Thresholds | None = None, *, keep_captured: bool = True):
     """Frames aligned onto the reference and their registrations (gated; see the module).
 
+    ``frames`` holds arrays or, for the frames not held (:mod:`services.measure.frames`),
+    their :class:`~services.measure.frames.StreamedFrame`: registered from its motion
+    summary, aligned as a streamed frame with its registration's shift.
+
     ``keep_captured=False``: a frame that is moved and not left for a later registration
     (status ``pending``) is dropped from ``frames`` and from the session's cache as soon as
     its aligned copy exists, so a session with subject motion holds one copy of each frame,
@@ -87,7 +92,8 @@ def register_frames(sess: Session, frames: dict[str, np.ndarray], plan: Measurem
     # Parallel gradient frames without complements and the flash frame are lit in a way no
     # smooth factor predicts: in colour, against their own condition's cross-polarized frame
     # without the surface reflection; grey frames later, against renderings of themselves.
-    colour = next(iter(frames.values())).ndim == 3 and next(iter(frames.values())).shape[-1] >= 3
+    first = next(v for v in frames.values() if isinstance(v, np.ndarray))  # the full-on pair is held
+    colour = first.ndim == 3 and first.shape[-1] >= 3
     own = []
     if plan.mode == "gradient" and not plan.complements:
         own += [f"gradient_{k}" for k in "xyz"]
@@ -111,7 +117,10 @@ def register_frames(sess: Session, frames: dict[str, np.ndarray], plan: Measurem
     regs = {k: regs[k] for k in frames if k in regs}  # the session's order
     aligned = {}
     for k in list(frames):
-        aligned[k] = motion.warp_to_reference(frames[k], regs[k].warp)
+        if isinstance(frames[k], StreamedFrame):  # its shift is applied block by block when read
+            aligned[k] = frames[k].aligned(regs[k].warp)
+        else:
+            aligned[k] = motion.warp_to_reference(frames[k], regs[k].warp)
         if not keep_captured and aligned[k] is not frames[k] and regs[k].status != "pending":
             del frames[k]
             sess.release(only={k})
