@@ -163,4 +163,7 @@ def test_phase_load_holds_only_the_frames_later_stages_read_whole(tmp_path):
     key = sess.frame("gradient_x", "cross").file
     whole = sess.pixels(sess.frame("gradient_x", "cross"))
     np.testing.assert_array_equal(np.concatenate([got[key].rows(y, min(y + 7, 64)) for y in range(0, 64, 7)]), whole)
+    got[key].close()
+    assert got[key]._buf is None
+    np.testing.assert_array_equal(got[key].rows(10, 20), whole[10:20])  # read again after a close
     np.testing.assert_array_equal(sess.region(sess.frame("gradient_x", "cross"), 5, 30, 10, 41), whole[5:30, 10:41])

@@ -96,6 +96,13 @@ class StreamedFrame(motion.Prediction):
         if len(self._buf) == 0:
             self._buf = None
 
+    def close(self) -> None:
+        """End the pass: close the file and drop the decoded rows (a later :meth:`rows` reads
+        the frame again)."""
+        if self._blocks is not None:
+            self._blocks.close()
+        self._blocks, self._lo, self._buf, self._next = None, 0, None, 0
+
     def rows(self, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of the registered frame: the shift applied to the block
         (:func:`services.motion.shift_rows`), the values of the whole frame's."""

@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from services import photometry
-from services.measure.frames import rows
+from services.measure.frames import StreamedFrame, rows
 from services.measure.plan import MeasurementPlan
 from services.progress import Progress
 from services.session import Session
@@ -59,6 +59,9 @@ def gradient_images(sess: Session, al: dict[str, np.ndarray], plan: MeasurementP
                 p, q = rows(par, y0, min(y0 + step, h)), rows(cro, y0, min(y0 + step, h))
                 out_s[c][y0:y0 + len(p)] = grey(p, weights, q)
                 out_c[c][y0:y0 + len(q)] = grey(q, weights)
+            for a in (par, cro):
+                if isinstance(a, StreamedFrame):
+                    a.close()
         cross_full_rgb = al[sess.frame("full_on", "cross").file]
     else:
         par = sess.olat_frames("parallel")
