@@ -88,7 +88,7 @@ def layered_newton(cal: RigCalibration, table: np.ndarray, g: np.ndarray, b: np.
     d_a = cl.Buffer(ctx, mf.WRITE_ONLY, size=min(count, block) * 8)
     for sl in pixel_blocks(count, block):
         p = sl.stop - sl.start
-        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+        ro = mf.READ_ONLY | mf.USE_HOST_PTR  # no copy on a CPU device; blocking below
         d_g = cl.Buffer(ctx, ro, hostbuf=g[sl])
         d_b = cl.Buffer(ctx, ro, hostbuf=b[sl])
         d_n0 = cl.Buffer(ctx, ro, hostbuf=n0[sl])
