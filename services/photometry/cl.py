@@ -3,8 +3,8 @@ et al. 2008 / Ma et al. 2007 section 4) in OpenCL: ``kernels/layered_newton.cl``
 item per pixel in double precision, on the process's one device (``services.opencl``).
 
 The kernel runs NumPy's operations in NumPy's order (same start, damped steps, tilt limit,
-per-pixel stop, zero step where singular); results agree with NumPy to rounding (libm's
-``hypot`` against the device's), each pixel's from its own data only. The table coefficients
+per-pixel stop, zero step where singular); results agree with NumPy to rounding (a square
+root where NumPy takes ``hypot``), each pixel's from its own data only. The table coefficients
 are uploaded once per calibration and device. ``pyopencl`` is imported inside the functions:
 it takes a while to import, and the NumPy path never needs it.
 """

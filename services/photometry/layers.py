@@ -153,7 +153,7 @@ def separate_specular(
     backend : str
         Where the per-pixel Newton solve runs: ``numpy``, ``opencl`` (the process's device,
         double precision) or ``auto`` (OpenCL where the device has double precision). Both
-        give the same values to about 1e-12.
+        give the same values to about 1e-11 relative.
 
     Returns
     -------
