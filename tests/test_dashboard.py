@@ -644,7 +644,9 @@ def test_jobs_live_progress_cancel_retry_filters_and_pagination(
     seeded = seed_jobs(workspace, 120)
     with _db(workspace) as db:
         probe = create_job(
-            db, kind="probe", params={"steps": 40, "step_s": 0.08}, subject_id="S-probe"
+            # 9.6 s: long enough to be still running when the Cancel button is clicked on a
+            # busy machine (it stops at its next progress report)
+            db, kind="probe", params={"steps": 120, "step_s": 0.08}, subject_id="S-probe"
         ).id
     enqueue(probe, "probe")
     lists: list[str] = []
@@ -684,7 +686,7 @@ def test_jobs_live_progress_cancel_retry_filters_and_pagination(
     row.get_by_role("link", name=probe[:8]).click()
     expect(page.locator("h1")).to_contain_text("Job: probe")
     expect(page.get_by_role("heading", name="Timings")).to_be_visible()
-    expect(page.locator(".job-head")).to_contain_text("succeeded", timeout=20000)
+    expect(page.locator(".job-head")).to_contain_text("succeeded", timeout=30000)
     expect(page.locator("#job-log")).to_have_text(re.compile(r"\S"))
     shot(page, "job")
 

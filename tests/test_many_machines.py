@@ -127,7 +127,18 @@ def test_synthesis_across_three_machines_with_a_kill_and_a_retry(tmp_path):
             running = [t for t in tiles if t.state == JobState.running]
             return (tiles, running[0]) if done and running and len(done) + 1 < len(tiles) else None
 
-        tiles, victim = _wait(w1_mid_tile, 300, "w1 never got into its tiles", dump=lambda: _dump(c, root))
+        # Seen mid-tile, w1 is stopped (SIGSTOP) and looked at again: a tile can end between
+        # the look and the kill, and then no tile would be orphaned.
+        t0 = time.time()
+        while True:
+            _wait(w1_mid_tile, 300 - (time.time() - t0), "w1 never got into its tiles",
+                  dump=lambda: _dump(c, root))
+            c.pause_worker(1)
+            got = w1_mid_tile()
+            if got:
+                break
+            c.pause_worker(1, False)
+        tiles, victim = got
         assert len(tiles) >= 4
         # The store loses the exemplar's displacement map (an operator's clean-up gone wrong).
         with _db(c) as db:

@@ -187,6 +187,14 @@ class Cluster:
         while group_alive(p.pid) and time.time() - t0 < 30:
             time.sleep(0.05)
 
+    def pause_worker(self, i: int, pause: bool = True) -> None:
+        """SIGSTOP (``pause``) or SIGCONT worker ``i``'s whole process group: a stopped machine
+        changes no row, so what the database shows then is what it was doing."""
+        try:
+            os.killpg(self.procs[f"w{i}"].pid, signal.SIGSTOP if pause else signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+
     def worker_log(self, i: int) -> str:
         return (self.logs_dir / f"w{i}.log").read_text(errors="replace")
 
