@@ -292,7 +292,7 @@ def shift_image(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
     """
     img = np.asarray(image)
     if float(dx) == 0.0 and float(dy) == 0.0:
-        return img.astype(np.float32 if img.dtype == np.float32 else np.float64).astype(img.dtype, copy=True)
+        return img.astype(np.float32 if img.dtype == np.float32 else np.float64, copy=False).astype(img.dtype, copy=True)
     h = img.shape[0]
     out = None
     for y0 in range(0, h, SHIFT_BLOCK_ROWS):  # the temporaries are one block's (the values the whole image's)
