@@ -49,6 +49,38 @@ def test_band_split_sums_to_input_float64(dtype):
     np.testing.assert_allclose(low + high, h.astype(np.float64), atol=1e-9)
 
 
+@pytest.mark.parametrize("k", [1.5, 2.0])
+def test_split_highpass_transmits_the_split_at_the_cutoff(k):
+    # (1 - G^k)^(1/k) with G = 1/2 at the cut-off; k = 1 is the ISO high-pass.
+    pitch, lam = 7.0, 140.0
+    x = (np.arange(280) + 0.5) * pitch  # whole periods, half-sample symmetric borders
+    h = np.tile(np.cos(2 * np.pi * x / lam), (4, 1))
+    got = M.split_highpass(h, pixel_size_um=pitch, cutoff_um=lam, k=k)
+    np.testing.assert_allclose(got, (1 - 0.5**k) ** (1 / k) * h, atol=1e-6)
+    iso = M.split_highpass(h, pixel_size_um=pitch, cutoff_um=lam)
+    np.testing.assert_allclose(iso, M.highpass(h, pixel_size_um=pitch, cutoff_um=lam))
+
+
+def test_quality_report_compares_the_band_of_the_synthesis_split():
+    # An output that is exactly the exemplar's band of split k reads 1.0 and distance 0 when the
+    # report is told that split; against the ISO band it reads the split's excess power.
+    rng = np.random.default_rng(0)
+    ex = rng.standard_normal((256, 256))
+    out = M.split_highpass(ex, pixel_size_um=15.0, cutoff_um=120.0, k=1.5)
+    kw = {
+        "out_pixel_size_um": 15.0,
+        "meso_pixel_size_um": 60.0,
+        "exemplar_pixel_size_um": 15.0,
+        "cutoff_um": 120.0,
+    }
+    same = M.quality_report(out, np.zeros((64, 64)), ex, band_split_k=1.5, **kw)
+    iso = M.quality_report(out, np.zeros((64, 64)), ex, **kw)
+    assert same["band_split_k"] == 1.5 and iso["band_split_k"] == 1.0
+    assert same["microstructure"]["hp_std_ratio"] == pytest.approx(1.0, abs=1e-6)
+    assert same["microstructure"]["spectrum_distance"] == pytest.approx(0.0, abs=1e-3)
+    assert iso["microstructure"]["hp_std_ratio"] > 1.02
+
+
 def test_lowpass_rejects_bad_input():
     with pytest.raises(ValueError, match="NaN"):
         M.lowpass(np.full((8, 8), np.nan), pixel_size_um=1.0, cutoff_um=10.0)

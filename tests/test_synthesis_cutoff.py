@@ -31,6 +31,7 @@ def test_a_scan_with_signal_to_nyquist_keeps_all_it_resolves(fine_scan):
     assert ch.noise_floor_from == "none" and ch.noise_cutoff_um == 2 * B_PITCH
     assert ch.cutoff_um == pytest.approx(cutoff.RESOLUTION_PX * B_PITCH)  # 105.7 um
     assert ch.cutoff_um < 4 * B_PITCH < 480.0  # the former rule gave 480 um
+    assert ch.limited_by == "resolution"  # B's band is the surface up to the cut-off
 
 
 @pytest.mark.parametrize("q, lo, hi", [(4.0, 100.0, 125.0), (8.0, 160.0, 210.0)])
@@ -38,6 +39,7 @@ def test_a_coarse_quantization_moves_the_cutoff_up(fine_scan, q, lo, hi):
     ch = cutoff.choose_cutoff(np.round(fine_scan / q) * q, B_PITCH)
     assert ch.noise_floor_from == "quantization" and ch.quantization_step_um == pytest.approx(q)
     assert lo <= ch.noise_cutoff_um <= hi
+    assert ch.limited_by == "noise"  # B's band near the cut-off is partly noise
 
 
 def test_white_noise_is_found_where_the_spectrum_flattens(fine_scan):
@@ -47,6 +49,7 @@ def test_white_noise_is_found_where_the_spectrum_flattens(fine_scan):
     # White noise of 4 um: S = 16 p^2 um^2 / (cycles/um)^2 = 12544, found to 25 %.
     assert ch.noise_floor_psd == pytest.approx(16.0 * B_PITCH**2, rel=0.25)
     assert ch.cutoff_um > 250.0
+    assert ch.limited_by == "noise"
 
 
 def test_prepare_exemplar_records_the_choice_and_cutoff_um_overrides(fine_scan):
@@ -55,6 +58,7 @@ def test_prepare_exemplar_records_the_choice_and_cutoff_um_overrides(fine_scan):
     pyr = an.prepare_exemplar(ex, EX_PITCH, b_pitch_um=B_PITCH, params=prm, meso_b=fine_scan)
     assert pyr.cutoff_um == pytest.approx(105.656, abs=0.01)
     assert pyr.cutoff_choice["source"] == "scan" and pyr.params.cutoff_um == pyr.cutoff_um
+    assert pyr.cutoff_choice["limited_by"] == "resolution"
     forced = an.prepare_exemplar(
         ex,
         EX_PITCH,
@@ -78,3 +82,4 @@ def test_lee_perry_smith_cutoff_stays_at_about_four_texels():
     assert ch.noise_floor_from == "quantization"
     assert ch.quantization_step_um == pytest.approx(s["height_scale_um"], rel=1e-4)
     assert 3.8 * p <= ch.cutoff_um <= 4.2 * p  # the former default: 4 texels (579 um)
+    assert ch.limited_by == "noise"  # 8-bit terraces near the cut-off

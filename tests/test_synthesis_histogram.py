@@ -103,8 +103,13 @@ def test_variance_preserving_vote_copies_patches_and_keeps_a_seams_variance(pyr)
     v0 = an.render_band(s, (0, 0), box, lev.ex, sigma=0).std()
     v_mean = an.render_band(s, (0, 0), box, lev.ex, sigma=1.0).std()
     v_vp = an.render_band(s, (0, 0), box, lev.ex, sigma=1.0, preserve_variance=True).std()
+    v_half = an.render_band(
+        s, (0, 0), box, lev.ex, sigma=1.0, preserve_variance=True, exponent=0.5
+    ).std()
     assert v_mean < 0.7 * v0
     assert abs(v_vp / v0 - 1.0) < 0.1
+    # Exponent 0.5: the geometric mean of the two (all votes independent here: 0.35 / 0.60 / 1.00).
+    assert abs(v_half / v0 - (v_mean / v0) ** 0.5) < 0.03
 
 
 def test_vote_kernel_matches_numpy(pyr):
@@ -122,7 +127,11 @@ def test_vote_kernel_matches_numpy(pyr):
         np.meshgrid(60 + np.arange(20), 70 + np.arange(30), indexing="ij"), axis=-1
     )
     box = (3, 37, 2, 48)
-    for kw in ({}, {"preserve_variance": True, "mean": 0.01}):
+    for kw in (
+        {},
+        {"preserve_variance": True, "mean": 0.01},
+        {"preserve_variance": True, "mean": 0.01, "exponent": 0.5},
+    ):
         ref = an.render_band(s, (1, 0), box, lev.ex, **kw)
         dev = cl.render_band(s, (1, 0), box, lev.ex, **kw)
         np.testing.assert_allclose(dev, ref, rtol=1e-5, atol=1e-5)
@@ -133,13 +142,14 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
     # 0.87 octave by octave, finest first 0.77 / 0.75 / 0.75 / 0.87); with the histogram term
     # 0.86 (1.01 / 0.85 / 0.83 / 0.90); with the variance-preserving blend besides it 1.06
     # (1.32 / 1.06 / 0.99 / 1.13: the finest octave keeps the seams' power). docs/synthesis.md,
-    # "The matching energy".
+    # "The matching energy". The vote named in each: the default blends at exponent 0.5.
     ex, b = data
     got = {}
     for name, kw in (
-        ("l2", {"histogram": 0.0}),
-        ("histogram", {"histogram": 1.0}),
-        ("both", {"histogram": 0.5, "vote": "variance"}),
+        ("l2", {"histogram": 0.0, "vote": "mean"}),
+        ("histogram", {"histogram": 1.0, "vote": "mean"}),
+        ("both", {"histogram": 0.5, "vote": "variance", "vote_exponent": 1.0}),
+        ("default", {}),
     ):
         pyr = an.prepare_exemplar(
             ex, EX_PITCH, b_pitch_um=B_PITCH, params=an.SynthesisParams(seed=1, **kw)
@@ -152,6 +162,9 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
     assert np.all(got["histogram"][1] > got["l2"][1] + 0.02)
     assert 0.95 <= got["both"][0] <= 1.1
     assert np.all(got["both"][1][1:] > 0.95)
+    # The default (histogram term, the blend at exponent 0.5): 0.95 (1.15 / 0.94 / 0.90 / 1.00).
+    assert got["histogram"][0] + 0.05 < got["default"][0] < got["both"][0] - 0.05
+    assert np.all((got["default"][1] > 0.85) & (got["default"][1] < 1.2))
 
 
 def test_tiles_reproduce_one_solve_with_the_histogram_term_and_the_blend(tmp_path):

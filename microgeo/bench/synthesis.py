@@ -9,7 +9,8 @@ Sections (each a dict in the result):
   scan, high band std and log-spectrum distance against the exemplar), wall and CPU time per
   stage, the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
   former cut-off (480 um); the matching energy's histogram term off (``histogram_0``), the
-  variance-preserving seam vote, ``band_split_k`` 1.5 with the mean and with that vote.
+  seam vote's mean and full variance-preserving blend (``vote_mean``, ``vote_exponent_1``),
+  ``band_split_k`` 1.25 and 1.5. The procedural case also with ``band_split_k`` 1.25.
 - ``procedural``: a procedural cheek exemplar (services.skin, 7 um/px, 24 x 16 mm) onto a scan
   band made from another procedural patch (60 um/px), 2048^2 output at 15 um/px (``--quick``:
   512^2). Quality (``services.metrics.quality_report`` on the central 1024^2), time,
@@ -136,7 +137,7 @@ def _scan_band(n: int, pitch: float, seed: int, region: str = "cheek") -> np.nda
     return resample(big, src_pitch=7.0, dst_pitch=pitch, dst_box=(0, n, 0, n))
 
 
-def _quality(res, b, ex, *, b_pitch, ex_pitch, cutoff, eval_side=1024):
+def _quality(res, b, ex, *, b_pitch, ex_pitch, cutoff, eval_side=1024, band_split_k=1.0):
     from services import metrics
 
     out = res.displacement
@@ -151,6 +152,7 @@ def _quality(res, b, ex, *, b_pitch, ex_pitch, cutoff, eval_side=1024):
         meso_pixel_size_um=b_pitch,
         exemplar_pixel_size_um=ex_pitch,
         cutoff_um=cutoff,
+        band_split_k=band_split_k,
         source_map=res.coords,
         source_order="rc",
         eval_window=win,
@@ -196,6 +198,7 @@ def _run_one(b, b_pitch, ex, ex_pitch, params, backend="auto"):
             "throughput_mpx_s": mpx / (t2 - t0),
             "throughput_synthesis_only_mpx_s": mpx / (t2 - t1),
             "band_gain": res.band_gain,
+            "subband_gains": list(res.subband_gains) if res.subband_gains else None,
             "levels": pyr.plan.n_levels,
             "windows": list(pyr.plan.windows),
             "pitches_um": list(pyr.plan.pitches_um),
@@ -259,11 +262,13 @@ def _fine_scan(quick: bool) -> dict:
     ex, b = fine_scan_inputs(n)
     main, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1))
     _log(
-        "fine scan: low {:.4f} mid {:.3f} high std {:.3f} spectrum {:.3f}, {:.1f} s wall, {:.1f} s CPU".format(
+        "fine scan: low {:.4f} mid {:.3f} high std {:.3f} spectrum {:.3f}, gains {}, {:.1f} s wall,"
+        " {:.1f} s CPU".format(
             main["low_corr"],
             main["mid_corr"],
             main["high_std_ratio"],
             main["spectrum_distance"],
+            " / ".join(f"{g:.2f}" for g in main["subband_gains"] or ()),
             main["wall_s"],
             main["cpu_s"],
         )
@@ -280,16 +285,15 @@ def _fine_scan(quick: bool) -> dict:
     main["former_cutoff_480um"] = {
         k: r[k] for k in (*keys, "wall_s", "cpu_s", "band_gain", "subband_gains")
     }
-    # The matching energy's histogram term (default on) off, the variance-preserving seam
-    # vote, and towards the power complement (band_split_k).
+    # The matching energy's histogram term (default on) off; the seam vote's mean (the default
+    # before 2026-12-17) and full variance-preserving blend against the default's exponent
+    # 0.5; towards the power complement (band_split_k).
     for name, kw in (
         ("histogram_0", {"histogram": 0.0}),
-        ("vote_variance_histogram_0.5", {"vote": "variance", "histogram": 0.5}),
+        ("vote_mean", {"vote": "mean"}),
+        ("vote_exponent_1", {"vote_exponent": 1.0}),
+        ("band_split_k_1.25", {"band_split_k": 1.25}),
         ("band_split_k_1.5", {"band_split_k": 1.5}),
-        (
-            "band_split_k_1.5_vote_variance_histogram_0.5",
-            {"band_split_k": 1.5, "vote": "variance", "histogram": 0.5},
-        ),
     ):
         r, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1, **kw))
         main[name] = {
@@ -315,7 +319,15 @@ def _procedural(quick: bool) -> dict:
     b = _scan_band(n, 60.0, seed=4)
     out = {}
     pyr, res, timing = _run_one(b, 60.0, ex, 7.0, SynthesisParams())
-    qual = _quality(res, b, ex, b_pitch=60.0, ex_pitch=7.0, cutoff=pyr.cutoff_um)
+    qual = _quality(
+        res,
+        b,
+        ex,
+        b_pitch=60.0,
+        ex_pitch=7.0,
+        cutoff=pyr.cutoff_um,
+        band_split_k=pyr.params.band_split_k,
+    )
     t2048 = timing["total_s"] * (2048 * 2048) / res.displacement.size
     out["procedural"] = {
         **timing,
@@ -327,8 +339,39 @@ def _procedural(quick: bool) -> dict:
         "throughput_goal_met": timing["throughput_mpx_s"] >= THROUGHPUT_GOAL_MPX_S,
     }
     _log(f"procedural: {timing['total_s']:.1f} s, {timing['throughput_mpx_s']:.2f} MPx/s")
+    # Towards the power complement: the band's power near the cut-off against its leakage
+    # into the band B keeps (the low-pass correlation at the cut-off).
+    pyr_k, res_k, timing_k = _run_one(b, 60.0, ex, 7.0, SynthesisParams(band_split_k=1.25))
+    qk = _quality(
+        res_k,
+        b,
+        ex,
+        b_pitch=60.0,
+        ex_pitch=7.0,
+        cutoff=pyr_k.cutoff_um,
+        band_split_k=1.25,
+    )
+    out["procedural"]["band_split_k_1.25"] = {
+        k: qk[k]
+        for k in (
+            "lowpass_corr",
+            "mid_band_corr",
+            "mid_band_rmse_rel",
+            "hp_std_ratio",
+            "spectrum_distance",
+            "goals",
+        )
+    } | {"subband_gains": list(res_k.subband_gains or ()), "total_s": timing_k["total_s"]}
     _, res1, timing1 = _run_one(b, 60.0, ex, 7.0, SynthesisParams(alpha=1.0))
-    q1 = _quality(res1, b, ex, b_pitch=60.0, ex_pitch=7.0, cutoff=pyr.cutoff_um)
+    q1 = _quality(
+        res1,
+        b,
+        ex,
+        b_pitch=60.0,
+        ex_pitch=7.0,
+        cutoff=pyr.cutoff_um,
+        band_split_k=pyr.params.band_split_k,
+    )
     out["alpha"] = {
         "alpha_0.5": {
             k: qual[k]
@@ -364,10 +407,26 @@ def _procedural(quick: bool) -> dict:
     pyr_p, res_p, tp = _run_one(bs, 60.0, exs, 7.0, SynthesisParams())
     pyr_f, res_f, tf = _run_one(bs, 60.0, exs, 7.0, SynthesisParams(pca=False))
     qp = _quality(
-        res_p, bs, exs, b_pitch=60.0, ex_pitch=7.0, cutoff=pyr_p.cutoff_um, eval_side=4 * m
+        res_p,
+        bs,
+        exs,
+        b_pitch=60.0,
+        ex_pitch=7.0,
+        cutoff=pyr_p.cutoff_um,
+        band_split_k=pyr_p.params.band_split_k,
+        kept_band=pyr_p.params.kept_band,
+        eval_side=4 * m,
     )
     qf = _quality(
-        res_f, bs, exs, b_pitch=60.0, ex_pitch=7.0, cutoff=pyr_f.cutoff_um, eval_side=4 * m
+        res_f,
+        bs,
+        exs,
+        b_pitch=60.0,
+        ex_pitch=7.0,
+        cutoff=pyr_f.cutoff_um,
+        band_split_k=pyr_f.params.band_split_k,
+        kept_band=pyr_f.params.kept_band,
+        eval_side=4 * m,
     )
     keys = (
         "lowpass_corr",
@@ -440,7 +499,15 @@ def _real_scan(quick: bool) -> dict:
     ex = generate_skin(ex_shape, region="cheek", pixel_size_um=7.0, seed=7)
     _log(f"real scan: cheek crop {n}^2 at {pitch:.1f} um -> {4 * n}^2 at {pitch / 4:.1f} um")
     pyr, res, timing = _run_one(b, pitch, ex, 7.0, SynthesisParams())
-    qual = _quality(res, b, ex, b_pitch=pitch, ex_pitch=7.0, cutoff=pyr.cutoff_um)
+    qual = _quality(
+        res,
+        b,
+        ex,
+        b_pitch=pitch,
+        ex_pitch=7.0,
+        cutoff=pyr.cutoff_um,
+        band_split_k=pyr.params.band_split_k,
+    )
     return {
         "crop": [int(y0), int(x0), n, n],
         "scan_pixel_size_um": pitch,
@@ -502,6 +569,9 @@ def _child_full_face(out_dir: str) -> None:
         "cutoff": {k: v for k, v in (rep.get("cutoff") or {}).items() if k != "bands"},
         "work_items": rep["work_items"],
         "regions": region_figures(rep),
+        "band_split_k": rep["params"].get("band_split_k"),
+        "subband_gains": rep.get("subband_gains"),
+        "band_gains": rep.get("band_gains"),
         "file_bytes": sizes,
         "device": rep["device"],
         "progress_marks": marks[-40:],

@@ -4,7 +4,8 @@ Plain functions over arrays. Every map is checked on entry (2-D, finite, positiv
 ``services.checks``) and computed in float64; results are float64 arrays or Python floats.
 Lengths are micrometres, frequencies cycles per micrometre, slopes micrometres per micrometre.
 
-- ``bands``: ``lowpass``, ``highpass``, ``band_split`` (ISO 16610-61 Gaussian at a cut-off).
+- ``bands``: ``lowpass``, ``highpass``, ``band_split`` (ISO 16610-61 Gaussian at a cut-off),
+  ``split_highpass`` (the band of a synthesis' ``band_split_k``).
 - ``mesostructure``: ``mesostructure_preservation`` (RMSE and correlation of the low-pass
   bands of the output and of the scan B), ``correlation``.
 - ``spectra``: ``radial_power_spectrum``, ``spectrum_distance``.
@@ -47,6 +48,7 @@ from services.metrics.bands import (
     highpass,
     lowpass,
     sigma_for_cutoff,
+    split_highpass,
 )
 from services.metrics.mesostructure import correlation, mesostructure_preservation
 from services.metrics.report import GOALS, inscribed_window, quality_report
@@ -79,6 +81,7 @@ __all__ = [
     "sigma_for_cutoff",
     "source_coverage",
     "spectrum_distance",
+    "split_highpass",
     "surface_stats",
     "verbatim_copies",
 ]

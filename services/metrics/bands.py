@@ -17,7 +17,14 @@ import numpy as np
 
 from services.metrics._common import _map, _pitch
 
-__all__ = ["ISO_SIGMA_PER_CUTOFF", "band_split", "highpass", "lowpass", "sigma_for_cutoff"]
+__all__ = [
+    "ISO_SIGMA_PER_CUTOFF",
+    "band_split",
+    "highpass",
+    "lowpass",
+    "sigma_for_cutoff",
+    "split_highpass",
+]
 
 # ISO 16610-61: the Gaussian weighting function s(x) = exp(-pi (x / (a lc))^2) / (a lc) with
 # a = sqrt(ln 2 / pi) transmits 50 % of a sine of wavelength lc. As exp(-x^2 / (2 sigma^2)),
@@ -91,6 +98,38 @@ def highpass(h: Any, *, pixel_size_um: float, cutoff_um: float) -> np.ndarray:
     """
     a = _map(h, "h")
     return a - lowpass(a, pixel_size_um=pixel_size_um, cutoff_um=cutoff_um)
+
+
+def split_highpass(h: Any, *, pixel_size_um: float, cutoff_um: float, k: float = 1.0) -> np.ndarray:
+    """The high-pass band of a split ``(1 - G^k)^(1/k)`` of the ISO Gaussian ``G``: ``k = 1`` is
+    ``highpass``; other ``k`` the band a synthesis with ``SynthesisParams.band_split_k = k``
+    gives its exemplar (``2`` the power complement of ``G``).
+
+    For ``k != 1`` the transfer function is applied to the FFT of the map mirrored to twice its
+    size (its even extension, as the borders of ``lowpass``), float64.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.cos(2 * np.pi * (np.arange(64) + 0.5) / 16.0)[None, :].repeat(64, 0)
+    >>> y = split_highpass(x, pixel_size_um=1.0, cutoff_um=16.0, k=2.0)  # at the cut-off: G = 1/2
+    >>> round(float(np.abs(y / x).max()), 3), round(float(np.abs(y / x).min()), 3)  # sqrt(3/4)
+    (0.866, 0.866)
+    """
+    a = _map(h, "h")
+    if k == 1.0:
+        return highpass(a, pixel_size_um=pixel_size_um, cutoff_um=cutoff_um)
+    if not k > 0:
+        raise ValueError(f"k must be positive, got {k}")
+    sigma = sigma_for_cutoff(cutoff_um, pixel_size_um)
+    hh, ww = a.shape
+    m = np.concatenate([a, a[::-1]], axis=0)
+    m = np.concatenate([m, m[:, ::-1]], axis=1)
+    fy = np.fft.fftfreq(2 * hh)[:, None]
+    fx = np.fft.rfftfreq(2 * ww)[None, :]
+    g = np.exp(-2.0 * math.pi**2 * sigma**2 * (fy**2 + fx**2))
+    tf = (1.0 - np.minimum(g, 1.0) ** k) ** (1.0 / k)
+    return np.fft.irfft2(np.fft.rfft2(m) * tf, s=m.shape)[:hh, :ww]
 
 
 def band_split(h: Any, *, pixel_size_um: float, cutoff_um: float) -> tuple[np.ndarray, np.ndarray]:

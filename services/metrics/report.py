@@ -16,7 +16,7 @@ import numpy as np
 import scipy.ndimage as ndi
 
 from services.metrics._common import _json, _map, _mask, _pitch
-from services.metrics.bands import highpass, lowpass
+from services.metrics.bands import highpass, lowpass, split_highpass
 from services.metrics.mesostructure import mesostructure_preservation
 from services.metrics.resample import _resample
 from services.metrics.reuse import source_coverage, verbatim_copies
@@ -83,6 +83,7 @@ def quality_report(
     source_order: str = "xy",
     out_band: str = "residual",
     max_eval_size: int = 4096,
+    band_split_k: float = 1.0,
 ) -> dict[str, Any]:
     """SPEC section 8's measures of one synthesized displacement, JSON-ready.
 
@@ -122,6 +123,10 @@ def quality_report(
         band resampled to the output grid: what the synthesis added, since it builds
         ``B' = lowpass(B) + band``); ``"highpass"`` = ``highpass(output)``, which also holds
         the part of B's own band that the Gaussian split passes, ``L(1 - L) B``.
+    band_split_k : float
+        The split the synthesis gave its exemplar band (``SynthesisParams.band_split_k``): the
+        exemplar's band compared is ``split_highpass(A', k)``, the band the output's residual
+        is made to carry; 1 (default) the ISO high-pass.
 
     Returns
     -------
@@ -136,8 +141,8 @@ def quality_report(
     -----
     The exemplar is first resampled to the output pitch (Gaussian, sigma half an output
     pixel, as the synthesis does), so every comparison is at one pitch; its band is
-    ``highpass(A', cutoff_um)``, the output's is chosen by ``out_band``. Cost: a few FFTs and
-    Gaussian filters of the evaluation window, one resampling of B.
+    ``split_highpass(A', cutoff_um, band_split_k)``, the output's is chosen by ``out_band``.
+    Cost: a few FFTs and Gaussian filters of the evaluation window, one resampling of B.
 
     Examples
     --------
@@ -168,7 +173,7 @@ def quality_report(
     win = _map(out[r : r + hh, c : c + ww], "output")
     ex_r = _exemplar_at_output_pitch(ex, p_ex, p_out)
     out_hp = _output_band(win, meso_b, out_band, window, p_out, p_b, cut)
-    ex_hp = highpass(ex_r, pixel_size_um=p_out, cutoff_um=cut)
+    ex_hp = split_highpass(ex_r, pixel_size_um=p_out, cutoff_um=cut, k=float(band_split_k))
     micro = _microstructure_step(out_hp, ex_hp, win, ex_r, p_out, cut, out_band)
     stats = {
         "output_hp": surface_stats(out_hp, pixel_size_um=p_out),
@@ -178,6 +183,7 @@ def quality_report(
     report: dict[str, Any] = {
         "pixel_size_um": {"output": p_out, "meso": p_b, "exemplar": p_ex},
         "cutoff_um": cut,
+        "band_split_k": float(band_split_k),
         "eval_window": [r, c, hh, ww],
         "mesostructure": meso,
         "microstructure": micro,
@@ -292,8 +298,9 @@ def _goals(meso: dict[str, Any], micro: dict[str, Any]) -> dict[str, bool]:
     }
 
 
-def _patch_reuse(source_map, out_shape, window, ex_shape, p_ex, p_out, source_pixel_size_um,
-                 source_order) -> dict[str, Any]:
+def _patch_reuse(
+    source_map, out_shape, window, ex_shape, p_ex, p_out, source_pixel_size_um, source_order
+) -> dict[str, Any]:
     """Coverage and verbatim copies of the source map over the evaluation window."""
     sm = np.asarray(source_map)
     if sm.shape[:2] != out_shape:

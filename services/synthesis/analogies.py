@@ -301,6 +301,7 @@ def render_band(
     sigma: float = 1.0,
     preserve_variance: bool = False,
     mean: float = 0.0,
+    exponent: float = 1.0,
 ) -> np.ndarray:
     """B' over ``box`` from a source map: each pixel the Gaussian-weighted (3x3) vote of its
     neighbours' patches, ``sum_d w(d) A'(S(q + d) - d) / sum w``.
@@ -356,7 +357,7 @@ def render_band(
     for i in range(len(srcs)):
         for j in range(len(srcs)):
             den += wn[i] * wn[j] * (srcs[i] == srcs[j])
-    den = np.sqrt(den)
+    den = den ** (0.5 * exponent)
     if acc.ndim == 3:
         den = den[..., None]
     return (mean + (acc / wsum - mean) / den).astype(np.float32)
@@ -372,6 +373,7 @@ def band_vote(pyr: ExemplarPyramid) -> dict:
     return {
         "preserve_variance": True,
         "mean": float(fin.ex[r : fin.shape[0] - r, r : fin.shape[1] - r].mean()),
+        "exponent": float(pyr.params.vote_exponent),
     }
 
 

@@ -289,6 +289,7 @@ def render_band(
     sigma: float = 1.0,
     preserve_variance: bool = False,
     mean: float = 0.0,
+    exponent: float = 1.0,
     lev=None,
 ) -> np.ndarray:
     """``analogies.render_band`` on the device (float32 sums; same votes)."""
@@ -336,6 +337,7 @@ def render_band(
         np.float32(w2),
         np.int32(bool(preserve_variance) and sigma > 0),
         np.float32(mean),
+        np.float32(0.5 * exponent),
     )
     cl.enqueue_copy(queue, out, ob)
     return out

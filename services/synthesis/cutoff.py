@@ -21,6 +21,12 @@ The cut-off is the larger of the two. On the Lee Perry-Smith map (8-bit, 24 um a
 the noise cut-off comes out at 3.8 to 4.3 texels per region, the former default of 4 texels;
 on a float scan with real signal to Nyquist it is the resolution cut-off.
 
+Which of the two set it is reported (``CutoffChoice.limited_by``): the resolution where the
+noise cut-off is at most ``RESOLVED_NOISE_FRACTION`` (0.75) of the resolution cut-off (B's band
+is then the surface up to the cut-off, attenuated by the recording only), else the noise (B's
+band near the cut-off is partly noise; the Lee Perry-Smith map's noise cut-off, 3.7 to 4.3
+texels, sits on the resolution's 3.77).
+
 References
 ----------
 Graham et al. 2013, section 5 (B's mid frequencies guide, its low ones are kept). Widrow &
@@ -36,11 +42,19 @@ import numpy as np
 
 from services import metrics
 
-__all__ = ["RESOLUTION_PX", "SNR_MIN", "CutoffChoice", "choose_cutoff", "quantization_step"]
+__all__ = [
+    "RESOLUTION_PX",
+    "RESOLVED_NOISE_FRACTION",
+    "SNR_MIN",
+    "CutoffChoice",
+    "choose_cutoff",
+    "quantization_step",
+]
 
 SNR_MIN = 4.0  # signal power at least 4 x the noise power (amplitude SNR 2) to keep a band
 FLAT_SLOPE = -1.0  # a top octave flatter than this (d log S / d log f) is a noise floor
 RESOLUTION_PX = math.pi / math.sqrt(math.log(2.0))  # 3.77 scan pixels
+RESOLVED_NOISE_FRACTION = 0.75  # a noise cut-off this far below the resolution's: "resolution"
 _BINS = 16
 _MIN_SIDE = 32
 
@@ -57,6 +71,7 @@ class CutoffChoice:
     noise_floor_psd: float | None = None  # um^2 / (cycles/um)^2
     noise_floor_from: str | None = None  # "quantization", "flattening" or "none"
     bands: list | None = None  # [(wavelength_um, snr), ...] of the first window, coarse first
+    limited_by: str | None = None  # "resolution" or "noise": which of the two set the cut-off
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -135,7 +150,8 @@ def choose_cutoff(
 
     Returns
     -------
-    ``CutoffChoice`` with ``cutoff_um = max(noise cut-off, 3.77 b_pitch_um)``.
+    ``CutoffChoice`` with ``cutoff_um = max(noise cut-off, 3.77 b_pitch_um)`` and which of the
+    two set it (``limited_by``).
 
     Notes
     -----
@@ -184,6 +200,7 @@ def choose_cutoff(
     noise_cut = float(np.median(cuts))
     res_cut = RESOLUTION_PX * p
     i = int(np.argmax(floors))
+    resolved = noise_cut <= RESOLVED_NOISE_FRACTION * res_cut
     return CutoffChoice(
         cutoff_um=max(noise_cut, res_cut),
         source="scan",
@@ -193,4 +210,5 @@ def choose_cutoff(
         noise_floor_psd=float(np.median(floors)),
         noise_floor_from=froms[i],
         bands=first_bands,
+        limited_by="resolution" if resolved else "noise",
     )

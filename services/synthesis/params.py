@@ -76,9 +76,14 @@ class SynthesisParams:
     vote : how the output band's seam vote blends the patches that meet at a pixel
         (``analogies.render_band``): ``"mean"`` their weighted mean, ``"variance"`` the
         variance-preserving blend of Heitz & Neyret 2018 (a seam keeps the band's variance).
+    vote_exponent : with ``vote="variance"``, the power of the blend's denominator
+        (``sqrt(sum_ij w_i w_j [p_i = p_j])^e``): 1 Heitz & Neyret's blend (the seam keeps the
+        band's variance and its steps' excess power near Nyquist), 0 the mean; 0.5 (default)
+        between them (docs/synthesis.md, "The seam vote").
     band_split_k : the exemplar band's filter ``(1 - G^k)^(1/k)`` against B's low-pass ``G``
         (``services.bands.complement_highpass``): 1 (default) the amplitude complement (the
-        ISO high-pass), 2 the power complement; see docs/synthesis.md for the measured trade.
+        ISO high-pass), 2 the power complement; see docs/synthesis.md for the measured trade
+        (more of the band's power near the cut-off, more leakage into the band B keeps).
     """
 
     alpha: float = 0.5
@@ -99,7 +104,8 @@ class SynthesisParams:
     band_match: str = "subbands"
     occurrence: float = 0.0
     histogram: float = 1.0
-    vote: str = "mean"
+    vote: str = "variance"
+    vote_exponent: float = 0.5
     band_split_k: float = 1.0
 
     def __post_init__(self) -> None:
@@ -109,6 +115,8 @@ class SynthesisParams:
             )
         if self.vote not in VOTES:
             raise ValueError(f"vote must be one of {', '.join(VOTES)}, got {self.vote!r}")
+        if not 0.0 <= self.vote_exponent <= 1.0:
+            raise ValueError(f"vote_exponent must be within [0, 1], got {self.vote_exponent!r}")
         if self.guide_remap not in GUIDE_REMAPS:
             raise ValueError(
                 f"guide_remap must be one of {', '.join(GUIDE_REMAPS)}, got {self.guide_remap!r}"

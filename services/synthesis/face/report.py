@@ -132,6 +132,7 @@ def region_reports(work: Path, plan: dict, out: Path, max_side: int = 1024) -> d
                 meso_pixel_size_um=pb,
                 exemplar_pixel_size_um=ex_info["pitch_um"],
                 cutoff_um=plan["cutoff_um"],
+                band_split_k=plan["params"].get("band_split_k") or 1.0,
                 source_map=srcm,
                 source_pixel_size_um=ex_info["pitch_um"],
                 source_order="xy",

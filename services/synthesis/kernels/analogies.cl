@@ -332,7 +332,7 @@ __kernel void vote(
     __global float* restrict out,
     const int dh, const int dw, const int oy, const int ox, const int h, const int w,
     const int He, const int We, const int nch, const float w1, const float w2,
-    const int pv, const float mean)
+    const int pv, const float mean, const float half_exp)
 {
     const int x = (int)get_global_id(0), y = (int)get_global_id(1);
     if (y >= h || x >= w) return;
@@ -359,7 +359,7 @@ __kernel void vote(
         for (int a = 0; a < 9; ++a)
             for (int b = 0; b < 9; ++b)
                 if (src[a] == src[b]) d2 += (wts[a] / wsum) * (wts[b] / wsum);
-        den = sqrt(d2);
+        den = half_exp == 0.5f ? sqrt(d2) : pow(d2, half_exp);
     }
     for (int c = 0; c < nch; ++c) {
         float acc = 0.0f;
