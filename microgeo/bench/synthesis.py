@@ -414,7 +414,6 @@ def _procedural(quick: bool) -> dict:
         ex_pitch=7.0,
         cutoff=pyr_p.cutoff_um,
         band_split_k=pyr_p.params.band_split_k,
-        kept_band=pyr_p.params.kept_band,
         eval_side=4 * m,
     )
     qf = _quality(
@@ -425,7 +424,6 @@ def _procedural(quick: bool) -> dict:
         ex_pitch=7.0,
         cutoff=pyr_f.cutoff_um,
         band_split_k=pyr_f.params.band_split_k,
-        kept_band=pyr_f.params.kept_band,
         eval_side=4 * m,
     )
     keys = (
