@@ -355,11 +355,22 @@ __kernel void vote(
     }
     float den = 1.0f;
     if (pv) {
+        /* sum_ij w_i w_j [p_i == p_j] = sum over distinct sources of (their weights' sum)^2 */
         float d2 = 0.0f;
-        for (int a = 0; a < 9; ++a)
-            for (int b = 0; b < 9; ++b)
-                if (src[a] == src[b]) d2 += (wts[a] / wsum) * (wts[b] / wsum);
-        den = half_exp == 0.5f ? sqrt(d2) : pow(d2, half_exp);
+        uint done = 0u;
+        for (int a = 0; a < 9; ++a) {
+            if (done & (1u << a)) continue;
+            float g = wts[a];
+            for (int b = a + 1; b < 9; ++b)
+                if (!(done & (1u << b)) && src[b] == src[a]) {
+                    g += wts[b];
+                    done |= 1u << b;
+                }
+            d2 += g * g;
+        }
+        d2 /= wsum * wsum;
+        den = half_exp == 0.5f ? sqrt(d2)
+            : half_exp == 0.25f ? sqrt(sqrt(d2)) : pow(d2, half_exp);
     }
     for (int c = 0; c < nch; ++c) {
         float acc = 0.0f;
