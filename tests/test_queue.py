@@ -308,3 +308,35 @@ def test_the_reaper_is_its_own_process_and_ends_with_its_worker(workspace):
         except ProcessLookupError:
             pass
         w._log.close()
+
+
+def test_a_killed_workers_zombie_child_counts_as_gone():
+    # Killing a worker's process group can leave the child that ran the job a zombie (its
+    # parent died with it; a container's PID 1 may never reap it), which kill(pid, 0) still
+    # finds: the job must count as orphaned at once, not after its lease (71 s in CI before).
+    import socket
+    import subprocess
+    import sys
+    from datetime import datetime
+
+    from workers import runtime
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        deadline = time.time() + 10
+        while time.time() < deadline:  # exited, not reaped: a zombie
+            with open(f"/proc/{child.pid}/stat", "rb") as fh:
+                if fh.read().rsplit(b")", 1)[1].split()[0] == b"Z":
+                    break
+            time.sleep(0.05)
+        now = datetime.now(UTC)
+        host = socket.gethostname()
+        zombie_job = Job(state=JobState.running, worker=f"{host}:{child.pid}", heartbeat_at=now)
+        alive_job = Job(state=JobState.running, worker=f"{host}:{alive.pid}", heartbeat_at=now)
+        assert runtime._owner_dead(zombie_job, 600)
+        assert not runtime._owner_dead(alive_job, 600)
+    finally:
+        alive.kill()
+        alive.wait()
+        child.wait()

@@ -66,8 +66,27 @@ def _aware(t: datetime | None) -> datetime | None:
     return t
 
 
+def _process_gone(pid: int) -> bool:
+    """No process ``pid`` on this host, or only its zombie: a killed worker's child whose
+    parent died with it stays a zombie until something reaps it (at once under a reaping
+    init, never under a container's plain PID 1), and ``kill(pid, 0)`` still finds it."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            state = fh.read().rsplit(b")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False  # no /proc (not Linux): the heartbeat's lease decides
+    return state in (b"Z", b"X")
+
+
 def _owner_dead(job: Job, lease_s: float) -> bool:
-    """A running job's owner is gone: same host and no such process, or heartbeat too old."""
+    """A running job's owner is gone: same host and no such process (or its zombie), or
+    heartbeat too old."""
     if job.worker == CHILDREN:
         return False  # waiting on child jobs, which have leases of their own
     beat = _aware(job.heartbeat_at)
@@ -78,12 +97,7 @@ def _owner_dead(job: Job, lease_s: float) -> bool:
         if host == socket.gethostname() and pid.isdigit():
             if int(pid) == os.getpid():
                 return False
-            try:
-                os.kill(int(pid), 0)
-            except ProcessLookupError:
-                return True
-            except PermissionError:
-                return False
+            return _process_gone(int(pid))
     return False
 
 
