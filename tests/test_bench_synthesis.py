@@ -1,0 +1,54 @@
+"""``microgeo bench synthesis --quick --only fine-scan,procedural``: every part and variant the
+benchmark reports runs and says what issue 14 asks (128^2 fine-scan case, 512^2 procedural)."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def quick_bench():
+    from microgeo.bench import synthesis as bench
+
+    return bench.run(argparse.Namespace(quick=True, only="fine-scan,procedural"))
+
+
+def _spread(gains):
+    return max(abs(g - 1.0) for g in gains)
+
+
+def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_bench):
+    f = quick_bench["fine_scan"]
+    assert f["output_px"] == [512, 512] and f["cutoff"]["limited_by"] == "resolution"
+    for key in ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance"):
+        assert key in f["goals"]
+    assert f["low_corr"] > 0.995 and f["mid_corr"] > 0.9
+    for name in (
+        "vote_mean",
+        "vote_exponent_1",
+        "histogram_0",
+        "band_split_k_1.25",
+        "band_split_k_1.5",
+        "former_cutoff_480um",
+    ):
+        assert len(f[name]["subband_gains"]) == 4, name
+    # The default blend (exponent 0.5) needs smaller gains than the mean vote, and the full
+    # blend's finest octave carries the seams' excess power (its gain under 0.9).
+    assert _spread(f["subband_gains"]) < _spread(f["vote_mean"]["subband_gains"]) - 0.04
+    assert f["vote_exponent_1"]["subband_gains"][0] < 0.9 < f["subband_gains"][0]
+    # Towards the power complement the band keeps more of the exemplar's amplitude.
+    assert f["high_std_ratio"] < f["band_split_k_1.25"]["high_std_ratio"] < 1.1
+    # Alpha: the mesostructure term is what the mid band's correlation rests on.
+    curve = f["alpha_curve"]
+    assert curve["0.5"]["mid_corr"] > curve["1.0"]["mid_corr"] + 0.1
+
+
+def test_procedural_reports_quality_gains_and_the_split_trade(quick_bench):
+    p = quick_bench["procedural"]
+    assert p["output_px"] == [512, 512] and len(p["subband_gains"]) == 4
+    assert p["lowpass_corr"] >= 0.99 and 0.9 <= p["hp_std_ratio"] <= 1.1
+    k = p["band_split_k_1.25"]
+    assert k["lowpass_corr"] < p["lowpass_corr"]  # the wider split leaks under the cut-off
+    assert quick_bench["alpha"]["alpha_1_worse"]
