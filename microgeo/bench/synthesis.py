@@ -137,7 +137,9 @@ def _scan_band(n: int, pitch: float, seed: int, region: str = "cheek") -> np.nda
     return resample(big, src_pitch=7.0, dst_pitch=pitch, dst_box=(0, n, 0, n))
 
 
-def _quality(res, b, ex, *, b_pitch, ex_pitch, cutoff, eval_side=1024, band_split_k=1.0):
+def _quality(res, b, ex, pyr, *, b_pitch, ex_pitch, eval_side=1024):
+    """SPEC section 8's measures of a synthesis of ``b`` from ``ex`` prepared as ``pyr`` (its
+    cut-off and band split), on the central ``eval_side`` square."""
     from services import metrics
 
     out = res.displacement
@@ -151,8 +153,8 @@ def _quality(res, b, ex, *, b_pitch, ex_pitch, cutoff, eval_side=1024, band_spli
         out_pixel_size_um=res.pitch_um,
         meso_pixel_size_um=b_pitch,
         exemplar_pixel_size_um=ex_pitch,
-        cutoff_um=cutoff,
-        band_split_k=band_split_k,
+        cutoff_um=pyr.cutoff_um,
+        band_split_k=pyr.params.band_split_k,
         source_map=res.coords,
         source_order="rc",
         eval_window=win,
@@ -319,15 +321,7 @@ def _procedural(quick: bool) -> dict:
     b = _scan_band(n, 60.0, seed=4)
     out = {}
     pyr, res, timing = _run_one(b, 60.0, ex, 7.0, SynthesisParams())
-    qual = _quality(
-        res,
-        b,
-        ex,
-        b_pitch=60.0,
-        ex_pitch=7.0,
-        cutoff=pyr.cutoff_um,
-        band_split_k=pyr.params.band_split_k,
-    )
+    qual = _quality(res, b, ex, pyr, b_pitch=60.0, ex_pitch=7.0)
     t2048 = timing["total_s"] * (2048 * 2048) / res.displacement.size
     out["procedural"] = {
         **timing,
@@ -342,15 +336,7 @@ def _procedural(quick: bool) -> dict:
     # Towards the power complement: the band's power near the cut-off against its leakage
     # into the band B keeps (the low-pass correlation at the cut-off).
     pyr_k, res_k, timing_k = _run_one(b, 60.0, ex, 7.0, SynthesisParams(band_split_k=1.25))
-    qk = _quality(
-        res_k,
-        b,
-        ex,
-        b_pitch=60.0,
-        ex_pitch=7.0,
-        cutoff=pyr_k.cutoff_um,
-        band_split_k=1.25,
-    )
+    qk = _quality(res_k, b, ex, pyr_k, b_pitch=60.0, ex_pitch=7.0)
     out["procedural"]["band_split_k_1.25"] = {
         k: qk[k]
         for k in (
@@ -362,16 +348,8 @@ def _procedural(quick: bool) -> dict:
             "goals",
         )
     } | {"subband_gains": list(res_k.subband_gains or ()), "total_s": timing_k["total_s"]}
-    _, res1, timing1 = _run_one(b, 60.0, ex, 7.0, SynthesisParams(alpha=1.0))
-    q1 = _quality(
-        res1,
-        b,
-        ex,
-        b_pitch=60.0,
-        ex_pitch=7.0,
-        cutoff=pyr.cutoff_um,
-        band_split_k=pyr.params.band_split_k,
-    )
+    pyr1, res1, timing1 = _run_one(b, 60.0, ex, 7.0, SynthesisParams(alpha=1.0))
+    q1 = _quality(res1, b, ex, pyr1, b_pitch=60.0, ex_pitch=7.0)
     out["alpha"] = {
         "alpha_0.5": {
             k: qual[k]
@@ -406,26 +384,8 @@ def _procedural(quick: bool) -> dict:
     _log("pca vs full windows")
     pyr_p, res_p, tp = _run_one(bs, 60.0, exs, 7.0, SynthesisParams())
     pyr_f, res_f, tf = _run_one(bs, 60.0, exs, 7.0, SynthesisParams(pca=False))
-    qp = _quality(
-        res_p,
-        bs,
-        exs,
-        b_pitch=60.0,
-        ex_pitch=7.0,
-        cutoff=pyr_p.cutoff_um,
-        band_split_k=pyr_p.params.band_split_k,
-        eval_side=4 * m,
-    )
-    qf = _quality(
-        res_f,
-        bs,
-        exs,
-        b_pitch=60.0,
-        ex_pitch=7.0,
-        cutoff=pyr_f.cutoff_um,
-        band_split_k=pyr_f.params.band_split_k,
-        eval_side=4 * m,
-    )
+    qp = _quality(res_p, bs, exs, pyr_p, b_pitch=60.0, ex_pitch=7.0, eval_side=4 * m)
+    qf = _quality(res_f, bs, exs, pyr_f, b_pitch=60.0, ex_pitch=7.0, eval_side=4 * m)
     keys = (
         "lowpass_corr",
         "mid_band_rmse_rel",
@@ -497,15 +457,7 @@ def _real_scan(quick: bool) -> dict:
     ex = generate_skin(ex_shape, region="cheek", pixel_size_um=7.0, seed=7)
     _log(f"real scan: cheek crop {n}^2 at {pitch:.1f} um -> {4 * n}^2 at {pitch / 4:.1f} um")
     pyr, res, timing = _run_one(b, pitch, ex, 7.0, SynthesisParams())
-    qual = _quality(
-        res,
-        b,
-        ex,
-        b_pitch=pitch,
-        ex_pitch=7.0,
-        cutoff=pyr.cutoff_um,
-        band_split_k=pyr.params.band_split_k,
-    )
+    qual = _quality(res, b, ex, pyr, b_pitch=pitch, ex_pitch=7.0)
     return {
         "crop": [int(y0), int(x0), n, n],
         "scan_pixel_size_um": pitch,
