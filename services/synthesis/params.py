@@ -74,8 +74,8 @@ class SynthesisParams:
         more of the band's amplitude in the matching, so the variance matching's gains are
         smaller (docs/synthesis.md); 0 turns it off.
     vote : how the output band's seam vote blends the patches that meet at a pixel
-        (``analogies.render_band``): ``"mean"`` their weighted mean, ``"variance"`` the
-        variance-preserving blend of Heitz & Neyret 2018 (a seam keeps the band's variance).
+        (``analogies.render_band``): ``"mean"`` their weighted mean, ``"variance"`` (default)
+        the variance-preserving blend of Heitz & Neyret 2018 (eq. 3), to ``vote_exponent``.
     vote_exponent : with ``vote="variance"``, the power of the blend's denominator
         (``sqrt(sum_ij w_i w_j [p_i = p_j])^e``): 1 Heitz & Neyret's blend (the seam keeps the
         band's variance and its steps' excess power near Nyquist), 0 the mean; 0.5 (default)
