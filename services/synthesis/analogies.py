@@ -319,6 +319,8 @@ def render_band(
     votes from one patch count as one: inside a patch the result is the copy, on a seam of
     independent patches the blend keeps their variance where the mean halves it (a seam
     pixel of two patches is ``(a + b) / sqrt 2``, not ``(a + b) / 2``). ``mean`` is the band's.
+    ``exponent``: the denominator's power (``SynthesisParams.vote_exponent``): 1 the blend
+    above, 0 the mean, 0.5 (the synthesis' default) their geometric mean on independent votes.
 
     ``values`` is (He, We) or (He, We, C) (the band, or a specular albedo).
     """
