@@ -133,7 +133,8 @@ class TextureFrames:
     does (barycentric, not renormalized; B = sign * N x T per pixel); ``triangle``: (H, W)
     int32 triangle id per pixel (-1: no triangle); ``step_um_x``, ``step_um_y``: (H, W)
     float32 3-D length of one pixel step along x and along y (mesh units times
-    ``unit_um``), 0 outside.
+    ``unit_um``), 0 outside; ``position``: (H, W, 3) float32 mesh-space point of each pixel
+    centre (barycentric), when asked for (``rasterize_frames(positions_out=True)``).
     """
 
     tangent: np.ndarray
@@ -142,6 +143,7 @@ class TextureFrames:
     triangle: np.ndarray
     step_um_x: np.ndarray
     step_um_y: np.ndarray
+    position: np.ndarray | None = None
 
     @property
     def mask(self) -> np.ndarray:
@@ -170,6 +172,7 @@ def rasterize_frames(
     shape: tuple[int, int],
     *,
     unit_um: float = 1.0,
+    positions_out: bool = False,
 ) -> TextureFrames:
     """The mesh's MikkTSpace frames at every texel of a map of ``shape``.
 
@@ -181,6 +184,8 @@ def rasterize_frames(
         1 - (r + 0.5) / H).
     unit_um : float
         Micrometres per mesh unit (for the texel step lengths).
+    positions_out : bool
+        Also interpolate each pixel centre's mesh-space position (``TextureFrames.position``).
 
     Returns
     -------
@@ -228,7 +233,11 @@ def rasterize_frames(
     ly = np.linalg.norm(jac[:, 1], axis=1) * float(unit_um)
     sx, sy = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
     sx[rr, cc], sy[rr, cc] = lx[t], ly[t]
-    return TextureFrames(out["t"], out["b"], out["n"], ids, sx, sy)
+    pos = None
+    if positions_out:
+        pos = np.zeros((h, w, 3), np.float32)
+        pos[rr, cc] = np.einsum("nc,nck->nk", bary, p[idx[t]])
+    return TextureFrames(out["t"], out["b"], out["n"], ids, sx, sy, pos)
 
 
 def world_to_tangent(world: np.ndarray, frames: TextureFrames) -> np.ndarray:

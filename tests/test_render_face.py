@@ -124,20 +124,89 @@ def test_normal_map_tangent_frame(axis):
     assert np.abs(img[..., 0] - ref_wrong).max() > 10 * np.abs(img[..., 0] - ref).max()
 
 
-def test_diffuse_pass_and_polarization():
-    cam = _camera(8.0)
-    p = face.render_face(_quad(), camera=cam, width=N, spp=4, diffuse_albedo=0.6)
+def _pixel_geometry(cam):
+    """Points at the quad's pixel centres, unit directions to the light and to the camera, and
+    the point light's irradiance factor E = D^2 / r^2."""
     t = math.tan(math.radians(FOV) / 2) * D
     c = (np.arange(N) + 0.5) / N * 2 - 1
     x, y = np.meshgrid(c * t, -c * t)
-    l = np.array(cam.light)[None, None] - np.stack([x, y, 0 * x], -1)
+    p = np.stack([x, y, 0 * x], -1)
+    l = np.array(cam.light)[None, None] - p
     r2 = np.sum(l * l, -1)
-    lam = 0.6 / math.pi * (l[..., 2] / np.sqrt(r2)) * D * D / r2
-    np.testing.assert_allclose(p.diffuse[..., 1], lam, rtol=0.01)
+    v = np.array(cam.origin)[None, None] - p
+    return l / np.sqrt(r2)[..., None], v / np.linalg.norm(v, axis=-1, keepdims=True), D * D / r2
+
+
+def _lambert(cam, rho_d, n):
+    l, _, e = _pixel_geometry(cam)
+    return rho_d / math.pi * np.sum(n * l, -1) * e
+
+
+def _coupling(cam, n, rho_s, lobes=None):
+    """services.render's coupling ``(1 - rho_s a(n.l)) (1 - rho_s a(n.v)) / (1 - rho_s abar)``
+    at the pixel centres (the lobe weights normalized, as the face render renders them)."""
+    from services.render.lobes import _albedo_table, specular_directional_albedo
+
+    l, v, _ = _pixel_geometry(cam)
+    lobes = lobes or [dict(lb) for lb in brdf.DEFAULT_LOBES]
+    w = sum(lb["weight"] for lb in lobes)
+    lobes = [{"m": lb["m"], "weight": lb["weight"] / w} for lb in lobes]
+    _, abar = _albedo_table(tuple((lb["m"], lb["weight"]) for lb in lobes), 1.33)
+    a = lambda mu: specular_directional_albedo(mu, lobes, eta=1.33)
+    return (1 - rho_s * a(np.sum(n * l, -1))) * (1 - rho_s * a(np.sum(n * v, -1))) / (1 - rho_s * abar)
+
+
+def test_diffuse_pass_and_polarization():
+    cam = _camera(8.0)
+    p = face.render_face(_quad(), camera=cam, width=N, spp=4, diffuse_albedo=0.6)
+    flat = np.array([0.0, 0.0, 1.0])
+    bare = face.render_face(_quad(), camera=cam, width=N, spp=4, diffuse_albedo=0.6,
+                            passes=("diffuse",), coupling=False)
+    np.testing.assert_allclose(bare.diffuse[..., 1], _lambert(cam, 0.6, flat), rtol=0.01)
+    # coupled to the default lobe at the default specular albedo 1: near normal incidence
+    # (1 - 0.020)^2 / (1 - 0.058), 2 % brighter than the bare Lambertian
+    k = _coupling(cam, flat, 1.0)
+    assert 1.015 < k.min() and k.max() < 1.021
+    np.testing.assert_allclose(p.diffuse[..., 1], k * _lambert(cam, 0.6, flat), rtol=0.01)
+    np.testing.assert_allclose(p.diffuse / bare.diffuse, np.repeat(k[..., None], 3, -1), rtol=1e-3)
+    assert p.meta["coupling"] and not bare.meta["coupling"] and p.meta["sampler"] == "stratified"
     np.testing.assert_allclose(face.compose(p, "cross"), 0.5 * p.diffuse)
     np.testing.assert_allclose(face.compose(p, "parallel"), p.specular + 0.5 * p.diffuse)
     with pytest.raises(ValueError, match="polarization"):
         face.compose(p, "circular")
+
+
+def test_diffuse_coupling_follows_normals_albedo_and_region_lobes():
+    """A light 50 degrees off the lens towards +x, the 4K normal tilted 25 degrees away from it
+    (the map's -x: the coupling must read the normal in the normal map's tangent frame), a
+    specular albedo of 0.9 on the left and 0.4 on the right with the wide lobes there: each
+    half is its own coupled Lambertian, 15-18 % (left) and 3-4 % (right) dimmer than the
+    bare one."""
+    cam = _camera(50.0, azimuth_deg=0.0)
+    a = math.radians(25.0)
+    n = np.array([-math.sin(a), 0.0, math.cos(a)])
+    rho_s = np.full((16, 16), 0.9, np.float32)
+    rho_s[:, 8:] = 0.4
+    mask = np.ones((16, 16), np.uint8)
+    mask[:, 8:] = 2
+    kw = {"camera": cam, "width": N, "spp": 4, "diffuse_albedo": 0.5, "passes": ("diffuse",),
+          "diffuse_normals": np.tile(n.astype(np.float32), (32, 32, 1))}
+    p = face.render_face(_quad(), specular_albedo=rho_s, region_mask=mask,
+                         region_brdfs={1: {"lobes": LOBES}, 2: {"lobes": WIDE}}, **kw)
+    bare = face.render_face(_quad(), coupling=False, **kw)
+    # (Mitsuba's normal-mapped Lambertian itself is 1 % below rho/pi (n.l) E at this tilt, for
+    # either sign of it; the coupling is checked as the ratio to it)
+    cols = np.arange(N)
+    left, right = cols < N // 2 - 4, cols >= N // 2 + 4  # away from the albedo's bilinear seam
+    ratio = p.diffuse[..., 0] / bare.diffuse[..., 0]
+    k_l, k_r = _coupling(cam, n, 0.9, LOBES), _coupling(cam, n, 0.4, WIDE)
+    np.testing.assert_allclose(ratio[:, left], k_l[:, left], rtol=2e-3)
+    np.testing.assert_allclose(ratio[:, right], k_r[:, right], rtol=2e-3)
+    assert 0.82 < k_l[:, left].min() and k_l[:, left].max() < 0.86
+    assert 0.96 < k_r[:, right].min() and k_r[:, right].max() < 0.975
+    # the normal read in a mirrored frame (towards the light) would couple differently
+    k_flip = _coupling(cam, n * [-1, 1, 1], 0.9, LOBES)
+    assert np.abs(k_flip[:, left] / k_l[:, left] - 1).min() > 0.1
 
 
 def test_bad_inputs_are_named():
@@ -240,7 +309,8 @@ def test_face_figures_write_each_figure(tmp_path):
                            diffuse_albedo=rows, uv_origin="top", width=40, spp=2,
                            figures=("fig12_face",), workdir=tmp_path / "work")
     ref = face.render_face(_dome(), framing="face", diffuse_albedo=rows, uv_origin="top", width=40,
-                           spp=2, passes=("diffuse",), diffuse_normals=face_meso_normals(meso))
+                           spp=2, passes=("diffuse",), diffuse_normals=face_meso_normals(meso),
+                           specular_albedo=synth["specular_albedo"])  # the same coupling
     cross = imageio.read_image(r2["figures"]["fig12_face"]["exr"]).pixels[:, 48:]
     np.testing.assert_allclose(cross, 0.5 * ref.diffuse, rtol=2e-3, atol=1e-4)  # half floats
 

@@ -11,7 +11,10 @@ at 4K from a synthesis output folder's 16K maps (``--face-maps DIR``: ``normals.
 ``specular_albedo.exr``, e.g. ``microgeo synthesize --out DIR`` on the scan), the scan's 4K
 mesostructure normals and 1K colour map for the diffuse pass, Table 1's lobes per region.
 Goal (issue 17): at most 5 minutes and 6 GiB on 2 cores; the samples per pixel and the variant
-are reported. ``--quick``: 512^2 from the scan's 4K maps alone (no 16K folder needed).
+are reported. By default 16 samples per pixel in one call, jittered on a 4 x 4 grid of each 4K
+pixel: the paper's 16K render box-filtered to 4K, one sample per 16K pixel; the diffuse pass
+(coupled to the specular lobe) at 1. ``--quick``: 512^2 from the scan's 4K maps alone (no 16K
+folder needed).
 
 Each run is a fresh child process (so its peak resident memory, ``ru_maxrss``, is the render's
 own, with Python, NumPy, OpenImageIO and OpenCL loaded); the figures are the median over runs.
@@ -54,8 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--face-maps", default=None,
                         help="render bench --face: a synthesis output folder (normals.exr, specular_albedo.exr)")
     parser.add_argument("--face-width", type=int, default=4096, help="render bench --face: image side")
-    parser.add_argument("--face-spp", type=int, default=4,
-                        help="render bench --face: samples per pixel of the specular pass")
+    parser.add_argument("--face-spp", type=int, default=16,
+                        help="render bench --face: samples per pixel of the specular pass (16 in one "
+                        "call: a 4 x 4 jittered grid per pixel, the 16K render box-filtered to 4K)")
+    parser.add_argument("--face-spp-per-pass", type=int, default=16,
+                        help="render bench --face: samples per Mitsuba call (a square count is "
+                        "stratified on a grid)")
     parser.add_argument("--face-diffuse-spp", type=int, default=1,
                         help="render bench --face: samples per pixel of the diffuse pass")
 
@@ -155,7 +162,8 @@ p = render_face(cfg["mesh"], normals=cfg.get("normals") or meso_n,
                 specular_albedo=cfg.get("specular_albedo") or 0.8, region_mask=s["region_mask"],
                 region_brdfs={int(k): v for k, v in cfg["region_brdfs"].items()},
                 diffuse_albedo=col, diffuse_normals=meso_n, uv_origin="top", width=cfg["width"],
-                spp=cfg["spp"], diffuse_spp=cfg["diffuse_spp"], threads=cfg["threads"],
+                spp=cfg["spp"], spp_per_pass=cfg["spp_per_pass"], diffuse_spp=cfg["diffuse_spp"],
+                threads=cfg["threads"],
                 workdir=cfg["workdir"])
 t2 = time.perf_counter()
 img = compose(p, "parallel")
@@ -166,6 +174,7 @@ ru = os.times()
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
 print(json.dumps({"render_s": t2 - t1, "setup_s": t1 - t0, "seconds": p.meta["seconds"],
                   "variant": p.meta["variant"], "spp": p.meta["spp"], "diffuse_spp": p.meta["diffuse_spp"],
+                  "sampler": p.meta["sampler"], "coupling": p.meta["coupling"],
                   "shape": list(img.shape), "mean": float(img.mean()), "finite": bool(np.isfinite(img).all()),
                   "cpu_s": ru.user + ru.system, "maxrss_kib": hwm}))
 """
@@ -185,6 +194,7 @@ def _face_run(args: argparse.Namespace) -> dict:
     cfg: dict = {"mesh": str(Path(lps) / "LeePerrySmith.glb"),
                  "colour": str(Path(lps) / "Map-COL.jpg"), "width": width,
                  "spp": int(args.face_spp), "diffuse_spp": int(args.face_diffuse_spp), "threads": 2,
+                 "spp_per_pass": int(getattr(args, "face_spp_per_pass", 16)),
                  "region_brdfs": {str(k): v for k, v in REGION_BRDFS.items()}}
     if maps and not quick:
         folder = Path(maps)
@@ -222,6 +232,8 @@ def _face_run(args: argparse.Namespace) -> dict:
         "maps": f"{maps_size}^2 normals + specular albedo" + ("" if "normals" in cfg else " (the scan's own)"),
         "size": f"{width}x{width}",
         "variant": r["variant"], "spp": r["spp"], "diffuse_spp": r["diffuse_spp"],
+        "spp_per_pass": cfg["spp_per_pass"], "sampler": r["sampler"],
+        "diffuse_coupling": r["coupling"],
         "integrator": "direct, one light sample; point light 8 degrees above the lens",
         "threads": cfg["threads"],
         "render_s": round(r["render_s"], 1), "setup_s": round(r["setup_s"], 1),

@@ -23,9 +23,14 @@ rendered separately and composed as the polarization filters would see them:
   coarse (4K) normal map, the paper's choice of keeping subsurface scattering at 4K.
 
 ``parallel`` = specular + diffuse / 2 and ``cross`` = diffuse / 2 (the convention of
-``services.render``: a linear polarizer passes half of the depolarized light). The Kelemen and
-Szirmay-Kalos energy coupling of ``services.render`` is not applied: the diffuse pass receives
-all of the light (the specular lobe reflects about 2-7% of it on a face).
+``services.render``: a linear polarizer passes half of the depolarized light). The diffuse pass
+is coupled to the specular lobe as in ``services.render`` (Kelemen and Szirmay-Kalos 2001): it
+receives only what the lobe did not reflect (about 2-7% is reflected on a face), a per-pixel
+factor from output variables the pass renders with its radiance (``services.render.coupling``).
+
+Sampling: square counts per render call are jittered on a k x k grid of each pixel
+(``stratified``): 16 samples per 4K pixel in one call are the paper's 16K render box-filtered
+to 4K (one jittered sample per 16K pixel); in calls of 4, a 2 x 2 grid per call.
 
 Textures are half floats on the renderer's side (Mitsuba's ``bitmap`` with ``format="fp16"``):
 a 16K RGB normal map takes 1.6 GB instead of 3.2 GB. Maps given as files are re-encoded band by
@@ -67,6 +72,7 @@ import numpy as np
 
 from services.brdf import DEFAULT_LOBES, load_brdf
 from services.progress import Progress, noop
+from services.render.coupling import MAX_SIDE, DiffuseCoupling, read_map
 from services.render.setup import POLARIZATIONS
 
 __all__ = [
@@ -86,6 +92,8 @@ __all__ = [
 MITSUBA_VARIANTS = ("scalar_rgb",)
 FACE_PASSES = ("specular", "diffuse")
 DEFAULT_SPP = 16
+#: Mitsuba's sampler for square sample counts (``render_face_views``).
+SAMPLER = "stratified"
 DEFAULT_LIGHT_OFFSET_DEG = 8.0
 _BAND = 1024  # rows per band when re-encoding a map file
 
@@ -227,9 +235,11 @@ def _texture(mi, value: Any, name: str, workdir: Path, *, normal: bool = False,
     return mi.load_dict({**base, "bitmap": mi.Bitmap(np.ascontiguousarray(arr))})
 
 
-def _lobe_maps(brdf: Any, region_mask: Any, region_brdfs: Mapping[int, Any] | None
-               ) -> tuple[np.ndarray | float, ...]:
-    """(m1, m2, w2) per texel (or scalars without a mask) and the common eta."""
+def _lobe_lut(brdf: Any, region_mask: Any, region_brdfs: Mapping[int, Any] | None
+              ) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """The lobes as the specular pass renders them: a (256, 3) table of (m1, m2, w2) per label
+    (the weights normalized to sum to 1; labels without an entry in ``region_brdfs`` take
+    ``brdf``'s), the common eta, and the integer label map (None without per-region lobes)."""
     def two(b: Any, where: str) -> tuple[float, float, float, float]:
         try:
             b = load_brdf(b)
@@ -244,15 +254,15 @@ def _lobe_maps(brdf: Any, region_mask: Any, region_brdfs: Mapping[int, Any] | No
         return lobes[0]["m"], lobes[1]["m"], w2, b["eta"]
 
     base = two(brdf if brdf is not None else {"lobes": list(DEFAULT_LOBES)}, "brdf")
+    lut = np.tile(np.array(base[:3], np.float32), (256, 1))
+    eta = base[3]
     if region_mask is None or not region_brdfs:
-        return base[0], base[1], base[2], base[3]
+        return lut, eta, None
     mask = np.asarray(region_mask)
     if mask.ndim == 3:
         mask = mask[..., 0]
     if mask.ndim != 2 or not np.issubdtype(mask.dtype, np.integer):
         raise ValueError(f"region_mask: an integer label map (H, W) is needed, got {mask.dtype} {mask.shape}")
-    lut = np.tile(np.array(base[:3], np.float32), (256, 1))
-    eta = base[3]
     for label, b in region_brdfs.items():
         label = int(label)
         if not 0 <= label < 256:
@@ -262,7 +272,16 @@ def _lobe_maps(brdf: Any, region_mask: Any, region_brdfs: Mapping[int, Any] | No
             raise ValueError(f"region_brdfs[{label}]: eta {e} differs from {eta}: the face render "
                              "takes one index of refraction")
         lut[label] = (m1, m2, w2)
-    per = lut[np.clip(mask, 0, 255)]
+    return lut, eta, np.clip(mask, 0, 255)
+
+
+def _lobe_maps(brdf: Any, region_mask: Any, region_brdfs: Mapping[int, Any] | None
+               ) -> tuple[np.ndarray | float, ...]:
+    """(m1, m2, w2) per texel (or scalars without a mask) and the common eta."""
+    lut, eta, mask = _lobe_lut(brdf, region_mask, region_brdfs)
+    if mask is None:
+        return float(lut[0, 0]), float(lut[0, 1]), float(lut[0, 2]), eta
+    per = lut[mask]
     return per[..., 0], per[..., 1], per[..., 2], eta
 
 
@@ -342,6 +361,7 @@ def render_face_views(
     diffuse_spp: int | None = None,
     light_offset_deg: float = DEFAULT_LIGHT_OFFSET_DEG,
     passes: tuple[str, ...] = FACE_PASSES,
+    coupling: bool = True,
     variant: str = "scalar_rgb",
     threads: int | None = None,
     workdir: str | os.PathLike | None = None,
@@ -368,6 +388,9 @@ def render_face_views(
     diffuse_spp : samples per pixel of the diffuse pass (default ``spp``): its 4K normals and
         albedo vary slowly across a pixel, so fewer samples do.
     passes : which of ``FACE_PASSES`` to render.
+    coupling : the diffuse pass receives only what the specular lobe (``specular_albedo``,
+        ``brdf``, ``region_brdfs``) did not reflect, as in ``services.render``
+        (``services.render.coupling``); False: all of the light.
     variant : one of ``MITSUBA_VARIANTS``.
     threads : render threads (default: Mitsuba's, all cores).
     workdir : folder for the half-float copies of map files (default: a temporary folder).
@@ -410,17 +433,21 @@ def render_face_views(
     work.mkdir(parents=True, exist_ok=True)
     metas = [{"variant": v, "spp": spp, "diffuse_spp": dspp, "width": width, "height": height,
               "integrator": "direct (1 light sample, no indirect light)", "camera": cam.__dict__,
+              "sampler": SAMPLER, "coupling": bool(coupling and "diffuse" in passes),
               "seconds": {}} for cam in cams]
     out: list[dict[str, np.ndarray | None]] = [{"specular": None, "diffuse": None} for _ in cams]
 
-    def sensor(cam: Camera) -> dict[str, Any]:
+    def sensor(cam: Camera, n: int) -> dict[str, Any]:
+        # a square count of samples is jittered on an n = k x k grid of the pixel (a pixel
+        # rendered at k times the resolution, box filtered), any other independently
+        square = round(math.sqrt(n)) ** 2 == n
         return {
             "type": "perspective", "fov": cam.fov_deg, "fov_axis": "larger",
             "to_world": mi.ScalarTransform4f().look_at(origin=list(cam.origin),
                                                        target=list(cam.target), up=[0, 1, 0]),
-            "film": {"type": "hdrfilm", "width": width, "height": height, "pixel_format": "rgb",
-                     "rfilter": {"type": "box"}},
-            "sampler": {"type": "independent"},
+            "film": {"type": "hdrfilm", "width": width, "height": height,
+                     "pixel_format": "rgb", "rfilter": {"type": "box"}},
+            "sampler": {"type": SAMPLER if square else "independent", "sample_count": n},
         }
 
     try:
@@ -431,30 +458,46 @@ def render_face_views(
             chunks = [spp_per_pass] * (n_spp // spp_per_pass) + ([n_spp % spp_per_pass] if n_spp % spp_per_pass else [])
             t0 = time.perf_counter()
             progress(k * len(cams) / steps, f"{name} pass: loading textures")
-            bsdf = _specular_bsdf(mi, normals, specular_albedo, brdf, region_mask, region_brdfs, work) \
-                if name == "specular" else _diffuse_bsdf(mi, diffuse_albedo, diffuse_normals, work)
-            face_shape = _mesh(mi, m, bsdf)
-            del bsdf
+            coupled = None
+            face_shape = None
+            if name == "diffuse" and coupling:
+                progress(k * len(cams) / steps, f"{name} pass: coupling to the specular lobe")
+                coupled = _CoupledAlbedo(m, diffuse_albedo, diffuse_normals, specular_albedo, brdf,
+                                         region_mask, region_brdfs)
+            else:
+                bsdf = _specular_bsdf(mi, normals, specular_albedo, brdf, region_mask, region_brdfs,
+                                      work) if name == "specular" else \
+                    _diffuse_bsdf(mi, diffuse_albedo, diffuse_normals, work)
+                face_shape = _mesh(mi, m, bsdf)
+                del bsdf
             t_load = time.perf_counter() - t0
             for j, cam in enumerate(cams):
                 t1 = time.perf_counter()
+                if coupled is not None:  # the albedo times this view's coupling factor
+                    face_shape = _mesh(mi, m, _diffuse_bsdf(mi, coupled(cam), diffuse_normals, work))
                 d2 = float(np.sum((np.array(cam.light) - np.array(cam.target)) ** 2))
-                scene = mi.load_dict({
-                    "type": "scene",
-                    "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
-                    "sensor": sensor(cam),
-                    "light": {"type": "point", "position": list(cam.light),
-                              "intensity": {"type": "rgb", "value": d2}},
-                    "face": face_shape})
+                direct = {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0}
+                scenes = {}
                 acc = np.zeros((height, width, 3), np.float64)
                 done = 0
                 for i, n in enumerate(chunks):
-                    img = mi.render(scene, spp=n, seed=i)
-                    acc += np.asarray(img, np.float64).reshape(height, width, -1)[..., :3] * n
+                    if n not in scenes:  # the sampler's grid is part of the scene
+                        scenes[n] = mi.load_dict({
+                            "type": "scene",
+                            "integrator": direct,
+                            "sensor": sensor(cam, n),
+                            "light": {"type": "point", "position": list(cam.light),
+                                      "intensity": {"type": "rgb", "value": d2}},
+                            "face": face_shape})
+                    img = np.asarray(mi.render(scenes[n], spp=n, seed=i)).reshape(height, width, -1)
+                    acc += img[..., :3].astype(np.float64) * n
+                    del img
                     done += n
                     progress((k * len(cams) + j + done / n_spp) / steps,
                              f"{name} pass, view {j + 1}/{len(cams)}: {done}/{n_spp} spp")
-                del scene
+                del scenes
+                if coupled is not None:
+                    face_shape = None
                 out[j][name] = (acc / n_spp).astype(np.float32)
                 metas[j]["seconds"][name] = round(time.perf_counter() - t1 + t_load * (j == 0), 2)
             del face_shape
@@ -483,6 +526,51 @@ def _specular_bsdf(mi, normals, specular_albedo, brdf, region_mask, region_brdfs
         inner = {"type": "normalmap", "normalmap": _texture(mi, normals, "normals", work, normal=True),
                  "bsdf": inner}
     return mi.load_dict(inner)
+
+
+def _map_shape(value: Any) -> tuple[int, int] | None:
+    if value is None or isinstance(value, (int, float)):
+        return None
+    if isinstance(value, (str, os.PathLike)):
+        from services.exr_tiles import image_info
+
+        info = image_info(value)
+        return int(info["height"]), int(info["width"])
+    return tuple(np.shape(value)[:2])
+
+
+class _CoupledAlbedo:
+    """The diffuse albedo times a view's coupling factor (``services.render.coupling``): the
+    factor on the albedo map's texels (else the diffuse normals', the specular albedo's, or
+    1024^2), at most ``MAX_SIDE`` a side; an albedo map with more texels keeps them and the
+    factor is interpolated (bilinear) onto them."""
+
+    def __init__(self, m, diffuse_albedo, diffuse_normals, specular_albedo, brdf, region_mask,
+                 region_brdfs) -> None:
+        shape = next((s for s in map(_map_shape, (diffuse_albedo, diffuse_normals, specular_albedo))
+                      if s is not None), (1024, 1024))
+        f = max(1.0, max(shape) / MAX_SIDE)
+        grid = (max(1, round(shape[0] / f)), max(1, round(shape[1] / f)))
+        lut, eta, labels = _lobe_lut(brdf, region_mask, region_brdfs)
+        self.coupling = DiffuseCoupling(m, shape=grid, lobe_lut=lut, eta=eta, region_mask=labels,
+                                        specular_albedo=specular_albedo,
+                                        diffuse_normals=diffuse_normals)
+        self.rho = None if isinstance(diffuse_albedo, (int, float)) else \
+            read_map(diffuse_albedo, "diffuse_albedo", max_side=2 * MAX_SIDE)
+        self.value = float(diffuse_albedo) if self.rho is None else None
+        if self.rho is not None and self.rho.shape[2] not in (1, 3):
+            raise ValueError(f"diffuse_albedo: 1 or 3 channels expected, got {self.rho.shape[2]}")
+
+    def __call__(self, cam: Camera) -> np.ndarray:
+        k = self.coupling.factor(light=cam.light, origin=cam.origin)
+        if self.rho is None:
+            return k * self.value
+        import cv2
+
+        h, w = self.rho.shape[:2]
+        if k.shape[:2] != (h, w):
+            k = cv2.resize(k, (w, h), interpolation=cv2.INTER_LINEAR).reshape(h, w, -1)
+        return self.rho * k
 
 
 def _diffuse_bsdf(mi, diffuse_albedo, diffuse_normals, work: Path):
@@ -643,8 +731,12 @@ def face_figures(
             images[(key, fr)] = p.specular
             result["seconds"][f"{key}/{fr}"] = p.meta["seconds"]["specular"]
             meta = p.meta
+    # one diffuse pass per framing for every figure, coupled to the synthesis' specular albedo
+    # and micro-scale lobes (Fig. 10's wider meso-scale lobes are not coupled separately)
     got = render_face_views(m, framings, passes=("diffuse",), diffuse_albedo=diffuse_albedo,
-                            diffuse_normals=meso_n, diffuse_spp=diffuse_spp, **common,
+                            diffuse_normals=meso_n, diffuse_spp=diffuse_spp,
+                            specular_albedo=synthesis["specular_albedo"], brdf=base,
+                            region_brdfs=region_brdfs, **common,
                             progress=_scaled(progress, len(keys) / steps, 1.0, "diffuse"))
     diffuse = {fr: p.diffuse for fr, p in zip(framings, got)}
     for fr, p in zip(framings, got):
