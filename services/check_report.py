@@ -27,12 +27,13 @@ SUMMARY_SCHEMA = "microgeo.exemplar-check-summary/1"
 
 #: A residual is within the camera noise when its RMS is at most this many times the RMS
 #: expected from noise alone (``ratio_to_expected``: the frame's own noise plus what the
-#: albedos carry from the full-on pair; ``ratio_to_noise`` for the full-on frames, which carry
-#: nothing). An exact exemplar gives 1; the fitted normals' own noise raises the frames they
-#: were not fitted to by up to about 20 % (docs/exemplar-check.md: 0.96 to 1.20 on the LED
-#: sphere), which this bound admits. It is a coarse test: every specular normal tilted by 3
-#: degrees lifts the x gradients' parallel frames only to 1.27 and 1.35 (256^2 LED sphere) and
-#: the flash's to 4.3 (2.4 exact); a tilt shows first in ``mean_over_standard_error``.
+#: albedos carry from the full-on pair, and for the flash what the normals' own noise carries;
+#: ``ratio_to_noise`` for the full-on frames, which carry nothing). An exact exemplar gives 1;
+#: the fitted normals' noise raises the gradient frames by up to about 20 %
+#: (docs/exemplar-check.md: 0.96 to 1.20 on the LED sphere), which this bound admits. It is a
+#: coarse test: every specular normal tilted by 3 degrees lifts the x gradients' parallel
+#: frames only to 1.27 and 1.35 (256^2 LED sphere) and the flash's to 1.86 (0.98 exact); a
+#: tilt shows first in ``mean_over_standard_error``.
 WITHIN_NOISE = 1.25
 
 #: The images of one frame, in the order they are shown: the photograph, the render at the
@@ -40,7 +41,8 @@ WITHIN_NOISE = 1.25
 IMAGES = ("photograph", "render", "difference")
 
 _FIELDS = ("rms", "relative_rms", "mean", "mean_over_standard_error", "noise_rms", "ratio_to_noise",
-           "expected_rms", "ratio_to_expected", "outlier_fraction", "rms_without_outliers")
+           "expected_rms", "ratio_to_expected", "normal_carried_rms", "ratio_to_expected_without_normals",
+           "outlier_fraction", "rms_without_outliers")
 
 
 def write_check_images(out_dir: str | os.PathLike, stem: str, photograph: np.ndarray, render: np.ndarray, *,

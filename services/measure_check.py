@@ -106,7 +106,8 @@ def _session_gain(sess: Session) -> np.ndarray | None:
 
 
 def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: float,
-                  weights: np.ndarray | None = None, gain: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                  weights: np.ndarray | None = None, gain: np.ndarray | None = None,
+                  conditions: set[str] | None = None) -> dict[str, np.ndarray]:
     """Render an exemplar's maps under every frame of a gradient (or gradient + flash) session.
 
     Parameters
@@ -120,6 +121,7 @@ def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: flo
     gain : the camera's gain per channel that the albedos were divided by (reflectance
         exemplars, :func:`exemplar_gain`); the renders are multiplied by it. None: the albedos
         are camera values already.
+    conditions : render only the frames of these conditions (default all).
 
     Returns
     -------
@@ -150,7 +152,7 @@ def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: flo
     fd_z = float(cal.full_response(np.array([0.0, 0.0, 1.0]), "diffuse"))
     out: dict[str, np.ndarray] = {}
     for f in sess.frames:
-        if f.condition == "olat":
+        if f.condition == "olat" or (conditions is not None and f.condition not in conditions):
             continue
         if f.condition == "point":
             l = np.asarray(f.direction, np.float64)
@@ -235,6 +237,59 @@ def _carried_variance(sess: Session, rendered: dict[str, np.ndarray],
     return out
 
 
+#: Conditions whose frames the normals were not estimated from: their renders carry the
+#: normals' own noise (:func:`_normal_carried_variance`).
+UNFITTED_CONDITIONS = ("point",)
+
+
+def written_normal_noise(exemplar_dir: Path) -> dict[str, Any] | None:
+    """The random error per axis of ``normals.exr``: the measurement's estimate for the raw
+    per-pixel normals (``brdf.json`` ``normal_noise_deg``, :func:`services.brdf_fit.normal_noise_sigma`)
+    over sqrt 2 when the written normals are their integrable projection (``report.json``
+    ``normals.integrable_projection``, the default when the report is absent), which removes
+    the noise's curl half (Helmholtz); None without an estimate."""
+    path = exemplar_dir / "brdf.json"
+    raw = json.loads(path.read_text(encoding="utf-8")).get("normal_noise_deg") if path.is_file() else None
+    if not raw:
+        return None
+    integrable = True
+    rpath = exemplar_dir / "report.json"
+    if rpath.is_file():
+        integrable = bool(((json.loads(rpath.read_text(encoding="utf-8")).get("normals") or {})
+                           .get("integrable_projection", True)))
+    sigma = float(raw) / (math.sqrt(2.0) if integrable else 1.0)
+    return {"raw_deg": float(raw), "integrable_projection": integrable, "written_deg": sigma}
+
+
+def _normal_carried_variance(maps: dict[str, np.ndarray], sess: Session, rendered: dict[str, np.ndarray],
+                             sigma_rad: float, **render_kw: Any) -> dict[Any, np.ndarray]:
+    """Variance the normals' random error (``sigma_rad`` per axis, isotropic Gaussian) carries
+    into the renders of ``UNFITTED_CONDITIONS``: ``E[(L(n + d) - L(n))^2]`` by 3-point
+    Gauss-Hermite quadrature per tangent axis (nodes ``+-sqrt(3) sigma``, weight 1/6 each; exact
+    to fifth order, so the narrow lobe's curvature counts), the two axes added. Per parallel
+    frame and per condition's polarization difference (key ``("S", condition)``); the cross
+    frames use the diffuse normals and carry none."""
+    n = maps["normals"]
+    out: dict[Any, np.ndarray] = {}
+    for ax in (0, 1):
+        e = np.zeros(3)
+        e[ax] = 1.0
+        t = e - n * (n @ e)[..., None]
+        t /= np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
+        for sign in (1.0, -1.0):
+            nn = n + sign * math.sqrt(3.0) * sigma_rad * t
+            moved = render_frames({**maps, "normals": nn / np.linalg.norm(nn, axis=-1, keepdims=True)},
+                                  sess, conditions=set(UNFITTED_CONDITIONS), **render_kw)
+            for f in sess.frames:
+                if f.file not in moved or f.polarization != "parallel":
+                    continue
+                d = (moved[f.file] - rendered[f.file]) ** 2 / 6.0
+                out[f.file] = out.get(f.file, 0.0) + d
+                # the cross frame does not move: S moves as the parallel frame does
+                out[("S", f.condition)] = out.get(("S", f.condition), 0.0) + d
+    return out
+
+
 def _stats(resid: np.ndarray, photo: np.ndarray, var: np.ndarray | None, mask: np.ndarray,
            expected: np.ndarray | None = None) -> dict[str, Any]:
     r = resid[mask]
@@ -297,7 +352,10 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     ``mean`` (and ``mean_over_standard_error``), ``noise_rms`` and ``ratio_to_noise`` where a noise model exists (the camera's
     declared or simulated noise, the variance predicted from each frame's own pixels),
     ``expected_rms`` and ``ratio_to_expected`` (that noise plus what the albedos carry from the
-    full-on pair, :func:`_carried_variance`), ``outlier_fraction`` (pixels beyond 5 sigma) and
+    full-on pair, :func:`_carried_variance`, plus, for the flash, which the normals were not
+    estimated from, what their own noise carries, :func:`_normal_carried_variance`, with
+    ``normal_carried_rms`` and ``ratio_to_expected_without_normals`` beside it; the estimate
+    used is ``normal_noise``, :func:`written_normal_noise`), ``outlier_fraction`` (pixels beyond 5 sigma) and
     ``rms_without_outliers``, all in the frames' units (full scale per second); the noise
     model; the lobes.
 
@@ -357,6 +415,12 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
                                                read_noise_e=cam["read_noise_e"], bits=cam["bits"],
                                                averaged_shots=cam["averaged_shots"])
     carried = _carried_variance(sess, rendered, var) if noisy and ref_p and ref_c else {}
+    noise_n = written_normal_noise(ex)
+    report["normal_noise"] = noise_n
+    carried_n: dict[Any, np.ndarray] = {}
+    if noisy and noise_n and any(f.condition in UNFITTED_CONDITIONS for f in sess.frames):
+        carried_n = _normal_carried_variance(maps, sess, rendered, math.radians(noise_n["written_deg"]),
+                                             lobes=lobes, eta=eta, weights=weights, gain=gain)
     for f in sess.frames:
         if f.file not in rendered:
             report["skipped"].append({"file": f.file, "reason": "olat frames are not rendered"})
@@ -365,7 +429,9 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         m3 = np.repeat(mask[..., None], 3, axis=-1)
         resid = rendered[f.file] - frames[f.file]
         entry = {"file": f.file, "condition": f.condition, "polarization": f.polarization}
-        entry.update(_stats(resid, frames[f.file], var.get(f.file), m3, carried.get(f.file)))
+        entry.update(_stats(resid, frames[f.file], var.get(f.file), m3,
+                            _with_normals(carried.get(f.file), carried_n.get(f.file))))
+        _normal_fields(entry, resid, m3, carried.get(f.file), carried_n.get(f.file))
         report["frames"].append(entry)
         if out_dir is not None and previews == "panel":
             _write_panel(Path(out_dir) / f"{Path(f.file).stem}.png", frames[f.file], rendered[f.file],
@@ -384,7 +450,9 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         resid = (rendered[f.file] - rendered[c.file]) - photo
         v = var[f.file] + var[c.file] if noisy else None
         entry = {"condition": f.condition, "parallel": f.file, "cross": c.file}
-        entry.update(_stats(resid, photo, v, m3, carried.get(("S", f.condition))))
+        key = ("S", f.condition)
+        entry.update(_stats(resid, photo, v, m3, _with_normals(carried.get(key), carried_n.get(key))))
+        _normal_fields(entry, resid, m3, carried.get(key), carried_n.get(key))
         if out_dir is not None and previews == "separate":
             entry["previews"] = write_check_images(out_dir, f"{f.condition}_polarization_difference", photo,
                                                    rendered[f.file] - rendered[c.file], scale=_image_scale(entry))
@@ -397,6 +465,20 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         out.mkdir(parents=True, exist_ok=True)
         (out / "check.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return report
+
+
+def _with_normals(expected: np.ndarray | None, normal_var: np.ndarray | None) -> np.ndarray | None:
+    return expected if expected is None or normal_var is None else expected + normal_var
+
+
+def _normal_fields(entry: dict[str, Any], resid: np.ndarray, mask: np.ndarray,
+                   expected: np.ndarray | None, normal_var: np.ndarray | None) -> None:
+    """A flash entry's share of the normals' noise and its ratio without it."""
+    if expected is None or normal_var is None:
+        return
+    entry["normal_carried_rms"] = float(np.sqrt(np.mean(normal_var[mask])))
+    exp = float(np.sqrt(np.mean(expected[mask])))
+    entry["ratio_to_expected_without_normals"] = entry["rms"] / exp if exp > 0 else None
 
 
 def _image_scale(entry: dict[str, Any]) -> float:

@@ -1102,7 +1102,12 @@ def test_exemplar_page_shows_photograph_render_difference_per_condition(
     """Issue 17 item 5: a measured exemplar's check (the real check of a simulated 48^2 LED-sphere
     session, stored as the check job stores it) on its page: the verdict, the residual table
     and per condition photograph / render / difference side by side; an imported exemplar says
-    it has no photographs."""
+    it has no photographs. The exemplar's normals are tilted by 8 degrees about y before the
+    check, so the x gradients are outside the noise (the measured maps are within it in every
+    condition)."""
+    import math
+
+    import numpy as np
     from services import simulate, skin
     from services.db.models import Exemplar, Subject
     from services.measure import process_session
@@ -1115,7 +1120,13 @@ def test_exemplar_page_shows_photograph_render_difference_per_condition(
                                      out_dir=tmp_path / "session", noise="realistic", seed=2).parent
     ex_dir = tmp_path / "exemplar"
     process_session(sess, ex_dir, brdf_iterations=1, progress=None)
-    report = check_exemplar(ex_dir, sess, out_dir=tmp_path / "check", previews="separate")
+    from services.measure_check import _read_maps
+
+    maps = _read_maps(ex_dir)
+    a = math.radians(8.0)
+    rot = np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
+    maps["normals"] = maps["normals"] @ rot.T
+    report = check_exemplar(ex_dir, sess, out_dir=tmp_path / "check", previews="separate", maps=maps)
     store = open_store(workspace.store_url)
     with _db(workspace) as db:
         db.add(Subject(id="S7"))
@@ -1133,21 +1144,20 @@ def test_exemplar_page_shows_photograph_render_difference_per_condition(
     sign_in(page, dash, staff_token, f"#/exemplars/{checked}")
     sec = page.locator("#exemplar-check")
     expect(sec.locator("h2")).to_have_text("Checked against its photographs")
-    # The flash's polarization difference is set by the normals' noise (docs/exemplar-check.md).
-    expect(sec.locator(".notice")).to_contain_text(re.compile(r"^Outside the camera noise in: .*Point flash"))
+    expect(sec.locator(".notice")).to_contain_text(re.compile(r"^Outside the camera noise in: .*Gradient x"))
     rows = sec.locator("#check-table tbody tr")
     expect(rows).to_have_count(16 + 8)  # every frame and every condition's parallel − cross
     grad = sec.locator("#check-table tbody tr[data-condition='gradient_y']")
     expect(grad.first.locator("th")).to_have_text("Gradient y")
     expect(grad.first.locator("td").nth(0)).to_have_text("parallel")
     expect(grad.first.locator(".badge")).to_have_text("within noise")
-    expect(sec.locator("#check-table tbody tr[data-condition='point']").last.locator(".badge")).to_have_text(
+    expect(sec.locator("#check-table tbody tr[data-condition='gradient_x']").first.locator(".badge")).to_have_text(
         "outside noise")
     blocks = sec.locator("details.check-condition")
     expect(blocks).to_have_count(8)
     # open where the residual is outside the noise; the others open on a click
-    expect(sec.locator("details.check-condition[data-condition='point']")).to_have_attribute("open", "")
-    block = sec.locator("details.check-condition[data-condition='gradient_x']")
+    expect(sec.locator("details.check-condition[data-condition='gradient_x']")).to_have_attribute("open", "")
+    block = sec.locator("details.check-condition[data-condition='gradient_y']")
     expect(block).not_to_have_attribute("open", "")
     block.locator("summary").click()
     expect(block.locator(".check-row")).to_have_count(3)  # parallel, cross, parallel − cross

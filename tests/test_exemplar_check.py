@@ -52,10 +52,18 @@ def test_check_exemplar_residual_is_the_camera_noise(measured):
         assert e["relative_rms"] < 0.012, (name, e)
     for cond in ("gradient_x", "gradient_y", "gradient_z", "gradient_x_inv", "gradient_y_inv"):
         assert 0.7 < diffs[cond]["ratio_to_expected"] < 1.1, (cond, diffs[cond])
-    # The flash's cross frame is predicted within noise; its polarization difference is set by
-    # the normals' noise under the narrow lobe (docs/exemplar-check.md), not by the camera's.
+    # The flash's cross frame is predicted within noise. Its polarization difference carries the
+    # normals' own noise under the narrow lobe (the normals were not estimated from the flash):
+    # within the expected RMS with that share, 1.5 to 4 times it without (docs/exemplar-check.md).
     assert frames["point_cross.exr"]["ratio_to_expected"] < 1.1
-    assert 1.5 < diffs["point"]["ratio_to_expected"] < 4.0
+    assert 0.7 < diffs["point"]["ratio_to_expected"] < 1.1
+    assert 1.5 < diffs["point"]["ratio_to_expected_without_normals"] < 4.0
+    assert 0.7 < frames["point_par.exr"]["ratio_to_expected"] < 1.1
+    nn = rep["normal_noise"]
+    assert nn["integrable_projection"] and 0.5 < nn["raw_deg"] < 3.0
+    assert nn["written_deg"] == pytest.approx(nn["raw_deg"] / math.sqrt(2))
+    # the gradients, which the normals were estimated from, carry no share of it
+    assert all("normal_carried_rms" not in e for e in rep["frames"] if e["condition"] != "point")
     saved = json.loads((root / "out" / "check.json").read_text())
     assert saved["schema"] == "microgeo.exemplar-check/1"
     assert (root / "out" / "grad_x_par.png").stat().st_size > 1000
@@ -160,12 +168,11 @@ def test_summarize_check_judges_each_condition_against_the_camera_noise(measured
     conds = {c["condition"]: c for c in summary["conditions"]}
     assert list(conds) == ["full_on", "gradient_x", "gradient_y", "gradient_z", "gradient_x_inv",
                            "gradient_y_inv", "gradient_z_inv", "point"]
-    for name in ("gradient_x", "gradient_y", "gradient_z", "gradient_x_inv", "gradient_y_inv"):
+    for name in ("gradient_x", "gradient_y", "gradient_z", "gradient_x_inv", "gradient_y_inv", "point"):
         assert conds[name]["within_noise"] is True, conds[name]
-    # the flash's polarization difference is set by the normals' noise (docs/exemplar-check.md)
-    assert conds["point"]["within_noise"] is False
-    assert conds["point"]["polarization_difference"]["ratio"] > WITHIN_NOISE
-    assert summary["verdict"] == "outside_noise" and "point" in summary["outside"]
+    # the flash is judged with the normals' share of its expected residual
+    assert conds["point"]["polarization_difference"]["ratio"] < WITHIN_NOISE
+    assert summary["verdict"] == "within_noise" and not summary["outside"]
     # the full-on frames carry no albedo noise: judged against the frame's own noise
     full = {f["polarization"]: f for f in conds["full_on"]["frames"]}
     assert full["cross"]["ratio"] == full["cross"]["ratio_to_noise"] < 1e-3
@@ -245,7 +252,9 @@ def test_measure_job_queues_the_check_and_the_api_shows_it(client, tokens, works
     assert got["camera_noise"]["source"] == "session.json camera"
     conds = {c["condition"]: c for c in got["conditions"]}
     assert len(conds) == 8 and conds["gradient_y"]["within_noise"] is True
-    assert got["verdict"] == "outside_noise" and got["outside"] == ["point"], got["outside"]
+    # every condition within the noise, the flash with its normals' share (docs/exemplar-check.md)
+    assert got["verdict"] == "within_noise" and got["outside"] == [], got["outside"]
+    assert conds["point"]["within_noise"] is True
     grad = conds["gradient_x"]["frames"][0]
     assert 0.85 < grad["ratio_to_expected"] < 1.25 and set(grad["previews"]) == {"photograph", "render",
                                                                                   "difference"}
@@ -300,8 +309,8 @@ def test_exemplar_check_cli_separate_images_and_verdict(measured, tmp_path, caps
     ex, sess, _ = measured
     assert main(["exemplar", "check", str(ex), str(sess), "--out", str(tmp_path), "--images", "separate"]) == 0
     out = capsys.readouterr().out
-    assert "gradient_x: within the camera noise" in out and "point: outside the camera noise" in out
-    assert out.rstrip().splitlines()[-1].startswith("verdict: outside noise (bound 1.25x")
+    assert "gradient_x: within the camera noise" in out and "point: within the camera noise" in out
+    assert out.rstrip().splitlines()[-1].startswith("verdict: within noise (bound 1.25x")
     for name in ("photograph", "render", "difference"):
         assert (tmp_path / "grad_y_cross" / f"{name}.png").is_file()
     assert (tmp_path / "gradient_y_polarization_difference" / "difference.png").is_file()
