@@ -255,8 +255,8 @@ def written_normal_noise(exemplar_dir: Path) -> dict[str, Any] | None:
     integrable = True
     rpath = exemplar_dir / "report.json"
     if rpath.is_file():
-        integrable = bool(((json.loads(rpath.read_text(encoding="utf-8")).get("normals") or {})
-                           .get("integrable_projection", True)))
+        normals_doc = json.loads(rpath.read_text(encoding="utf-8")).get("normals") or {}
+        integrable = bool(normals_doc.get("integrable_projection", True))
     sigma = float(raw) / (math.sqrt(2.0) if integrable else 1.0)
     return {"raw_deg": float(raw), "integrable_projection": integrable, "written_deg": sigma}
 

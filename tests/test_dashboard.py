@@ -1108,6 +1108,7 @@ def test_exemplar_page_shows_photograph_render_difference_per_condition(
     import math
 
     import numpy as np
+
     from services import simulate, skin
     from services.db.models import Exemplar, Subject
     from services.measure import process_session
