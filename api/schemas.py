@@ -367,6 +367,26 @@ class SynthesisRequest(BaseModel):
         description="output tile side in pixels for the queue's work items "
         "(default 1024); 256 to 4096, a multiple of 64",
     )
+    texel_aspect: dict[Text, float] | None = Field(
+        None,
+        max_length=len(REGIONS),
+        description="region -> the surface length of a texel step along x over that along y "
+        "(0.25 to 4): each region's exemplar is put on its texels. Default: the scan's own "
+        "(measured at import from its mesh, scan meta texel_aspect); {} for square texels",
+    )
+
+    @field_validator("texel_aspect")
+    @classmethod
+    def _aspects(cls, v: dict[str, float] | None) -> dict[str, float] | None:
+        if v is None:
+            return None
+        from services.synthesis.texels import validate_aspect
+
+        out: dict[str, float] = {}
+        for region, a in v.items():
+            name = normalize_region(region)
+            out[name] = validate_aspect(a, f"texel_aspect.{name}")
+        return out
 
     @field_validator("exemplars")
     @classmethod

@@ -360,6 +360,36 @@ def integrate_tangent_normals(
     return h, mask
 
 
+def region_texel_aspect(frames, mask: np.ndarray) -> dict[str, float]:
+    """Per region, the median over its covered texels of the surface length of a texel step
+    along x over that along y (``TextureFrames.step_um_x / step_um_y``), for the synthesis to
+    put its exemplar on those texels (``services.synthesis.texels``). ``mask``: the region
+    labels (SPEC section 3), any size (looked up nearest at the frames' texels); a region with
+    fewer than 16 covered texels there is left out.
+
+    >>> import numpy as np; from services.tangent import TextureFrames
+    >>> z = np.zeros((4, 4, 3), np.float32); ids = np.zeros((4, 4), np.int32)
+    >>> f = TextureFrames(z, z, z, ids, np.full((4, 4), 3.0, np.float32), np.full((4, 4), 2.0, np.float32))
+    >>> region_texel_aspect(f, np.full((8, 8), 4, np.uint8))
+    {'cheeks': 1.5}
+    """
+    import cv2
+
+    from services.regions import LABEL_REGIONS
+
+    h, w = frames.step_um_x.shape
+    lab = np.asarray(mask)
+    if lab.shape != (h, w):
+        lab = cv2.resize(lab.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+    ok = frames.mask & (frames.step_um_x > 0) & (frames.step_um_y > 0)
+    out = {}
+    for label, name in LABEL_REGIONS.items():
+        sel = ok & (lab == label)
+        if np.count_nonzero(sel) >= 16:
+            out[name] = round(float(np.median(frames.step_um_x[sel] / frames.step_um_y[sel])), 4)
+    return out
+
+
 def band_agreement(
     a: np.ndarray,
     b: np.ndarray,

@@ -367,6 +367,37 @@ def test_scans_upload_validate_list(client, tokens, tmp_path, snapshot, workspac
     assert not any((workspace.home / "tmp").iterdir())
 
 
+def test_synthesis_takes_the_texel_aspect_given_else_the_scans(client, tokens, seeded, tmp_path,
+                                                                enqueued, workspace):
+    """The texels' aspect per region: the request's, else the scan's (measured at import from
+    its mesh, ``meta.texel_aspect``); ``{}`` asks for square texels."""
+    from services.db.models import FaceScan
+    from services.db.session import session_scope
+
+    staff = bearer(tokens["staff"])
+    disp, mask, _ = _scan_files(tmp_path)
+    scan = client.post(
+        "/v1/scans", data={"name": "face", "subject_id": "S1"}, headers=staff,
+        files={"displacement": ("d.exr", disp.read_bytes()), "mask": ("m.png", mask.read_bytes())},
+    ).json()
+    body = {"scan_id": scan["id"], "exemplars": {"forehead": seeded["exemplar"]}}
+    r = client.post("/v1/synthesis", json=body, headers=staff)
+    assert r.status_code == 202 and "texel_aspect" not in r.json()["params"], r.text
+    r = client.post("/v1/synthesis", json={**body, "texel_aspect": {"Forehead": 1.5}}, headers=staff)
+    assert r.status_code == 202 and r.json()["params"]["texel_aspect"] == {"forehead": 1.5}, r.text
+    with session_scope(workspace.database_url) as db:
+        row = db.get(FaceScan, scan["id"])
+        row.meta = {**row.meta, "texel_aspect": {"forehead": 1.6, "cheeks": 1.5}}
+    r = client.post("/v1/synthesis", json=body, headers=staff)
+    assert r.json()["params"]["texel_aspect"] == {"forehead": 1.6, "cheeks": 1.5}
+    r = client.post("/v1/synthesis", json={**body, "texel_aspect": {}}, headers=staff)
+    assert "texel_aspect" not in r.json()["params"]
+    for bad in ({"forehead": 9}, {"elbow": 1.5}, {"forehead": "wide"}):
+        p = assert_problem(client.post("/v1/synthesis", json={**body, "texel_aspect": bad},
+                                       headers=staff), 422)
+        assert any(e["field"].startswith("texel_aspect") for e in p["errors"]), p
+
+
 def test_synthesis_and_renders_create_jobs(client, tokens, seeded, tmp_path, enqueued):
     staff = bearer(tokens["staff"])
     disp, mask, _ = _scan_files(tmp_path)
@@ -411,6 +442,8 @@ def test_synthesis_and_renders_create_jobs(client, tokens, seeded, tmp_path, enq
     refused({**body, "exemplars": {"elbow": seeded["exemplar"]}}, "exemplars")
     refused({**body, "alpha": 1.5}, "alpha")
     refused({**body, "scale": 3}, "scale")
+    refused({**body, "texel_aspect": {"forehead": 9}}, "texel_aspect")
+    refused({**body, "texel_aspect": {"elbow": 1.5}}, "texel_aspect")
     assert_problem(client.post("/v1/synthesis", json=body, headers=bearer(tokens["capture"])), 403)
 
     r = client.post(

@@ -109,6 +109,11 @@ def test_import_tangent_space_gives_a_scan(client, workspace, tokens, enqueued, 
     want_pitch = float(np.sqrt(2.0) / SIZE * UNIT_UM)  # sqrt(3-D area / texture area)
     assert scan["pixel_size_um"] == pytest.approx(want_pitch, rel=5e-3)
     assert scan["meta"]["regions"] == ["forehead", "nose"]
+    # the texels' aspect per region, from the mesh's Jacobian (what the synthesis takes)
+    sel = fr.mask & (fr.step_um_y > 0)
+    want = float(np.median(fr.step_um_x[sel] / fr.step_um_y[sel]))
+    aspect = scan["meta"]["texel_aspect"]
+    assert set(aspect) == {"forehead", "nose"} and aspect["forehead"] == pytest.approx(want, rel=0.02)
     assert {"mesh.glb", "normals_source.exr", "normals.exr", "import_report.json"} <= set(
         scan["meta"]["files"])
     # The displacement is what the synthesis reads: one channel, um, with its pitch.

@@ -233,6 +233,9 @@ def test_cli_import_keeps_a_given_mask_and_refuses_a_faceless_one(tmp_path, scan
     report = json.loads((tmp_path / "a" / "report.json").read_text())
     assert report["region_mask"] == {"method": "given", "file": "mask.png"}
     assert report["files"]["region_overlay"] == "region_overlay.png"
+    # the texels' aspect of each region the mask has (for synthesize --texel-aspect)
+    assert set(report["texel_aspect"]) == {"forehead", "nose"}
+    assert "texel aspect (synthesize --texel-aspect): forehead=" in capsys.readouterr().err
     np.testing.assert_array_equal(read_mask_png(tmp_path / "a" / "region_mask.png"),
                                   read_mask_png(files["mask"]))
     if L.default_model_path().is_file():

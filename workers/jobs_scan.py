@@ -96,6 +96,12 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
     ctx.progress(0.88, "region mask")
     mask, report["region_mask"], previews = _region_mask(files, r, out)
     extra.extend(previews)
+    # the texels' shape per region on the face: the synthesis puts its exemplars on them
+    from services.imageio import read_mask_png
+    from services.scan_mesh import region_texel_aspect
+
+    texel_aspect = region_texel_aspect(r["frames"], read_mask_png(mask))
+    report["texel_aspect"] = texel_aspect
     report = json.loads(json.dumps(report, default=_plain))
     extra.append(("report", "import_report.json",
                   atomic_write_json(out / "import_report.json", report)))
@@ -106,7 +112,7 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
             db, ctx.store, checked, owner_token_id=_owner(db, ctx.job_id), name=p["name"],
             subject_id=p.get("subject_id"), scan_id=ctx.job_id, extra_files=tuple(extra),
             meta={"source_files": (p.get("checked") or {}).get("files", {}),
-                  "import": report, "import_job_id": ctx.job_id},
+                  "import": report, "import_job_id": ctx.job_id, "texel_aspect": texel_aspect},
         )
         scan_id = scan.id
     return {"scan_id": scan_id, "report": _summary(report)}

@@ -87,6 +87,11 @@ def _synthesis_job(body: SynthesisRequest, db, token, idem: Idempotency) -> Job:
         params["cutoff_um"] = body.cutoff_um
     if body.tile is not None:
         params["tile"] = body.tile
+    aspect = body.texel_aspect
+    if aspect is None and scan is not None:
+        aspect = (scan.meta or {}).get("texel_aspect")
+    if aspect:
+        params["texel_aspect"] = dict(aspect)
     if set(body.deliverables) - {"exr"}:
         params["deliverables"] = sorted(set(body.deliverables) | {"exr"})
         params["albedo_colorspace"] = body.albedo_colorspace

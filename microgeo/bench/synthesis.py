@@ -24,8 +24,9 @@ Sections (each a dict in the result):
   512^2 crop of a cheek, with a procedural cheek exemplar: 2048^2 at 36 um/px.
 - ``full_face`` (``--full-face`` only, long): the whole Lee Perry-Smith map with five
   procedural exemplars to 16K through ``synthesize_face``, in a child process (its peak
-  resident memory is its own), with per-stage times and each region's measures. Goals:
-  20 minutes, 6 GiB. ``--queue``: through a private stack instead (``full_face_queue``);
+  resident memory is its own), with per-stage times and each region's measures, each region's
+  exemplar on the texels' aspect the scan's mesh gives (``lps_texel_aspect``, as an import of
+  the GLB records it). Goals: 20 minutes, 6 GiB. ``--queue``: through a private stack instead (``full_face_queue``);
   ``--workers N[,N...]``: through a cluster of N worker machines per N (``full_face_cluster``);
   ``--size S``: an S^2 crop instead of the whole face.
 
@@ -489,6 +490,18 @@ def _full_face(out_dir: Path) -> dict:
     return res
 
 
+def lps_texel_aspect(region_mask) -> dict[str, float]:
+    """The Lee Perry-Smith texels' aspect per region from its mesh (what an import of the GLB
+    records, ``scan_mesh.region_texel_aspect``), at the 1K normal map's texels."""
+    from services import scan as lps
+    from services import scan_mesh, tangent
+
+    m = scan_mesh._flip_uv(scan_mesh.load_mesh(lps.require_lps_data_dir() / lps.MESH_FILE), "top")
+    fr = tangent.rasterize_frames(m["positions"], m["texcoords"], m["normals"], m["indices"],
+                                  (1024, 1024))
+    return scan_mesh.region_texel_aspect(fr, region_mask)
+
+
 def _child_full_face(out_dir: str) -> None:
     from services.synthesis.face import synthesize_face
 
@@ -503,9 +516,11 @@ def _child_full_face(out_dir: str) -> None:
             marks.append((round(time.perf_counter() - t1, 1), m, round(f, 3)))
             _log(f"full face {f * 100:5.1f}% {m}")
 
+    aspect = lps_texel_aspect(s["region_mask"])
     t1 = time.perf_counter()
     rep = synthesize_face(
-        meso, mask, exemplars, out_dir=out / "face", progress=progress, extra=s["exr_extra"]
+        meso, mask, exemplars, out_dir=out / "face", progress=progress, extra=s["exr_extra"],
+        texel_aspect=aspect,
     )
     t_syn = time.perf_counter() - t1
     sizes = {p.name: p.stat().st_size for p in (out / "face").glob("*.exr")}
@@ -520,6 +535,7 @@ def _child_full_face(out_dir: str) -> None:
         "work_items": rep["work_items"],
         "regions": region_figures(rep),
         "band_split_k": rep["params"].get("band_split_k"),
+        "texel_aspect": aspect,
         "subband_gains": rep.get("subband_gains"),
         "band_gains": rep.get("band_gains"),
         "file_bytes": sizes,

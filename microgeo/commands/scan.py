@@ -143,11 +143,19 @@ def run_import(args: argparse.Namespace) -> int:
         "timings_s": r["timings_s"],
         "files": {k: str(Path(v).name) for k, v in files.items()},
     }
+    if "region_mask" in files:  # the texels' shape per region, for synthesize --texel-aspect
+        from services.imageio import read_mask_png
+        from services.scan_mesh import region_texel_aspect
+
+        report["texel_aspect"] = region_texel_aspect(r["frames"], read_mask_png(files["region_mask"]))
     atomic_write_json(out / "report.json", _json(report))
     if args.json:
         print(json.dumps(_json(report), indent=2))
     else:
         print(f"wrote {out}", file=sys.stderr)
+        if report.get("texel_aspect"):
+            print("texel aspect (synthesize --texel-aspect): " + " ".join(
+                f"{k}={v:g}" for k, v in report["texel_aspect"].items()), file=sys.stderr)
     return 0
 
 

@@ -21,6 +21,16 @@ def _exemplar(value: str) -> tuple[str, str]:
     return region.strip(), path.strip()
 
 
+def _aspect(value: str) -> tuple[str, float]:
+    region, sep, num = value.partition("=")
+    try:
+        if not sep or not region.strip():
+            raise ValueError
+        return region.strip(), float(num)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected REGION=ASPECT (a number), got {value!r}") from None
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "synthesize",
@@ -43,6 +53,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         required=True,
         metavar="REGION=PATH",
         help="exemplar folder or displacement EXR for a region (repeat per region)",
+    )
+    p.add_argument(
+        "--texel-aspect",
+        action="append",
+        type=_aspect,
+        default=[],
+        metavar="REGION=ASPECT",
+        help="the surface length of a texel step along x over that along y in a region (repeat "
+        "per region; `microgeo scan import` reports them): its exemplar is put on those texels",
     )
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument(
@@ -116,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
             alpha=args.alpha, kappa=args.kappa, scale=args.scale, seed=args.seed, **params
         ),
         specular_albedo=args.specular_albedo,
+        texel_aspect=dict(args.texel_aspect),
     )
     if backend == "opencl":
         from services import opencl
@@ -140,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
             backend=backend,
             work_dir=args.work_dir,
             extra=extra,
+            texel_aspect=dict(args.texel_aspect),
             **params,
         )
     if args.json:

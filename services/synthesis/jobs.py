@@ -66,6 +66,7 @@ def prepare(
         {r: Path(p) for r, p in exemplars.items()},
         params=prm,
         specular_albedo=scan.get("specular_albedo"),
+        texel_aspect=params.get("texel_aspect"),
     )
     work = Path(work_dir)
     if (work / "plan.json").exists():

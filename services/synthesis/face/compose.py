@@ -19,6 +19,7 @@ from services.bands import gaussian_lowpass, sigma_for_cutoff
 from services.resampling import resample
 from services.synthesis import tiles as _tiles
 from services.synthesis.target import b_crop_box
+from services.synthesis.texels import exemplar_pixels
 
 __all__ = ["Composer"]
 
@@ -46,6 +47,10 @@ class Composer:
         self.outside_albedo = float(np.mean(means)) if means else 1.0
         self.albedo_channels = 1
         self.ex_pitch = {name: e["pitch_um"] for name, e in plan["exemplars"].items()}
+        # exemplars resampled to the region's texels (texels.py): their shapes, for the map back
+        self.ex_texels = {name: (e.get("texel_aspect", 1.0), tuple(e["shape"]),
+                                 tuple(e.get("texel_shape") or e["shape"]))
+                          for name, e in plan["exemplars"].items()}
         self.sigma = sigma_for_cutoff(self.cut, self.pb)
         self.preview_factor = max(1, math.ceil(max(plan["out_shape"]) / 2048))
         self.gains = {c["index"]: 1.0 for c in self.comps}
@@ -114,8 +119,10 @@ class Composer:
             better = wgt > wmax
             wmax = np.where(better, wgt, wmax)
             f = self.po / self.ex_pitch[c["exemplar"]]
-            native = (g["coords"].astype(np.float32) + 0.5) * f - 0.5
-            src = np.where(better[..., None], native[..., ::-1], src)  # (x, y) order
+            native = ((g["coords"].astype(np.float32) + 0.5) * f - 0.5)[..., ::-1]  # (x, y)
+            aspect, shape, tshape = self.ex_texels[c["exemplar"]]
+            native = exemplar_pixels(native, aspect, shape, tshape)
+            src = np.where(better[..., None], native, src)
         w0 = np.clip(1.0 - np.minimum(wsum, 1.0), 0.0, 1.0)
         disp += w0 * (up - low)
         spec += w0 * self.outside_spec(box)

@@ -44,6 +44,7 @@ def synthesize_face(
     feather_um: float | None = None,
     extra: dict[str, Any] | None = None,
     keep_work: bool = False,
+    texel_aspect: dict[str, float] | None = None,
     **params: Any,
 ) -> dict[str, Any]:
     """Synthesize a face's microstructure into ``out_dir`` (SPEC section 6); returns the report.
@@ -62,6 +63,9 @@ def synthesize_face(
     feather_um : width of the seams between regions (default 4 scan pixels).
     backend : ``auto`` (OpenCL where a device exists), ``opencl`` or ``numpy``.
     work_dir : where the plan and tile results go (default: a temporary folder, removed).
+    texel_aspect : region -> the surface length of a texel step along x over that along y
+        (``services.scan_mesh.region_texel_aspect``): each exemplar is synthesized on its
+        region's texels (``services.synthesis.texels``); None: square texels.
 
     Examples
     --------
@@ -78,6 +82,7 @@ def synthesize_face(
         params=prm,
         specular_albedo=specular_albedo,
         extra=extra,
+        texel_aspect=texel_aspect,
     )
     t_val = time.perf_counter() - t0
     own_work = work_dir is None

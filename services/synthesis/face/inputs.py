@@ -21,6 +21,7 @@ from services.exr_tiles import image_info
 from services.imageio import read_image, read_map, read_mask_png
 from services.regions import EXEMPLAR_FALLBACK, LABEL_REGIONS, region_name
 from services.synthesis.params import SynthesisParams
+from services.synthesis.texels import validate_aspect
 
 __all__ = [
     "EXEMPLAR_PITCH_RANGE_UM",
@@ -124,6 +125,8 @@ class FaceInputs:
     specular_albedo: np.ndarray | None = None  # the scan's, at its resolution (outside regions)
     meso_source: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    # exemplar (region name) -> the texels' aspect its regions are synthesized at (texels.py)
+    texel_aspect: dict[str, float] = field(default_factory=dict)
 
     @property
     def out_shape(self) -> tuple[int, int]:
@@ -190,6 +193,7 @@ def validate_inputs(
     params: SynthesisParams | None = None,
     specular_albedo=None,
     extra: dict[str, Any] | None = None,
+    texel_aspect: dict[str, Any] | None = None,
 ) -> FaceInputs:
     """Check every input of a face synthesis before any work; raise ``InvalidInput`` naming it.
 
@@ -203,6 +207,11 @@ def validate_inputs(
         window of every level at that level's pitch).
     specular_albedo : the scan's specular albedo (array at the scan's size, or a path), used
         outside the regions.
+    texel_aspect : region name -> the surface length of a texel step along x over that along y
+        in that region (``services.synthesis.texels``; e.g. ``scan_mesh.region_texel_aspect``):
+        its exemplar is resampled to those texels. An exemplar shared by several regions (the
+        upper eyelids take the forehead's) takes its own region's aspect. None or a region left
+        out: square texels.
 
     Returns
     -------
@@ -273,6 +282,16 @@ def validate_inputs(
             raise InvalidInput(
                 f"the scan's specular albedo is {spec.shape[:2]}, the scan {arr.shape}"
             )
+    aspects: dict[str, float] = {}
+    for name, value in (texel_aspect or {}).items():
+        key = region_name(name)
+        try:
+            a = validate_aspect(value, f"texel_aspect.{key}")
+        except ValueError as exc:
+            raise InvalidInput(str(exc)) from None
+        if key in set(used.values()) and a != 1.0:
+            aspects[key] = a
     return FaceInputs(
-        arr, pitch, m.astype(np.uint8), srcs, used, params, spec, source, dict(extra or {})
+        arr, pitch, m.astype(np.uint8), srcs, used, params, spec, source, dict(extra or {}),
+        aspects,
     )

@@ -30,6 +30,7 @@ from services.synthesis.bandmatch import exemplar_subband_std
 from services.synthesis.cutoff import CutoffChoice, choose_cutoff
 from services.synthesis.exemplar import prepare_exemplar, save_pyramid
 from services.synthesis.face.inputs import FaceInputs
+from services.synthesis.texels import texel_exemplar
 
 __all__ = ["item_path", "load_plan", "plan_face", "write_json", "write_plan"]
 
@@ -122,6 +123,8 @@ def plan_face(
         src = inputs.exemplars[name]
         t = time.perf_counter()
         disp, alb = src.load()
+        aspect = inputs.texel_aspect.get(name, 1.0)
+        disp, alb = texel_exemplar(disp, alb, aspect)  # the skin as it lies on these texels
         pyr = prepare_exemplar(disp, src.pitch_um, b_pitch_um=pb, params=prm, specular_albedo=alb)
         save_pyramid(pyr, work / f"exemplar_{name}.npz")
         exemplars[name] = {
@@ -130,6 +133,8 @@ def plan_face(
             "specular_albedo": str(src.specular_albedo) if src.specular_albedo else None,
             "pitch_um": src.pitch_um,
             "shape": list(src.shape),
+            "texel_aspect": aspect,
+            "texel_shape": list(disp.shape[:2]),
             "sha256": sha256_file(src.displacement),
             "hp_std_um": pyr.hp_std,
             "subband_std_um": [float(v) for v in exemplar_subband_std(pyr)],

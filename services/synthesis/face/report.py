@@ -23,6 +23,7 @@ from services.imageio import read_map
 from services.preview import write_previews
 from services.resampling import resample
 from services.synthesis.params import BAND_SIGMAS_PX
+from services.synthesis.texels import texel_exemplar
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +124,8 @@ def region_reports(work: Path, plan: dict, out: Path, max_side: int = 1024) -> d
         ex = read_map(
             work / ex_info["displacement"], "displacement"
         ).pixels  # relative: see jobs.prepare
+        # compared with the exemplar as it was synthesized: on the region's texels (texels.py)
+        ex, _ = texel_exemplar(ex, None, ex_info.get("texel_aspect", 1.0))
         try:
             q = metrics.quality_report(
                 outp,
