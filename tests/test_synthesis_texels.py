@@ -102,3 +102,17 @@ def test_a_bad_aspect_fails_the_inputs_naming_the_region(scan):
     _, meso, mask_png, ex = scan
     with pytest.raises(InvalidInput, match=r"texel_aspect\.cheeks: 9\.0 is outside"):
         face.validate_inputs(meso, mask_png, {"cheeks": ex}, texel_aspect={"cheeks": 9.0})
+
+
+def test_the_queue_plan_takes_the_job_params_aspect(scan, tmp_path):
+    """A synthesis job's params carry ``texel_aspect`` (the API puts the scan's there): the
+    plan the workers share prepares the exemplar on those texels."""
+    from services.synthesis import jobs
+    from services.synthesis.face.plan import load_plan
+
+    _, meso, mask_png, ex = scan
+    jobs.prepare({"displacement": meso, "mask": mask_png}, {"cheeks": ex}, tmp_path / "plan",
+                 params={"texel_aspect": {"cheeks": 1.5}, "tile": 256})
+    info = load_plan(tmp_path / "plan")["exemplars"]["cheeks"]
+    assert info["texel_aspect"] == 1.5
+    assert info["texel_shape"] == [round(400 * 1.5**0.5), round(400 / 1.5**0.5)]
