@@ -116,3 +116,31 @@ def test_the_queue_plan_takes_the_job_params_aspect(scan, tmp_path):
     info = load_plan(tmp_path / "plan")["exemplars"]["cheeks"]
     assert info["texel_aspect"] == 1.5
     assert info["texel_shape"] == [round(400 * 1.5**0.5), round(400 / 1.5**0.5)]
+
+
+def test_a_borrowed_exemplar_is_prepared_again_for_the_borrowers_texels(tmp_path):
+    """The upper eyelids take the forehead's exemplar; with texels of their own shape they get
+    it prepared under their own name, at their aspect."""
+    meso = np.zeros((48, 48), np.float32)
+    mask = np.zeros((48, 48), np.uint8)
+    mask[2:20, 4:44], mask[24:46, 8:40] = 1, 6
+    ex = imageio.write_exr(tmp_path / "f.exr", _isotropic((400, 400), 4, sigma=3.0),
+                           kind="displacement", pixel_size_um=EX_PITCH, units="um")
+    same = face.validate_inputs(meso, mask, {"forehead": ex}, meso_pitch_um=B_PITCH)
+    assert same.labels == {1: "forehead", 6: "forehead"} and same.texel_aspect == {}
+    # a region left out has square texels: the eyelids then differ from the forehead's 1.4
+    square = face.validate_inputs(meso, mask, {"forehead": ex}, meso_pitch_um=B_PITCH,
+                                  texel_aspect={"forehead": 1.4})
+    assert square.labels == {1: "forehead", 6: "upper_eyelids"}
+    assert square.texel_aspect == {"forehead": 1.4}
+    own = face.validate_inputs(meso, mask, {"forehead": ex}, meso_pitch_um=B_PITCH,
+                               texel_aspect={"forehead": 1.4, "upper_eyelids": 0.56})
+    assert own.labels == {1: "forehead", 6: "upper_eyelids"}
+    assert own.texel_aspect == {"forehead": 1.4, "upper_eyelids": 0.56}
+    assert own.exemplars["upper_eyelids"] is own.exemplars["forehead"]
+    rep = face.synthesize_face(meso, mask, {"forehead": ex}, meso_pitch_um=B_PITCH, tile=128,
+                               out_dir=tmp_path / "out", cutoff_um=200.0,
+                               texel_aspect={"forehead": 1.4, "upper_eyelids": 0.56})
+    got = {k: v["texel_aspect"] for k, v in rep["exemplars"].items()}
+    assert got == {"forehead": 1.4, "upper_eyelids": 0.56}
+    assert rep["regions"]["upper_eyelids"]["exemplar"] == "upper_eyelids"

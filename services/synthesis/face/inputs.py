@@ -209,9 +209,9 @@ def validate_inputs(
         outside the regions.
     texel_aspect : region name -> the surface length of a texel step along x over that along y
         in that region (``services.synthesis.texels``; e.g. ``scan_mesh.region_texel_aspect``):
-        its exemplar is resampled to those texels. An exemplar shared by several regions (the
-        upper eyelids take the forehead's) takes its own region's aspect. None or a region left
-        out: square texels.
+        its exemplar is resampled to those texels; a region that borrows another's exemplar
+        (the upper eyelids the forehead's) with an aspect of its own gets that exemplar prepared
+        again for its texels, under its own name. None or a region left out: square texels.
 
     Returns
     -------
@@ -282,15 +282,21 @@ def validate_inputs(
             raise InvalidInput(
                 f"the scan's specular albedo is {spec.shape[:2]}, the scan {arr.shape}"
             )
-    aspects: dict[str, float] = {}
+    given: dict[str, float] = {}
     for name, value in (texel_aspect or {}).items():
         key = region_name(name)
         try:
-            a = validate_aspect(value, f"texel_aspect.{key}")
+            given[key] = validate_aspect(value, f"texel_aspect.{key}")
         except ValueError as exc:
             raise InvalidInput(str(exc)) from None
-        if key in set(used.values()) and a != 1.0:
-            aspects[key] = a
+    # A region that borrows another's exemplar (the upper eyelids the forehead's) but has texels
+    # of its own shape gets that exemplar prepared a second time, under its own name.
+    for lab, ex_name in list(used.items()):
+        region = LABEL_REGIONS[lab]
+        if region != ex_name and given.get(region, 1.0) != given.get(ex_name, 1.0):
+            srcs[region] = srcs[ex_name]
+            used[lab] = region
+    aspects = {k: a for k, a in given.items() if k in set(used.values()) and a != 1.0}
     return FaceInputs(
         arr, pitch, m.astype(np.uint8), srcs, used, params, spec, source, dict(extra or {}),
         aspects,
