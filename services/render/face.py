@@ -25,8 +25,9 @@ rendered separately and composed as the polarization filters would see them:
 ``parallel`` = specular + diffuse / 2 and ``cross`` = diffuse / 2 (the convention of
 ``services.render``: a linear polarizer passes half of the depolarized light). The diffuse pass
 is coupled to the specular lobe as in ``services.render`` (Kelemen and Szirmay-Kalos 2001): it
-receives only what the lobe did not reflect (about 2-7% is reflected on a face), a per-pixel
-factor from output variables the pass renders with its radiance (``services.render.coupling``).
+receives only what the lobe did not reflect (about 2-7% is reflected on a face): a factor per
+texel for the view, computed in texture space and rendered as part of the diffuse albedo
+(``services.render.coupling``).
 
 Sampling: square counts per render call are jittered on a k x k grid of each pixel
 (``stratified``): 16 samples per 4K pixel in one call are the paper's 16K render box-filtered
@@ -433,7 +434,8 @@ def render_face_views(
     work.mkdir(parents=True, exist_ok=True)
     metas = [{"variant": v, "spp": spp, "diffuse_spp": dspp, "width": width, "height": height,
               "integrator": "direct (1 light sample, no indirect light)", "camera": cam.__dict__,
-              "sampler": SAMPLER, "coupling": bool(coupling and "diffuse" in passes),
+              "sampler": _sampler_name(spp, spp_per_pass, dspp),
+              "coupling": bool(coupling and "diffuse" in passes),
               "seconds": {}} for cam in cams]
     out: list[dict[str, np.ndarray | None]] = [{"specular": None, "diffuse": None} for _ in cams]
 
@@ -455,7 +457,7 @@ def render_face_views(
         steps = len(todo) * len(cams)
         for k, name in enumerate(todo):
             n_spp = spp if name == "specular" else dspp
-            chunks = [spp_per_pass] * (n_spp // spp_per_pass) + ([n_spp % spp_per_pass] if n_spp % spp_per_pass else [])
+            chunks = _chunks(n_spp, spp_per_pass)
             t0 = time.perf_counter()
             progress(k * len(cams) / steps, f"{name} pass: loading textures")
             coupled = None
@@ -526,6 +528,17 @@ def _specular_bsdf(mi, normals, specular_albedo, brdf, region_mask, region_brdfs
         inner = {"type": "normalmap", "normalmap": _texture(mi, normals, "normals", work, normal=True),
                  "bsdf": inner}
     return mi.load_dict(inner)
+
+
+def _chunks(n: int, per: int) -> list[int]:
+    return [per] * (n // per) + ([n % per] if n % per else [])
+
+
+def _sampler_name(spp: int, per: int, dspp: int) -> str:
+    """``SAMPLER`` when every render call's count is a square (``stratified`` then jitters it
+    on a grid), else which calls are independent."""
+    sq = [round(math.sqrt(c)) ** 2 == c for n in (spp, dspp) for c in _chunks(n, per)]
+    return SAMPLER if all(sq) else ("independent" if not any(sq) else f"{SAMPLER} and independent")
 
 
 def _map_shape(value: Any) -> tuple[int, int] | None:
