@@ -147,13 +147,14 @@ def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: flo
     white = np.full(3, float(white.mean())) if white.size != 3 else white
     w = np.full(3, 1.0 / 3.0) if weights is None else np.asarray(weights, np.float64)
     colour = white / max(float(white @ w), 1e-12)
-    fs, fd = cal.forward(n, "specular"), cal.forward(n, "diffuse")
-    fdd = cal.forward(nd, "diffuse")
-    fd_z = float(cal.full_response(np.array([0.0, 0.0, 1.0]), "diffuse"))
+    todo = [f for f in sess.frames
+            if f.condition != "olat" and (conditions is None or f.condition in conditions)]
+    if any(f.condition != "point" for f in todo):  # the rig's patterns (not the flash's)
+        fs, fd = cal.forward(n, "specular"), cal.forward(n, "diffuse")
+        fdd = cal.forward(nd, "diffuse")
+        fd_z = float(cal.full_response(np.array([0.0, 0.0, 1.0]), "diffuse"))
     out: dict[str, np.ndarray] = {}
-    for f in sess.frames:
-        if f.condition == "olat" or (conditions is not None and f.condition not in conditions):
-            continue
+    for f in todo:
         if f.condition == "point":
             l = np.asarray(f.direction, np.float64)
             rgb = np.asarray(f.intensity or _flash_rgb(sess, plan.flash_irradiance), np.float64)

@@ -46,8 +46,8 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
             return {"scan_id": done.id, "report": _summary((done.meta or {}).get("import", {}))}
     files = job_inputs(ctx, p["inputs"], ctx.workdir / "inputs")
     ctx.progress(0.05, "inputs fetched")
-    from services.imageio import write_exr
-    from services.scan_mesh import import_scan
+    from services.imageio import read_mask_png, write_exr
+    from services.scan_mesh import import_scan, region_texel_aspect
 
     limit = ctx.settings.max_scan_pixels
     r = import_scan(
@@ -97,9 +97,6 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
     mask, report["region_mask"], previews = _region_mask(files, r, out)
     extra.extend(previews)
     # the texels' shape per region on the face: the synthesis puts its exemplars on them
-    from services.imageio import read_mask_png
-    from services.scan_mesh import region_texel_aspect
-
     texel_aspect = region_texel_aspect(r["frames"], read_mask_png(mask))
     report["texel_aspect"] = texel_aspect
     report = json.loads(json.dumps(report, default=_plain))

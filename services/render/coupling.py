@@ -24,14 +24,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from services.render.lobes import _albedo_table
+from services.render.lobes import _N_MU, _albedo_table
+from services.render.shade import _lookup
+from services.tangent import _unit
 
 __all__ = ["MAX_SIDE", "DiffuseCoupling", "read_map"]
 
 #: The largest side of the factor's map: the factor is smooth (it follows the diffuse normals
 #: and the angles), and a 2K map costs about 1.5 GB where 4K would take 6.
 MAX_SIDE = 2048
-_N_MU = 129
 
 
 def read_map(value: Any, name: str, max_side: int = MAX_SIDE) -> np.ndarray:
@@ -57,10 +58,6 @@ def _resize(arr: np.ndarray, shape: tuple[int, int], *, nearest: bool = False) -
     out = cv2.resize(arr, (shape[1], shape[0]),
                      interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
     return out.reshape(shape + arr.shape[2:]) if out.ndim < arr.ndim else out
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-20)
 
 
 class DiffuseCoupling:
@@ -105,7 +102,7 @@ class DiffuseCoupling:
             lab = np.asarray(region_mask)
             lab = lab[..., 0] if lab.ndim == 3 else lab
             self.labels = _resize(np.clip(lab, 0, 255).astype(np.uint8), (h, w), nearest=True)
-        self.a_tabs, self.abars = np.zeros((256, _N_MU)), np.zeros(256)
+        self.a_tabs, self.abars = np.zeros((256, _N_MU), np.float32), np.zeros(256)
         for lab in np.unique(self.labels).tolist():
             m1, m2, w2 = (float(v) for v in lobe_lut[lab])
             self.a_tabs[lab], self.abars[lab] = _albedo_table(((m1, 1.0 - w2), (m2, w2)), float(eta))
@@ -122,18 +119,11 @@ class DiffuseCoupling:
         mu_l = np.clip(np.sum(n * _unit(np.asarray(light, np.float32) - p), -1), 0.0, 1.0)
         mu_v = np.clip(np.sum(n * _unit(np.asarray(origin, np.float32) - p), -1), 0.0, 1.0)
         lab = self.labels.astype(np.intp)
-        a_l = _interp_rows(self.a_tabs, lab, mu_l)[..., None]
-        a_v = _interp_rows(self.a_tabs, lab, mu_v)[..., None]
+        a_l = _lookup(self.a_tabs, lab, mu_l)[..., None]
+        a_v = _lookup(self.a_tabs, lab, mu_v)[..., None]
         abar = self.abars[lab].astype(np.float32)[..., None]
         rho = self.rho
         f = (1 - rho * a_l) * (1 - rho * a_v) / (1 - rho * abar)
         f[~self.cover] = 1.0
         return f.astype(np.float32)
 
-
-def _interp_rows(tabs: np.ndarray, rows: np.ndarray, mu: np.ndarray) -> np.ndarray:
-    """Linear interpolation of ``tabs[rows]`` (``_N_MU`` nodes over mu in [0, 1]) at ``mu``."""
-    x = mu * (_N_MU - 1)
-    i = np.clip(np.floor(x).astype(np.intp), 0, _N_MU - 2)
-    t = (x - i).astype(np.float32)
-    return (tabs[rows, i] * (1 - t) + tabs[rows, i + 1] * t).astype(np.float32)
