@@ -52,3 +52,34 @@ def test_procedural_reports_quality_gains_and_the_split_trade(quick_bench):
     k = p["band_split_k_1.25"]
     assert k["lowpass_corr"] < p["lowpass_corr"]  # the wider split leaks under the cut-off
     assert quick_bench["alpha"]["alpha_1_worse"]
+
+
+def test_ebsynth_baseline_names_a_missing_or_unusable_executable(tmp_path):
+    from microgeo.bench import synthesis as bench
+    from microgeo.bench._ebsynth import find_ebsynth
+
+    with pytest.raises(ValueError, match="no executable at .*nowhere"):
+        find_ebsynth(tmp_path / "nowhere")
+    plain = tmp_path / "ebsynth"
+    plain.write_text("not a program")
+    with pytest.raises(ValueError, match="is not an executable file"):
+        find_ebsynth(plain)
+    # The bench checks it before any long part runs.
+    with pytest.raises(ValueError, match="--ebsynth"):
+        bench.run(argparse.Namespace(quick=True, only="fine-scan", ebsynth=str(plain)))
+
+
+def test_ebsynth_band_encoding_round_trips_within_half_a_level():
+    import numpy as np
+
+    from microgeo.bench._ebsynth import EBSYNTH_LEVELS, decode_band, encode_band
+
+    band = np.random.default_rng(3).normal(0.0, 2.0, (64, 64)).astype(np.float32)
+    scale = EBSYNTH_LEVELS * float(band.std())
+    levels = encode_band(band, scale)
+    assert levels.dtype == np.uint8
+    err = decode_band(levels, scale) - band
+    inside = np.abs(band) < 127 * scale
+    assert np.abs(err[inside]).max() <= 0.5 * scale + 1e-6
+    assert inside.mean() > 0.999  # 4.5 sigma fit the 8 bits
+    assert levels[~inside].size == 0 or set(np.unique(levels[~inside])) <= {0, 255}

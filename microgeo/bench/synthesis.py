@@ -10,7 +10,9 @@ Sections (each a dict in the result):
   stage, the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
   former cut-off (480 um); the matching energy's histogram term off (``histogram_0``), the
   seam vote's mean and full variance-preserving blend (``vote_mean``, ``vote_exponent_1``),
-  ``band_split_k`` 1.25 and 1.5. The procedural case also with ``band_split_k`` 1.25.
+  ``band_split_k`` 1.25 and 1.5. The procedural case also with ``band_split_k`` 1.25. With
+  ``--ebsynth PATH``, Ebsynth on the same inputs as a baseline (``ebsynth``: the four
+  measures, its wall and CPU time; ``microgeo.bench._ebsynth``).
 - ``procedural``: a procedural cheek exemplar (services.skin, 7 um/px, 24 x 16 mm) onto a scan
   band made from another procedural patch (60 um/px), 2048^2 output at 15 um/px (``--quick``:
   512^2). Quality (``services.metrics.quality_report`` on the central 1024^2), time,
@@ -88,6 +90,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="synthesis bench: --queue output side in pixels (a crop of the scan of size/4 across "
         "the most regions, e.g. 2048); default the whole 16K face",
+    )
+    parser.add_argument(
+        "--ebsynth",
+        default=None,
+        metavar="PATH",
+        help="synthesis bench: an Ebsynth executable (github.com/jamriska/ebsynth, CPU build) to "
+        "run on the fine-scan case as a baseline in the paper's high-pass setup",
     )
     parser.add_argument(
         "--only",
@@ -257,7 +266,30 @@ def _fine_one(b, ex, params, backend="auto") -> tuple[dict, object]:
     }, res
 
 
-def _fine_scan(quick: bool) -> dict:
+def _ebsynth_baseline(b, ex, cutoff_um: float, executable: str, wall_s: float) -> dict:
+    """Ebsynth on the case (``_ebsynth.run_baseline``) with the four measures and its time."""
+    from microgeo.bench._ebsynth import run_baseline
+    from services import metrics
+
+    _log(f"fine scan: Ebsynth baseline ({executable}), cut-off {cutoff_um:.0f} um")
+    out, info = run_baseline(
+        ex, b, exemplar_pitch_um=FINE_EX_PITCH, b_pitch_um=FINE_B_PITCH, cutoff_um=cutoff_um,
+        executable=executable,
+    )
+    m = metrics.scan_band_measures(
+        out, b, ex, out_pixel_size_um=FINE_EX_PITCH, meso_pixel_size_um=FINE_B_PITCH,
+        exemplar_pixel_size_um=FINE_EX_PITCH,
+    )
+    res = {**m, **info, "speedup_microgeo_wall": info["wall_s"] / wall_s}
+    _log(
+        "fine scan Ebsynth: low {:.4f} mid {:.3f} high std {:.3f} spectrum {:.3f}, {:.1f} s wall,"
+        " {:.1f} s CPU".format(m["low_corr"], m["mid_corr"], m["high_std_ratio"],
+                               m["spectrum_distance"], info["wall_s"], info["cpu_s"])
+    )
+    return res
+
+
+def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
     from services.synthesis.analogies import SynthesisParams
 
     n = 128 if quick else 512
@@ -276,6 +308,8 @@ def _fine_scan(quick: bool) -> dict:
             main["cpu_s"],
         )
     )
+    if ebsynth:
+        main["ebsynth"] = _ebsynth_baseline(b, ex, main["cutoff_um"], ebsynth, main["wall_s"])
     keys = ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance")
     curve = {}
     for a in (0.0, 0.25, 0.75, 1.0):
@@ -556,6 +590,10 @@ def run(args: argparse.Namespace) -> dict:
     except Exception as exc:  # noqa: BLE001
         res["device"] = f"none ({exc})"
     res["load_avg_start"] = list(os.getloadavg())
+    if getattr(args, "ebsynth", None):
+        from microgeo.bench._ebsynth import find_ebsynth
+
+        args.ebsynth = str(find_ebsynth(args.ebsynth))  # before any long part
     parts = set(PARTS)
     workers = getattr(args, "workers", None)
     if workers:  # a cluster run: the face only, through the queue
@@ -569,7 +607,7 @@ def run(args: argparse.Namespace) -> dict:
         if "full-face" in parts:
             args.full_face = True
     if "fine-scan" in parts:
-        res["fine_scan"] = _fine_scan(quick)
+        res["fine_scan"] = _fine_scan(quick, getattr(args, "ebsynth", None))
     if "procedural" in parts:
         res.update(_procedural(quick))
     if "backends" in parts:
