@@ -41,7 +41,8 @@ WITHIN_NOISE = 1.25
 IMAGES = ("photograph", "render", "difference")
 
 _FIELDS = ("rms", "relative_rms", "mean", "mean_over_standard_error", "noise_rms", "ratio_to_noise",
-           "expected_rms", "ratio_to_expected", "normal_carried_rms", "ratio_to_expected_without_normals",
+           "expected_rms", "ratio_to_expected", "normal_carried_rms", "normal_fit_variance_share",
+           "ratio_to_expected_without_normals",
            "outlier_fraction", "rms_without_outliers")
 
 

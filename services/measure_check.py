@@ -27,7 +27,7 @@ from services.measure.layers import ANALYSER_TRANSMISSION
 from services.session import Session, load_session
 
 __all__ = ["CHECK_MAX_PIXELS", "CHECK_SCHEMA", "check_exemplar", "check_window", "exemplar_gain", "frame_noise_variance",
-           "render_frames"]
+           "render_frames", "rig_model"]
 
 CHECK_SCHEMA = "microgeo.exemplar-check/1"
 _MAPS = {"normals": 3, "diffuse_normals": 3, "specular_albedo": 1, "single_scatter_albedo": 1,
@@ -105,9 +105,17 @@ def _session_gain(sess: Session) -> np.ndarray | None:
     return None if g is None else np.asarray(g, np.float64)
 
 
+def rig_model(sess: Session, *, lobes, eta: float):
+    """The session's measurement plan and rig calibration for :func:`render_frames` (the costly
+    part of a render: compute once, pass as ``model=`` to every render of the same exemplar)."""
+    plan = plan_measurement(sess, sc_constant="model", compensate_motion=False, brdf_iterations=1,
+                            integrable=True, eta=eta, single_scatter_sigma_px=24.0)
+    return plan, photometry.calibrate_rig(plan.lights, view=plan.view, lobes=lobes, eta=eta)
+
+
 def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: float,
                   weights: np.ndarray | None = None, gain: np.ndarray | None = None,
-                  conditions: set[str] | None = None) -> dict[str, np.ndarray]:
+                  conditions: set[str] | None = None, model=None) -> dict[str, np.ndarray]:
     """Render an exemplar's maps under every frame of a gradient (or gradient + flash) session.
 
     Parameters
@@ -122,6 +130,7 @@ def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: flo
         exemplars, :func:`exemplar_gain`); the renders are multiplied by it. None: the albedos
         are camera values already.
     conditions : render only the frames of these conditions (default all).
+    model : :func:`rig_model` of the session with these lobes (default: computed here).
 
     Returns
     -------
@@ -138,9 +147,7 @@ def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: flo
     Parallel = S + cross. The cross full-on frame is what ``diffuse_albedo`` was divided from,
     so its residual is zero by construction. Cost: O(HW) per frame after the calibration.
     """
-    plan = plan_measurement(sess, sc_constant="model", compensate_motion=False, brdf_iterations=1,
-                            integrable=True, eta=eta, single_scatter_sigma_px=24.0)
-    cal = photometry.calibrate_rig(plan.lights, view=plan.view, lobes=lobes, eta=eta)
+    plan, cal = model if model is not None else rig_model(sess, lobes=lobes, eta=eta)
     n, nd = maps["normals"], maps["diffuse_normals"]
     rho_s, rho_ss, rho_d = maps["specular_albedo"], maps["single_scatter_albedo"], maps["diffuse_albedo"]
     white = np.asarray(cal.white, np.float64)
@@ -209,17 +216,24 @@ def frame_noise_variance(pixels: np.ndarray, *, exposure_s: float, full_well_e: 
     return var_fs / exposure_s**2
 
 
-def _carried_variance(sess: Session, rendered: dict[str, np.ndarray],
-                      var: dict[str, np.ndarray]) -> dict[Any, np.ndarray]:
+def _carried_variance(sess: Session, rendered: dict[str, np.ndarray], var: dict[str, np.ndarray],
+                      weights: np.ndarray | None = None) -> dict[Any, np.ndarray]:
     """Variance the albedos carry into each render from the full-on pair they were divided from.
 
-    First order: a render is ``a_S S_c + a_C C_c`` with ``a = render_k / render_c`` per layer
-    (``rho_s``, ``rho_ss`` scale the polarization difference ``S_c = P_c - C_c``, ``rho_d`` the
-    cross frame ``C_c``), so a parallel frame carries ``a_S^2 var(P_c) + (a_C - a_S)^2 var(C_c)``,
-    a cross frame ``a_C^2 var(C_c)``, a difference ``a_S^2 (var(P_c) + var(C_c))``. The full-on
-    frames themselves get none (their residual is what the albedos left, not noise)."""
+    First order: a render is its polarization difference, which scales with ``rho_s`` and
+    ``rho_ss``, plus its cross frame, which scales with ``rho_d`` (``a_C = C_k / C_c`` per
+    channel, ``rho_d`` per channel from ``C_c``). The specular layers' albedos are grey: they
+    were divided from the grey full-on difference ``g = w . S_c`` (``w`` the channel weights,
+    ``S_c = P_c - C_c``), so a difference carries ``alpha^2 var(g)`` with ``alpha = S_k / g``
+    per channel and ``var(g) = sum w^2 (var(P_c) + var(C_c))``, a cross frame ``a_C^2 var(C_c)``,
+    and a parallel frame both with their covariance ``-2 alpha a_C w var(C_c)`` (``g`` holds
+    ``-C_c``). The full-on frames themselves get none (their residual is what the albedos left,
+    not noise)."""
     pc, cc = sess.frame("full_on", "parallel").file, sess.frame("full_on", "cross").file
-    s_c = rendered[pc] - rendered[cc]
+    w = np.full(3, 1.0 / 3.0) if weights is None else np.asarray(weights, np.float64)
+    g = (rendered[pc] - rendered[cc]) @ w
+    g = np.where(np.abs(g) > 1e-30, g, 1e-30)[..., None]
+    var_g = ((var[pc] + var[cc]) @ (w * w))[..., None]
     c_c = rendered[cc]
     out: dict[Any, np.ndarray] = {}
     for f in sess.frames:
@@ -232,9 +246,10 @@ def _carried_variance(sess: Session, rendered: dict[str, np.ndarray],
         if f.polarization == "cross":
             out[f.file] = var[f.file] + a_c**2 * var[cc]
             continue
-        a_s = (rendered[f.file] - rendered[cross.file]) / np.maximum(s_c, 1e-30)
-        out[f.file] = var[f.file] + a_s**2 * var[pc] + (a_c - a_s) ** 2 * var[cc]
-        out[("S", f.condition)] = var[f.file] + var[cross.file] + a_s**2 * (var[pc] + var[cc])
+        alpha = (rendered[f.file] - rendered[cross.file]) / g
+        out[f.file] = (var[f.file] + alpha**2 * var_g + a_c**2 * var[cc]
+                       - 2.0 * alpha * a_c * w * var[cc])
+        out[("S", f.condition)] = var[f.file] + var[cross.file] + alpha**2 * var_g
     return out
 
 
@@ -253,13 +268,17 @@ def written_normal_noise(exemplar_dir: Path) -> dict[str, Any] | None:
     raw = json.loads(path.read_text(encoding="utf-8")).get("normal_noise_deg") if path.is_file() else None
     if not raw:
         return None
-    integrable = True
-    rpath = exemplar_dir / "report.json"
-    if rpath.is_file():
-        normals_doc = json.loads(rpath.read_text(encoding="utf-8")).get("normals") or {}
-        integrable = bool(normals_doc.get("integrable_projection", True))
+    integrable = _written_integrable(exemplar_dir)
     sigma = float(raw) / (math.sqrt(2.0) if integrable else 1.0)
     return {"raw_deg": float(raw), "integrable_projection": integrable, "written_deg": sigma}
+
+
+def _written_integrable(exemplar_dir: Path) -> bool:
+    """Whether ``normals.exr`` is the integrable projection (``report.json``; default yes)."""
+    rpath = exemplar_dir / "report.json"
+    if not rpath.is_file():
+        return True
+    return bool((json.loads(rpath.read_text(encoding="utf-8")).get("normals") or {}).get("integrable_projection", True))
 
 
 def _normal_carried_variance(maps: dict[str, np.ndarray], sess: Session, rendered: dict[str, np.ndarray],
@@ -288,6 +307,103 @@ def _normal_carried_variance(maps: dict[str, np.ndarray], sess: Session, rendere
                 out[f.file] = out.get(f.file, 0.0) + d
                 # the cross frame does not move: S moves as the parallel frame does
                 out[("S", f.condition)] = out.get(("S", f.condition), 0.0) + d
+    return out
+
+
+#: The normals' step of the specular solve (``photometry.layers._layered_newton_block``), in
+#: the components ``nx, ny`` of the normal, for the renders' derivatives.
+_TILT_STEP = 0.005
+
+
+def _tilted(n: np.ndarray, ax: int, h: float) -> np.ndarray:
+    """``n`` with component ``ax`` (0: x, 1: y) moved by ``h`` and z recomputed (the solve's
+    parameters ``nx, ny``)."""
+    m = np.array(n, np.float64, copy=True)
+    m[..., ax] += h
+    m[..., 2] = np.sqrt(np.maximum(1.0 - m[..., 0] ** 2 - m[..., 1] ** 2, 1e-12))
+    return m
+
+
+def _fitted_normal_variance(maps: dict[str, np.ndarray], sess: Session, rendered: dict[str, np.ndarray],
+                            var: dict[str, np.ndarray], weights: np.ndarray | None, *, integrable: bool,
+                            **render_kw: Any) -> dict[Any, np.ndarray]:
+    """The change of the expected residual variance of the frames the specular normals were
+    fitted to, from the normals' own error (first order).
+
+    The specular solve (docs/measurement.md section 3.3) takes ``(nx, ny, a)`` per pixel from
+    the three grey polarization differences ``D_k = S_k - S_k,inv`` (``2 S_k - S_c`` without
+    complements), ``rho_ss`` held, so its error is ``M e_D`` with ``M`` the first two rows of
+    the solve's Jacobian inverse ``[dD/dnx, dD/dny, F_s,D]^-1``; the integrable projection keeps
+    half of it (its per-pixel gain is 1/2 on white noise, and the kept covariance the
+    direction-average of ``P Sigma P``), and ``specular_albedo`` is renormalized at the written
+    normal (the full-on difference is kept). A frame's residual ``G dn_w - e_f`` then has the
+    variance ``var(e_f) + G Sigma_w G^T - 2 p G M cov(e_D, e_f)``: the second term what the
+    normals' error adds, the third what the fit absorbed of this frame's own noise (``p`` = 1/2
+    with the projection, 1 without). Returns that change per parallel frame and per condition's
+    polarization difference (key ``("S", condition)``) of the gradient conditions; empty
+    where the session lacks the three gradients or the full-on pair.
+    """
+    conds = {f.condition for f in sess.frames if f.file in rendered}
+    grads = [f"gradient_{a}" for a in "xyz"]
+    comps = [f"{g}_inv" for g in grads]
+    if not set(grads) <= conds or "full_on" not in conds:
+        return {}
+    use_inv = set(comps) <= conds
+    fitted = ["full_on", *grads, *(comps if use_inv else [])]
+    par, cro = {}, {}
+    for c in fitted:
+        fp, fc = sess.frame(c, "parallel"), sess.frame(c, "cross")
+        if fp is None or fc is None or fp.file not in rendered or fc.file not in rendered:
+            return {}
+        par[c], cro[c] = fp.file, fc.file
+    w = np.full(3, 1.0 / 3.0) if weights is None else np.asarray(weights, np.float64)
+    # D = A S over the fitted conditions' differences
+    a_mat = np.zeros((3, len(fitted)))
+    for k in range(3):
+        if use_inv:
+            a_mat[k, fitted.index(grads[k])], a_mat[k, fitted.index(comps[k])] = 1.0, -1.0
+        else:
+            a_mat[k, fitted.index(grads[k])], a_mat[k, 0] = 2.0, -1.0
+    n = maps["normals"]
+    ones = np.ones(n.shape[:2])
+    unit = render_frames({**maps, "specular_albedo": ones, "single_scatter_albedo": 0.0 * ones}, sess,
+                         conditions=set(fitted), weights=weights, **render_kw)
+    f_s = {c: unit[par[c]] - unit[cro[c]] for c in fitted}
+    d_s: dict[str, list[np.ndarray]] = {c: [] for c in fitted}  # dS/dnx, dS/dny at rho_s held
+    for ax in (0, 1):
+        hi, lo = (render_frames({**maps, "normals": _tilted(n, ax, sign * _TILT_STEP)}, sess,
+                                conditions=set(fitted), weights=weights, **render_kw) for sign in (1.0, -1.0))
+        for c in fitted:
+            d_s[c].append(((hi[par[c]] - hi[cro[c]]) - (lo[par[c]] - lo[cro[c]])) / (2.0 * _TILT_STEP))
+    grey = np.stack([np.stack([d_s[c][ax] @ w for c in fitted], -1) for ax in (0, 1)], -2)  # (H,W,2,nf)
+    rho_s = np.asarray(maps["specular_albedo"], np.float64)
+    spec = np.stack([rho_s * (f_s[c] @ w) for c in fitted], -1)  # (H, W, nf)
+    jac = np.concatenate([grey @ a_mat.T, (spec @ a_mat.T)[..., None, :]], -2)  # rows: dnx, dny, da
+    jac = np.swapaxes(jac, -1, -2)  # (H, W, 3 equations, 3 unknowns)
+    det = np.linalg.det(jac)
+    ok = np.abs(det) > 1e-12 * np.max(np.abs(jac), axis=(-1, -2)) ** 3
+    jac[~ok] = np.eye(3)
+    m_rows = np.linalg.inv(jac)[..., :2, :]  # (H, W, 2, 3)
+    m_rows[~ok] = 0.0
+    vg = np.stack([(var[par[c]] + var[cro[c]]) @ (w * w) for c in fitted], -1)  # grey var(S_c)
+    sig_d = np.einsum("kc,...c,lc->...kl", a_mat, vg, a_mat)
+    sig = m_rows @ sig_d @ np.swapaxes(m_rows, -1, -2)  # raw normals' covariance
+    p = 0.5 if integrable else 1.0
+    if integrable:
+        a_, b_, c_ = sig[..., 0, 0], sig[..., 1, 1], sig[..., 0, 1]
+        sig = np.stack([np.stack([(3 * a_ + b_) / 8, c_ / 4], -1), np.stack([c_ / 4, (a_ + 3 * b_) / 8], -1)], -2)
+    out: dict[Any, np.ndarray] = {}
+    fs_c = f_s["full_on"]
+    for i, c in enumerate(fitted):
+        if c == "full_on":
+            continue
+        ratio = f_s[c] / np.where(np.abs(fs_c) > 1e-30, fs_c, 1e-30)
+        g = np.stack([d_s[c][ax] - ratio * d_s["full_on"][ax] for ax in (0, 1)], -1)  # (H,W,3,2), rho_s renormalized
+        added = np.einsum("...ci,...ij,...cj->...c", g, sig, g)
+        gm = np.einsum("...ci,...ik->...ck", g, m_rows)  # (H, W, 3 channels, 3 equations)
+        for key, v in ((par[c], var[par[c]]), (("S", c), var[par[c]] + var[cro[c]])):
+            cov = a_mat[None, None, :, i] * (w * v)[..., :, None]  # cov(e_D_k, e_f,ch): (H,W,3ch,3)
+            out[key] = added - 2.0 * p * np.sum(gm * cov, -1)
     return out
 
 
@@ -396,7 +512,8 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     # the gain the exemplar's albedos were divided by: its report's, else (a folder fetched
     # without report.json) the one its session's white standard gives, which is the same
     gain = exemplar_gain(ex) if (ex / "report.json").is_file() else _session_gain(sess)
-    rendered = render_frames(maps, sess, lobes=lobes, eta=eta, weights=weights, gain=gain)
+    model = rig_model(sess, lobes=lobes, eta=eta)
+    rendered = render_frames(maps, sess, lobes=lobes, eta=eta, weights=weights, gain=gain, model=model)
     cam = _camera_model(sess)
     base = np.zeros((h, w), bool)
     bp = max(int(border_px), 0)
@@ -415,13 +532,15 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
             var[f.file] = frame_noise_variance(frames[f.file], exposure_s=f.exposure_s, full_well_e=cam["full_well_e"],
                                                read_noise_e=cam["read_noise_e"], bits=cam["bits"],
                                                averaged_shots=cam["averaged_shots"])
-    carried = _carried_variance(sess, rendered, var) if noisy and ref_p and ref_c else {}
+    carried = _carried_variance(sess, rendered, var, weights) if noisy and ref_p and ref_c else {}
     noise_n = written_normal_noise(ex)
     report["normal_noise"] = noise_n
     carried_n: dict[Any, np.ndarray] = {}
     if noisy and noise_n and any(f.condition in UNFITTED_CONDITIONS for f in sess.frames):
         carried_n = _normal_carried_variance(maps, sess, rendered, math.radians(noise_n["written_deg"]),
-                                             lobes=lobes, eta=eta, weights=weights, gain=gain)
+                                             lobes=lobes, eta=eta, weights=weights, gain=gain, model=model)
+    fit_n = _fitted_normal_variance(maps, sess, rendered, var, weights, integrable=_written_integrable(ex),
+                                    lobes=lobes, eta=eta, gain=gain, model=model) if noisy else {}
     for f in sess.frames:
         if f.file not in rendered:
             report["skipped"].append({"file": f.file, "reason": "olat frames are not rendered"})
@@ -431,8 +550,8 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         resid = rendered[f.file] - frames[f.file]
         entry = {"file": f.file, "condition": f.condition, "polarization": f.polarization}
         entry.update(_stats(resid, frames[f.file], var.get(f.file), m3,
-                            _with_normals(carried.get(f.file), carried_n.get(f.file))))
-        _normal_fields(entry, resid, m3, carried.get(f.file), carried_n.get(f.file))
+                            _with_normals(carried.get(f.file), carried_n.get(f.file), fit_n.get(f.file))))
+        _normal_fields(entry, resid, m3, carried.get(f.file), carried_n.get(f.file), fit_n.get(f.file))
         report["frames"].append(entry)
         if out_dir is not None and previews == "panel":
             _write_panel(Path(out_dir) / f"{Path(f.file).stem}.png", frames[f.file], rendered[f.file],
@@ -452,8 +571,8 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
         v = var[f.file] + var[c.file] if noisy else None
         entry = {"condition": f.condition, "parallel": f.file, "cross": c.file}
         key = ("S", f.condition)
-        entry.update(_stats(resid, photo, v, m3, _with_normals(carried.get(key), carried_n.get(key))))
-        _normal_fields(entry, resid, m3, carried.get(key), carried_n.get(key))
+        entry.update(_stats(resid, photo, v, m3, _with_normals(carried.get(key), carried_n.get(key), fit_n.get(key))))
+        _normal_fields(entry, resid, m3, carried.get(key), carried_n.get(key), fit_n.get(key))
         if out_dir is not None and previews == "separate":
             entry["previews"] = write_check_images(out_dir, f"{f.condition}_polarization_difference", photo,
                                                    rendered[f.file] - rendered[c.file], scale=_image_scale(entry))
@@ -468,17 +587,35 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     return report
 
 
-def _with_normals(expected: np.ndarray | None, normal_var: np.ndarray | None) -> np.ndarray | None:
-    return expected if expected is None or normal_var is None else expected + normal_var
+def _with_normals(expected: np.ndarray | None, normal_var: np.ndarray | None,
+                  fit_var: np.ndarray | None = None) -> np.ndarray | None:
+    """The expected variance with the normals' share: carried (the flash) or, for the fitted
+    frames, the first-order change (:func:`_fitted_normal_variance`), floored at a tenth of the
+    rest (the change is a first-order estimate; the true variance is positive)."""
+    if expected is None:
+        return None
+    if normal_var is not None:
+        expected = expected + normal_var
+    if fit_var is not None:
+        expected = np.maximum(expected + fit_var, 0.1 * expected)
+    return expected
 
 
 def _normal_fields(entry: dict[str, Any], resid: np.ndarray, mask: np.ndarray,
-                   expected: np.ndarray | None, normal_var: np.ndarray | None) -> None:
-    """A flash entry's share of the normals' noise and its ratio without it."""
-    if expected is None or normal_var is None:
+                   expected: np.ndarray | None, normal_var: np.ndarray | None,
+                   fit_var: np.ndarray | None = None) -> None:
+    """An entry's share of the normals' error and its ratio without it: ``normal_carried_rms``
+    for the flash, ``normal_fit_variance_share`` (the change over the rest of the expected
+    variance; negative where the fit absorbed more of the frame's noise than the normals' error
+    adds) for the fitted frames."""
+    if expected is None or (normal_var is None and fit_var is None):
         return
-    entry["normal_carried_rms"] = float(np.sqrt(np.mean(normal_var[mask])))
-    exp = float(np.sqrt(np.mean(expected[mask])))
+    if normal_var is not None:
+        entry["normal_carried_rms"] = float(np.sqrt(np.mean(normal_var[mask])))
+    mean_exp = float(np.mean(expected[mask]))
+    if fit_var is not None and mean_exp > 0:
+        entry["normal_fit_variance_share"] = float(np.mean(fit_var[mask])) / mean_exp
+    exp = math.sqrt(mean_exp) if mean_exp > 0 else 0.0
     entry["ratio_to_expected_without_normals"] = entry["rms"] / exp if exp > 0 else None
 
 

@@ -45,19 +45,25 @@ def test_check_exemplar_residual_is_the_camera_noise(measured):
         if name.startswith(("full_on", "point")):
             continue
         # An exact exemplar leaves the frame's own noise plus what the albedos carry from the
-        # full-on pair (ratio 1); the fitted normals absorb a little, their noise adds a little.
-        assert 0.85 < e["ratio_to_expected"] < 1.25, (name, e)
+        # full-on pair, less what the normals' fit absorbed of it, plus what their error adds
+        # (ratio 1; the linearized solve, _fitted_normal_variance).
+        assert 0.9 < e["ratio_to_expected"] < 1.15, (name, e)
+        if name.endswith("_par.exr"):
+            assert abs(e["normal_fit_variance_share"]) < 0.2, (name, e)
         # in the camera's own noise: sqrt(2) from the full-on frame the albedos were divided from
         assert e["ratio_to_noise"] < 1.6, (name, e)
         assert e["relative_rms"] < 0.012, (name, e)
-    for cond in ("gradient_x", "gradient_y", "gradient_z", "gradient_x_inv", "gradient_y_inv"):
-        assert 0.7 < diffs[cond]["ratio_to_expected"] < 1.1, (cond, diffs[cond])
+    # The grey specular albedo carries the grey full-on difference's noise only (not each
+    # channel's): the differences are predicted to 10 % (0.79 to 0.83 when that was per channel).
+    for cond in ("gradient_x", "gradient_y", "gradient_z", "gradient_x_inv", "gradient_y_inv",
+                 "gradient_z_inv"):
+        assert 0.9 < diffs[cond]["ratio_to_expected"] < 1.1, (cond, diffs[cond])
     # The flash's cross frame is predicted within noise. Its polarization difference carries the
     # normals' own noise under the narrow lobe (the normals were not estimated from the flash):
-    # within the expected RMS with that share, 1.5 to 4 times it without (docs/exemplar-check.md).
+    # within the expected RMS with that share, 1.5 to 6 times it without (docs/exemplar-check.md).
     assert frames["point_cross.exr"]["ratio_to_expected"] < 1.1
     assert 0.7 < diffs["point"]["ratio_to_expected"] < 1.1
-    assert 1.5 < diffs["point"]["ratio_to_expected_without_normals"] < 4.0
+    assert 1.5 < diffs["point"]["ratio_to_expected_without_normals"] < 6.0
     assert 0.7 < frames["point_par.exr"]["ratio_to_expected"] < 1.1
     nn = rep["normal_noise"]
     assert nn["integrable_projection"] and 0.5 < nn["raw_deg"] < 3.0
