@@ -152,8 +152,7 @@ def render_frames(maps: dict[str, np.ndarray], sess: Session, *, lobes, eta: flo
     rho_s, rho_ss, rho_d = maps["specular_albedo"], maps["single_scatter_albedo"], maps["diffuse_albedo"]
     white = np.asarray(cal.white, np.float64)
     white = np.full(3, float(white.mean())) if white.size != 3 else white
-    w = np.full(3, 1.0 / 3.0) if weights is None else np.asarray(weights, np.float64)
-    colour = white / max(float(white @ w), 1e-12)
+    colour = _specular_colour(cal, weights, None)
     todo = [f for f in sess.frames
             if f.condition != "olat" and (conditions is None or f.condition in conditions)]
     if any(f.condition != "point" for f in todo):  # the rig's patterns (not the flash's)
@@ -324,86 +323,116 @@ def _tilted(n: np.ndarray, ax: int, h: float) -> np.ndarray:
     return m
 
 
-def _fitted_normal_variance(maps: dict[str, np.ndarray], sess: Session, rendered: dict[str, np.ndarray],
-                            var: dict[str, np.ndarray], weights: np.ndarray | None, *, integrable: bool,
-                            **render_kw: Any) -> dict[Any, np.ndarray]:
+def _specular_colour(cal, weights: np.ndarray | None, gain: np.ndarray | None) -> np.ndarray:
+    """The specular layer's colour in the frames' units: ``W / (W . w)`` times the camera gain
+    (``W`` the white diffuser's radiance, ``w`` the channel weights), so its grey is the gain's."""
+    white = np.asarray(cal.white, np.float64)
+    white = np.full(3, float(white.mean())) if white.size != 3 else white
+    w = np.full(3, 1.0 / 3.0) if weights is None else np.asarray(weights, np.float64)
+    colour = white / max(float(white @ w), 1e-12)
+    return colour if gain is None else colour * np.asarray(gain, np.float64)[:3]
+
+
+#: Pixels per block of :func:`_fitted_normal_variance` (its temporaries are some 40 values a
+#: pixel, so a block stays near 20 MB whatever the window).
+_FIT_BLOCK_PIXELS = 1 << 16
+
+
+def _responses(model, n: np.ndarray, rho_s: np.ndarray, rho_ss: np.ndarray, conditions: list[str]):
+    """The polarization difference per unit ``rho_s`` and the whole one (scalar, before the
+    specular colour) at normals ``n`` under ``conditions``: (..., len(conditions)) each."""
+    plan, cal = model
+    fs, fd = cal.forward(n, "specular"), cal.forward(n, "diffuse")
+    a_s = plan.radiance * np.stack([_pattern(fs, c) for c in conditions], -1)
+    a_d = plan.radiance * np.stack([_pattern(fd, c) for c in conditions], -1)
+    return a_s, rho_s[..., None] * a_s + rho_ss[..., None] * a_d
+
+
+def _fitted_normal_variance(maps: dict[str, np.ndarray], sess: Session, var: dict[str, np.ndarray],
+                            weights: np.ndarray | None, *, model, gain: np.ndarray | None,
+                            integrable: bool) -> dict[Any, np.ndarray]:
     """The change of the expected residual variance of the frames the specular normals were
     fitted to, from the normals' own error (first order).
 
     The specular solve (docs/measurement.md section 3.3) takes ``(nx, ny, a)`` per pixel from
     the three grey polarization differences ``D_k = S_k - S_k,inv`` (``2 S_k - S_c`` without
     complements), ``rho_ss`` held, so its error is ``M e_D`` with ``M`` the first two rows of
-    the solve's Jacobian inverse ``[dD/dnx, dD/dny, F_s,D]^-1``; the integrable projection keeps
-    half of it (its per-pixel gain is 1/2 on white noise, and the kept covariance the
-    direction-average of ``P Sigma P``), and ``specular_albedo`` is renormalized at the written
-    normal (the full-on difference is kept). A frame's residual ``G dn_w - e_f`` then has the
-    variance ``var(e_f) + G Sigma_w G^T - 2 p G M cov(e_D, e_f)``: the second term what the
-    normals' error adds, the third what the fit absorbed of this frame's own noise (``p`` = 1/2
-    with the projection, 1 without). Returns that change per parallel frame and per condition's
-    polarization difference (key ``("S", condition)``) of the gradient conditions; empty
-    where the session lacks the three gradients or the full-on pair.
+    the solve's Jacobian inverse ``[dD/dnx, dD/dny, F_s,D]^-1`` (central differences of the
+    rig's tables at ``+-_TILT_STEP``); the integrable projection keeps half of it (its
+    per-pixel gain is 1/2 on white noise, and the kept covariance the direction average of
+    ``P Sigma P``), and ``specular_albedo`` is renormalized at the written normal (the full-on
+    difference is kept). A frame's residual ``G dn_w - e_f`` then has the variance
+    ``var(e_f) + G Sigma_w G^T - 2 p G M cov(e_D, e_f)``: the second term what the normals'
+    error adds, the third what the fit absorbed of this frame's own noise (``p`` = 1/2 with the
+    projection, 1 without). Returns that change per parallel frame and per condition's
+    polarization difference (key ``("S", condition)``) of the gradient conditions, (H, W, 3);
+    empty where the session lacks the three gradients or the full-on pair. Per block of
+    pixels; cost about five lookups of the rig's tables a pixel.
     """
-    conds = {f.condition for f in sess.frames if f.file in rendered}
+    present = {f.condition for f in sess.frames if f.file in var}
     grads = [f"gradient_{a}" for a in "xyz"]
     comps = [f"{g}_inv" for g in grads]
-    if not set(grads) <= conds or "full_on" not in conds:
+    if not set(grads) <= present or "full_on" not in present:
         return {}
-    use_inv = set(comps) <= conds
+    use_inv = set(comps) <= present
     fitted = ["full_on", *grads, *(comps if use_inv else [])]
     par, cro = {}, {}
     for c in fitted:
         fp, fc = sess.frame(c, "parallel"), sess.frame(c, "cross")
-        if fp is None or fc is None or fp.file not in rendered or fc.file not in rendered:
+        if fp is None or fc is None or fp.file not in var or fc.file not in var:
             return {}
         par[c], cro[c] = fp.file, fc.file
+    cal = model[1]
     w = np.full(3, 1.0 / 3.0) if weights is None else np.asarray(weights, np.float64)
-    # D = A S over the fitted conditions' differences
-    a_mat = np.zeros((3, len(fitted)))
+    kc = _specular_colour(cal, weights, gain)  # S (rgb) = S (scalar) * kc
+    q = float(kc @ w)  # grey of a scalar S
+    a_mat = np.zeros((3, len(fitted)))  # D = A S over the fitted conditions
     for k in range(3):
         if use_inv:
             a_mat[k, fitted.index(grads[k])], a_mat[k, fitted.index(comps[k])] = 1.0, -1.0
         else:
             a_mat[k, fitted.index(grads[k])], a_mat[k, 0] = 2.0, -1.0
-    n = maps["normals"]
-    ones = np.ones(n.shape[:2])
-    unit = render_frames({**maps, "specular_albedo": ones, "single_scatter_albedo": 0.0 * ones}, sess,
-                         conditions=set(fitted), weights=weights, **render_kw)
-    f_s = {c: unit[par[c]] - unit[cro[c]] for c in fitted}
-    d_s: dict[str, list[np.ndarray]] = {c: [] for c in fitted}  # dS/dnx, dS/dny at rho_s held
-    for ax in (0, 1):
-        hi, lo = (render_frames({**maps, "normals": _tilted(n, ax, sign * _TILT_STEP)}, sess,
-                                conditions=set(fitted), weights=weights, **render_kw) for sign in (1.0, -1.0))
-        for c in fitted:
-            d_s[c].append(((hi[par[c]] - hi[cro[c]]) - (lo[par[c]] - lo[cro[c]])) / (2.0 * _TILT_STEP))
-    grey = np.stack([np.stack([d_s[c][ax] @ w for c in fitted], -1) for ax in (0, 1)], -2)  # (H,W,2,nf)
-    rho_s = np.asarray(maps["specular_albedo"], np.float64)
-    spec = np.stack([rho_s * (f_s[c] @ w) for c in fitted], -1)  # (H, W, nf)
-    jac = np.concatenate([grey @ a_mat.T, (spec @ a_mat.T)[..., None, :]], -2)  # rows: dnx, dny, da
-    jac = np.swapaxes(jac, -1, -2)  # (H, W, 3 equations, 3 unknowns)
-    det = np.linalg.det(jac)
-    ok = np.abs(det) > 1e-12 * np.max(np.abs(jac), axis=(-1, -2)) ** 3
-    jac[~ok] = np.eye(3)
-    m_rows = np.linalg.inv(jac)[..., :2, :]  # (H, W, 2, 3)
-    m_rows[~ok] = 0.0
-    vg = np.stack([(var[par[c]] + var[cro[c]]) @ (w * w) for c in fitted], -1)  # grey var(S_c)
-    sig_d = np.einsum("kc,...c,lc->...kl", a_mat, vg, a_mat)
-    sig = m_rows @ sig_d @ np.swapaxes(m_rows, -1, -2)  # raw normals' covariance
     p = 0.5 if integrable else 1.0
-    if integrable:
-        a_, b_, c_ = sig[..., 0, 0], sig[..., 1, 1], sig[..., 0, 1]
-        sig = np.stack([np.stack([(3 * a_ + b_) / 8, c_ / 4], -1), np.stack([c_ / 4, (a_ + 3 * b_) / 8], -1)], -2)
-    out: dict[Any, np.ndarray] = {}
-    fs_c = f_s["full_on"]
-    for i, c in enumerate(fitted):
-        if c == "full_on":
-            continue
-        ratio = f_s[c] / np.where(np.abs(fs_c) > 1e-30, fs_c, 1e-30)
-        g = np.stack([d_s[c][ax] - ratio * d_s["full_on"][ax] for ax in (0, 1)], -1)  # (H,W,3,2), rho_s renormalized
-        added = np.einsum("...ci,...ij,...cj->...c", g, sig, g)
-        gm = np.einsum("...ci,...ik->...ck", g, m_rows)  # (H, W, 3 channels, 3 equations)
-        for key, v in ((par[c], var[par[c]]), (("S", c), var[par[c]] + var[cro[c]])):
-            cov = a_mat[None, None, :, i] * (w * v)[..., :, None]  # cov(e_D_k, e_f,ch): (H,W,3ch,3)
-            out[key] = added - 2.0 * p * np.sum(gm * cov, -1)
+    n_all = np.asarray(maps["normals"], np.float64)
+    h, wd = n_all.shape[:2]
+    out = {key: np.empty((h, wd, 3), np.float32) for c in fitted[1:] for key in (par[c], ("S", c))}
+    rows = max(_FIT_BLOCK_PIXELS // max(wd, 1), 1)
+    for r in range(0, h, rows):
+        sl = slice(r, min(r + rows, h))
+        n = n_all[sl]
+        rho_s = np.asarray(maps["specular_albedo"], np.float64)[sl]
+        rho_ss = np.asarray(maps["single_scatter_albedo"], np.float64)[sl]
+
+        f_s, _ = _responses(model, n, rho_s, rho_ss, fitted)  # (b, W, nf): per unit rho_s
+        d_s = []  # dS/dnx, dS/dny at rho_s held, (b, W, nf)
+        for ax in (0, 1):
+            _, hi = _responses(model, _tilted(n, ax, _TILT_STEP), rho_s, rho_ss, fitted)
+            _, lo = _responses(model, _tilted(n, ax, -_TILT_STEP), rho_s, rho_ss, fitted)
+            d_s.append((hi - lo) / (2.0 * _TILT_STEP))
+        d_s = np.stack(d_s, -2)  # (b, W, 2, nf)
+        jac = q * np.concatenate([d_s @ a_mat.T, ((rho_s[..., None] * f_s) @ a_mat.T)[..., None, :]], -2)
+        jac = np.swapaxes(jac, -1, -2)  # (b, W, 3 equations, 3 unknowns)
+        det = np.linalg.det(jac)
+        ok = np.abs(det) > 1e-12 * np.max(np.abs(jac), axis=(-1, -2)) ** 3
+        jac[~ok] = np.eye(3)
+        m_rows = np.linalg.inv(jac)[..., :2, :]  # (b, W, 2, 3): normal error per unit grey D
+        m_rows[~ok] = 0.0
+        vg = np.stack([(var[par[c]][sl] + var[cro[c]][sl]) @ (w * w) for c in fitted], -1)
+        sig = np.einsum("...ke,...e,...le->...kl", m_rows @ a_mat, vg, m_rows @ a_mat)
+        if integrable:
+            a_, b_, c_ = sig[..., 0, 0], sig[..., 1, 1], sig[..., 0, 1]
+            sig = np.stack([np.stack([(3 * a_ + b_) / 8, c_ / 4], -1),
+                            np.stack([c_ / 4, (a_ + 3 * b_) / 8], -1)], -2)
+        ratio = f_s / np.where(np.abs(f_s[..., :1]) > 1e-30, f_s[..., :1], 1e-30)
+        g_all = d_s - ratio[..., None, :] * d_s[..., 0:1]  # (b, W, 2, nf), rho_s renormalized
+        for i, c in enumerate(fitted):
+            if i == 0:
+                continue
+            g = g_all[..., i]  # (b, W, 2) scalar dS_c/dn
+            added = np.einsum("...i,...ij,...j->...", g, sig, g)[..., None] * kc**2
+            u = np.einsum("...i,...ik,k->...", g, m_rows, a_mat[:, i])[..., None]  # G M A[:, c] (scalar)
+            for key, v in ((par[c], var[par[c]][sl]), (("S", c), var[par[c]][sl] + var[cro[c]][sl])):
+                out[key][sl] = added - 2.0 * p * u * kc * w * v
     return out
 
 
@@ -539,8 +568,8 @@ def check_exemplar(exemplar_dir: str | os.PathLike, session_dir: str | os.PathLi
     if noisy and noise_n and any(f.condition in UNFITTED_CONDITIONS for f in sess.frames):
         carried_n = _normal_carried_variance(maps, sess, rendered, math.radians(noise_n["written_deg"]),
                                              lobes=lobes, eta=eta, weights=weights, gain=gain, model=model)
-    fit_n = _fitted_normal_variance(maps, sess, rendered, var, weights, integrable=_written_integrable(ex),
-                                    lobes=lobes, eta=eta, gain=gain, model=model) if noisy else {}
+    fit_n = _fitted_normal_variance(maps, sess, var, weights, model=model, gain=gain,
+                                    integrable=_written_integrable(ex)) if noisy else {}
     for f in sess.frames:
         if f.file not in rendered:
             report["skipped"].append({"file": f.file, "reason": "olat frames are not rendered"})
