@@ -328,7 +328,16 @@ class SynthesisRequest(BaseModel):
         max_length=len(REGIONS),
         description=f"region ({', '.join(REGIONS)}) -> exemplar id",
     )
-    alpha: float = Field(0.5, ge=0, le=1, description="1.0 ignores the mesostructure constraint")
+    alpha: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="weight of the exemplar's neighbourhoods against the scan's (1.0 ignores the "
+        "mesostructure constraint); default 0.5, or 1.0 for a scan whose fine band was "
+        "reconstructed from a coarser normal map (meta resolution_um, set by the import): the "
+        "cut-off is then at that resolution and the band synthesized is what the scan does not "
+        "hold, so there is nothing in it to follow",
+    )
     kappa: float = Field(1.0, ge=0, le=100, description="coherence")
     seed: int = Field(0, ge=0, le=2**63 - 1)
     scale: Literal[1, 2, 4, 8] = Field(4, description="output size / input size")
@@ -336,7 +345,8 @@ class SynthesisRequest(BaseModel):
         None,
         gt=0,
         le=100000,
-        description="high-pass cut-off in um (default: the larger of 4 scan pixels and 480 um)",
+        description="high-pass cut-off in um (default: chosen from the scan's noise floor and "
+        "resolution, at least its meta resolution_um)",
     )
     deliverables: list[Literal["exr", "tx", "udim"]] = Field(
         ["exr"],

@@ -593,6 +593,9 @@ def import_scan(
                 "method": "fuse_normals (Nehab et al. 2005)",
                 "crossover_px": float(crossover_px),
                 "crossover_um": float(crossover_px) * dpitch,
+                # its band above the crossover comes from the normal map: nothing shorter
+                # than that map's Nyquist wavelength (the synthesis' cut-off floor)
+                "resolution_um": 2.0 * max(pitch, dpitch),
             }
             times["reconstruct"] = time.perf_counter() - t0
     for key, p in (("diffuse", diffuse_path), ("specular", specular_path)):

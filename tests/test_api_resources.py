@@ -398,6 +398,34 @@ def test_synthesis_takes_the_texel_aspect_given_else_the_scans(client, tokens, s
         assert any(e["field"].startswith("texel_aspect") for e in p["errors"]), p
 
 
+def test_synthesis_of_a_reconstructed_scan_floors_the_cutoff_and_drops_the_guide(
+        client, tokens, seeded, tmp_path, enqueued, workspace):
+    """A scan whose fine band the import reconstructed from a coarser normal map
+    (``meta.resolution_um``): the job's cut-off is at least that, and alpha defaults to 1.0
+    (nothing of the scan to follow below it); a given alpha or cut-off wins."""
+    from services.db.models import FaceScan
+    from services.db.session import session_scope
+
+    staff = bearer(tokens["staff"])
+    disp, mask, _ = _scan_files(tmp_path)
+    scan = client.post(
+        "/v1/scans", data={"name": "face", "subject_id": "S1"}, headers=staff,
+        files={"displacement": ("d.exr", disp.read_bytes()), "mask": ("m.png", mask.read_bytes())},
+    ).json()
+    body = {"scan_id": scan["id"], "exemplars": {"forehead": seeded["exemplar"]}}
+    p = client.post("/v1/synthesis", json=body, headers=staff).json()["params"]
+    assert p["alpha"] == 0.5 and "cutoff_floor_um" not in p
+    with session_scope(workspace.database_url) as db:
+        row = db.get(FaceScan, scan["id"])
+        row.meta = {**row.meta, "resolution_um": 1158.0}
+    p = client.post("/v1/synthesis", json=body, headers=staff).json()["params"]
+    assert p["alpha"] == 1.0 and p["cutoff_floor_um"] == 1158.0
+    p = client.post("/v1/synthesis", json={**body, "alpha": 0.5}, headers=staff).json()["params"]
+    assert p["alpha"] == 0.5 and p["cutoff_floor_um"] == 1158.0
+    p = client.post("/v1/synthesis", json={**body, "cutoff_um": 600.0}, headers=staff).json()["params"]
+    assert p["alpha"] == 0.5 and p["cutoff_um"] == 600.0 and "cutoff_floor_um" not in p
+
+
 def test_synthesis_and_renders_create_jobs(client, tokens, seeded, tmp_path, enqueued):
     staff = bearer(tokens["staff"])
     disp, mask, _ = _scan_files(tmp_path)

@@ -114,6 +114,10 @@ def test_import_tangent_space_gives_a_scan(client, workspace, tokens, enqueued, 
     want = float(np.median(fr.step_um_x[sel] / fr.step_um_y[sel]))
     aspect = scan["meta"]["texel_aspect"]
     assert set(aspect) == {"forehead", "nose"} and aspect["forehead"] == pytest.approx(want, rel=0.02)
+    # the 8-bit displacement was reconstructed with the normals: the scan holds nothing shorter
+    # than the normal map's Nyquist wavelength (the synthesis' cut-off floor)
+    assert scan["meta"]["resolution_um"] == pytest.approx(
+        2.0 * report["pixel_size_um"], rel=1e-6) == report["reconstruction"]["resolution_um"]
     assert {"mesh.glb", "normals_source.exr", "normals.exr", "import_report.json"} <= set(
         scan["meta"]["files"])
     # The displacement is what the synthesis reads: one channel, um, with its pitch.

@@ -240,6 +240,9 @@ def test_import_scan_fits_the_scale_of_an_8bit_displacement(tmp_path):
     err_q = (r["displacement_um"] - (h - 0))[m]
     err_f = (r["mesostructure_um"] - h)[m]
     assert np.std(err_f) < 0.6 * np.std(err_q)
+    # its fine band comes from the normal map: nothing shorter than that map's Nyquist wavelength
+    rec = r["reconstruction"]
+    assert rec["resolution_um"] == pytest.approx(2.0 * max(r["pixel_size_um"], r["displacement_pixel_size_um"]))
 
 
 def test_import_scan_refuses_a_map_too_large_from_its_header(tmp_path):

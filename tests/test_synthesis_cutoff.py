@@ -52,6 +52,25 @@ def test_white_noise_is_found_where_the_spectrum_flattens(fine_scan):
     assert ch.limited_by == "noise"
 
 
+def test_the_scans_stated_resolution_is_the_cutoffs_floor(fine_scan):
+    """A reconstruction from a coarser normal map holds nothing shorter than its Nyquist
+    wavelength: the cut-off is at least that (``floor_um`` / ``cutoff_floor_um``)."""
+    free = cutoff.choose_cutoff(fine_scan, B_PITCH)
+    low = cutoff.choose_cutoff(fine_scan, B_PITCH, floor_um=50.0)
+    assert low.cutoff_um == free.cutoff_um and low.limited_by == "resolution"
+    assert low.floor_um == 50.0
+    high = cutoff.choose_cutoff(fine_scan, B_PITCH, floor_um=4 * free.cutoff_um)
+    assert high.cutoff_um == 4 * free.cutoff_um and high.limited_by == "scan_resolution"
+    with pytest.raises(ValueError, match="floor_um"):
+        cutoff.choose_cutoff(fine_scan, B_PITCH, floor_um=-1.0)
+    ex = generate_skin((160, 160), region="cheek", pixel_size_um=EX_PITCH, seed=11)
+    pyr = an.prepare_exemplar(ex, EX_PITCH, b_pitch_um=B_PITCH,
+                              params=an.SynthesisParams(cutoff_floor_um=300.0), meso_b=fine_scan)
+    assert pyr.cutoff_um == 300.0 and pyr.cutoff_choice["limited_by"] == "scan_resolution"
+    with pytest.raises(ValueError, match="cutoff_floor_um"):
+        an.SynthesisParams(cutoff_floor_um=0.0)
+
+
 def test_prepare_exemplar_records_the_choice_and_cutoff_um_overrides(fine_scan):
     ex = generate_skin((160, 160), region="cheek", pixel_size_um=EX_PITCH, seed=11)
     prm = an.SynthesisParams()

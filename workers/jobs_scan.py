@@ -109,7 +109,8 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
             db, ctx.store, checked, owner_token_id=_owner(db, ctx.job_id), name=p["name"],
             subject_id=p.get("subject_id"), scan_id=ctx.job_id, extra_files=tuple(extra),
             meta={"source_files": (p.get("checked") or {}).get("files", {}),
-                  "import": report, "import_job_id": ctx.job_id, "texel_aspect": texel_aspect},
+                  "import": report, "import_job_id": ctx.job_id, "texel_aspect": texel_aspect,
+                  "resolution_um": (r.get("reconstruction") or {}).get("resolution_um")},
         )
         scan_id = scan.id
     return {"scan_id": scan_id, "report": _summary(report)}

@@ -75,16 +75,23 @@ def _synthesis_job(body: SynthesisRequest, db, token, idem: Idempotency) -> Job:
             )
     if errors:
         raise Problem(422, f"{errors[0]['field']}: {errors[0]['message']}", errors=errors)
+    # A scan reconstructed from a coarser normal map holds nothing shorter than that map's
+    # Nyquist wavelength (meta resolution_um): the chosen cut-off is at least that, and the
+    # band synthesized below it has nothing of the scan to follow (docs/scan-import.md).
+    floor = (scan.meta or {}).get("resolution_um") if body.cutoff_um is None else None
+    alpha = body.alpha if body.alpha is not None else (1.0 if floor else 0.5)
     params = {
         "scan_id": body.scan_id,
         "exemplars": body.exemplars,
-        "alpha": body.alpha,
+        "alpha": alpha,
         "kappa": body.kappa,
         "seed": body.seed,
         "scale": body.scale,
     }
     if body.cutoff_um is not None:
         params["cutoff_um"] = body.cutoff_um
+    elif floor:
+        params["cutoff_floor_um"] = float(floor)
     if body.tile is not None:
         params["tile"] = body.tile
     aspect = body.texel_aspect

@@ -71,7 +71,8 @@ class CutoffChoice:
     noise_floor_psd: float | None = None  # um^2 / (cycles/um)^2
     noise_floor_from: str | None = None  # "quantization", "flattening" or "none"
     bands: list | None = None  # [(wavelength_um, snr), ...] of the first window, coarse first
-    limited_by: str | None = None  # "resolution" or "noise": which of the two set the cut-off
+    limited_by: str | None = None  # "resolution", "noise" or "scan_resolution": what set it
+    floor_um: float | None = None  # the scan's stated resolution (``cutoff_floor_um``), if any
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -137,7 +138,11 @@ def _noise_cutoff(f, s, noise):
 
 
 def choose_cutoff(
-    meso_b: np.ndarray, b_pitch_um: float, *, mask: np.ndarray | None = None
+    meso_b: np.ndarray,
+    b_pitch_um: float,
+    *,
+    mask: np.ndarray | None = None,
+    floor_um: float | None = None,
 ) -> CutoffChoice:
     """The cut-off of the synthesis from the scan ``meso_b`` (um) at ``b_pitch_um``.
 
@@ -147,11 +152,16 @@ def choose_cutoff(
     b_pitch_um : its pitch.
     mask : optional region labels (or a boolean region): the spectra are taken on each label's
         largest inscribed square (at least 32 px), else on the whole map.
+    floor_um : the shortest wavelength the scan holds by its making (a reconstruction whose
+        fine band comes from a coarser normal map, ``scan_mesh.import_scan``'s
+        ``reconstruction.resolution_um``): its spectrum above that is an interpolation, which
+        neither rule can tell from signal; the cut-off is at least this
+        (``limited_by = "scan_resolution"``).
 
     Returns
     -------
-    ``CutoffChoice`` with ``cutoff_um = max(noise cut-off, 3.77 b_pitch_um)`` and which of the
-    two set it (``limited_by``).
+    ``CutoffChoice`` with ``cutoff_um = max(noise cut-off, 3.77 b_pitch_um, floor_um)`` and
+    which of them set it (``limited_by``).
 
     Notes
     -----
@@ -201,8 +211,14 @@ def choose_cutoff(
     res_cut = RESOLUTION_PX * p
     i = int(np.argmax(floors))
     resolved = noise_cut <= RESOLVED_NOISE_FRACTION * res_cut
+    cutoff, limited = max(noise_cut, res_cut), ("resolution" if resolved else "noise")
+    if floor_um is not None:
+        if not (math.isfinite(float(floor_um)) and float(floor_um) > 0):
+            raise ValueError(f"floor_um must be a positive wavelength, got {floor_um}")
+        if float(floor_um) > cutoff:
+            cutoff, limited = float(floor_um), "scan_resolution"
     return CutoffChoice(
-        cutoff_um=max(noise_cut, res_cut),
+        cutoff_um=cutoff,
         source="scan",
         noise_cutoff_um=noise_cut,
         resolution_cutoff_um=res_cut,
@@ -210,5 +226,6 @@ def choose_cutoff(
         noise_floor_psd=float(np.median(floors)),
         noise_floor_from=froms[i],
         bands=first_bands,
-        limited_by="resolution" if resolved else "noise",
+        limited_by=limited,
+        floor_um=None if floor_um is None else float(floor_um),
     )

@@ -196,7 +196,7 @@ def prepare_exemplar(
     a1 = a1.astype(np.float32, copy=False)
     choice = None
     if params.cutoff_um is None and meso_b is not None:
-        choice = choose_cutoff(meso_b, b_pitch_um, mask=mask)
+        choice = choose_cutoff(meso_b, b_pitch_um, mask=mask, floor_um=params.cutoff_floor_um)
         params = replace(params, cutoff_um=choice.cutoff_um)
     elif params.cutoff_um is not None:
         choice = CutoffChoice(params.cutoff_um, "override")

@@ -44,6 +44,9 @@ class SynthesisParams:
         term. 1.0 ignores the mesostructure constraint.
     kappa : coherence (Hertzmann's kappa).
     scale : output pitch = scan pitch / scale (4: a 4K scan gives a 16K map).
+    cutoff_floor_um : the shortest wavelength the scan holds (a reconstruction from a coarser
+        normal map: that map's Nyquist wavelength, scan meta ``resolution_um``); a cut-off chosen
+        from the scan is at least this (``cutoff.choose_cutoff``). None: no floor.
     cutoff_um : high-pass cut-off (ISO Gaussian, 50 % at this wavelength); default the larger
         of 4 scan pixels and 480 um.
     levels : pyramid levels; default from the cut-off (``pyramid.plan_levels``).
@@ -90,6 +93,7 @@ class SynthesisParams:
     kappa: float = 1.0
     scale: float = 4.0
     cutoff_um: float | None = None
+    cutoff_floor_um: float | None = None
     levels: int | None = None
     window_coarsest: int = 5
     window_finest: int = 13
@@ -129,6 +133,8 @@ class SynthesisParams:
             raise ValueError(f"scale must be >= 1, got {self.scale}")
         if self.cutoff_um is not None and not self.cutoff_um > 0:
             raise ValueError(f"cutoff_um must be positive, got {self.cutoff_um}")
+        if self.cutoff_floor_um is not None and not self.cutoff_floor_um > 0:
+            raise ValueError(f"cutoff_floor_um must be positive, got {self.cutoff_floor_um}")
         if not self.band_split_k > 0:
             raise ValueError(f"band_split_k must be positive, got {self.band_split_k}")
         if not self.occurrence >= 0:

@@ -91,7 +91,10 @@ def plan_face(
     pb = inputs.meso_pitch_um
     if prm.cutoff_um is None:  # chosen from the scan over its regions (issue 14)
         choice = choose_cutoff(
-            inputs.meso, pb, mask=np.isin(inputs.mask, list(inputs.labels)) * inputs.mask
+            inputs.meso,
+            pb,
+            mask=np.isin(inputs.mask, list(inputs.labels)) * inputs.mask,
+            floor_um=prm.cutoff_floor_um,
         )
         prm = dataclasses.replace(prm, cutoff_um=choice.cutoff_um)
     else:

@@ -56,10 +56,14 @@ export async function synthesisPage(ctx) {
     });
   };
 
+  // The API's default alpha for the scan: 1 where the import reconstructed its fine band from a
+  // coarser normal map (meta.resolution_um: nothing of the scan to follow below that), else 0.5.
+  const scanAlpha = (s) => (s && s.meta && s.meta.resolution_um ? "1" : "0.5");
   const scanRow = (s) => {
     const radio = h("input", { type: "radio", name: "scan", id: `scan-${s.id}`, value: s.id });
     radio.addEventListener("change", async () => {
       selected = s;
+      alpha.value = alphaRange.value = scanAlpha(s);
       await renderRegions().catch((err) => ctx.error(err));
     });
     const tr = h("tr", {},
@@ -99,6 +103,7 @@ export async function synthesisPage(ctx) {
   const alphaRange = h("input", { id: "alpha-range", type: "range", min: "0", max: "1", step: "0.05", value: "0.5", "aria-label": "alpha slider" });
   alphaRange.addEventListener("input", () => { alpha.value = alphaRange.value; });
   alpha.addEventListener("input", () => { alphaRange.value = alpha.value; });
+  alpha.value = alphaRange.value = scanAlpha(selected);
   const kappa = h("input", { id: "kappa", name: "kappa", type: "number", min: "0", max: "100", step: "0.1", value: "1", required: "" });
   const seed = h("input", { id: "seed", name: "seed", type: "number", min: "0", step: "1", value: "0", required: "" });
   const scale = h("select", { id: "scale", name: "scale" }, ...SCALES.map((s) => h("option", { value: s, selected: s === "4" }, `${s}×`)));
