@@ -83,3 +83,31 @@ def test_ebsynth_band_encoding_round_trips_within_half_a_level():
     assert np.abs(err[inside]).max() <= 0.5 * scale + 1e-6
     assert inside.mean() > 0.999  # 4.5 sigma fit the 8 bits
     assert levels[~inside].size == 0 or set(np.unique(levels[~inside])) <= {0, 255}
+
+
+def test_region_axis_energy_reads_each_regions_centre_crop(tmp_path):
+    """The face-from-the-reconstruction part's measure: isotropic skin-like texture reads about
+    0.111 (the isotropic share), axis-aligned steps far more, each region on its own crop."""
+    import numpy as np
+    from scipy.ndimage import gaussian_filter
+
+    from microgeo.bench.synthesis import _region_axis_energy
+    from services.imageio import write_exr
+
+    labels = np.zeros((128, 128), np.uint8)
+    labels[8:60, 8:120] = 1  # forehead: isotropic
+    labels[68:120, 8:120] = 5  # chin: vertical steps
+    rng = np.random.default_rng(4)
+    h = gaussian_filter(rng.standard_normal((512, 512)), 2.0)
+    h[272:, :] += np.repeat(np.floor(np.arange(512) / 24.0), 1)[None, :] * h.std()
+    path = write_exr(
+        tmp_path / "d.exr",
+        h.astype(np.float32),
+        kind="displacement",
+        pixel_size_um=10.0,
+        units="um",
+    )
+    ax = _region_axis_energy(path, labels, 4)
+    assert set(ax) == {"forehead", "chin"}
+    assert 0.09 < ax["forehead"] < 0.135, ax
+    assert ax["chin"] > 0.18, ax  # well above the goal (0.122)

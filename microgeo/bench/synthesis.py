@@ -31,6 +31,11 @@ Sections (each a dict in the result):
   the GLB records it). Goals: 20 minutes, 6 GiB. ``--queue``: through a private stack instead (``full_face_queue``);
   ``--workers N[,N...]``: through a cluster of N worker machines per N (``full_face_cluster``);
   ``--size S``: an S^2 crop instead of the whole face.
+- ``face_reconstructed`` (``--only face-reconstructed`` only, long): the import path on the whole
+  face: the Lee Perry-Smith GLB, normal map and 8-bit displacement reconstructed
+  (``scan_mesh.import_scan``), then ``synthesize_face`` as ``POST /v1/synthesis`` runs it on such
+  a scan (cut-off at least the reconstruction's resolution, alpha 1.0): each region's figures,
+  sub-band gains and issue 17's axis-aligned energy (``_region_axis_energy``, goal 0.122).
 
 Nothing is printed on stdout; progress goes to stderr.
 """
@@ -49,12 +54,13 @@ from pathlib import Path
 
 import numpy as np
 
-from microgeo.bench._face import face_inputs, region_figures
+from microgeo.bench._face import FACE_REGIONS, face_inputs, region_figures
 
 EBSYNTH_S_PER_2048 = 160.0
 FULL_FACE_GOAL_S = 20 * 60.0
 FULL_FACE_GOAL_GIB = 6.0
-PARTS = ("fine-scan", "procedural", "backends", "real-scan", "full-face")
+PARTS = ("fine-scan", "procedural", "backends", "real-scan", "full-face", "face-reconstructed")
+AXIS_ENERGY_GOAL = 0.122  # issue 17: 1.1 x an isotropic surface's 0.111
 THROUGHPUT_GOAL_MPX_S = 0.3
 
 
@@ -273,18 +279,32 @@ def _ebsynth_baseline(b, ex, cutoff_um: float, executable: str, wall_s: float) -
 
     _log(f"fine scan: Ebsynth baseline ({executable}), cut-off {cutoff_um:.0f} um")
     out, info = run_baseline(
-        ex, b, exemplar_pitch_um=FINE_EX_PITCH, b_pitch_um=FINE_B_PITCH, cutoff_um=cutoff_um,
+        ex,
+        b,
+        exemplar_pitch_um=FINE_EX_PITCH,
+        b_pitch_um=FINE_B_PITCH,
+        cutoff_um=cutoff_um,
         executable=executable,
     )
     m = metrics.scan_band_measures(
-        out, b, ex, out_pixel_size_um=FINE_EX_PITCH, meso_pixel_size_um=FINE_B_PITCH,
+        out,
+        b,
+        ex,
+        out_pixel_size_um=FINE_EX_PITCH,
+        meso_pixel_size_um=FINE_B_PITCH,
         exemplar_pixel_size_um=FINE_EX_PITCH,
     )
     res = {**m, **info, "speedup_microgeo_wall": info["wall_s"] / wall_s}
     _log(
         "fine scan Ebsynth: low {:.4f} mid {:.3f} high std {:.3f} spectrum {:.3f}, {:.1f} s wall,"
-        " {:.1f} s CPU".format(m["low_corr"], m["mid_corr"], m["high_std_ratio"],
-                               m["spectrum_distance"], info["wall_s"], info["cpu_s"])
+        " {:.1f} s CPU".format(
+            m["low_corr"],
+            m["mid_corr"],
+            m["high_std_ratio"],
+            m["spectrum_distance"],
+            info["wall_s"],
+            info["cpu_s"],
+        )
     )
     return res
 
@@ -504,10 +524,12 @@ def _real_scan(quick: bool) -> dict:
     }
 
 
-def _full_face(out_dir: Path) -> dict:
+def _full_face(
+    out_dir: Path, child: str = "--child-full-face", result: str = "full_face_result.json"
+) -> dict:
     """Run the full face in a child process; its figures and peak memory."""
-    res_file = out_dir / "full_face_result.json"
-    cmd = [sys.executable, "-m", "microgeo.bench.synthesis", "--child-full-face", str(out_dir)]
+    res_file = out_dir / result
+    cmd = [sys.executable, "-m", "microgeo.bench.synthesis", child, str(out_dir)]
     t = time.perf_counter()
     proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=None, check=False)
     wall = time.perf_counter() - t
@@ -524,6 +546,97 @@ def _full_face(out_dir: Path) -> dict:
     return res
 
 
+def _region_axis_energy(out_map: Path, labels: np.ndarray, scale: int) -> dict[str, float]:
+    """Issue 17's measure on the 16K output: ``axis_energy`` (texture pixels, detail band sigma
+    16 px) of a 1024^2 crop at the centre of each region's largest inscribed square."""
+    from services.imageio import read_image
+    from services.metrics.axis_energy import axis_energy
+    from services.metrics.report import inscribed_window
+    from services.regions import LABEL_REGIONS
+
+    h = read_image(out_map, kind="displacement", channels=1).pixels
+    h = h[..., 0] if h.ndim == 3 else h
+    out = {}
+    for label, name in LABEL_REGIONS.items():
+        if name not in FACE_REGIONS or not np.any(labels == label):
+            continue
+        r0, c0, hh, ww = inscribed_window(labels == label)
+        cr, cc = scale * (r0 + hh // 2), scale * (c0 + ww // 2)
+        side = min(1024, scale * min(hh, ww))
+        crop = h[cr - side // 2 : cr + side // 2, cc - side // 2 : cc + side // 2]
+        out[name] = axis_energy(np.asarray(crop, np.float64), detail_sigma_px=16.0)
+    return out
+
+
+def _child_face_reconstructed(out_dir: str) -> None:
+    """The import path on the whole face: the Lee Perry-Smith GLB + normal map + 8-bit
+    displacement reconstructed (``scan_mesh.import_scan``), then ``synthesize_face`` as
+    ``POST /v1/synthesis`` runs it on such a scan (the cut-off at least the reconstruction's
+    resolution, alpha 1.0), with each region's figures and axis energy."""
+    from services import scan as lps
+    from services import scan_mesh
+    from services.imageio import write_exr
+    from services.synthesis.face import synthesize_face
+
+    out = Path(out_dir)
+    t0 = time.perf_counter()
+    _, mask, exemplars, s = face_inputs(out / "inputs")
+    d = lps.require_lps_data_dir()
+    r = scan_mesh.import_scan(
+        d / lps.MESH_FILE,
+        d / lps.NORMAL_FILE,
+        normal_space="tangent",
+        displacement_path=d / lps.DISPLACEMENT_FILE,
+        uv_origin="top",
+        unit_um=lps._DEFAULT_CM_PER_UNIT * 1e4,
+    )
+    rec = r["reconstruction"]
+    meso = write_exr(
+        out / "inputs" / "meso_reconstructed.exr",
+        r["mesostructure_um"],
+        kind="displacement",
+        pixel_size_um=s["pixel_size_um"],
+        units="um",
+        source="scan_mesh.import_scan",
+    )
+    t_inputs = time.perf_counter() - t0
+
+    def progress(f, m):
+        if f >= 1.0 or int(f * 20) != int(progress.last * 20):
+            _log(f"face from the reconstruction {f * 100:5.1f}% {m}")
+        progress.last = f
+
+    progress.last = 0.0
+    t1 = time.perf_counter()
+    rep = synthesize_face(
+        meso,
+        mask,
+        exemplars,
+        out_dir=out / "face",
+        progress=progress,
+        extra=s["exr_extra"],
+        texel_aspect=lps_texel_aspect(s["region_mask"]),
+        alpha=1.0,
+        cutoff_floor_um=rec["resolution_um"],
+    )
+    t_syn = time.perf_counter() - t1
+    axis = _region_axis_energy(out / "face" / "displacement.exr", s["region_mask"], 4)
+    result = {
+        "reconstruction": rec,
+        "inputs_s": t_inputs,
+        "synthesis_s": t_syn,
+        "cutoff_um": rep["cutoff_um"],
+        "cutoff": {k: v for k, v in (rep.get("cutoff") or {}).items() if k != "bands"},
+        "alpha": rep["params"].get("alpha"),
+        "regions": region_figures(rep),
+        "subband_gains": rep.get("subband_gains"),
+        "axis_energy": axis,
+        "axis_energy_goal": AXIS_ENERGY_GOAL,
+        "axis_energy_within": {k: v <= AXIS_ENERGY_GOAL for k, v in axis.items()},
+    }
+    (out / "face_reconstructed_result.json").write_text(json.dumps(result, indent=1))
+
+
 def lps_texel_aspect(region_mask) -> dict[str, float]:
     """The Lee Perry-Smith texels' aspect per region from its mesh (what an import of the GLB
     records, ``scan_mesh.region_texel_aspect``), at the 1K normal map's texels."""
@@ -531,8 +644,9 @@ def lps_texel_aspect(region_mask) -> dict[str, float]:
     from services import scan_mesh, tangent
 
     m = scan_mesh._flip_uv(scan_mesh.load_mesh(lps.require_lps_data_dir() / lps.MESH_FILE), "top")
-    fr = tangent.rasterize_frames(m["positions"], m["texcoords"], m["normals"], m["indices"],
-                                  (1024, 1024))
+    fr = tangent.rasterize_frames(
+        m["positions"], m["texcoords"], m["normals"], m["indices"], (1024, 1024)
+    )
     return scan_mesh.region_texel_aspect(fr, region_mask)
 
 
@@ -553,7 +667,12 @@ def _child_full_face(out_dir: str) -> None:
     aspect = lps_texel_aspect(s["region_mask"])
     t1 = time.perf_counter()
     rep = synthesize_face(
-        meso, mask, exemplars, out_dir=out / "face", progress=progress, extra=s["exr_extra"],
+        meso,
+        mask,
+        exemplars,
+        out_dir=out / "face",
+        progress=progress,
+        extra=s["exr_extra"],
         texel_aspect=aspect,
     )
     t_syn = time.perf_counter() - t1
@@ -614,6 +733,11 @@ def run(args: argparse.Namespace) -> dict:
         res["backends"] = _backends()
     if "real-scan" in parts:
         res["real_scan"] = _real_scan(quick)
+    if getattr(args, "only", None) and "face-reconstructed" in parts:  # long: only when named
+        with tempfile.TemporaryDirectory(prefix="microgeo-bench-face-rec-") as tmp:
+            res["face_reconstructed"] = _full_face(
+                Path(tmp), "--child-face-reconstructed", "face_reconstructed_result.json"
+            )
     if getattr(args, "full_face", False):
         out = (
             Path(args.out)
@@ -663,8 +787,12 @@ def run(args: argparse.Namespace) -> dict:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--child-full-face":
         _child_full_face(sys.argv[2])
+    elif len(sys.argv) == 3 and sys.argv[1] == "--child-face-reconstructed":
+        _child_face_reconstructed(sys.argv[2])
     else:
         print(
-            "usage: python -m microgeo.bench.synthesis --child-full-face OUT_DIR", file=sys.stderr
+            "usage: python -m microgeo.bench.synthesis --child-full-face|--child-face-reconstructed"
+            " OUT_DIR",
+            file=sys.stderr,
         )
         sys.exit(2)
