@@ -367,6 +367,17 @@ def test_scans_upload_validate_list(client, tokens, tmp_path, snapshot, workspac
     assert not any((workspace.home / "tmp").iterdir())
 
 
+def _scan_and_synthesis_body(client, tokens, seeded, tmp_path):
+    """Staff's headers, a scan made over the API and a synthesis body for it (forehead)."""
+    staff = bearer(tokens["staff"])
+    disp, mask, _ = _scan_files(tmp_path)
+    scan = client.post(
+        "/v1/scans", data={"name": "face", "subject_id": "S1"}, headers=staff,
+        files={"displacement": ("d.exr", disp.read_bytes()), "mask": ("m.png", mask.read_bytes())},
+    ).json()
+    return staff, scan, {"scan_id": scan["id"], "exemplars": {"forehead": seeded["exemplar"]}}
+
+
 def test_synthesis_takes_the_texel_aspect_given_else_the_scans(client, tokens, seeded, tmp_path,
                                                                 enqueued, workspace):
     """The texels' aspect per region: the request's, else the scan's (measured at import from
@@ -374,13 +385,7 @@ def test_synthesis_takes_the_texel_aspect_given_else_the_scans(client, tokens, s
     from services.db.models import FaceScan
     from services.db.session import session_scope
 
-    staff = bearer(tokens["staff"])
-    disp, mask, _ = _scan_files(tmp_path)
-    scan = client.post(
-        "/v1/scans", data={"name": "face", "subject_id": "S1"}, headers=staff,
-        files={"displacement": ("d.exr", disp.read_bytes()), "mask": ("m.png", mask.read_bytes())},
-    ).json()
-    body = {"scan_id": scan["id"], "exemplars": {"forehead": seeded["exemplar"]}}
+    staff, scan, body = _scan_and_synthesis_body(client, tokens, seeded, tmp_path)
     r = client.post("/v1/synthesis", json=body, headers=staff)
     assert r.status_code == 202 and "texel_aspect" not in r.json()["params"], r.text
     r = client.post("/v1/synthesis", json={**body, "texel_aspect": {"Forehead": 1.5}}, headers=staff)
@@ -406,13 +411,7 @@ def test_synthesis_of_a_reconstructed_scan_floors_the_cutoff_and_drops_the_guide
     from services.db.models import FaceScan
     from services.db.session import session_scope
 
-    staff = bearer(tokens["staff"])
-    disp, mask, _ = _scan_files(tmp_path)
-    scan = client.post(
-        "/v1/scans", data={"name": "face", "subject_id": "S1"}, headers=staff,
-        files={"displacement": ("d.exr", disp.read_bytes()), "mask": ("m.png", mask.read_bytes())},
-    ).json()
-    body = {"scan_id": scan["id"], "exemplars": {"forehead": seeded["exemplar"]}}
+    staff, scan, body = _scan_and_synthesis_body(client, tokens, seeded, tmp_path)
     p = client.post("/v1/synthesis", json=body, headers=staff).json()["params"]
     assert p["alpha"] == 0.5 and "cutoff_floor_um" not in p
     with session_scope(workspace.database_url) as db:
