@@ -393,15 +393,15 @@ def _fitted_normal_variance(maps: dict[str, np.ndarray], sess: Session, var: dic
         else:
             a_mat[k, fitted.index(grads[k])], a_mat[k, 0] = 2.0, -1.0
     p = 0.5 if integrable else 1.0
-    n_all = np.asarray(maps["normals"], np.float64)
-    h, wd = n_all.shape[:2]
+    h, wd = maps["normals"].shape[:2]
     out = {key: np.empty((h, wd, 3), np.float32) for c in fitted[1:] for key in (par[c], ("S", c))}
     rows = max(_FIT_BLOCK_PIXELS // max(wd, 1), 1)
     for r in range(0, h, rows):
         sl = slice(r, min(r + rows, h))
-        n = n_all[sl]
-        rho_s = np.asarray(maps["specular_albedo"], np.float64)[sl]
-        rho_ss = np.asarray(maps["single_scatter_albedo"], np.float64)[sl]
+        # per block: only the block is converted to float64
+        n = np.asarray(maps["normals"][sl], np.float64)
+        rho_s = np.asarray(maps["specular_albedo"][sl], np.float64)
+        rho_ss = np.asarray(maps["single_scatter_albedo"][sl], np.float64)
 
         f_s, _ = _responses(model, n, rho_s, rho_ss, fitted)  # (b, W, nf): per unit rho_s
         d_s = []  # dS/dnx, dS/dny at rho_s held, (b, W, nf)
