@@ -12,20 +12,28 @@ import math
 
 import cv2
 import numpy as np
+from scipy import fft as sfft
 
 __all__ = [
     "ISO_SIGMA_PER_CUTOFF",
+    "RESTORE_RAMP",
     "complement_highpass",
     "gauss_kernel",
     "gaussian_lowpass",
     "gaussian_mix",
     "highpass",
     "sigma_for_cutoff",
+    "split_transfer",
 ]
 
 # ISO 16610-61 Gaussian profile filter: 50 % transmission at the cut-off wavelength
 # lambda_c, sigma = alpha lambda_c / sqrt(2 pi) with alpha = sqrt(ln 2 / pi).
 ISO_SIGMA_PER_CUTOFF = math.sqrt(math.log(2) / math.pi) / math.sqrt(2 * math.pi)
+
+# The restored split's ramp in the values of G: the split's own filter where G >= 0.4 (up to
+# 0.91 of the cut-off's wavelength, so nothing changes in the band B keeps), the power that B's
+# recording lacks fully restored where G <= 0.05 (below 0.49 of it), a smoothstep between.
+RESTORE_RAMP = (0.4, 0.05)
 
 
 def sigma_for_cutoff(cutoff_um: float, pixel_size_um: float) -> float:
@@ -76,29 +84,65 @@ def highpass(image: np.ndarray, *, cutoff_um: float, pixel_size_um: float) -> np
     return img - gaussian_lowpass(img, sigma_for_cutoff(cutoff_um, pixel_size_um))
 
 
-def complement_highpass(image: np.ndarray, sigma: float, k: float = 1.0) -> np.ndarray:
-    """The high-pass ``H = (1 - G^k)^(1/k)`` of the Gaussian ``G`` of ``sigma`` pixels, float32.
+def split_transfer(
+    g: np.ndarray, f2: np.ndarray, k: float = 1.0, recording_sigma: float | None = None
+) -> np.ndarray:
+    """The exemplar band's filter at the values ``g`` of B's low-pass ``G`` and the squared
+    frequencies ``f2`` (cycles per pixel, squared).
 
-    ``k = 1`` is ``image - gaussian_lowpass(image, sigma)`` (computed so). ``k = 2`` is the power
-    complement of ``G``: a band independent of the low band ``G b`` then adds up with it to the
-    full power at every frequency (``G^2 + H^2 = 1``), where the amplitude complement loses up
-    to 3/4 of it at the cut-off. Between them ``k`` trades the band's power near the cut-off
-    against its leakage below it (``H ~ (k a f^2)^(1/k)`` at low frequencies).
+    ``H_k = (1 - G^k)^(1/k)`` (``k = 1`` the ISO high-pass). With ``recording_sigma`` (the
+    scan's recording as the cut-off rule models it, a Gaussian of sigma half a scan pixel, in
+    pixels of this map: ``T = exp(-2 pi^2 s^2 f^2)``), the band also carries the power that
+    ``G B`` lacks above the cut-off: ``H = H_k + w(G) (sqrt(1 - G^2 T^2) - H_k)``, ``w`` a
+    smoothstep from 0 at ``G = 0.4`` to 1 at ``G = 0.05`` (``RESTORE_RAMP``), so that an
+    independent band and ``G B`` add up to the surface's power there, while below the cut-off
+    the split stays ``H_k`` (nothing leaks into the band the scan keeps). Graham et al. 2013
+    split by the ISO filter alone (section 5); the restoration is this project's (issue 14).
+    """
+    g = np.minimum(np.asarray(g, np.float64), 1.0)
+    h = 1.0 - g if k == 1.0 else (1.0 - g**k) ** (1.0 / k)
+    if recording_sigma is None:
+        return h
+    t2 = np.exp(-4.0 * math.pi**2 * float(recording_sigma) ** 2 * np.asarray(f2, np.float64))
+    full = np.sqrt(np.maximum(0.0, 1.0 - g * g * t2))
+    hi, lo = RESTORE_RAMP
+    x = np.clip((hi - g) / (hi - lo), 0.0, 1.0)
+    return h + x * x * (3.0 - 2.0 * x) * np.maximum(full - h, 0.0)
+
+
+def complement_highpass(
+    image: np.ndarray, sigma: float, k: float = 1.0, recording_sigma: float | None = None
+) -> np.ndarray:
+    """The exemplar's band ``split_transfer(G, k, recording_sigma)`` applied to ``image``, with
+    ``G`` the Gaussian of ``sigma`` pixels; float32.
+
+    ``k = 1`` without ``recording_sigma`` is ``image - gaussian_lowpass(image, sigma)``
+    (computed so). ``k = 2`` is the power complement of ``G``: a band independent of the low
+    band ``G b`` then adds up with it to the full power at every frequency (``G^2 + H^2 = 1``),
+    where the amplitude complement loses up to 3/4 of it at the cut-off. Between them ``k``
+    trades the band's power near the cut-off against its leakage below it (``H ~ (k a
+    f^2)^(1/k)`` at low frequencies). ``recording_sigma`` restores the power above the cut-off
+    only (``split_transfer``).
 
     Notes
     -----
-    For ``k != 1``: one real FFT of the image mirrored to twice its size (half-sample
-    symmetric borders, as ``gaussian_lowpass``).
+    Otherwise one real FFT of the image mirrored to twice its size (half-sample symmetric
+    borders, as ``gaussian_lowpass``), in single precision on every core (SciPy).
     """
     a = np.asarray(image, np.float32)
-    if k == 1.0:
+    if k == 1.0 and recording_sigma is None:
         return a - gaussian_lowpass(a, sigma)
     if not k > 0:
         raise ValueError(f"k must be positive, got {k}")
+    if recording_sigma is not None and not recording_sigma > 0:
+        raise ValueError(f"recording_sigma must be positive, got {recording_sigma}")
     h, w = a.shape
-    m = np.pad(a.astype(np.float64), ((0, h), (0, w)), mode="symmetric")
+    m = np.pad(a, ((0, h), (0, w)), mode="symmetric")
     fy = np.fft.fftfreq(2 * h)[:, None]
     fx = np.fft.rfftfreq(2 * w)[None, :]
-    g = np.exp(-2.0 * math.pi**2 * sigma**2 * (fx * fx + fy * fy))
-    hf = np.clip(1.0 - g**k, 0.0, 1.0) ** (1.0 / k)
-    return np.fft.irfft2(np.fft.rfft2(m) * hf, s=m.shape)[:h, :w].astype(np.float32)
+    f2 = fx * fx + fy * fy
+    g = np.exp(-2.0 * math.pi**2 * sigma**2 * f2)
+    hf = split_transfer(g, f2, k, recording_sigma).astype(np.float32)
+    spec = sfft.rfft2(m, workers=-1)  # single precision: an exemplar at 7 um is 8 Mpx
+    spec *= hf
+    return sfft.irfft2(spec, s=m.shape, workers=-1)[:h, :w].astype(np.float32)

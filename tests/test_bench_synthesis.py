@@ -30,7 +30,7 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
         "vote_exponent_1",
         "histogram_0",
         "band_split_k_1.25",
-        "band_split_k_1.5",
+        "band_split_iso",
         "former_cutoff_480um",
     ):
         assert len(f[name]["subband_gains"]) == 4, name
@@ -38,8 +38,9 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
     # blend's finest octave carries the seams' excess power (its gain under 0.9).
     assert _spread(f["subband_gains"]) < _spread(f["vote_mean"]["subband_gains"]) - 0.04
     assert f["vote_exponent_1"]["subband_gains"][0] < 0.9 < f["subband_gains"][0]
-    # Towards the power complement the band keeps more of the exemplar's amplitude.
-    assert f["high_std_ratio"] < f["band_split_k_1.25"]["high_std_ratio"] < 1.1
+    # The power restored above the cut-off keeps more of the exemplar's fine amplitude than
+    # the ISO split alone, which loses it to the split (issue 14's high band).
+    assert f["band_split_iso"]["high_std_ratio"] + 0.02 < f["high_std_ratio"] < 1.1
     # Alpha: the mesostructure term is what the mid band's correlation rests on.
     curve = f["alpha_curve"]
     assert curve["0.5"]["mid_corr"] > curve["1.0"]["mid_corr"] + 0.1
@@ -49,8 +50,9 @@ def test_procedural_reports_quality_gains_and_the_split_trade(quick_bench):
     p = quick_bench["procedural"]
     assert p["output_px"] == [512, 512] and len(p["subband_gains"]) == 4
     assert p["lowpass_corr"] >= 0.99 and 0.9 <= p["hp_std_ratio"] <= 1.1
-    k = p["band_split_k_1.25"]
-    assert k["lowpass_corr"] < p["lowpass_corr"]  # the wider split leaks under the cut-off
+    iso = p["band_split_iso"]
+    # the power restored above the cut-off: a little of it under the measure's low-pass
+    assert p["lowpass_corr"] < iso["lowpass_corr"] < p["lowpass_corr"] + 0.01
     assert quick_bench["alpha"]["alpha_1_worse"]
 
 
@@ -109,5 +111,63 @@ def test_region_axis_energy_reads_each_regions_centre_crop(tmp_path):
     )
     ax = _region_axis_energy(path, labels, 4)
     assert set(ax) == {"forehead", "chin"}
-    assert 0.09 < ax["forehead"] < 0.135, ax
-    assert ax["chin"] > 0.18, ax  # well above the goal (0.122)
+    assert 0.09 < ax["forehead"]["texture"] < 0.135, ax
+    assert ax["chin"]["texture"] > 0.18, ax  # well above the goal (0.122)
+    assert ax["forehead"]["surface"] == ax["forehead"]["texture"]  # square texels: the same
+
+
+def test_region_axis_energy_per_surface_length_reads_isotropic_skin_on_stretched_texels(
+    tmp_path,
+):
+    """Skin laid on texels 1.6 times longer along x than y on the surface (as the synthesis
+    lays it, compressed by 1.6 along x in texture pixels) reads far above 0.111 in texture
+    pixels and about 0.111 per surface length; axis-aligned steps read high in both."""
+    import numpy as np
+    from scipy.ndimage import gaussian_filter
+
+    from microgeo.bench.synthesis import _region_axis_energy
+    from services.imageio import write_exr
+
+    labels = np.zeros((128, 128), np.uint8)
+    labels[8:60, 8:120] = 1  # forehead: isotropic skin on stretched texels
+    labels[68:120, 8:120] = 5  # chin: the same with vertical steps
+    rng = np.random.default_rng(5)
+    iso = gaussian_filter(rng.standard_normal((512, 820)), 3.0)
+    h = np.stack([np.interp(np.arange(512) * 1.6, np.arange(820), r) for r in iso])
+    h[272:, :] += np.floor(np.arange(512) / 24.0)[None, :] * h.std()
+    path = write_exr(
+        tmp_path / "d.exr",
+        h.astype(np.float32),
+        kind="displacement",
+        pixel_size_um=10.0,
+        units="um",
+    )
+    ax = _region_axis_energy(path, labels, 4, {"forehead": 1.6, "chin": 1.6})
+    assert ax["forehead"]["aspect"] == 1.6
+    f = ax["forehead"]
+    assert f["texture"] > 0.128 and f["texture"] > f["surface"] + 0.015, ax  # the aspect
+    assert 0.095 < ax["forehead"]["surface"] < 0.125, ax
+    assert ax["chin"]["surface"] > 0.18 and ax["chin"]["texture"] > 0.18, ax
+
+
+def test_exemplar_axis_energy_on_the_texels(tmp_path):
+    """The reference: an isotropic exemplar at 7 um read at a 10 um output pitch on texels of
+    aspect 1.5 is isotropic per surface length and not in texture pixels."""
+    import numpy as np
+    from scipy.ndimage import gaussian_filter
+
+    from microgeo.bench.synthesis import _exemplar_axis_energy
+    from services.imageio import write_exr
+
+    rng = np.random.default_rng(6)
+    ex = gaussian_filter(rng.standard_normal((900, 900)), 4.0).astype(np.float32)
+    write_exr(
+        tmp_path / "cheeks" / "displacement.exr",
+        ex,
+        kind="displacement",
+        pixel_size_um=7.0,
+        units="um",
+    )
+    ref = _exemplar_axis_energy({"cheeks": tmp_path / "cheeks"}, {"cheeks": 1.5}, 10.0)
+    assert 0.095 < ref["cheeks"]["surface"] < 0.125, ref
+    assert ref["cheeks"]["texture"] > 0.128, ref

@@ -100,6 +100,50 @@ def test_complement_highpass_at_the_cutoff(k, expected):
         assert np.array_equal(hp, ref)
 
 
+@pytest.mark.parametrize("lam, kept", [(160.0, "split"), (64.0, "power")])
+def test_restored_split_keeps_the_split_below_and_the_power_above_the_cutoff(lam, kept):
+    # band_split="restore": at the cut-off (G = 1/2 > 0.4) the ISO high-pass's 1/2; at 0.4 of
+    # it (G = 0.013 < 0.05) the power B's recording lacks, sqrt(1 - G^2 T^2) (T its Gaussian
+    # of sigma half a scan pixel), so an independent band and G B add up to the full power.
+    import math
+
+    from services.bands import complement_highpass, split_transfer
+
+    pitch, cut, b_pitch = 10.0, 160.0, 40.0
+    x = np.arange(320) * pitch
+    h = np.tile(np.sin(2 * np.pi * x / lam), (64, 1)).astype(np.float32)  # periodic
+    sigma, rec = pyramid.sigma_for_cutoff(cut, pitch), 0.5 * b_pitch / pitch
+    hp = complement_highpass(h, sigma, 1.0, rec)
+    f2 = (pitch / lam) ** 2
+    g = math.exp(-2 * math.pi**2 * sigma**2 * f2)
+    t2 = math.exp(-4 * math.pi**2 * rec**2 * f2)
+    want = 1 - g if kept == "split" else math.sqrt(1 - g * g * t2)
+    assert float(split_transfer(np.array(g), np.array(f2), 1.0, rec)) == pytest.approx(want)
+    got = hp[32, 64:256].std() / h[32, 64:256].std()
+    assert got == pytest.approx(want, abs=0.01)
+    if kept == "power":
+        assert got > (1 - g) + 0.005  # more than the ISO band
+    with pytest.raises(ValueError, match="recording_sigma"):
+        complement_highpass(h, sigma, 1.0, 0.0)
+
+
+def test_restored_split_is_the_measures_band():
+    # The synthesis' band (services.bands) and the measure's own (services.metrics) agree.
+    from scipy import ndimage as ndi
+
+    from services.bands import complement_highpass
+
+    rng = np.random.default_rng(3)
+    a = ndi.gaussian_filter(rng.standard_normal((96, 128)), 1.5).astype(np.float32)
+    ours = complement_highpass(a, pyramid.sigma_for_cutoff(100.0, 7.0), 1.0, 0.5 * 28.0 / 7.0)
+    theirs = metrics.split_highpass(a, pixel_size_um=7.0, cutoff_um=100.0, recording_pitch_um=28.0)
+    iso = metrics.split_highpass(a, pixel_size_um=7.0, cutoff_um=100.0)
+    np.testing.assert_allclose(ours, theirs, atol=2e-5 * float(np.abs(a).max()))
+    assert np.std(theirs) > np.std(iso) * 1.005
+    with pytest.raises(ValueError, match="band_split"):
+        an.SynthesisParams(band_split="power")
+
+
 def test_pca_distance_is_the_windows_distance_projected(exemplar):
     band = pyramid.highpass(exemplar, cutoff_um=480.0, pixel_size_um=EX_PITCH).astype(np.float32)
     b = pca.pca_basis(band, 7, 7)

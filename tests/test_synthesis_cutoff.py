@@ -64,8 +64,13 @@ def test_the_scans_stated_resolution_is_the_cutoffs_floor(fine_scan):
     with pytest.raises(ValueError, match="floor_um"):
         cutoff.choose_cutoff(fine_scan, B_PITCH, floor_um=-1.0)
     ex = generate_skin((160, 160), region="cheek", pixel_size_um=EX_PITCH, seed=11)
-    pyr = an.prepare_exemplar(ex, EX_PITCH, b_pitch_um=B_PITCH,
-                              params=an.SynthesisParams(cutoff_floor_um=300.0), meso_b=fine_scan)
+    pyr = an.prepare_exemplar(
+        ex,
+        EX_PITCH,
+        b_pitch_um=B_PITCH,
+        params=an.SynthesisParams(cutoff_floor_um=300.0),
+        meso_b=fine_scan,
+    )
     assert pyr.cutoff_um == 300.0 and pyr.cutoff_choice["limited_by"] == "scan_resolution"
     with pytest.raises(ValueError, match="cutoff_floor_um"):
         an.SynthesisParams(cutoff_floor_um=0.0)
@@ -88,6 +93,41 @@ def test_prepare_exemplar_records_the_choice_and_cutoff_um_overrides(fine_scan):
     assert forced.cutoff_um == 300.0 and forced.cutoff_choice["source"] == "override"
     legacy = an.prepare_exemplar(ex, EX_PITCH, b_pitch_um=B_PITCH, params=prm)
     assert legacy.cutoff_um == 480.0 and legacy.cutoff_choice is None
+
+
+def test_the_band_is_restored_only_where_the_scans_resolution_set_the_cutoff(fine_scan):
+    """``band_split="restore"``: the recording the band makes up for is the scan's pixel where
+    its resolution set the cut-off, the coarser map's texel (half the stated resolution) where
+    that did; a noise-limited, given or former-rule cut-off keeps the split alone."""
+    rp = cutoff.restore_pitch_um
+    assert rp("restore", {"limited_by": "resolution"}, 28.0) == 28.0
+    assert rp("restore", {"limited_by": "scan_resolution", "floor_um": 1158.0}, 145.0) == 579.0
+    assert rp("restore", {"limited_by": "noise"}, 28.0) is None
+    assert rp("restore", {"source": "override", "limited_by": None}, 28.0) is None
+    assert rp("restore", None, 28.0) is None
+    assert rp("iso", {"limited_by": "resolution"}, 28.0) is None
+    ex = generate_skin((160, 160), region="cheek", pixel_size_um=EX_PITCH, seed=11)
+    pyr = an.prepare_exemplar(
+        ex, EX_PITCH, b_pitch_um=B_PITCH, params=an.SynthesisParams(), meso_b=fine_scan
+    )
+    iso = an.prepare_exemplar(
+        ex,
+        EX_PITCH,
+        b_pitch_um=B_PITCH,
+        params=an.SynthesisParams(band_split="iso"),
+        meso_b=fine_scan,
+    )
+    assert pyr.restore_pitch_um == B_PITCH and iso.restore_pitch_um is None
+    # the restored band carries more of the exemplar's power above the cut-off, the same below
+    assert pyr.hp_std > 1.02 * iso.hp_std
+    # a caller's choice over the whole scan (face.plan) is the pyramid's when its cut-off is
+    choice = cutoff.choose_cutoff(fine_scan, B_PITCH)
+    prm = an.SynthesisParams(cutoff_um=choice.cutoff_um)
+    given = an.prepare_exemplar(ex, EX_PITCH, b_pitch_um=B_PITCH, params=prm, cutoff_choice=choice)
+    assert given.cutoff_choice["limited_by"] == "resolution"
+    assert given.restore_pitch_um == B_PITCH and given.hp_std == pytest.approx(pyr.hp_std)
+    forced = an.prepare_exemplar(ex, EX_PITCH, b_pitch_um=B_PITCH, params=prm)
+    assert forced.cutoff_choice["source"] == "override" and forced.restore_pitch_um is None
 
 
 def test_lee_perry_smith_cutoff_stays_at_about_four_texels():

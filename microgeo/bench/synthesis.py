@@ -10,7 +10,9 @@ Sections (each a dict in the result):
   stage, the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
   former cut-off (480 um); the matching energy's histogram term off (``histogram_0``), the
   seam vote's mean and full variance-preserving blend (``vote_mean``, ``vote_exponent_1``),
-  ``band_split_k`` 1.25 and 1.5. The procedural case also with ``band_split_k`` 1.25. With
+  ``band_split_k`` 1.25 and the ISO split without the power restored above the cut-off
+  (``band_split_iso``, the default before session 10). The procedural case also with
+  ``band_split_iso``. With
   ``--ebsynth PATH``, Ebsynth on the same inputs as a baseline (``ebsynth``: the four
   measures, its wall and CPU time; ``microgeo.bench._ebsynth``).
 - ``procedural``: a procedural cheek exemplar (services.skin, 7 um/px, 24 x 16 mm) onto a scan
@@ -35,7 +37,9 @@ Sections (each a dict in the result):
   face: the Lee Perry-Smith GLB, normal map and 8-bit displacement reconstructed
   (``scan_mesh.import_scan``), then ``synthesize_face`` as ``POST /v1/synthesis`` runs it on such
   a scan (cut-off at least the reconstruction's resolution, alpha 1.0): each region's figures,
-  sub-band gains and issue 17's axis-aligned energy (``_region_axis_energy``, goal 0.122).
+  sub-band gains and issue 17's axis-aligned energy (``_region_axis_energy``, goal 0.122) in
+  texture pixels and per surface length, beside each region's exemplar laid on the same
+  texels (``_exemplar_axis_energy``).
 
 Nothing is printed on stdout; progress goes to stderr.
 """
@@ -171,6 +175,7 @@ def _quality(res, b, ex, pyr, *, b_pitch, ex_pitch, eval_side=1024):
         exemplar_pixel_size_um=ex_pitch,
         cutoff_um=pyr.cutoff_um,
         band_split_k=pyr.params.band_split_k,
+        restore_pitch_um=pyr.restore_pitch_um,
         source_map=res.coords,
         source_order="rc",
         eval_window=win,
@@ -344,13 +349,14 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
     }
     # The matching energy's histogram term (default on) off; the seam vote's mean (the default
     # before 2026-12-17) and full variance-preserving blend against the default's exponent
-    # 0.5; towards the power complement (band_split_k).
+    # 0.5; towards the power complement (band_split_k); the split without the power restored
+    # above the cut-off (band_split="iso").
     for name, kw in (
         ("histogram_0", {"histogram": 0.0}),
         ("vote_mean", {"vote": "mean"}),
         ("vote_exponent_1", {"vote_exponent": 1.0}),
         ("band_split_k_1.25", {"band_split_k": 1.25}),
-        ("band_split_k_1.5", {"band_split_k": 1.5}),
+        ("band_split_iso", {"band_split": "iso"}),
     ):
         r, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1, **kw))
         main[name] = {
@@ -388,11 +394,11 @@ def _procedural(quick: bool) -> dict:
         "throughput_goal_met": timing["throughput_mpx_s"] >= THROUGHPUT_GOAL_MPX_S,
     }
     _log(f"procedural: {timing['total_s']:.1f} s, {timing['throughput_mpx_s']:.2f} MPx/s")
-    # Towards the power complement: the band's power near the cut-off against its leakage
-    # into the band B keeps (the low-pass correlation at the cut-off).
-    pyr_k, res_k, timing_k = _run_one(b, 60.0, ex, 7.0, SynthesisParams(band_split_k=1.25))
+    # The ISO split alone (the default before session 10): the power restored above the
+    # cut-off against its leakage into the band B keeps (the low-pass correlation there).
+    pyr_k, res_k, timing_k = _run_one(b, 60.0, ex, 7.0, SynthesisParams(band_split="iso"))
     qk = _quality(res_k, b, ex, pyr_k, b_pitch=60.0, ex_pitch=7.0)
-    out["procedural"]["band_split_k_1.25"] = {
+    out["procedural"]["band_split_iso"] = {
         k: qk[k]
         for k in (
             "lowpass_corr",
@@ -546,9 +552,16 @@ def _full_face(
     return res
 
 
-def _region_axis_energy(out_map: Path, labels: np.ndarray, scale: int) -> dict[str, float]:
-    """Issue 17's measure on the 16K output: ``axis_energy`` (texture pixels, detail band sigma
-    16 px) of a 1024^2 crop at the centre of each region's largest inscribed square."""
+def _region_axis_energy(
+    out_map: Path, labels: np.ndarray, scale: int, aspect: dict[str, float] | None = None
+) -> dict[str, dict[str, float]]:
+    """Issue 17's measure on the 16K output: ``axis_energy`` (detail band sigma 16 px) of a
+    1024^2 crop at the centre of each region's largest inscribed square, in texture pixels
+    (``texture``, the issue's figure) and per unit of surface length (``surface``: the
+    region's texel ``aspect``, as ``bench scan`` measures the scan). The synthesis lays the skin
+    on the texels' aspect (``synthesis.texels``), so isotropic skin reads 0.111 per surface
+    length but more in texture pixels (a Gaussian isotropic field 0.125 at aspect 1.34, 0.155 at
+    1.69); an axis-aligned step stays axis-aligned in both."""
     from services.imageio import read_image
     from services.metrics.axis_energy import axis_energy
     from services.metrics.report import inscribed_window
@@ -563,8 +576,45 @@ def _region_axis_energy(out_map: Path, labels: np.ndarray, scale: int) -> dict[s
         r0, c0, hh, ww = inscribed_window(labels == label)
         cr, cc = scale * (r0 + hh // 2), scale * (c0 + ww // 2)
         side = min(1024, scale * min(hh, ww))
-        crop = h[cr - side // 2 : cr + side // 2, cc - side // 2 : cc + side // 2]
-        out[name] = axis_energy(np.asarray(crop, np.float64), detail_sigma_px=16.0)
+        crop = np.asarray(
+            h[cr - side // 2 : cr + side // 2, cc - side // 2 : cc + side // 2], np.float64
+        )
+        a = float((aspect or {}).get(name, 1.0))
+        out[name] = {
+            "texture": axis_energy(crop, detail_sigma_px=16.0),
+            "surface": axis_energy(crop, detail_sigma_px=16.0, aspect=a),
+            "aspect": a,
+        }
+    return out
+
+
+def _exemplar_axis_energy(
+    exemplars: dict[str, Path], aspect: dict[str, float], pitch_um: float
+) -> dict[str, dict[str, float]]:
+    """The same measure on each region's exemplar as the synthesis reads it: resampled to the
+    output's pitch (``services.resampling``) and laid on the region's texels
+    (``texel_exemplar``); its centre square, up to 1024^2. The reference the output's skin
+    can reach (the exemplar's own anisotropy included)."""
+    from services.imageio import read_image
+    from services.metrics.axis_energy import axis_energy
+    from services.resampling import resample
+    from services.synthesis.texels import texel_exemplar
+
+    out = {}
+    for name, folder in exemplars.items():
+        img = read_image(Path(folder) / "displacement.exr", kind="displacement", channels=1)
+        ex = img.pixels[..., 0] if img.pixels.ndim == 3 else img.pixels
+        ex = resample(ex, src_pitch=img.pixel_size_um or 7.0, dst_pitch=pitch_um)
+        a = float(aspect.get(name, 1.0))
+        ex, _ = texel_exemplar(ex, None, a)
+        side = min(1024, *ex.shape)
+        r0, c0 = (ex.shape[0] - side) // 2, (ex.shape[1] - side) // 2
+        crop = np.asarray(ex[r0 : r0 + side, c0 : c0 + side], np.float64)
+        out[name] = {
+            "texture": axis_energy(crop, detail_sigma_px=16.0),
+            "surface": axis_energy(crop, detail_sigma_px=16.0, aspect=a),
+            "aspect": a,
+        }
     return out
 
 
@@ -607,6 +657,7 @@ def _child_face_reconstructed(out_dir: str) -> None:
         progress.last = f
 
     progress.last = 0.0
+    aspect = lps_texel_aspect(s["region_mask"])
     t1 = time.perf_counter()
     rep = synthesize_face(
         meso,
@@ -615,12 +666,13 @@ def _child_face_reconstructed(out_dir: str) -> None:
         out_dir=out / "face",
         progress=progress,
         extra=s["exr_extra"],
-        texel_aspect=lps_texel_aspect(s["region_mask"]),
+        texel_aspect=aspect,
         alpha=1.0,
         cutoff_floor_um=rec["resolution_um"],
     )
     t_syn = time.perf_counter() - t1
-    axis = _region_axis_energy(out / "face" / "displacement.exr", s["region_mask"], 4)
+    axis = _region_axis_energy(out / "face" / "displacement.exr", s["region_mask"], 4, aspect)
+    ex_axis = _exemplar_axis_energy(exemplars, aspect, rep["out_pixel_size_um"])
     result = {
         "reconstruction": rec,
         "inputs_s": t_inputs,
@@ -630,9 +682,14 @@ def _child_face_reconstructed(out_dir: str) -> None:
         "alpha": rep["params"].get("alpha"),
         "regions": region_figures(rep),
         "subband_gains": rep.get("subband_gains"),
+        "texel_aspect": aspect,
         "axis_energy": axis,
+        "exemplar_axis_energy": ex_axis,
         "axis_energy_goal": AXIS_ENERGY_GOAL,
-        "axis_energy_within": {k: v <= AXIS_ENERGY_GOAL for k, v in axis.items()},
+        "axis_energy_within": {
+            k: {m: v[m] <= AXIS_ENERGY_GOAL for m in ("texture", "surface")}
+            for k, v in axis.items()
+        },
     }
     (out / "face_reconstructed_result.json").write_text(json.dumps(result, indent=1))
 

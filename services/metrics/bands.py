@@ -100,12 +100,27 @@ def highpass(h: Any, *, pixel_size_um: float, cutoff_um: float) -> np.ndarray:
     return a - lowpass(a, pixel_size_um=pixel_size_um, cutoff_um=cutoff_um)
 
 
-def split_highpass(h: Any, *, pixel_size_um: float, cutoff_um: float, k: float = 1.0) -> np.ndarray:
+# The restored split's ramp (``services.bands.RESTORE_RAMP``, the synthesis' definition of
+# its band, written here again as this module keeps its own filters).
+_RESTORE_RAMP = (0.4, 0.05)
+
+
+def split_highpass(
+    h: Any,
+    *,
+    pixel_size_um: float,
+    cutoff_um: float,
+    k: float = 1.0,
+    recording_pitch_um: float | None = None,
+) -> np.ndarray:
     """The high-pass band of a split ``(1 - G^k)^(1/k)`` of the ISO Gaussian ``G``: ``k = 1`` is
     ``highpass``; other ``k`` the band a synthesis with ``SynthesisParams.band_split_k = k``
-    gives its exemplar (``2`` the power complement of ``G``).
+    gives its exemplar (``2`` the power complement of ``G``). ``recording_pitch_um`` (the
+    scan's pitch; ``SynthesisParams.band_split = "restore"``): above the cut-off the band also
+    carries the power the scan's recording (a Gaussian of sigma half its pixel, ``T``) lacks,
+    ``H + w(G) (sqrt(1 - G^2 T^2) - H)`` with ``w`` a smoothstep from ``G = 0.4`` to ``0.05``.
 
-    For ``k != 1`` the transfer function is applied to the FFT of the map mirrored to twice its
+    Otherwise the transfer function is applied to the FFT of the map mirrored to twice its
     size (its even extension, as the borders of ``lowpass``), float64.
 
     Examples
@@ -115,9 +130,12 @@ def split_highpass(h: Any, *, pixel_size_um: float, cutoff_um: float, k: float =
     >>> y = split_highpass(x, pixel_size_um=1.0, cutoff_um=16.0, k=2.0)  # at the cut-off: G = 1/2
     >>> round(float(np.abs(y / x).max()), 3), round(float(np.abs(y / x).min()), 3)  # sqrt(3/4)
     (0.866, 0.866)
+    >>> y = split_highpass(x, pixel_size_um=1.0, cutoff_um=16.0, recording_pitch_um=4.0)
+    >>> round(float(np.abs(y / x).max()), 3)  # G = 1/2 > 0.4: the ISO high-pass's 1/2
+    0.5
     """
     a = _map(h, "h")
-    if k == 1.0:
+    if k == 1.0 and recording_pitch_um is None:
         return highpass(a, pixel_size_um=pixel_size_um, cutoff_um=cutoff_um)
     if not k > 0:
         raise ValueError(f"k must be positive, got {k}")
@@ -127,8 +145,15 @@ def split_highpass(h: Any, *, pixel_size_um: float, cutoff_um: float, k: float =
     m = np.concatenate([m, m[:, ::-1]], axis=1)
     fy = np.fft.fftfreq(2 * hh)[:, None]
     fx = np.fft.rfftfreq(2 * ww)[None, :]
-    g = np.exp(-2.0 * math.pi**2 * sigma**2 * (fy**2 + fx**2))
-    tf = (1.0 - np.minimum(g, 1.0) ** k) ** (1.0 / k)
+    f2 = fy**2 + fx**2
+    g = np.minimum(np.exp(-2.0 * math.pi**2 * sigma**2 * f2), 1.0)
+    tf = (1.0 - g**k) ** (1.0 / k)
+    if recording_pitch_um is not None:
+        s = 0.5 * _pitch(recording_pitch_um, "recording_pitch_um") / float(pixel_size_um)
+        full = np.sqrt(np.maximum(0.0, 1.0 - g * g * np.exp(-4.0 * math.pi**2 * s * s * f2)))
+        hi, lo = _RESTORE_RAMP
+        x = np.clip((hi - g) / (hi - lo), 0.0, 1.0)
+        tf = tf + x * x * (3.0 - 2.0 * x) * np.maximum(full - tf, 0.0)
     return np.fft.irfft2(np.fft.rfft2(m) * tf, s=m.shape)[:hh, :ww]
 
 

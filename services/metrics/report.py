@@ -84,6 +84,7 @@ def quality_report(
     out_band: str = "residual",
     max_eval_size: int = 4096,
     band_split_k: float = 1.0,
+    restore_pitch_um: float | None = None,
 ) -> dict[str, Any]:
     """SPEC section 8's measures of one synthesized displacement, JSON-ready.
 
@@ -127,6 +128,10 @@ def quality_report(
         The split the synthesis gave its exemplar band (``SynthesisParams.band_split_k``): the
         exemplar's band compared is ``split_highpass(A', k)``, the band the output's residual
         is made to carry; 1 (default) the ISO high-pass.
+    restore_pitch_um : float, optional
+        The recording pitch the synthesis restored its band's power above the cut-off for
+        (``ExemplarPyramid.restore_pitch_um``; ``SynthesisParams.band_split = "restore"``):
+        the exemplar's band compared is then ``split_highpass(recording_pitch_um=...)``.
 
     Returns
     -------
@@ -173,7 +178,10 @@ def quality_report(
     win = _map(out[r : r + hh, c : c + ww], "output")
     ex_r = _exemplar_at_output_pitch(ex, p_ex, p_out)
     out_hp = _output_band(win, meso_b, out_band, window, p_out, p_b, cut)
-    ex_hp = split_highpass(ex_r, pixel_size_um=p_out, cutoff_um=cut, k=float(band_split_k))
+    rp = None if restore_pitch_um is None else _pitch(restore_pitch_um, "restore_pitch_um")
+    ex_hp = split_highpass(
+        ex_r, pixel_size_um=p_out, cutoff_um=cut, k=float(band_split_k), recording_pitch_um=rp
+    )
     micro = _microstructure_step(out_hp, ex_hp, win, ex_r, p_out, cut, out_band)
     stats = {
         "output_hp": surface_stats(out_hp, pixel_size_um=p_out),
@@ -184,6 +192,7 @@ def quality_report(
         "pixel_size_um": {"output": p_out, "meso": p_b, "exemplar": p_ex},
         "cutoff_um": cut,
         "band_split_k": float(band_split_k),
+        "restore_pitch_um": rp,
         "eval_window": [r, c, hh, ww],
         "mesostructure": meso,
         "microstructure": micro,

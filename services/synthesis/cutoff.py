@@ -49,6 +49,7 @@ __all__ = [
     "CutoffChoice",
     "choose_cutoff",
     "quantization_step",
+    "restore_pitch_um",
 ]
 
 SNR_MIN = 4.0  # signal power at least 4 x the noise power (amplitude SNR 2) to keep a band
@@ -229,3 +230,24 @@ def choose_cutoff(
         limited_by=limited,
         floor_um=None if floor_um is None else float(floor_um),
     )
+
+
+def restore_pitch_um(band_split: str, choice, b_pitch_um: float) -> float | None:
+    """The pitch of the recording whose missing power the exemplar's band restores above the
+    cut-off (``SynthesisParams.band_split = "restore"``, ``services.bands.split_transfer``), or
+    None for the split alone.
+
+    Only where the scan's resolution set the cut-off is B's band near it the surface attenuated
+    by a known recording: ``"resolution"``, the scan's own pixel (the Gaussian of sigma half a
+    pixel the rule models); ``"scan_resolution"``, the map it was reconstructed from (half the
+    stated resolution, ``floor_um / 2``: that map's texel). A noise-limited cut-off (B's noise
+    fills the power there), a given one or the former rule get the split alone.
+    """
+    if band_split != "restore" or choice is None:
+        return None
+    c = choice.as_dict() if isinstance(choice, CutoffChoice) else dict(choice)
+    if c.get("limited_by") == "resolution":
+        return float(b_pitch_um)
+    if c.get("limited_by") == "scan_resolution" and c.get("floor_um"):
+        return max(float(b_pitch_um), 0.5 * float(c["floor_um"]))
+    return None

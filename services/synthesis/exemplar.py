@@ -25,7 +25,7 @@ from services.bands import complement_highpass, sigma_for_cutoff
 from services.files import atomic_savez
 from services.resampling import resample
 from services.synthesis import pca as _pca
-from services.synthesis.cutoff import CutoffChoice, choose_cutoff
+from services.synthesis.cutoff import CutoffChoice, choose_cutoff, restore_pitch_um
 from services.synthesis.guide import (
     GuideMap,
     _increasing,
@@ -94,6 +94,12 @@ class ExemplarPyramid:
     a_quantiles: np.ndarray | None = field(default=None, repr=False)  # A's, GUIDE_QUANTILES
     a_psd: np.ndarray | None = field(default=None, repr=False)  # A's radial PSD, guide_edges
     cutoff_choice: dict | None = None  # cutoff.CutoffChoice.as_dict(), None: the former rule
+
+    @property
+    def restore_pitch_um(self) -> float | None:
+        """The recording pitch the band's power above the cut-off was restored for
+        (``cutoff.restore_pitch_um``), None for the split alone."""
+        return restore_pitch_um(self.params.band_split, self.cutoff_choice, self.b_pitch_um)
 
     def guide_map(self, meso_b: np.ndarray, mask: np.ndarray | None = None) -> GuideMap:
         """The guide remapping of ``SynthesisParams.guide_remap = "spectrum"`` for the scan
@@ -165,6 +171,7 @@ def prepare_exemplar(
     specular_albedo: np.ndarray | None = None,
     meso_b: np.ndarray | None = None,
     mask: np.ndarray | None = None,
+    cutoff_choice: CutoffChoice | None = None,
 ) -> ExemplarPyramid:
     """Resample an exemplar to every level's pitch and compute its features.
 
@@ -180,6 +187,9 @@ def prepare_exemplar(
         cut-off is chosen from it (``cutoff.choose_cutoff``: its noise floor and resolution;
         ``ExemplarPyramid.cutoff_choice``). Without it, the former rule ``max(4 scan px,
         480 um)`` (``SynthesisParams.cutoff_for``).
+    cutoff_choice : the cut-off as a caller chose it over the whole scan (``face.plan``: its
+        regions together) when ``params.cutoff_um`` is that choice's; it says what limited the
+        cut-off, which the band's restoration above it needs (``cutoff.restore_pitch_um``).
 
     Notes
     -----
@@ -198,13 +208,18 @@ def prepare_exemplar(
     if params.cutoff_um is None and meso_b is not None:
         choice = choose_cutoff(meso_b, b_pitch_um, mask=mask, floor_um=params.cutoff_floor_um)
         params = replace(params, cutoff_um=choice.cutoff_um)
+    elif cutoff_choice is not None and params.cutoff_um == cutoff_choice.cutoff_um:
+        choice = cutoff_choice  # chosen by the caller over the whole scan (face.plan)
     elif params.cutoff_um is not None:
         choice = CutoffChoice(params.cutoff_um, "override")
     plan = params.plan(b_pitch_um)
     cutoff = params.cutoff_for(b_pitch_um)
     # A': the amplitude complement of B's low-pass (k = 1) or towards its power complement
-    # (``band_split_k``; services.bands.complement_highpass).
-    hp = complement_highpass(a1, sigma_for_cutoff(cutoff, pitch_um), params.band_split_k)
+    # (``band_split_k``), with the power B's recording lacks above the cut-off restored
+    # (``band_split="restore"``; services.bands.split_transfer).
+    rp = restore_pitch_um(params.band_split, choice, b_pitch_um)
+    rec = None if rp is None else 0.5 * rp / pitch_um  # the recording's sigma in A' pixels
+    hp = complement_highpass(a1, sigma_for_cutoff(cutoff, pitch_um), params.band_split_k, rec)
     # A: the exemplar band as the scan would have recorded it (at the scan's pitch).
     a_at_b = resample(hp, src_pitch=pitch_um, dst_pitch=b_pitch_um)
     levels: list[ExemplarLevel] = []

@@ -30,6 +30,7 @@ GUIDE_QUANTILES = 1001
 GUIDE_MARGIN_PX = math.ceil(4.0 * max(GUIDE_SIGMAS_PX)) + 1
 BAND_MATCHES = ("subbands", "std")
 VOTES = ("mean", "variance")
+BAND_SPLITS = ("restore", "iso")
 # Octave sub-bands of the output band (Gaussians of these sigmas in output pixels: 50 %
 # transmission at periods of 4, 8 and 16 pixels) for the per-sub-band variance matching.
 BAND_SIGMAS_PX = (0.75, 1.5, 3.0)
@@ -87,6 +88,12 @@ class SynthesisParams:
         (``services.bands.complement_highpass``): 1 (default) the amplitude complement (the
         ISO high-pass), 2 the power complement; see docs/synthesis.md for the measured trade
         (more of the band's power near the cut-off, more leakage into the band B keeps).
+    band_split : ``"restore"`` (default): below the cut-off the split is ``band_split_k``'s,
+        above it the exemplar's band also carries the power that B's low band lacks there
+        (B's recording modelled as the cut-off rule models it, a Gaussian of sigma half a scan
+        pixel; ``services.bands.split_transfer``), so the output keeps the exemplar's
+        amplitude just above the cut-off; ``"iso"`` the split alone (Graham et al. 2013; the
+        default before 2026-12-17, session 10).
     """
 
     alpha: float = 0.5
@@ -111,6 +118,7 @@ class SynthesisParams:
     vote: str = "variance"
     vote_exponent: float = 0.5
     band_split_k: float = 1.0
+    band_split: str = "restore"
 
     def __post_init__(self) -> None:
         if self.band_match not in BAND_MATCHES:
@@ -135,6 +143,10 @@ class SynthesisParams:
             raise ValueError(f"cutoff_um must be positive, got {self.cutoff_um}")
         if self.cutoff_floor_um is not None and not self.cutoff_floor_um > 0:
             raise ValueError(f"cutoff_floor_um must be positive, got {self.cutoff_floor_um}")
+        if self.band_split not in BAND_SPLITS:
+            raise ValueError(
+                f"band_split must be one of {', '.join(BAND_SPLITS)}, got {self.band_split!r}"
+            )
         if not self.band_split_k > 0:
             raise ValueError(f"band_split_k must be positive, got {self.band_split_k}")
         if not self.occurrence >= 0:

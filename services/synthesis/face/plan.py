@@ -128,7 +128,9 @@ def plan_face(
         disp, alb = src.load()
         aspect = inputs.texel_aspect.get(name, 1.0)
         disp, alb = texel_exemplar(disp, alb, aspect)  # the skin as it lies on these texels
-        pyr = prepare_exemplar(disp, src.pitch_um, b_pitch_um=pb, params=prm, specular_albedo=alb)
+        pyr = prepare_exemplar(
+            disp, src.pitch_um, b_pitch_um=pb, params=prm, specular_albedo=alb, cutoff_choice=choice
+        )
         save_pyramid(pyr, work / f"exemplar_{name}.npz")
         exemplars[name] = {
             "path": str(src.path),

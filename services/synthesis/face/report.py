@@ -22,6 +22,7 @@ from services.exr_tiles import read_region
 from services.imageio import read_map
 from services.preview import write_previews
 from services.resampling import resample
+from services.synthesis.cutoff import restore_pitch_um
 from services.synthesis.params import BAND_SIGMAS_PX
 from services.synthesis.texels import texel_exemplar
 
@@ -136,6 +137,9 @@ def region_reports(work: Path, plan: dict, out: Path, max_side: int = 1024) -> d
                 exemplar_pixel_size_um=ex_info["pitch_um"],
                 cutoff_um=plan["cutoff_um"],
                 band_split_k=plan["params"].get("band_split_k", 1.0),
+                restore_pitch_um=restore_pitch_um(
+                    plan["params"].get("band_split", "iso"), plan.get("cutoff"), pb
+                ),
                 source_map=srcm,
                 source_pixel_size_um=ex_info["pitch_um"],
                 source_order="xy",
