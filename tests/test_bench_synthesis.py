@@ -87,6 +87,21 @@ def test_ebsynth_band_encoding_round_trips_within_half_a_level():
     assert levels[~inside].size == 0 or set(np.unique(levels[~inside])) <= {0, 255}
 
 
+def _height_exr(tmp_path, h):
+    """A 16K-output-like height map at 10 um as the bench reads it."""
+    import numpy as np
+
+    from services.imageio import write_exr
+
+    return write_exr(
+        tmp_path / "d.exr",
+        h.astype(np.float32),
+        kind="displacement",
+        pixel_size_um=10.0,
+        units="um",
+    )
+
+
 def test_region_axis_energy_reads_each_regions_centre_crop(tmp_path):
     """The face-from-the-reconstruction part's measure: isotropic skin-like texture reads about
     0.111 (the isotropic share), axis-aligned steps far more, each region on its own crop."""
@@ -94,7 +109,6 @@ def test_region_axis_energy_reads_each_regions_centre_crop(tmp_path):
     from scipy.ndimage import gaussian_filter
 
     from microgeo.bench.synthesis import _region_axis_energy
-    from services.imageio import write_exr
 
     labels = np.zeros((128, 128), np.uint8)
     labels[8:60, 8:120] = 1  # forehead: isotropic
@@ -102,13 +116,7 @@ def test_region_axis_energy_reads_each_regions_centre_crop(tmp_path):
     rng = np.random.default_rng(4)
     h = gaussian_filter(rng.standard_normal((512, 512)), 2.0)
     h[272:, :] += np.repeat(np.floor(np.arange(512) / 24.0), 1)[None, :] * h.std()
-    path = write_exr(
-        tmp_path / "d.exr",
-        h.astype(np.float32),
-        kind="displacement",
-        pixel_size_um=10.0,
-        units="um",
-    )
+    path = _height_exr(tmp_path, h)
     ax = _region_axis_energy(path, labels, 4)
     assert set(ax) == {"forehead", "chin"}
     assert 0.09 < ax["forehead"]["texture"] < 0.135, ax
@@ -126,7 +134,6 @@ def test_region_axis_energy_per_surface_length_reads_isotropic_skin_on_stretched
     from scipy.ndimage import gaussian_filter
 
     from microgeo.bench.synthesis import _region_axis_energy
-    from services.imageio import write_exr
 
     labels = np.zeros((128, 128), np.uint8)
     labels[8:60, 8:120] = 1  # forehead: isotropic skin on stretched texels
@@ -135,13 +142,7 @@ def test_region_axis_energy_per_surface_length_reads_isotropic_skin_on_stretched
     iso = gaussian_filter(rng.standard_normal((512, 820)), 3.0)
     h = np.stack([np.interp(np.arange(512) * 1.6, np.arange(820), r) for r in iso])
     h[272:, :] += np.floor(np.arange(512) / 24.0)[None, :] * h.std()
-    path = write_exr(
-        tmp_path / "d.exr",
-        h.astype(np.float32),
-        kind="displacement",
-        pixel_size_um=10.0,
-        units="um",
-    )
+    path = _height_exr(tmp_path, h)
     ax = _region_axis_energy(path, labels, 4, {"forehead": 1.6, "chin": 1.6})
     assert ax["forehead"]["aspect"] == 1.6
     f = ax["forehead"]
