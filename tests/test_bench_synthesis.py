@@ -71,6 +71,44 @@ def test_ebsynth_baseline_names_a_missing_or_unusable_executable(tmp_path):
         bench.run(argparse.Namespace(quick=True, only="fine-scan", ebsynth=str(plain)))
 
 
+def test_ebsynth_wrapper_adds_the_returned_band_to_the_scans_low_band(tmp_path):
+    """The wrapper's plumbing with a stand-in that returns its target guide as the output (what
+    Ebsynth would give with a style equal to its guide): the result is then B upsampled, G B
+    plus B's own band, within the 8-bit interface's half level; the style's split is the one
+    microgeo synthesized (restored for the given recording) and is stated in the info."""
+    import numpy as np
+    from scipy.ndimage import gaussian_filter
+
+    from microgeo.bench._ebsynth import run_baseline
+    from services.resampling import resample
+
+    fake = tmp_path / "ebsynth"
+    fake.write_text(
+        "#!/bin/sh\n"
+        'while [ $# -gt 0 ]; do case "$1" in -guide) t="$3"; shift 3;; -output) o="$2"; shift 2;;'
+        " *) shift;; esac; done\n"
+        'cp "$t" "$o"\n'
+    )
+    fake.chmod(0o755)
+    rng = np.random.default_rng(8)
+    ex = gaussian_filter(rng.standard_normal((128, 128)), 2.0).astype(np.float32)
+    b = gaussian_filter(rng.standard_normal((32, 32)), 1.0).astype(np.float32)
+    out, info = run_baseline(
+        ex,
+        b,
+        exemplar_pitch_um=7.0,
+        b_pitch_um=28.0,
+        cutoff_um=106.0,
+        executable=fake,
+        recording_pitch_um=28.0,
+    )
+    up = resample(b, src_pitch=28.0, dst_pitch=7.0, dst_box=(0, 128, 0, 128))
+    assert out.shape == (128, 128) and info["recording_pitch_um"] == 28.0
+    # within half a level wherever B's band fits the 8 bits (4.5 exemplar-band sigma)
+    inside = np.abs(out - up) <= 0.5 * info["scale_um_per_level"] + 1e-4
+    assert inside.mean() > 0.99, inside.mean()
+
+
 def test_ebsynth_band_encoding_round_trips_within_half_a_level():
     import numpy as np
 

@@ -5,12 +5,14 @@ StyLit) is the peer a studio would try for guided texture synthesis. It is not a
 the bench runs an executable the user built (``build-linux-cpu_only.sh`` of
 github.com/jamriska/ebsynth) in the paper's high-pass setup (Graham et al. 2013, section 5):
 
-- style A' = the exemplar's band ``A' - G A'`` at the synthesis' cut-off;
+- style A' = the exemplar's band at the synthesis' cut-off, the band microgeo synthesizes:
+  ``A' - G A'``, with the power B's recording lacks above the cut-off restored where microgeo
+  restores it (``recording_pitch_um``; ``services.bands.split_transfer``);
 - guide A -> B: the exemplar as the scan sees it (Gaussian-downsampled to the scan's pitch and
   cubic-upsampled back, ``services.resampling``) and the scan upsampled to the output's pitch,
   each high-passed at the same cut-off;
-- output: the scan's low band ``G B`` plus Ebsynth's synthesized band, the same ISO split as
-  microgeo's default (``band_split_k = 1``).
+- output: the scan's low band ``G B`` plus Ebsynth's synthesized band, the same split as
+  microgeo's.
 
 The three images go through Ebsynth's 8-bit PNG interface with one shared scale (4.5 standard
 deviations of the exemplar's band over 127 grey levels: its quantization is 1 % of that band's
@@ -30,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.bands import gaussian_lowpass, sigma_for_cutoff
+from services.bands import complement_highpass, gaussian_lowpass, sigma_for_cutoff
 from services.resampling import resample
 
 __all__ = ["EBSYNTH_LEVELS", "decode_band", "encode_band", "find_ebsynth", "run_baseline"]
@@ -78,11 +80,14 @@ def run_baseline(
     cutoff_um: float,
     executable: str | os.PathLike,
     options: tuple[str, ...] = (),
+    recording_pitch_um: float | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Ebsynth's output map (um, at the exemplar's pitch, covering ``meso_b``) and its timing.
 
+    ``recording_pitch_um``: the style band with the power restored above the cut-off for that
+    recording, as microgeo's synthesis made its band (``ExemplarPyramid.restore_pitch_um``).
     Returns ``(displacement, info)``; ``info`` has ``wall_s``, ``cpu_s`` (Ebsynth's process),
-    ``options``, ``scale_um_per_level`` and ``cutoff_um``.
+    ``options``, ``scale_um_per_level``, ``cutoff_um`` and ``recording_pitch_um``.
     """
     exe = find_ebsynth(executable)
     ex = np.asarray(exemplar, np.float32)
@@ -100,7 +105,8 @@ def run_baseline(
         a_scan, src_pitch=b_pitch_um, dst_pitch=po, dst_box=(0, ex.shape[0], 0, ex.shape[1])
     )
     s = sigma_for_cutoff(cutoff_um, po)
-    style = ex - gaussian_lowpass(ex, s)
+    rec = None if recording_pitch_um is None else 0.5 * float(recording_pitch_um) / po
+    style = complement_highpass(ex, s, 1.0, rec)
     guide_a = a_up - gaussian_lowpass(a_up, s)
     low_b = gaussian_lowpass(up, s)
     guide_b = up - low_b
@@ -137,5 +143,6 @@ def run_baseline(
         "options": list(options),
         "scale_um_per_level": scale,
         "cutoff_um": float(cutoff_um),
+        "recording_pitch_um": recording_pitch_um,
     }
     return low_b + decode_band(out, scale), info

@@ -277,10 +277,17 @@ def _fine_one(b, ex, params, backend="auto") -> tuple[dict, object]:
     }, res
 
 
-def _ebsynth_baseline(b, ex, cutoff_um: float, executable: str, wall_s: float) -> dict:
-    """Ebsynth on the case (``_ebsynth.run_baseline``) with the four measures and its time."""
+def _ebsynth_baseline(b, ex, cutoff: dict, executable: str, wall_s: float) -> dict:
+    """Ebsynth on the case (``_ebsynth.run_baseline``) with the four measures and its time,
+    styled with the band microgeo synthesized (its cut-off ``cutoff``, ``CutoffChoice``'s
+    dict, and split)."""
     from microgeo.bench._ebsynth import run_baseline
     from services import metrics
+    from services.synthesis.cutoff import restore_pitch_um
+    from services.synthesis.params import SynthesisParams
+
+    cutoff_um = float(cutoff["cutoff_um"])
+    rec = restore_pitch_um(SynthesisParams().band_split, cutoff, FINE_B_PITCH)
 
     _log(f"fine scan: Ebsynth baseline ({executable}), cut-off {cutoff_um:.0f} um")
     out, info = run_baseline(
@@ -290,6 +297,7 @@ def _ebsynth_baseline(b, ex, cutoff_um: float, executable: str, wall_s: float) -
         b_pitch_um=FINE_B_PITCH,
         cutoff_um=cutoff_um,
         executable=executable,
+        recording_pitch_um=rec,
     )
     m = metrics.scan_band_measures(
         out,
@@ -334,7 +342,7 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
         )
     )
     if ebsynth:
-        main["ebsynth"] = _ebsynth_baseline(b, ex, main["cutoff_um"], ebsynth, main["wall_s"])
+        main["ebsynth"] = _ebsynth_baseline(b, ex, main["cutoff"], ebsynth, main["wall_s"])
     keys = ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance")
     curve = {}
     for a in (0.0, 0.25, 0.75, 1.0):
