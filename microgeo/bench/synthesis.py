@@ -560,6 +560,18 @@ def _full_face(
     return res
 
 
+def _axis_measures(crop: np.ndarray, aspect: float) -> dict[str, float]:
+    """``axis_energy`` (detail band sigma 16 px) of ``crop`` in texture pixels and per surface
+    length on texels of ``aspect``."""
+    from services.metrics.axis_energy import axis_energy
+
+    return {
+        "texture": axis_energy(crop, detail_sigma_px=16.0),
+        "surface": axis_energy(crop, detail_sigma_px=16.0, aspect=aspect),
+        "aspect": aspect,
+    }
+
+
 def _region_axis_energy(
     out_map: Path, labels: np.ndarray, scale: int, aspect: dict[str, float] | None = None
 ) -> dict[str, dict[str, float]]:
@@ -571,7 +583,6 @@ def _region_axis_energy(
     length but more in texture pixels (a Gaussian isotropic field 0.125 at aspect 1.34, 0.155 at
     1.69); an axis-aligned step stays axis-aligned in both."""
     from services.imageio import read_image
-    from services.metrics.axis_energy import axis_energy
     from services.metrics.report import inscribed_window
     from services.regions import LABEL_REGIONS
 
@@ -587,12 +598,7 @@ def _region_axis_energy(
         crop = np.asarray(
             h[cr - side // 2 : cr + side // 2, cc - side // 2 : cc + side // 2], np.float64
         )
-        a = float((aspect or {}).get(name, 1.0))
-        out[name] = {
-            "texture": axis_energy(crop, detail_sigma_px=16.0),
-            "surface": axis_energy(crop, detail_sigma_px=16.0, aspect=a),
-            "aspect": a,
-        }
+        out[name] = _axis_measures(crop, float((aspect or {}).get(name, 1.0)))
     return out
 
 
@@ -604,7 +610,6 @@ def _exemplar_axis_energy(
     (``texel_exemplar``); its centre square, up to 1024^2. The reference the output's skin
     can reach (the exemplar's own anisotropy included)."""
     from services.imageio import read_image
-    from services.metrics.axis_energy import axis_energy
     from services.resampling import resample
     from services.synthesis.texels import texel_exemplar
 
@@ -617,12 +622,7 @@ def _exemplar_axis_energy(
         ex, _ = texel_exemplar(ex, None, a)
         side = min(1024, *ex.shape)
         r0, c0 = (ex.shape[0] - side) // 2, (ex.shape[1] - side) // 2
-        crop = np.asarray(ex[r0 : r0 + side, c0 : c0 + side], np.float64)
-        out[name] = {
-            "texture": axis_energy(crop, detail_sigma_px=16.0),
-            "surface": axis_energy(crop, detail_sigma_px=16.0, aspect=a),
-            "aspect": a,
-        }
+        out[name] = _axis_measures(np.asarray(ex[r0 : r0 + side, c0 : c0 + side], np.float64), a)
     return out
 
 

@@ -245,9 +245,12 @@ def restore_pitch_um(band_split: str, choice, b_pitch_um: float) -> float | None
     """
     if band_split != "restore" or choice is None:
         return None
-    c = choice.as_dict() if isinstance(choice, CutoffChoice) else dict(choice)
-    if c.get("limited_by") == "resolution":
+    if isinstance(choice, CutoffChoice):
+        limited, floor = choice.limited_by, choice.floor_um
+    else:
+        limited, floor = choice.get("limited_by"), choice.get("floor_um")
+    if limited == "resolution":
         return float(b_pitch_um)
-    if c.get("limited_by") == "scan_resolution" and c.get("floor_um"):
-        return max(float(b_pitch_um), 0.5 * float(c["floor_um"]))
+    if limited == "scan_resolution" and floor:
+        return max(float(b_pitch_um), 0.5 * float(floor))
     return None
