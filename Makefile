@@ -43,8 +43,19 @@ $(FACE_MODEL): | $(STAMP)
 demo: setup
 	$(BIN)/microgeo demo
 
+# The suite runs in TEST_WORKERS processes (pytest-xdist), whole files to a process so
+# module fixtures are built once; schemathesis' generated operations are reported as
+# sub-tests, which xdist does not carry, so that file runs on its own afterwards.
+# PYTEST_ARGS (e.g. -k ...) runs one plain pytest instead.
+TEST_WORKERS ?= 2
+SERIAL_TESTS := tests/test_api_schemathesis.py
 test: setup
+ifeq ($(strip $(PYTEST_ARGS)),)
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25 --ignore=$(SERIAL_TESTS)
+	$(BIN)/python -m pytest -q $(SERIAL_TESTS)
+else
 	$(BIN)/python -m pytest -q --durations=25 $(PYTEST_ARGS)
+endif
 
 bench: setup
 	$(BIN)/microgeo bench --json
