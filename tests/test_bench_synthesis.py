@@ -29,6 +29,7 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
         "vote_mean",
         "vote_exponent_1",
         "histogram_0",
+        "target_match_0",
         "band_split_k_1.25",
         "band_split_iso",
         "former_cutoff_480um",
@@ -38,6 +39,10 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
     # blend's finest octave carries the seams' excess power (its gain under 0.9).
     assert _spread(f["subband_gains"]) < _spread(f["vote_mean"]["subband_gains"]) - 0.04
     assert f["vote_exponent_1"]["subband_gains"][0] < 0.9 < f["subband_gains"][0]
+    # The variance-matched target keeps the middle octaves' amplitude in the matching (at this
+    # size 1.05 / 1.03 against 1.08 / 1.08 without it).
+    mid, mid0 = f["subband_gains"][1:3], f["target_match_0"]["subband_gains"][1:3]
+    assert max(mid) < max(mid0) - 0.02
     # The power restored above the cut-off keeps more of the exemplar's fine amplitude than
     # the ISO split alone, which loses it to the split (issue 14's high band).
     assert f["band_split_iso"]["high_std_ratio"] + 0.02 < f["high_std_ratio"] < 1.1

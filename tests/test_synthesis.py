@@ -294,8 +294,7 @@ def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
     # quantization terraces, light-tailed and of another spectrum than A. Scaled by its std
     # only, it steers the matches away from the exemplar's deep pores: the output loses power
     # at 200 to 550 um (spectrum distance 0.19 on this crop); remapped, 0.08 (both without the
-    # matching's histogram term, which takes "std" to 0.11 by itself; with it and the remap,
-    # the default, 0.069).
+    # matching's histogram term, which takes "std" to 0.11 by itself).
     from services import scan
 
     if scan.lps_data_dir() is None:
@@ -308,7 +307,9 @@ def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
     dist = {}
     for remap, hist in (("std", 0.0), ("spectrum", 0.0), ("default", 1.0)):
         prm = an.SynthesisParams(guide_remap="spectrum" if remap == "default" else remap)
-        res = an.synthesize(b, p, ex, EX_PITCH, params=dataclasses.replace(prm, histogram=hist))
+        if remap != "default":  # the remap alone: the former matching (no usage or target term)
+            prm = dataclasses.replace(prm, histogram=hist, target_match=0.0)
+        res = an.synthesize(b, p, ex, EX_PITCH, params=prm)
         q = metrics.quality_report(
             res.displacement,
             b,
@@ -323,7 +324,9 @@ def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
         assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
     assert dist["spectrum"] <= 0.12
     assert dist["std"] >= dist["spectrum"] + 0.06
-    assert dist["default"] <= 0.10
+    # The default (remap, histogram term, variance-matched target): 0.056 (0.083 before the
+    # target, docs/synthesis.md "The variance-matched target").
+    assert dist["default"] <= 0.07
 
 
 def test_params_refuse_an_unknown_band_match():

@@ -70,6 +70,52 @@ def test_correction_pass_matches_numpy_on_every_level(data, pyramids, config):
         assert agree >= 0.995, (config, level, agree)
 
 
+@pytest.mark.parametrize("config", ["pca", "no_pca"])
+def test_target_gain_matches_numpy_and_keeps_more_amplitude(data, pyramids, config):
+    # The variance-matched target (SynthesisParams.target_match): the B' window's features
+    # scaled by a factor, the same in the kernel as in NumPy; a factor above 1 asks for
+    # windows of more amplitude, so the values the map places keep more of the exemplar's.
+    _, b = data
+    pyr = pyramids[config]
+    level = pyr.plan.n_levels - 1
+    shape = (b.shape[0] * 4, b.shape[1] * 4)
+    box = (0, shape[0], 0, shape[1])
+    tgt = an.target_level(b, B_PITCH, pyr, level, box, gain=pyr.guide_gain(b))
+    s0 = an.init_coords(pyr.levels[level], (0, 0), shape, seed=3, level=level)
+    lev = pyr.levels[level]
+    placed = {}
+    for g in (1.0, 1.6):
+        ref = an.NumpySolver(pyr, level, tgt, s0)
+        dev = cl.ClSolver(pyr, level, tgt, s0)
+        for solver in (ref, dev):
+            solver.set_target_gain(g)
+            for p in range(2):
+                solver.run_pass(p)
+        assert np.mean(np.all(ref.coords() == dev.coords(), axis=2)) >= 0.995, (config, g)
+        c = dev.coords()
+        placed[g] = float(lev.ex[c[..., 0], c[..., 1]].std())
+    assert placed[1.6] > 1.03 * placed[1.0], placed
+
+
+def test_target_gain_is_the_exemplars_std_over_the_placed_values():
+    from services.synthesis.analogies import target_gain
+
+    class Lev:
+        r = 1
+        ex = np.zeros((10, 10), np.float32)
+
+    rng = np.random.default_rng(0)
+    Lev.ex[1:9, 1:9] = rng.standard_normal((8, 8))
+    ref = float(Lev.ex[1:9, 1:9].std())
+    # A map placing only the valid area's first row: its values' std against the whole one.
+    c = np.stack(np.meshgrid([1], np.arange(1, 9), indexing="ij"), axis=-1)
+    got = float(Lev.ex[1, 1:9].std())
+    assert target_gain(Lev, c, 1.0) == pytest.approx(np.clip(ref / got, 0.5, 2.0), rel=1e-6)
+    assert target_gain(Lev, c, 2.0) == pytest.approx(np.clip((ref / got) ** 2, 0.5, 2.0), rel=1e-6)
+    flat = np.full((3, 3, 2), 4, np.int32)  # one pixel everywhere: no spread, no factor
+    assert target_gain(Lev, flat, 2.0) == 1.0
+
+
 def test_whole_synthesis_matches_numpy(data, pyramids):
     _, b = data
     pyr = pyramids["pca"]

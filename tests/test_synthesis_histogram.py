@@ -146,9 +146,10 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
     ex, b = data
     got = {}
     for name, kw in (
-        ("l2", {"histogram": 0.0, "vote": "mean"}),
-        ("histogram", {"histogram": 1.0, "vote": "mean"}),
-        ("both", {"histogram": 0.5, "vote": "variance", "vote_exponent": 1.0}),
+        ("l2", {"histogram": 0.0, "vote": "mean", "target_match": 0.0}),
+        ("histogram", {"histogram": 1.0, "vote": "mean", "target_match": 0.0}),
+        ("both", {"histogram": 0.5, "vote": "variance", "vote_exponent": 1.0, "target_match": 0.0}),
+        ("former", {"target_match": 0.0}),
         ("default", {}),
     ):
         pyr = an.prepare_exemplar(
@@ -162,16 +163,21 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
     assert np.all(got["histogram"][1] > got["l2"][1] + 0.02)
     assert 0.95 <= got["both"][0] <= 1.1
     assert np.all(got["both"][1][1:] > 0.95)
-    # The default (histogram term, the blend at exponent 0.5): 0.95 (1.15 / 0.94 / 0.90 / 1.00).
-    assert got["histogram"][0] + 0.05 < got["default"][0] < got["both"][0] - 0.05
-    assert np.all((got["default"][1] > 0.85) & (got["default"][1] < 1.2))
+    # The former default (histogram term, the blend at exponent 0.5): 0.95 (1.15 / 0.94 / 0.90
+    # / 1.00).
+    assert got["histogram"][0] + 0.05 < got["former"][0] < got["both"][0] - 0.05
+    assert np.all((got["former"][1] > 0.85) & (got["former"][1] < 1.2))
+    # The default adds the variance-matched target: more of every octave's amplitude kept,
+    # 1.01 (1.17 / 0.98 / 0.95 / 1.08).
+    assert got["default"][0] > got["former"][0] + 0.02
+    assert np.all(got["default"][1] > got["former"][1])
 
 
-def test_tiles_reproduce_one_solve_with_the_histogram_term_and_the_blend(tmp_path):
+def test_tiles_reproduce_one_solve_with_the_usage_terms_the_target_gain_and_the_blend(tmp_path):
     ex = generate_skin((320, 448), region="forehead", pixel_size_um=EX_PITCH, seed=11)
     big = generate_skin((4 * 40 + 16,) * 2, region="forehead", pixel_size_um=EX_PITCH, seed=12)
     b = pyramid.resample(big, src_pitch=EX_PITCH, dst_pitch=B_PITCH, dst_box=(0, 40, 0, 40))
-    prm = an.SynthesisParams(histogram=1.0, occurrence=0.2, vote="variance")
+    prm = an.SynthesisParams(histogram=1.0, occurrence=0.2, vote="variance", target_match=2.0)
     pyr = an.prepare_exemplar(ex, EX_PITCH, b_pitch_um=B_PITCH, params=prm)
     out_shape = (b.shape[0] * 4, b.shape[1] * 4)
     box = (0, out_shape[0], 0, out_shape[1])

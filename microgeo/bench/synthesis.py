@@ -355,12 +355,14 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
     main["former_cutoff_480um"] = {
         k: r[k] for k in (*keys, "wall_s", "cpu_s", "band_gain", "subband_gains")
     }
-    # The matching energy's histogram term (default on) off; the seam vote's mean (the default
-    # before 2026-12-17) and full variance-preserving blend against the default's exponent
-    # 0.5; towards the power complement (band_split_k); the split without the power restored
-    # above the cut-off (band_split="iso").
+    # The matching energy's histogram term (default on) off; the variance-matched target
+    # (default 2, session 11) off; the seam vote's mean (the default before 2026-12-17) and
+    # full variance-preserving blend against the default's exponent 0.5; towards the power
+    # complement (band_split_k); the split without the power restored above the cut-off
+    # (band_split="iso").
     for name, kw in (
         ("histogram_0", {"histogram": 0.0}),
+        ("target_match_0", {"target_match": 0.0}),
         ("vote_mean", {"vote": "mean"}),
         ("vote_exponent_1", {"vote_exponent": 1.0}),
         ("band_split_k_1.25", {"band_split_k": 1.25}),

@@ -240,6 +240,10 @@ def solve_levels(
             # Below the coarsest level: the usage of the whole coarser map (the same for
             # every tile), as this level's initial map inherits it.
             solver.set_penalty(_inherited_penalty(s, pyr, l, terms))
+        tmatch = prm.target_match
+        if tmatch > 0 and s is not None:
+            # The same rule: from the whole coarser map, so every tile gets the same factor.
+            solver.set_target_gain(_inherited_target_gain(s, pyr, l, tmatch))
         for p in range(pyr.plan.passes[l]):
             # The levels above the finest are solved whole (the coarsest from random
             # coordinates, the others over a component's box in ``tiles.solve_coarse``): their
@@ -248,6 +252,10 @@ def solve_levels(
             if usage and (s is None or (p > 0 and l < L - 1)):
                 cnt = usage_counts(solver.coords() if p else s0, pyr.levels[l].shape)
                 solver.set_penalty(level_penalty(cnt, pyr.levels[l], n_out, **terms))
+            if tmatch > 0 and (s is None or (p > 0 and l < L - 1)):
+                solver.set_target_gain(
+                    target_gain(pyr.levels[l], solver.coords() if p else s0, tmatch)
+                )
             solver.run_pass(p)
             done += shape[0] * shape[1] * pyr.plan.windows[l] ** 2
             if progress is not None:
@@ -259,6 +267,48 @@ def solve_levels(
     return s, origin
 
 
+def target_gain(lev, coords: np.ndarray, power: float) -> float:
+    """The variance-matched target's factor at a level: ``(std A'_l / std A'_l(S))^power``,
+    the exemplar level's std over its valid area against the std of the values the map
+    ``coords`` (h, w, 2) places (large maps read on a regular subsample, so the factor is a
+    function of the map alone), limited to [0.5, 2]. Parallel L2 matching against the
+    patchwork's own washed-out windows keeps washing it out; a target scaled back to the
+    exemplar's amplitude asks for textured windows (after Kaspar et al. 2015, section 4.3:
+    the output's histogram matched to the exemplar's before each search step)."""
+    r = lev.r
+    ex = lev.ex
+    ref = float(ex[r : ex.shape[0] - r, r : ex.shape[1] - r].std())
+    c = np.asarray(coords)
+    step = max(1, int(math.sqrt(c.shape[0] * c.shape[1] / 1e6)))
+    c = c[::step, ::step]
+    got = float(ex[c[..., 0], c[..., 1]].std())
+    if got <= 1e-12 or ref <= 1e-12:
+        return 1.0
+    return float(np.clip((ref / got) ** power, 0.5, 2.0))
+
+
+def _inherited_target_gain(s: np.ndarray, pyr: ExemplarPyramid, l: int, power: float) -> float:
+    """``target_gain`` of level ``l`` from the whole coarser map ``s``: its children
+    ``2 S + d`` (d in {0, 1}^2) clamped to the level's valid area."""
+    key = (id(s), id(pyr.levels[l].ex), l, float(power))
+    got = _inherited_gain.get(key)
+    if got is None:
+        lev = pyr.levels[l]
+        step = max(1, int(math.sqrt(s.shape[0] * s.shape[1] / 2.5e5)))
+        sub = s[::step, ::step].astype(np.int32)
+        kids = [2 * sub + np.array([dy, dx], np.int32) for dy in (0, 1) for dx in (0, 1)]
+        kids = np.concatenate([k.reshape(-1, 1, 2) for k in kids], axis=1)
+        r = lev.r
+        kids[..., 0] = np.clip(kids[..., 0], r, lev.shape[0] - 1 - r)
+        kids[..., 1] = np.clip(kids[..., 1], r, lev.shape[1] - 1 - r)
+        got = target_gain(lev, kids, power)
+        _inherited_gain.clear()
+        _inherited_gain[key] = got
+        weakref.finalize(s, _inherited_gain.pop, key, None)
+    return got
+
+
+_inherited_gain: dict[tuple, float] = {}
 _inherited: dict[tuple, np.ndarray] = {}
 
 

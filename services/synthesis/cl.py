@@ -154,7 +154,12 @@ class ClSolver:
         self._nbytes, self._bbytes = s.nbytes, bp.nbytes
         self._programs = {}
         self.pen = None  # the occurrence penalty's buffer (set_penalty), None: off
+        self.tgain = 1.0  # the B' window features' factor (set_target_gain)
         self._pen_off = cl.Buffer(self.ctx, mf.READ_ONLY, size=4)
+
+    def set_target_gain(self, g: float) -> None:
+        """The factor of the B' window's features (``SynthesisParams.target_match``)."""
+        self.tgain = float(g)
 
     def set_penalty(self, pen: np.ndarray | None) -> None:
         """The occurrence penalty per exemplar pixel of this level (None: off)."""
@@ -218,6 +223,7 @@ class ClSolver:
                 np.float32(cfg.coh_factor),
                 np.int32(cfg.rs_radius),
                 np.int32(cfg.rs_samples),
+                np.float32(self.tgain),
             )
             self.s_a, self.s_b = self.s_b, self.s_a
             self.b_a, self.b_b = self.b_b, self.b_a

@@ -238,6 +238,11 @@ class NumpySolver:
         if self.s.shape != target.shape + (2,):
             raise ValueError(f"coords {self.s.shape} do not match the domain {target.shape}")
         self.pen = None
+        self.tgain = 1.0
+
+    def set_target_gain(self, g: float) -> None:
+        """The factor of the B' window's features (``SynthesisParams.target_match``)."""
+        self.tgain = float(g)
 
     def set_penalty(self, pen: np.ndarray | None) -> None:
         """The occurrence penalty per exemplar pixel of this level (None: off)."""
@@ -247,7 +252,16 @@ class NumpySolver:
         cfg = pass_config(self.pyr, self.level, pass_, self.target.shape)
         for sub, (cy, cx) in enumerate(SUBPASSES):
             self.s = correct_subpass_numpy(
-                self.s, self.lev, self.target, cfg, sub, cy, cx, chunk=self.chunk, pen=self.pen
+                self.s,
+                self.lev,
+                self.target,
+                cfg,
+                sub,
+                cy,
+                cx,
+                chunk=self.chunk,
+                pen=self.pen,
+                tgain=self.tgain,
             )
 
     def coords(self) -> np.ndarray:
@@ -323,10 +337,12 @@ def correct_subpass_numpy(
     *,
     chunk: int = 32768,
     pen: np.ndarray | None = None,
+    tgain: float = 1.0,
 ) -> np.ndarray:
     """One sub-pass: pixels of colour (cy, cx) (global parity) pick their best candidate.
 
-    ``pen`` (He, We): the occurrence penalty added to each candidate's distance.
+    ``pen`` (He, We): the occurrence penalty added to each candidate's distance. ``tgain``:
+    the factor of the B' window's features (the variance-matched target).
 
     Reads ``s`` and returns a new map (pixels of other colours unchanged), so the result does
     not depend on the order pixels are visited in.
@@ -339,6 +355,8 @@ def correct_subpass_numpy(
         qy, qx = qy_all[a : a + chunk], qx_all[a : a + chunk]
         gy, gx = qy + target.origin[0], qx + target.origin[1]
         fq = target_features(s, lev, qy, qx)
+        if tgain != 1.0:
+            fq = fq * np.float32(tgain)
         if lev.da:
             fq = np.concatenate([fq, target.fb[qy, qx]], axis=1)
         cand, n_coh = _candidates(s, lev, cfg, qy, qx, gy, gx, key)

@@ -94,6 +94,14 @@ class SynthesisParams:
         pixel; ``services.bands.split_transfer``), so the output keeps the exemplar's
         amplitude just above the cut-off; ``"iso"`` the split alone (Graham et al. 2013; the
         default before 2026-12-17, session 10).
+    target_match : the variance-matched target (after Kaspar et al. 2015's histogram matching
+        of the output before each search step): the B' window every pixel is matched against
+        is scaled by ``g^target_match``, ``g`` the exemplar level's std over the std of the
+        exemplar values the current map places (``analogies.target_gain``), so the A' term
+        asks for the exemplar's amplitude instead of the washed-out patchwork's; 2 (default
+        since session 11: the sub-band gains within 0.9 to 1.1 on the benchmark's cases,
+        docs/synthesis.md "The variance-matched target"); 0 turns it off (the former
+        matching).
     """
 
     alpha: float = 0.5
@@ -119,6 +127,7 @@ class SynthesisParams:
     vote_exponent: float = 0.5
     band_split_k: float = 1.0
     band_split: str = "restore"
+    target_match: float = 2.0
 
     def __post_init__(self) -> None:
         if self.band_match not in BAND_MATCHES:
@@ -151,6 +160,8 @@ class SynthesisParams:
             raise ValueError(f"band_split_k must be positive, got {self.band_split_k}")
         if not self.occurrence >= 0:
             raise ValueError(f"occurrence must be >= 0, got {self.occurrence}")
+        if not self.target_match >= 0:
+            raise ValueError(f"target_match must be >= 0, got {self.target_match}")
         if not self.histogram >= 0:
             raise ValueError(f"histogram must be >= 0, got {self.histogram}")
         if self.k < 0 or self.random_samples < 0 or min(self.passes) < 1:

@@ -146,7 +146,7 @@ __kernel void correct(
     const int h, const int w, const int He, const int We,
     const int oy, const int ox, const int cy0, const int cx0,
     const uint key, const int jump, const float coh,
-    const int rs_radius, const int rs_samples)
+    const int rs_radius, const int rs_samples, const float tg)
 {
     const int y = cy0 + 2 * (int)get_global_id(1);
     const int x = cx0 + 2 * (int)get_global_id(0);
@@ -163,6 +163,8 @@ __kernel void correct(
         __global const float* row = Bp + (size_t)iclamp(y + dy, 0, h - 1) * w;
         for (int dx = -R; dx <= R; ++dx, ++i) qs[i] = filt[i] * row[iclamp(x + dx, 0, w - 1)];
     }
+    if (tg != 1.0f)
+        for (int k = 0; k < DPB * VW; ++k) qs[k] *= tg;
     for (int b = 0; b < DPB; ++b) q[b] = CAT(vload, VW)(b, qs);
     for (int b = 0; b < DAB; ++b) q[DPB + b] = fb[((size_t)y * w + x) * DAB + b];
 #else
@@ -196,6 +198,7 @@ __kernel void correct(
             }
         }
     }
+    if (tg != 1.0f) { q0 *= tg; q1 *= tg; }
 #if DAB > 0
     qa0 = fb[((size_t)y * w + x) * DAB];
 #endif
