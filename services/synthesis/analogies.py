@@ -81,6 +81,7 @@ from services.synthesis.exemplar import ExemplarPyramid, prepare_exemplar
 from services.synthesis.guide import GuideMap
 from services.synthesis.matching import (
     NumpySolver,
+    clamp_valid,
     init_coords,
     level_penalty,
     upsample_coords,
@@ -249,13 +250,14 @@ def solve_levels(
             # coordinates, the others over a component's box in ``tiles.solve_coarse``): their
             # usage is recounted before every pass. The finest level is solved per tile; it
             # keeps the usage it inherits, so tiles stay exact.
-            if usage and (s is None or (p > 0 and l < L - 1)):
-                cnt = usage_counts(solver.coords() if p else s0, pyr.levels[l].shape)
-                solver.set_penalty(level_penalty(cnt, pyr.levels[l], n_out, **terms))
-            if tmatch > 0 and (s is None or (p > 0 and l < L - 1)):
-                solver.set_target_gain(
-                    target_gain(pyr.levels[l], solver.coords() if p else s0, tmatch)
-                )
+            # The variance-matched target's factor follows the same rule.
+            if (usage or tmatch > 0) and (s is None or (p > 0 and l < L - 1)):
+                cur = solver.coords() if p else s0  # one read-back of the map for both
+                if usage:
+                    cnt = usage_counts(cur, pyr.levels[l].shape)
+                    solver.set_penalty(level_penalty(cnt, pyr.levels[l], n_out, **terms))
+                if tmatch > 0:
+                    solver.set_target_gain(target_gain(pyr.levels[l], cur, tmatch))
             solver.run_pass(p)
             done += shape[0] * shape[1] * pyr.plan.windows[l] ** 2
             if progress is not None:
@@ -290,21 +292,27 @@ def target_gain(lev, coords: np.ndarray, power: float) -> float:
 def _inherited_target_gain(s: np.ndarray, pyr: ExemplarPyramid, l: int, power: float) -> float:
     """``target_gain`` of level ``l`` from the whole coarser map ``s``: its children
     ``2 S + d`` (d in {0, 1}^2) clamped to the level's valid area."""
-    key = (id(s), id(pyr.levels[l].ex), l, float(power))
-    got = _inherited_gain.get(key)
-    if got is None:
-        lev = pyr.levels[l]
+    lev = pyr.levels[l]
+
+    def compute() -> float:
         step = max(1, int(math.sqrt(s.shape[0] * s.shape[1] / 2.5e5)))
         sub = s[::step, ::step].astype(np.int32)
         kids = [2 * sub + np.array([dy, dx], np.int32) for dy in (0, 1) for dx in (0, 1)]
         kids = np.concatenate([k.reshape(-1, 1, 2) for k in kids], axis=1)
-        r = lev.r
-        kids[..., 0] = np.clip(kids[..., 0], r, lev.shape[0] - 1 - r)
-        kids[..., 1] = np.clip(kids[..., 1], r, lev.shape[1] - 1 - r)
-        got = target_gain(lev, kids, power)
-        _inherited_gain.clear()
-        _inherited_gain[key] = got
-        weakref.finalize(s, _inherited_gain.pop, key, None)
+        return target_gain(lev, clamp_valid(kids, lev), power)
+
+    return _once_per_map(_inherited_gain, s, (id(s), id(lev.ex), l, float(power)), compute)
+
+
+def _once_per_map(cache: dict, s: np.ndarray, key: tuple, compute):
+    """``compute()`` once per coarser map ``s`` and key: the tiles of one component come one
+    after another, so each cache holds one entry, dropped with the map."""
+    got = cache.get(key)
+    if got is None:
+        got = compute()
+        cache.clear()
+        cache[key] = got
+        weakref.finalize(s, cache.pop, key, None)
     return got
 
 
@@ -315,15 +323,13 @@ _inherited: dict[tuple, np.ndarray] = {}
 def _inherited_penalty(s: np.ndarray, pyr: ExemplarPyramid, l: int, terms: dict) -> np.ndarray:
     """The usage terms of level ``l`` from the whole coarser map ``s`` (every tile of a
     component gets the same coarse map: computed once per map, level and weights)."""
-    key = (id(s), id(pyr.levels[l].ex), l, tuple(sorted(terms.items())))
-    pen = _inherited.get(key)
-    if pen is None:
+
+    def compute() -> np.ndarray:
         cnt = upsample_counts(usage_counts(s, pyr.levels[l - 1].shape), pyr.levels[l].shape)
-        pen = level_penalty(cnt, pyr.levels[l], 4 * s.shape[0] * s.shape[1], **terms)
-        _inherited.clear()  # one entry: the tiles of one component come one after another
-        _inherited[key] = pen
-        weakref.finalize(s, _inherited.pop, key, None)
-    return pen
+        return level_penalty(cnt, pyr.levels[l], 4 * s.shape[0] * s.shape[1], **terms)
+
+    key = (id(s), id(pyr.levels[l].ex), l, tuple(sorted(terms.items())))
+    return _once_per_map(_inherited, s, key, compute)
 
 
 @dataclass

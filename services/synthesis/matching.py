@@ -26,6 +26,7 @@ __all__ = [
     "OFFS5",
     "OFFS8",
     "NumpySolver",
+    "clamp_valid",
     "correct_subpass_numpy",
     "histogram_bins",
     "histogram_penalty",
@@ -45,7 +46,8 @@ OFFS5 = ((0, 0), (-1, 0), (0, -1), (0, 1), (1, 0))
 # Source maps
 
 
-def _clamp_valid(s: np.ndarray, lev: ExemplarLevel) -> np.ndarray:
+def clamp_valid(s: np.ndarray, lev: ExemplarLevel) -> np.ndarray:
+    """Source coordinates (..., 2) clamped to the level's valid area (r from every edge)."""
     he, we = lev.shape
     r = lev.r
     out = np.empty_like(s)
@@ -86,7 +88,7 @@ def upsample_coords(
     s = 2 * coarse[py[:, None], px[None, :]]
     s[..., 0] += (gy % 2)[:, None]
     s[..., 1] += (gx % 2)[None, :]
-    return _clamp_valid(s.astype(np.int32), lev)
+    return clamp_valid(s.astype(np.int32), lev)
 
 
 # --------------------------------------------------------------------------------------------
@@ -323,7 +325,7 @@ def _candidates(s, lev, cfg: PassConfig, qy, qx, gy, gx, key):
         ox = ((hv >> np.uint32(16)) % m).astype(np.int32) - rad
         cands.append(cur + np.stack([oy, ox], 1))
     c = np.stack(cands, axis=1)
-    return _clamp_valid(c, lev), n_coh
+    return clamp_valid(c, lev), n_coh
 
 
 def correct_subpass_numpy(
