@@ -194,6 +194,30 @@ def test_region_axis_energy_per_surface_length_reads_isotropic_skin_on_stretched
     assert ax["chin"]["surface"] > 0.18 and ax["chin"]["texture"] > 0.18, ax
 
 
+def test_region_axis_energy_splits_the_scans_part_from_the_synthesized_one(tmp_path):
+    """With the scan given, each crop is also read as B's low band at the output pitch (what
+    the synthesis adds from the scan) and the rest: terraces in B show in the scan's part,
+    isotropic detail added on top in the synthesized part."""
+    import numpy as np
+    from scipy.ndimage import gaussian_filter
+
+    from microgeo.bench.synthesis import _region_axis_energy
+    from services.synthesis.analogies import scan_lowpass_up
+
+    labels = np.zeros((128, 128), np.uint8)
+    labels[8:120, 8:120] = 5  # chin
+    b = np.floor(np.arange(128) / 6.0)[None, :].repeat(128, 0).astype(np.float32) * 10.0
+    low = scan_lowpass_up(b, 40.0, 60.0, 10.0, (0, 512, 0, 512))
+    rng = np.random.default_rng(7)
+    iso = gaussian_filter(rng.standard_normal((512, 512)), 2.0)
+    h = low + iso / iso.std() * np.diff(low, axis=1).std() * 4.0
+    path = _height_exr(tmp_path, h)
+    ax = _region_axis_energy(path, labels, 4, scan=(b, 40.0, 60.0))["chin"]
+    assert ax["scan_part"]["texture"] > 0.5, ax  # the terraces
+    assert 0.09 < ax["synthesized_part"]["texture"] < 0.135, ax  # the isotropic rest
+    assert ax["synthesized_part"]["texture"] < ax["texture"] < ax["scan_part"]["texture"], ax
+
+
 def test_exemplar_axis_energy_on_the_texels(tmp_path):
     """The reference: an isotropic exemplar at 7 um read at a 10 um output pitch on texels of
     aspect 1.5 is isotropic per surface length and not in texture pixels."""
@@ -215,3 +239,4 @@ def test_exemplar_axis_energy_on_the_texels(tmp_path):
     ref = _exemplar_axis_energy({"cheeks": tmp_path / "cheeks"}, {"cheeks": 1.5}, 10.0)
     assert 0.095 < ref["cheeks"]["surface"] < 0.125, ref
     assert ref["cheeks"]["texture"] > 0.128, ref
+    assert 0.095 < ref["cheeks"]["whole"]["surface"] < 0.125, ref

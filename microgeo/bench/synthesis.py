@@ -38,8 +38,9 @@ Sections (each a dict in the result):
   (``scan_mesh.import_scan``), then ``synthesize_face`` as ``POST /v1/synthesis`` runs it on such
   a scan (cut-off at least the reconstruction's resolution, alpha 1.0): each region's figures,
   sub-band gains and issue 17's axis-aligned energy (``_region_axis_energy``, goal 0.122) in
-  texture pixels and per surface length, beside each region's exemplar laid on the same
-  texels (``_exemplar_axis_energy``).
+  texture pixels and per surface length, also split into the scan's part and the synthesized
+  part, beside each region's exemplar laid on the same texels (``_exemplar_axis_energy``) and
+  the output's ratio to it (``axis_energy_vs_exemplar``).
 
 Nothing is printed on stdout; progress goes to stderr.
 """
@@ -575,18 +576,29 @@ def _axis_measures(crop: np.ndarray, aspect: float) -> dict[str, float]:
 
 
 def _region_axis_energy(
-    out_map: Path, labels: np.ndarray, scale: int, aspect: dict[str, float] | None = None
-) -> dict[str, dict[str, float]]:
+    out_map: Path,
+    labels: np.ndarray,
+    scale: int,
+    aspect: dict[str, float] | None = None,
+    *,
+    scan: tuple[np.ndarray, float, float] | None = None,
+) -> dict[str, dict]:
     """Issue 17's measure on the 16K output: ``axis_energy`` (detail band sigma 16 px) of a
     1024^2 crop at the centre of each region's largest inscribed square, in texture pixels
     (``texture``, the issue's figure) and per unit of surface length (``surface``: the
     region's texel ``aspect``, as ``bench scan`` measures the scan). The synthesis lays the skin
     on the texels' aspect (``synthesis.texels``), so isotropic skin reads 0.111 per surface
     length but more in texture pixels (a Gaussian isotropic field 0.125 at aspect 1.34, 0.155 at
-    1.69); an axis-aligned step stays axis-aligned in both."""
+    1.69); an axis-aligned step stays axis-aligned in both.
+
+    ``scan``: ``(B, its pitch, the cut-off)``: the crop is also split into what came from the
+    scan (``scan_part``: B's low band at the output pitch, as the synthesis adds it) and what
+    the synthesis made (``synthesized_part``: the rest), each measured the same way: the
+    source's artefacts live in the first, the exemplar's own orientation in the second."""
     from services.imageio import read_image
     from services.metrics.report import inscribed_window
     from services.regions import LABEL_REGIONS
+    from services.synthesis.analogies import scan_lowpass_up
 
     h = read_image(out_map, kind="displacement", channels=1).pixels
     h = h[..., 0] if h.ndim == 3 else h
@@ -597,10 +609,15 @@ def _region_axis_energy(
         r0, c0, hh, ww = inscribed_window(labels == label)
         cr, cc = scale * (r0 + hh // 2), scale * (c0 + ww // 2)
         side = min(1024, scale * min(hh, ww))
-        crop = np.asarray(
-            h[cr - side // 2 : cr + side // 2, cc - side // 2 : cc + side // 2], np.float64
-        )
-        out[name] = _axis_measures(crop, float((aspect or {}).get(name, 1.0)))
+        box = (cr - side // 2, cr + side // 2, cc - side // 2, cc + side // 2)
+        crop = np.asarray(h[box[0] : box[1], box[2] : box[3]], np.float64)
+        a = float((aspect or {}).get(name, 1.0))
+        out[name] = _axis_measures(crop, a)
+        if scan is not None:
+            b, b_pitch, cutoff = scan
+            low = scan_lowpass_up(b, b_pitch, cutoff, b_pitch / scale, box).astype(np.float64)
+            out[name]["scan_part"] = _axis_measures(low, a)
+            out[name]["synthesized_part"] = _axis_measures(crop - low, a)
     return out
 
 
@@ -609,8 +626,8 @@ def _exemplar_axis_energy(
 ) -> dict[str, dict[str, float]]:
     """The same measure on each region's exemplar as the synthesis reads it: resampled to the
     output's pitch (``services.resampling``) and laid on the region's texels
-    (``texel_exemplar``); its centre square, up to 1024^2. The reference the output's skin
-    can reach (the exemplar's own anisotropy included)."""
+    (``texel_exemplar``); its centre square, up to 1024^2 (``whole``: the whole exemplar). The
+    reference the output's skin can reach (the exemplar's own anisotropy included)."""
     from services.imageio import read_image
     from services.resampling import resample
     from services.synthesis.texels import texel_exemplar
@@ -625,6 +642,8 @@ def _exemplar_axis_energy(
         side = min(1024, *ex.shape)
         r0, c0 = (ex.shape[0] - side) // 2, (ex.shape[1] - side) // 2
         out[name] = _axis_measures(np.asarray(ex[r0 : r0 + side, c0 : c0 + side], np.float64), a)
+        whole = _axis_measures(np.asarray(ex, np.float64), a)
+        out[name]["whole"] = {k: whole[k] for k in ("texture", "surface")}
     return out
 
 
@@ -681,7 +700,13 @@ def _child_face_reconstructed(out_dir: str) -> None:
         cutoff_floor_um=rec["resolution_um"],
     )
     t_syn = time.perf_counter() - t1
-    axis = _region_axis_energy(out / "face" / "displacement.exr", s["region_mask"], 4, aspect)
+    axis = _region_axis_energy(
+        out / "face" / "displacement.exr",
+        s["region_mask"],
+        4,
+        aspect,
+        scan=(r["mesostructure_um"], s["pixel_size_um"], rep["cutoff_um"]),
+    )
     ex_axis = _exemplar_axis_energy(exemplars, aspect, rep["out_pixel_size_um"])
     result = {
         "reconstruction": rec,
@@ -696,6 +721,11 @@ def _child_face_reconstructed(out_dir: str) -> None:
         "axis_energy": axis,
         "exemplar_axis_energy": ex_axis,
         "axis_energy_goal": AXIS_ENERGY_GOAL,
+        "axis_energy_vs_exemplar": {
+            k: v["texture"] / ex_axis[k]["whole"]["texture"]
+            for k, v in axis.items()
+            if k in ex_axis
+        },
         "axis_energy_within": {
             k: {m: v[m] <= AXIS_ENERGY_GOAL for m in ("texture", "surface")}
             for k, v in axis.items()
