@@ -32,6 +32,7 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
         "target_match_0",
         "band_split_k_1.25",
         "band_split_iso",
+        "below_cutoff_copy",
         "former_cutoff_480um",
     ):
         assert len(f[name]["subband_gains"]) == 4, name
@@ -46,6 +47,12 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
     # The power restored above the cut-off keeps more of the exemplar's fine amplitude than
     # the ISO split alone, which loses it to the split (issue 14's high band).
     assert f["band_split_iso"]["high_std_ratio"] + 0.02 < f["high_std_ratio"] < 1.1
+    # The band below the cut-off from the sources: the patchwork's leakage there no longer
+    # needs the coarsest octave's gain under 1 (at this size 0.97 against 0.93), and the fine
+    # band keeps more of the exemplar's amplitude (0.930 against 0.920).
+    copy = f["below_cutoff_copy"]
+    assert copy["subband_gains"][3] + 0.02 < f["subband_gains"][3]
+    assert copy["high_std_ratio"] + 0.005 < f["high_std_ratio"]
     # Alpha: the mesostructure term is what the mid band's correlation rests on.
     curve = f["alpha_curve"]
     assert curve["0.5"]["mid_corr"] > curve["1.0"]["mid_corr"] + 0.1

@@ -377,7 +377,10 @@ def test_subband_matching_undoes_the_temples_frequency_dependent_wash_out():
     ex = generate_skin((1152, 1728), region="temples", pixel_size_um=EX_PITCH, seed=101)
     dist = {}
     for match in ("std", "subbands"):
-        res = an.synthesize(b, p, ex, EX_PITCH, params=an.SynthesisParams(band_match=match))
+        # The patchwork as copied (before session 12), whose leakage under the cut-off one gain
+        # cannot take out with the long wavelengths' excess (see the next test).
+        prm = an.SynthesisParams(band_match=match, below_cutoff="copy")
+        res = an.synthesize(b, p, ex, EX_PITCH, params=prm)
         q = metrics.quality_report(
             res.displacement,
             b,
@@ -392,3 +395,39 @@ def test_subband_matching_undoes_the_temples_frequency_dependent_wash_out():
         assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
     assert dist["subbands"] <= 0.10
     assert dist["std"] >= dist["subbands"] + 0.015
+
+
+def test_band_below_the_cutoff_from_the_sources_removes_the_patchworks_leakage():
+    # Session 12: pieces cut from the high-passed exemplar carry their local means, which put
+    # power under the cut-off where the band holds little (temples: the coarsest sub-band's
+    # gain 0.80, its copy at 1.28 of the exemplar's). Taking the band's part below the cut-off
+    # from the exemplar's own low-pass at the sources leaves the finer octaves as they were
+    # and brings that gain to 1.05, with the mesostructure kept at least as well.
+    from services import scan
+
+    if scan.lps_data_dir() is None:
+        pytest.skip("real data not available: ../shared/data/lee-perry-smith is absent")
+    s = scan.load_lps_scan()
+    p = s["pixel_size_um"]
+    b = s["displacement_um"][920:1112, 1170:1362]
+    ex = generate_skin((1152, 1728), region="temples", pixel_size_um=EX_PITCH, seed=101)
+    got = {}
+    for mode in ("copy", "source"):
+        res = an.synthesize(b, p, ex, EX_PITCH, params=an.SynthesisParams(below_cutoff=mode))
+        q = metrics.quality_report(
+            res.displacement,
+            b,
+            ex,
+            out_pixel_size_um=res.pitch_um,
+            meso_pixel_size_um=p,
+            exemplar_pixel_size_um=EX_PITCH,
+            cutoff_um=res.cutoff_um,
+        )
+        got[mode] = (res.subband_gains, q)
+    (g_copy, q_copy), (g_src, q_src) = got["copy"], got["source"]
+    assert g_copy[-1] < 0.85, g_copy  # the leakage the gain takes out
+    assert 0.95 <= g_src[-1] <= 1.1, g_src
+    assert np.allclose(g_src[:3], g_copy[:3], atol=0.03), (g_src, g_copy)  # finer octaves kept
+    ms = q_src["microstructure"]["spectrum_distance"]
+    assert ms <= q_copy["microstructure"]["spectrum_distance"] + 0.002, (q_src, q_copy)
+    assert q_src["mesostructure"]["corr"] >= q_copy["mesostructure"]["corr"] - 1e-4

@@ -192,7 +192,7 @@ def test_tiles_reproduce_one_solve_with_the_usage_terms_the_target_gain_and_the_
         coarse=(coarse.coords, coarse.origin),
         gain=gain,
     )
-    ref = an.render_band(whole, origin, box, pyr.levels[-1].ex, **an.band_vote(pyr))
+    ref = an.output_band(whole, origin, box, pyr, out_shape)
     inp = tiles.TileInputs(b, b.shape, pyr, coarse, out_shape)
     files = [
         tiles.save_tile(tmp_path / f"t{t.index}.npz", tiles.synthesize_tile(inp, t))

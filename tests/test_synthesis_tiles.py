@@ -61,7 +61,7 @@ def test_tiles_reproduce_one_solve_and_leave_no_seam(tmp_path, problem):
         coarse=(coarse.coords, coarse.origin),
         gain=gain,
     )
-    ref = an.render_band(whole, origin, box, pyr.levels[-1].ex, **an.band_vote(pyr))
+    ref = an.output_band(whole, origin, box, pyr, out_shape)
     files = []
     inp = tiles.TileInputs(b, b.shape, pyr, coarse, out_shape)
     for t in tiles.plan_tiles(out_shape, 96, 8):
@@ -126,7 +126,7 @@ def test_tiles_reproduce_one_solve_with_the_guide_remapped(problem):
     for t in list(tiles.plan_tiles(out_shape, 96, 8))[:2]:
         res = tiles.synthesize_tile(inp, t)
         y0, y1, x0, x1 = t.box
-        ref = an.render_band(whole, origin, t.box, pyr.levels[-1].ex, **an.band_vote(pyr))
+        ref = an.output_band(whole, origin, t.box, pyr, out_shape)
         o = t.outer
         got = res["band"][y0 - o[0] : y1 - o[0], x0 - o[2] : x1 - o[2]]
         np.testing.assert_allclose(got, ref, atol=1e-5)
@@ -163,7 +163,7 @@ def test_subband_gains_from_tile_sums_and_the_filtered_stitch_equal_one_solve(tm
         coarse=(coarse.coords, coarse.origin),
         gain=gain,
     )
-    ref_band = an.render_band(whole, origin, box, pyr.levels[-1].ex, **an.band_vote(pyr))
+    ref_band = an.output_band(whole, origin, box, pyr, out_shape)
     inp = tiles.TileInputs(b, b.shape, pyr, coarse, out_shape)
     files, sums = [], 0
     for t in tiles.plan_tiles(out_shape, 96, 16):

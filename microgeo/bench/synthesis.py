@@ -10,8 +10,10 @@ Sections (each a dict in the result):
   stage, the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
   former cut-off (480 um); the matching energy's histogram term off (``histogram_0``), the
   seam vote's mean and full variance-preserving blend (``vote_mean``, ``vote_exponent_1``),
-  ``band_split_k`` 1.25 and the ISO split without the power restored above the cut-off
-  (``band_split_iso``, the default before session 10). The procedural case also with
+  ``band_split_k`` 1.25, the ISO split without the power restored above the cut-off
+  (``band_split_iso``, the default before session 10), the variance-matched target off
+  (``target_match_0``) and the band below the cut-off as the patchwork copies it
+  (``below_cutoff_copy``, the default before session 12). The procedural case also with
   ``band_split_iso``. With
   ``--ebsynth PATH``, Ebsynth on the same inputs as a baseline (``ebsynth``: the four
   measures, its wall and CPU time; ``microgeo.bench._ebsynth``).
@@ -360,7 +362,8 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
     # (default 2, session 11) off; the seam vote's mean (the default before 2026-12-17) and
     # full variance-preserving blend against the default's exponent 0.5; towards the power
     # complement (band_split_k); the split without the power restored above the cut-off
-    # (band_split="iso").
+    # (band_split="iso"); the band below the cut-off as the patchwork copies it (session 12's
+    # default takes it from the sources).
     for name, kw in (
         ("histogram_0", {"histogram": 0.0}),
         ("target_match_0", {"target_match": 0.0}),
@@ -368,6 +371,7 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
         ("vote_exponent_1", {"vote_exponent": 1.0}),
         ("band_split_k_1.25", {"band_split_k": 1.25}),
         ("band_split_iso", {"band_split": "iso"}),
+        ("below_cutoff_copy", {"below_cutoff": "copy"}),
     ):
         r, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1, **kw))
         main[name] = {

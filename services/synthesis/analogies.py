@@ -97,7 +97,9 @@ __all__ = [
     "band_vote",
     "crop_coords",
     "level_domains",
+    "low_margin_px",
     "make_solver",
+    "output_band",
     "render_band",
     "render_band_on",
     "resolve_backend",
@@ -442,6 +444,62 @@ def render_band_on(backend: str):
     return render_band
 
 
+def low_margin_px(pyr: ExemplarPyramid) -> int:
+    """Pixels beyond a box that ``output_band`` reads (the cut-off's Gaussian support), 0 with
+    ``below_cutoff="copy"``: a tile solves its box grown by this much."""
+    if pyr.params.below_cutoff != "source":
+        return 0
+    return max(1, math.ceil(4.0 * sigma_for_cutoff(pyr.cutoff_um, pyr.out_pitch_um)))
+
+
+def output_band(
+    coords: np.ndarray,
+    origin: tuple[int, int],
+    box: tuple[int, int, int, int],
+    pyr: ExemplarPyramid,
+    image_shape: tuple[int, int],
+    *,
+    backend: str = "auto",
+    vote_sigma: float = 1.0,
+) -> np.ndarray:
+    """The synthesized band B' over ``box``, before variance matching.
+
+    ``render_band`` of the finest exemplar level through the source map; with
+    ``params.below_cutoff == "source"`` its part below the cut-off is then taken from the
+    sources instead of the patchwork: ``B' = (1 - G) * V(A') + V(G * A')`` (``G`` the cut-off's
+    Gaussian, ``V`` the seam vote). A patchwork of pieces cut from a high-passed exemplar
+    carries each piece's local mean, which adds power at wavelengths longer than the pieces,
+    under the cut-off, where the band holds little (the Lee Perry-Smith temples: the coarsest
+    sub-band at 1.28 of the exemplar's); inside one coherent patch the two forms agree, and the
+    exemplar's own low-pass at the sources keeps its share there. ``coords`` (global
+    ``origin``) must be exact over ``box`` grown by ``low_margin_px(pyr)`` (clipped to
+    ``image_shape``) plus the vote's pixel; the result is exact over ``box``.
+    """
+    fin = pyr.levels[-1]
+    render = render_band_on(resolve_backend(backend))
+    m = low_margin_px(pyr)
+    if m == 0:
+        return render(coords, origin, box, fin.ex, sigma=vote_sigma, **band_vote(pyr))
+    y0, y1, x0, x1 = box
+    grown = (
+        max(0, y0 - m),
+        min(image_shape[0], y1 + m),
+        max(0, x0 - m),
+        min(image_shape[1], x1 + m),
+    )
+    sg = sigma_for_cutoff(pyr.cutoff_um, pyr.out_pitch_um)
+    band = render(coords, origin, grown, fin.ex, sigma=vote_sigma, **band_vote(pyr))
+    low_ex = gaussian_lowpass(np.ascontiguousarray(fin.ex, np.float32), sg)
+    vote = band_vote(pyr)
+    if vote:
+        r = fin.r
+        vote["mean"] = float(low_ex[r : low_ex.shape[0] - r, r : low_ex.shape[1] - r].mean())
+    low = render(coords, origin, grown, low_ex, sigma=vote_sigma, **vote)
+    out = band - gaussian_lowpass(band, sg) + low
+    oy, ox = y0 - grown[0], x0 - grown[2]
+    return np.ascontiguousarray(out[oy : oy + (y1 - y0), ox : ox + (x1 - x0)], np.float32)
+
+
 def crop_coords(
     s: np.ndarray, origin: tuple[int, int], box: tuple[int, int, int, int]
 ) -> np.ndarray:
@@ -554,9 +612,8 @@ def synthesize(
     )
     t = time.perf_counter()
     coords = crop_coords(s, origin, box)
-    fin = pyr.levels[-1]
     render = render_band_on(resolve_backend(backend))
-    band = render(s, origin, box, fin.ex, sigma=vote_sigma, **band_vote(pyr))
+    band = output_band(s, origin, box, pyr, out_shape, backend=backend, vote_sigma=vote_sigma)
     tm["vote_s"] = time.perf_counter() - t
     t = time.perf_counter()
     g = band_gain(band, pyr) if match_std else 1.0

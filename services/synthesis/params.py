@@ -31,6 +31,7 @@ GUIDE_MARGIN_PX = math.ceil(4.0 * max(GUIDE_SIGMAS_PX)) + 1
 BAND_MATCHES = ("subbands", "std")
 VOTES = ("mean", "variance")
 BAND_SPLITS = ("restore", "iso")
+BELOW_CUTOFF = ("source", "copy")
 # Octave sub-bands of the output band (Gaussians of these sigmas in output pixels: 50 %
 # transmission at periods of 4, 8 and 16 pixels) for the per-sub-band variance matching.
 BAND_SIGMAS_PX = (0.75, 1.5, 3.0)
@@ -102,6 +103,11 @@ class SynthesisParams:
         since session 11: the sub-band gains within 0.9 to 1.1 on the benchmark's cases,
         docs/synthesis.md "The variance-matched target"); 0 turns it off (the former
         matching).
+    below_cutoff : where the output band's part below the cut-off comes from: ``"source"``
+        (default since session 12) the exemplar band's own low-pass at each pixel's source,
+        voted as the band is (``analogies.output_band``), so the patchwork's pieces do not add
+        their local means there (the leakage: the Lee Perry-Smith temples' coarsest sub-band
+        at 1.28 of the exemplar's); ``"copy"`` the patchwork as copied (before session 12).
     """
 
     alpha: float = 0.5
@@ -128,6 +134,7 @@ class SynthesisParams:
     band_split_k: float = 1.0
     band_split: str = "restore"
     target_match: float = 2.0
+    below_cutoff: str = "source"
 
     def __post_init__(self) -> None:
         if self.band_match not in BAND_MATCHES:
@@ -155,6 +162,10 @@ class SynthesisParams:
         if self.band_split not in BAND_SPLITS:
             raise ValueError(
                 f"band_split must be one of {', '.join(BAND_SPLITS)}, got {self.band_split!r}"
+            )
+        if self.below_cutoff not in BELOW_CUTOFF:
+            raise ValueError(
+                f"below_cutoff must be one of {', '.join(BELOW_CUTOFF)}, got {self.below_cutoff!r}"
             )
         if not self.band_split_k > 0:
             raise ValueError(f"band_split_k must be positive, got {self.band_split_k}")

@@ -36,9 +36,10 @@ import numpy as np
 from services.exr_tiles import TiledExrWriter, read_region
 from services.files import atomic_savez
 from services.synthesis.analogies import (
-    band_vote,
     crop_coords,
     level_domains,
+    low_margin_px,
+    output_band,
     render_band_on,
     resolve_backend,
     solve_levels,
@@ -225,9 +226,10 @@ def solve_coarse(
     if not 1 <= tile_levels < L:
         raise ValueError(f"tile_levels must be in 1..{L - 1}, got {tile_levels}")
     last = L - 1 - tile_levels
-    # The finest tile level's domains reach halo + overlap beyond the box.
+    # The finest tile level's domains reach halo + overlap (+ the band's low margin) beyond
+    # the box.
     first_tile = L - tile_levels
-    grown = _grow(box_out, overlap, out_shape)
+    grown = _grow(box_out, overlap + low_margin_px(pyr), out_shape)
     f = 2 ** (L - 1 - first_tile)
     lbox = (grown[0] // f, -(-grown[1] // f), grown[2] // f, -(-grown[3] // f))
     doms = level_domains(lbox, out_shape, plan, first_tile, L - 1)
@@ -341,11 +343,13 @@ def synthesize_tile(
     pyr = inputs.pyramid
     L = pyr.plan.n_levels
     first = inputs.coarse.level + 1
-    b = _crop_for(inputs.meso, inputs.b_shape, pyr, tile.outer, inputs.out_shape, first)
+    # Solved over the outer box grown by what the band's part below the cut-off reads.
+    solved = _grow(tile.outer, low_margin_px(pyr), inputs.out_shape)
+    b = _crop_for(inputs.meso, inputs.b_shape, pyr, solved, inputs.out_shape, first)
     s, origin = solve_levels(
         b["crop"],
         pyr,
-        tile.outer,
+        solved,
         inputs.out_shape,
         first=first,
         last=L - 1,
@@ -358,14 +362,19 @@ def synthesize_tile(
         guide=inputs.coarse.guide,
     )
     coords = np.ascontiguousarray(crop_coords(s, origin, tile.outer))
-    fin = pyr.levels[-1]
     render_band = render_band_on(resolve_backend(inputs.backend))
     out = {
         "outer": np.array(tile.outer),
         "box": np.array(tile.box),
-        # The vote reads one pixel beyond the outer box: the solved domain (with its halo) has it.
-        "band": render_band(
-            s, origin, tile.outer, fin.ex, sigma=inputs.vote_sigma, **band_vote(pyr)
+        # The vote reads one pixel beyond the solved box: the domain (with its halo) has it.
+        "band": output_band(
+            s,
+            origin,
+            tile.outer,
+            pyr,
+            inputs.out_shape,
+            backend=inputs.backend,
+            vote_sigma=inputs.vote_sigma,
         ),
         "coords": coords.astype(np.int32),
     }
