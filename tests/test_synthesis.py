@@ -289,36 +289,54 @@ def test_params_refuse_an_unknown_guide_remap():
         an.SynthesisParams(guide_remap="histogram")
 
 
+# The two Lee Perry-Smith crops of the real-scan tests (shared data, skipped without it): the
+# scan's band there and a procedural exemplar of the region, 4x to 36.2 um.
+LPS_CROPS = {
+    "nose": ((1519, 1647, 1983, 2111), 3, 102),
+    "temples": ((920, 1112, 1170, 1362), 2, 101),
+}
+
+
+def _lps_crop(name):
+    """(B, its pitch, the exemplar) of an ``LPS_CROPS`` crop, every pixel inside its region."""
+    from services import scan
+
+    if scan.lps_data_dir() is None:
+        pytest.skip("real data not available: ../shared/data/lee-perry-smith is absent")
+    (y0, y1, x0, x1), label, seed = LPS_CROPS[name]
+    s = scan.load_lps_scan()
+    assert np.all(s["region_mask"][y0:y1, x0:x1] == label)
+    ex = generate_skin((1152, 1728), region=name, pixel_size_um=EX_PITCH, seed=seed)
+    return s["displacement_um"][y0:y1, x0:x1], s["pixel_size_um"], ex
+
+
+def _crop_quality(res, b, p, ex):
+    """``quality_report`` of a crop's synthesis at the synthesis' own cut-off."""
+    return metrics.quality_report(
+        res.displacement,
+        b,
+        ex,
+        out_pixel_size_um=res.pitch_um,
+        meso_pixel_size_um=p,
+        exemplar_pixel_size_um=EX_PITCH,
+        cutoff_um=res.cutoff_um,  # the synthesis' own (chosen from the scan)
+    )
+
+
 def test_remapped_guide_keeps_the_nose_exemplars_spectrum_on_the_real_scan():
     # Issue 4: on the Lee Perry-Smith nose the scan's band (4 to 2 texels) is mostly 8-bit
     # quantization terraces, light-tailed and of another spectrum than A. Scaled by its std
     # only, it steers the matches away from the exemplar's deep pores: the output loses power
     # at 200 to 550 um (spectrum distance 0.19 on this crop); remapped, 0.08 (both without the
     # matching's histogram term, which takes "std" to 0.11 by itself).
-    from services import scan
-
-    if scan.lps_data_dir() is None:
-        pytest.skip("real data not available: ../shared/data/lee-perry-smith is absent")
-    s = scan.load_lps_scan()
-    p = s["pixel_size_um"]
-    b = s["displacement_um"][1519:1647, 1983:2111]
-    assert np.all(s["region_mask"][1519:1647, 1983:2111] == 3)  # inside the nose
-    ex = generate_skin((1152, 1728), region="nose", pixel_size_um=EX_PITCH, seed=102)
+    b, p, ex = _lps_crop("nose")
     dist = {}
     for remap, hist in (("std", 0.0), ("spectrum", 0.0), ("default", 1.0)):
         prm = an.SynthesisParams(guide_remap="spectrum" if remap == "default" else remap)
         if remap != "default":  # the remap alone: the former matching (no usage or target term)
             prm = dataclasses.replace(prm, histogram=hist, target_match=0.0)
         res = an.synthesize(b, p, ex, EX_PITCH, params=prm)
-        q = metrics.quality_report(
-            res.displacement,
-            b,
-            ex,
-            out_pixel_size_um=res.pitch_um,
-            meso_pixel_size_um=p,
-            exemplar_pixel_size_um=EX_PITCH,
-            cutoff_um=res.cutoff_um,  # the synthesis' own (chosen from the scan)
-        )
+        q = _crop_quality(res, b, p, ex)
         dist[remap] = q["microstructure"]["spectrum_distance"]
         assert q["mesostructure"]["corr"] >= 0.999
         assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
@@ -366,30 +384,14 @@ def test_subband_matching_undoes_the_temples_frequency_dependent_wash_out():
     # band leaves the long wavelengths too strong and the short ones too weak (spectrum
     # distance 0.112 on this crop). Per octave sub-band gains (1.06 below the cut-off's
     # octave, 1.37 to 1.45 above) give 0.087.
-    from services import scan
-
-    if scan.lps_data_dir() is None:
-        pytest.skip("real data not available: ../shared/data/lee-perry-smith is absent")
-    s = scan.load_lps_scan()
-    p = s["pixel_size_um"]
-    b = s["displacement_um"][920:1112, 1170:1362]
-    assert np.all(s["region_mask"][920:1112, 1170:1362] == 2)  # inside the temples
-    ex = generate_skin((1152, 1728), region="temples", pixel_size_um=EX_PITCH, seed=101)
+    b, p, ex = _lps_crop("temples")
     dist = {}
     for match in ("std", "subbands"):
         # The patchwork as copied (before session 12), whose leakage under the cut-off one gain
         # cannot take out with the long wavelengths' excess (see the next test).
         prm = an.SynthesisParams(band_match=match, below_cutoff="copy")
         res = an.synthesize(b, p, ex, EX_PITCH, params=prm)
-        q = metrics.quality_report(
-            res.displacement,
-            b,
-            ex,
-            out_pixel_size_um=res.pitch_um,
-            meso_pixel_size_um=p,
-            exemplar_pixel_size_um=EX_PITCH,
-            cutoff_um=res.cutoff_um,  # the synthesis' own (chosen from the scan)
-        )
+        q = _crop_quality(res, b, p, ex)
         dist[match] = q["microstructure"]["spectrum_distance"]
         assert q["mesostructure"]["corr"] >= 0.999
         assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
@@ -403,26 +405,11 @@ def test_band_below_the_cutoff_from_the_sources_removes_the_patchworks_leakage()
     # gain 0.80, its copy at 1.28 of the exemplar's). Taking the band's part below the cut-off
     # from the exemplar's own low-pass at the sources leaves the finer octaves as they were
     # and brings that gain to 1.05, with the mesostructure kept at least as well.
-    from services import scan
-
-    if scan.lps_data_dir() is None:
-        pytest.skip("real data not available: ../shared/data/lee-perry-smith is absent")
-    s = scan.load_lps_scan()
-    p = s["pixel_size_um"]
-    b = s["displacement_um"][920:1112, 1170:1362]
-    ex = generate_skin((1152, 1728), region="temples", pixel_size_um=EX_PITCH, seed=101)
+    b, p, ex = _lps_crop("temples")
     got = {}
     for mode in ("copy", "source"):
         res = an.synthesize(b, p, ex, EX_PITCH, params=an.SynthesisParams(below_cutoff=mode))
-        q = metrics.quality_report(
-            res.displacement,
-            b,
-            ex,
-            out_pixel_size_um=res.pitch_um,
-            meso_pixel_size_um=p,
-            exemplar_pixel_size_um=EX_PITCH,
-            cutoff_um=res.cutoff_um,
-        )
+        q = _crop_quality(res, b, p, ex)
         got[mode] = (res.subband_gains, q)
     (g_copy, q_copy), (g_src, q_src) = got["copy"], got["source"]
     assert g_copy[-1] < 0.85, g_copy  # the leakage the gain takes out
