@@ -244,6 +244,23 @@ def test_pyramid_save_load_round_trip(tmp_path, pyr):
         np.testing.assert_array_equal(a.basis_p.filters, b.basis_p.filters)
 
 
+def test_a_pyramid_written_before_the_band_below_the_cutoff_keeps_the_copy(tmp_path, pyr):
+    # Its plan's coarse solutions were solved without the band's low margin (session 12): a
+    # worker that reads it keeps the band as copied, so its tiles still fit those solutions.
+    import json
+
+    p = an.save_pyramid(pyr, tmp_path / "p.npz")
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(bytes(arrays["meta"]).decode())
+    del meta["params"]["below_cutoff"]
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(tmp_path / "old.npz", **arrays)
+    old = an.load_pyramid(tmp_path / "old.npz")
+    assert old.params.below_cutoff == "copy" and an.low_margin_px(old) == 0
+    assert an.load_pyramid(p).params.below_cutoff == "source" and an.low_margin_px(pyr) > 0
+
+
 def test_prepare_exemplar_refuses_a_too_small_exemplar():
     tiny = np.zeros((40, 40), np.float32)
     with pytest.raises(ValueError, match="smaller than its"):

@@ -363,6 +363,9 @@ def load_pyramid(path: str | os.PathLike) -> ExemplarPyramid:
         plan = LevelPlan(**{k: tuple(v) for k, v in meta["plan"].items()})
         prm = dict(meta["params"])
         prm["passes"] = tuple(prm["passes"])
+        # A pyramid written before session 12 belongs to a plan whose coarse solutions were
+        # solved without the band's low margin: its tiles keep the band as copied.
+        prm.setdefault("below_cutoff", "copy")
         params = SynthesisParams(**prm)
         levels = []
         for i, lm in enumerate(meta["levels"]):
