@@ -96,6 +96,7 @@ __all__ = [
     "SynthesisResult",
     "band_vote",
     "crop_coords",
+    "grow_box",
     "level_domains",
     "low_margin_px",
     "make_solver",
@@ -444,6 +445,18 @@ def render_band_on(backend: str):
     return render_band
 
 
+def grow_box(
+    box: tuple[int, int, int, int], m: int, shape: tuple[int, int]
+) -> tuple[int, int, int, int]:
+    """``box`` (y0, y1, x0, x1) grown by ``m`` pixels on every side, clipped to ``shape``."""
+    return (
+        max(0, box[0] - m),
+        min(shape[0], box[1] + m),
+        max(0, box[2] - m),
+        min(shape[1], box[3] + m),
+    )
+
+
 def low_margin_px(pyr: ExemplarPyramid) -> int:
     """Pixels beyond a box that ``output_band`` reads (the cut-off's Gaussian support), 0 with
     ``below_cutoff="copy"``: a tile solves its box grown by this much."""
@@ -477,27 +490,20 @@ def output_band(
     """
     fin = pyr.levels[-1]
     render = render_band_on(resolve_backend(backend))
+    vote = band_vote(pyr)
     m = low_margin_px(pyr)
     if m == 0:
-        return render(coords, origin, box, fin.ex, sigma=vote_sigma, **band_vote(pyr))
-    y0, y1, x0, x1 = box
-    grown = (
-        max(0, y0 - m),
-        min(image_shape[0], y1 + m),
-        max(0, x0 - m),
-        min(image_shape[1], x1 + m),
-    )
+        return render(coords, origin, box, fin.ex, sigma=vote_sigma, **vote)
+    grown = grow_box(box, m, image_shape)
     sg = sigma_for_cutoff(pyr.cutoff_um, pyr.out_pitch_um)
-    band = render(coords, origin, grown, fin.ex, sigma=vote_sigma, **band_vote(pyr))
+    band = render(coords, origin, grown, fin.ex, sigma=vote_sigma, **vote)
     low_ex = gaussian_lowpass(np.ascontiguousarray(fin.ex, np.float32), sg)
-    vote = band_vote(pyr)
-    if vote:
+    if vote:  # the blend's mean is the low-passed band's own
         r = fin.r
         vote["mean"] = float(low_ex[r : low_ex.shape[0] - r, r : low_ex.shape[1] - r].mean())
     low = render(coords, origin, grown, low_ex, sigma=vote_sigma, **vote)
     out = band - gaussian_lowpass(band, sg) + low
-    oy, ox = y0 - grown[0], x0 - grown[2]
-    return np.ascontiguousarray(out[oy : oy + (y1 - y0), ox : ox + (x1 - x0)], np.float32)
+    return np.ascontiguousarray(crop_coords(out, (grown[0], grown[2]), box), np.float32)
 
 
 def crop_coords(

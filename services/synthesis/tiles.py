@@ -37,6 +37,7 @@ from services.exr_tiles import TiledExrWriter, read_region
 from services.files import atomic_savez
 from services.synthesis.analogies import (
     crop_coords,
+    grow_box,
     level_domains,
     low_margin_px,
     output_band,
@@ -229,7 +230,7 @@ def solve_coarse(
     # The finest tile level's domains reach halo + overlap (+ the band's low margin) beyond
     # the box.
     first_tile = L - tile_levels
-    grown = _grow(box_out, overlap + low_margin_px(pyr), out_shape)
+    grown = grow_box(box_out, overlap + low_margin_px(pyr), out_shape)
     f = 2 ** (L - 1 - first_tile)
     lbox = (grown[0] // f, -(-grown[1] // f), grown[2] // f, -(-grown[3] // f))
     doms = level_domains(lbox, out_shape, plan, first_tile, L - 1)
@@ -262,15 +263,6 @@ def solve_coarse(
         halo_scale=halo_scale,
     )
     return CoarseSolution(s, origin, last, float(gain), guide)
-
-
-def _grow(box, m, shape):
-    return (
-        max(0, box[0] - m),
-        min(shape[0], box[1] + m),
-        max(0, box[2] - m),
-        min(shape[1], box[3] + m),
-    )
 
 
 def _crop_for(meso_b, b_shape, pyr, box_out, out_shape, first_level, last_level=None):
@@ -344,7 +336,7 @@ def synthesize_tile(
     L = pyr.plan.n_levels
     first = inputs.coarse.level + 1
     # Solved over the outer box grown by what the band's part below the cut-off reads.
-    solved = _grow(tile.outer, low_margin_px(pyr), inputs.out_shape)
+    solved = grow_box(tile.outer, low_margin_px(pyr), inputs.out_shape)
     b = _crop_for(inputs.meso, inputs.b_shape, pyr, solved, inputs.out_shape, first)
     s, origin = solve_levels(
         b["crop"],
@@ -563,7 +555,7 @@ def stitch_tiles(
         grid = plan_tiles(out_shape, tile)
         band_filters = band_filters or {}
         for i, t in enumerate(grid):
-            grown = _grow(t.box, BAND_MARGIN_PX, out_shape) if band_filters else t.box
+            grown = grow_box(t.box, BAND_MARGIN_PX, out_shape) if band_filters else t.box
             groups: dict[str, list] = {}
             for outer, group, f in index:
                 if _intersect(outer, t.box if group not in band_filters else grown) is not None:
