@@ -14,7 +14,8 @@ setup: $(STAMP) $(FACE_MODEL)
 
 # System packages only where a wheel cannot do it: redis-server (tests' private broker),
 # libusb (pyusb's backend on the rig PC), binutils (PoCL links kernels with ld), chromium
-# (the dashboard's browser tests).
+# (the dashboard's browser tests); libllvm19 where no LLVM 16+ is installed (Mitsuba's JIT
+# variant for face renders, services/render/llvm.py; optional: scalar_rgb without it).
 $(SYSSTAMP):
 	@mkdir -p $(VENV)
 	@need=""; \
@@ -28,6 +29,14 @@ $(SYSSTAMP):
 	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$need) >/dev/null \
 	      || { echo "apt-get install$$need failed"; exit 1; }; \
 	  else echo "warning: please install$$need (tests that need them will skip)"; fi; \
+	fi
+	@if ! ls /usr/lib/*/libLLVM*.so* /usr/lib/llvm-*/lib/libLLVM*.so* 2>/dev/null \
+	    | grep -Eq 'libLLVM(-|\.so\.)(1[6-9]|[2-9][0-9])'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing libllvm19 (Mitsuba's llvm_ad_rgb; LLVM 15 aborts on the face's BSDF)"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libllvm19) >/dev/null \
+	      || echo "warning: libllvm19 not installed: face renders use scalar_rgb"; \
+	  else echo "warning: no LLVM 16 or later: face renders use scalar_rgb (install libllvm19)"; fi; \
 	fi
 	@touch $@
 

@@ -1,6 +1,7 @@
 # One image for the API and every worker; the command picks the role (see docker-compose.yml).
 FROM python:3.11-slim-bookworm
-RUN apt-get update && apt-get install -y --no-install-recommends binutils libusb-1.0-0 curl \
+# libllvm19: Mitsuba's llvm_ad_rgb for face renders (bookworm's default LLVM 15 aborts on their BSDF).
+RUN apt-get update && apt-get install -y --no-install-recommends binutils libusb-1.0-0 curl libllvm19 \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY pyproject.toml README.md ./

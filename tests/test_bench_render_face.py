@@ -11,6 +11,10 @@ import pytest
 
 pytest.importorskip("mitsuba")
 
+from services.render import llvm
+
+AUTO = "llvm_ad_rgb" if llvm.usable()[0] else "scalar_rgb"  # what variant="auto" picks here
+
 
 def test_quick_face_render_reports_its_sampling_coupling_and_cost(tmp_path):
     from microgeo.bench import render as bench
@@ -21,7 +25,7 @@ def test_quick_face_render_reports_its_sampling_coupling_and_cost(tmp_path):
     args = argparse.Namespace(face=True, quick=True, face_maps=None, face_width=4096, face_spp=16,
                               face_spp_per_pass=16, face_diffuse_spp=1, out=str(tmp_path))
     r = bench.run(args)
-    assert r["size"] == "512x512" and r["variant"] == "scalar_rgb"
+    assert r["size"] == "512x512" and r["variant"] == AUTO
     assert (r["spp"], r["spp_per_pass"], r["sampler"]) == (16, 16, "stratified")
     assert r["diffuse_coupling"] is True
     assert r["process_s"] > 0 and 0.3 < r["peak_rss_gib"] < 6.0

@@ -14,6 +14,11 @@ from tests.test_api_scan_import import _post, _run, scan_inputs  # noqa: F401 - 
 
 mi = pytest.importorskip("mitsuba")
 
+from services.render import llvm
+
+#: What ``variant="auto"`` picks on this machine (llvm_ad_rgb where an LLVM 16+ compiles the BSDF).
+AUTO = "llvm_ad_rgb" if llvm.usable()[0] else "scalar_rgb"
+
 LOBES = [{"m": 0.15, "weight": 0.88}, {"m": 0.05, "weight": 0.12}]
 WIDE = [{"m": 0.3, "weight": 0.6}, {"m": 0.2, "weight": 0.4}]
 D = 4.0  # camera distance to the quad
@@ -69,7 +74,7 @@ def _agree(img, ref, *, pixel=0.03, mean=0.005):
 
 def _render(cam, **kw):
     p = face.render_face(_quad(), camera=cam, width=N, spp=64, passes=("specular",), **kw)
-    assert p.diffuse is None and p.meta["variant"] == "scalar_rgb" and p.meta["spp"] == 64
+    assert p.diffuse is None and p.meta["variant"] == AUTO and p.meta["spp"] == 64
     return p.specular
 
 
@@ -81,6 +86,82 @@ def test_flat_quad_matches_services_brdf(light_deg):
                     lambda x: [(LOBES, np.ones(x.shape, bool))])
     assert np.allclose(img[..., 0], img[..., 1]) and np.allclose(img[..., 0], img[..., 2])
     _agree(img[..., 0], ref)
+
+
+@pytest.mark.parametrize("variant", face.MITSUBA_VARIANTS)
+def test_each_variant_matches_services_brdf(variant):
+    # Both renderers the face render can use, each against the closed form (auto takes one).
+    if variant == "llvm_ad_rgb" and not llvm.usable()[0]:
+        pytest.skip(f"llvm_ad_rgb not usable here: {llvm.usable()[1]}")
+    cam = _camera(8.0)
+    p = face.render_face(_quad(), camera=cam, width=N, spp=64, passes=("specular",),
+                         brdf={"lobes": LOBES}, variant=variant)
+    assert p.meta["variant"] == variant
+    ref = _expected(cam, lambda x: np.broadcast_to([0.0, 0.0, 1.0], x.shape + (3,)),
+                    lambda x: [(LOBES, np.ones(x.shape, bool))])
+    _agree(p.specular[..., 0], ref)
+
+
+def test_llvm_calls_are_cut_to_the_lane_budget(monkeypatch):
+    # The JIT variant holds a render call's samples at once: 16 asked per call at N^2 pixels
+    # with a budget of 4 per pixel gives four calls of 4 (the same 16 samples in all).
+    if not llvm.usable()[0]:
+        pytest.skip(f"llvm_ad_rgb not usable here: {llvm.usable()[1]}")
+    monkeypatch.setattr(face, "LLVM_MAX_LANES", N * N * 4)
+    seen = []
+    p = face.render_face(_quad(), camera=_camera(8.0), width=N, spp=16, spp_per_pass=16,
+                         passes=("specular",), variant="llvm_ad_rgb",
+                         progress=lambda f, m="": seen.append(m))
+    assert [m.rpartition(": ")[2] for m in seen if m.endswith("spp")] == \
+        ["4/16 spp", "8/16 spp", "12/16 spp", "16/16 spp"]
+    assert p.meta["spp"] == 16 and p.meta["sampler"] == "stratified"
+
+
+def test_auto_takes_scalar_rgb_for_maps_above_the_jits_budget(monkeypatch):
+    # The JIT variant keeps about three times a map's half floats: "auto" leaves maps larger
+    # than LLVM_AUTO_MAX_TEXELS (16K ones in production; 8 x 8 here) to scalar_rgb.
+    monkeypatch.setattr(face, "LLVM_AUTO_MAX_TEXELS", 8 * 8)
+    flat = np.zeros((8, 8, 3), np.float32)
+    flat[..., 2] = 1.0
+    got = {}
+    for side in (8, 16):
+        n = np.resize(flat, (side, side, 3))
+        got[side] = face.render_face(_quad(), camera=_camera(8.0), width=8, spp=4,
+                                     passes=("specular",), normals=n).meta["variant"]
+    assert got == {8: AUTO, 16: "scalar_rgb"}
+
+
+def test_libllvm_search_takes_the_newest_of_16_or_later(tmp_path, monkeypatch):
+    for name in ("libLLVM-14.0.6.so.1", "libLLVM-15.so", "libLLVM-17.so.1", "libLLVM.so.19.1",
+                 "libLLVMfoo.so"):
+        (tmp_path / name).write_bytes(b"")
+    monkeypatch.setattr(llvm, "_SEARCH", (str(tmp_path),))
+    assert llvm.find_libllvm() == tmp_path / "libLLVM.so.19.1"
+    (tmp_path / "libLLVM.so.19.1").unlink()
+    (tmp_path / "libLLVM-17.so.1").unlink()
+    assert llvm.find_libllvm() is None  # only 14 and 15 left
+
+
+def test_llvm_15_is_never_used(tmp_path):
+    # LLVM 15 aborts the process compiling the roughconductor: with it loaded, auto falls back
+    # to scalar_rgb and asking for llvm_ad_rgb names the reason (a fresh process: Dr.Jit loads
+    # its libLLVM once).
+    import glob
+    import os
+    import subprocess
+    import sys
+
+    old = sorted(glob.glob("/usr/lib/*/libLLVM-15.so*"))
+    if not old:
+        pytest.skip("no LLVM 15 on this machine")
+    code = ("from services.render import face\n"
+            "print(face.select_variant())\n"
+            "try:\n    face.select_variant('llvm_ad_rgb')\nexcept ValueError as e:\n    print(e)\n")
+    env = {**os.environ, "DRJIT_LIBLLVM_PATH": old[0]}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         check=True, timeout=120).stdout.splitlines()
+    assert out[0] == "scalar_rgb"
+    assert "LLVM 15" in out[1] and "aborts" in out[1], out
 
 
 def test_region_lobes_and_specular_albedo_per_texel(tmp_path):
@@ -286,7 +367,7 @@ def test_face_figures_write_each_figure(tmp_path):
                           diffuse_albedo=0.5, width=40, spp=2, workdir=tmp_path / "work",
                           progress=lambda f, m="": seen.append(f))
     assert set(r["figures"]) == {"fig08_meso_vs_synthesized", "fig10_brdf_scales", "fig12_face"}
-    assert "fig09_alpha" in r["skipped"] and r["variant"] == "scalar_rgb" and r["spp"] == 2
+    assert "fig09_alpha" in r["skipped"] and r["variant"] == AUTO and r["spp"] == 2
     assert seen[-1] == 1.0 and all(b >= a - 1e-9 for a, b in itertools.pairwise(seen))
     for stem, fig in r["figures"].items():
         img = imageio.read_image(fig["exr"]).pixels
@@ -394,7 +475,7 @@ def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, sc
     assert done["progress"] == 1.0 and done["children"] == []  # no Fig. 9: no alpha 1.0 synthesis
     res = done["result"]
     assert res["face_figures"] == asked
-    assert res["variant"] == "scalar_rgb" and res["spp"] == 2
+    assert res["variant"] == AUTO and res["spp"] == 2
     assert res["skipped"] == {"fig09_alpha": "not asked for"}
     synth = client.get(f"/v1/jobs/{synth_id}", headers=s).json()
     named = synth["result"]["face_renders"]

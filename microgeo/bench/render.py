@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "stratified on a grid)")
     parser.add_argument("--face-diffuse-spp", type=int, default=1,
                         help="render bench --face: samples per pixel of the diffuse pass")
+    parser.add_argument("--face-variant", choices=("auto", "scalar_rgb", "llvm_ad_rgb"), default="auto",
+                        help="render bench --face: Mitsuba variant (auto: llvm_ad_rgb where an LLVM 16+ "
+                        "compiles the face's BSDF, services/render/llvm.py; else scalar_rgb)")
 
 
 def _log(msg: str) -> None:
@@ -163,7 +166,7 @@ p = render_face(cfg["mesh"], normals=cfg.get("normals") or meso_n,
                 region_brdfs={int(k): v for k, v in cfg["region_brdfs"].items()},
                 diffuse_albedo=col, diffuse_normals=meso_n, uv_origin="top", width=cfg["width"],
                 spp=cfg["spp"], spp_per_pass=cfg["spp_per_pass"], diffuse_spp=cfg["diffuse_spp"],
-                threads=cfg["threads"],
+                threads=cfg["threads"], variant=cfg["variant"],
                 workdir=cfg["workdir"])
 t2 = time.perf_counter()
 img = compose(p, "parallel")
@@ -174,6 +177,7 @@ ru = os.times()
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
 print(json.dumps({"render_s": t2 - t1, "setup_s": t1 - t0, "seconds": p.meta["seconds"],
                   "variant": p.meta["variant"], "spp": p.meta["spp"], "diffuse_spp": p.meta["diffuse_spp"],
+                  "spp_per_call": p.meta["spp_per_call"],
                   "sampler": p.meta["sampler"], "coupling": p.meta["coupling"],
                   "shape": list(img.shape), "mean": float(img.mean()), "finite": bool(np.isfinite(img).all()),
                   "cpu_s": ru.user + ru.system, "maxrss_kib": hwm}))
@@ -195,6 +199,7 @@ def _face_run(args: argparse.Namespace) -> dict:
                  "colour": str(Path(lps) / "Map-COL.jpg"), "width": width,
                  "spp": int(args.face_spp), "diffuse_spp": int(args.face_diffuse_spp), "threads": 2,
                  "spp_per_pass": int(getattr(args, "face_spp_per_pass", 16)),
+                 "variant": str(getattr(args, "face_variant", "auto")),
                  "region_brdfs": {str(k): v for k, v in REGION_BRDFS.items()}}
     if maps and not quick:
         folder = Path(maps)
@@ -232,7 +237,7 @@ def _face_run(args: argparse.Namespace) -> dict:
         "maps": f"{maps_size}^2 normals + specular albedo" + ("" if "normals" in cfg else " (the scan's own)"),
         "size": f"{width}x{width}",
         "variant": r["variant"], "spp": r["spp"], "diffuse_spp": r["diffuse_spp"],
-        "spp_per_pass": cfg["spp_per_pass"], "sampler": r["sampler"],
+        "spp_per_pass": cfg["spp_per_pass"], "spp_per_call": r["spp_per_call"], "sampler": r["sampler"],
         "diffuse_coupling": r["coupling"],
         "integrator": "direct, one light sample; point light 8 degrees above the lens",
         "threads": cfg["threads"],

@@ -43,10 +43,15 @@ along ``n x dp/du``: the map's +y towards row 0 (SPEC section 2) on charts the U
 not mirror (96% of the Lee Perry-Smith triangles; the mirrored rest see y flipped).
 Texture coordinates follow ``services.scan_mesh``'s ``uv_origin``.
 
-Variant: ``scalar_rgb`` (Mitsuba's tiled CPU renderer, one thread per core). ``llvm_ad_rgb``
-loads here (Debian's libLLVM 15) but LLVM aborts the process compiling the ``roughconductor``
-kernel ("Cannot select" in instruction selection), so it is not offered. The render is cut
-into passes of ``spp_per_pass`` samples with different seeds, averaged (progress per pass).
+Variant: ``"auto"`` (the default) takes ``llvm_ad_rgb``, Mitsuba's JIT-compiled vectorized
+CPU renderer, where ``services.render.llvm.usable()`` finds an LLVM that compiles the Beckmann
+``roughconductor`` (Debian 12's default LLVM 15 aborts the process on it; libllvm19 does not),
+and ``scalar_rgb`` (the tiled CPU renderer, one thread per core) otherwise; the two agree to
+the sampling noise. The JIT variant holds every sample of a render call at once, so its calls
+are cut to at most ``LLVM_MAX_LANES`` samples (4 per pixel at 4096^2), and it keeps about
+three times a map's half floats while rendering, so ``"auto"`` takes ``scalar_rgb`` for maps
+larger than ``LLVM_AUTO_MAX_TEXELS`` (8192^2: the 16K maps of a synthesis). The render is cut into
+passes of ``spp_per_pass`` samples with different seeds, averaged (progress per pass).
 
 References
 ----------
@@ -73,8 +78,11 @@ import numpy as np
 
 from services.brdf import DEFAULT_LOBES, load_brdf
 from services.progress import Progress, noop
+from services.render import llvm
 from services.render.coupling import MAX_SIDE, DiffuseCoupling, read_map
 from services.render.setup import POLARIZATIONS
+
+llvm.prepare()  # before Dr.Jit's first import in this process: it loads libLLVM then
 
 __all__ = [
     "FACE_PASSES",
@@ -89,8 +97,15 @@ __all__ = [
     "select_variant",
 ]
 
-#: Mitsuba variants the face render uses (module docstring: why not llvm_ad_rgb).
-MITSUBA_VARIANTS = ("scalar_rgb",)
+#: Mitsuba variants the face render uses ("auto" picks one: module docstring).
+MITSUBA_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
+#: Samples per render call in ``llvm_ad_rgb`` (each is a lane of the JIT's wavefront: 4 per
+#: pixel at 4096^2 peaked at 3.0 GiB with the scan's 4K maps).
+LLVM_MAX_LANES = 4096 * 4096 * 4
+#: The largest map ``variant="auto"`` renders with ``llvm_ad_rgb``: the 4K head peaked at 4.4 GiB
+#: from 8192^2 maps (41 s; scalar_rgb 88 s, 2.4 GiB) but at 9.6 GiB from 16384^2 (89 s; scalar_rgb
+#: 130 s, 4.35 GiB), over the render's 6 GiB goal, so 16K maps take scalar_rgb.
+LLVM_AUTO_MAX_TEXELS = 8192 * 8192
 FACE_PASSES = ("specular", "diffuse")
 DEFAULT_SPP = 16
 #: Mitsuba's sampler for square sample counts (``render_face_views``).
@@ -99,13 +114,21 @@ DEFAULT_LIGHT_OFFSET_DEG = 8.0
 _BAND = 1024  # rows per band when re-encoding a map file
 
 
-def select_variant(variant: str = "scalar_rgb") -> str:
-    """Set and return the Mitsuba variant (one of ``MITSUBA_VARIANTS``)."""
+def select_variant(variant: str = "auto") -> str:
+    """Set and return the Mitsuba variant: one of ``MITSUBA_VARIANTS``, or ``"auto"``.
+
+    ``"auto"``: ``llvm_ad_rgb`` where ``services.render.llvm.usable()``, else ``scalar_rgb``.
+    Asking for ``llvm_ad_rgb`` where it is not usable is a ValueError that says why.
+    """
+    if variant != "auto" and variant not in MITSUBA_VARIANTS:
+        raise ValueError(f"variant must be 'auto' or one of {MITSUBA_VARIANTS}, got {variant!r}")
+    if variant != "scalar_rgb":
+        ok, why = llvm.usable()
+        if variant == "llvm_ad_rgb" and not ok:
+            raise ValueError(f"variant llvm_ad_rgb is not usable here: {why}")
+        variant = "llvm_ad_rgb" if ok else "scalar_rgb"
     import mitsuba as mi
 
-    if variant not in MITSUBA_VARIANTS:
-        raise ValueError(f"variant must be one of {MITSUBA_VARIANTS}, got {variant!r} (llvm_ad_rgb "
-                         "aborts the process on the Beckmann roughconductor with LLVM 15)")
     mi.set_variant(variant)
     return variant
 
@@ -363,7 +386,7 @@ def render_face_views(
     light_offset_deg: float = DEFAULT_LIGHT_OFFSET_DEG,
     passes: tuple[str, ...] = FACE_PASSES,
     coupling: bool = True,
-    variant: str = "scalar_rgb",
+    variant: str = "auto",
     threads: int | None = None,
     workdir: str | os.PathLike | None = None,
     progress: Progress | None = None,
@@ -392,13 +415,17 @@ def render_face_views(
     coupling : the diffuse pass receives only what the specular lobe (``specular_albedo``,
         ``brdf``, ``region_brdfs``) did not reflect, as in ``services.render``
         (``services.render.coupling``); False: all of the light.
-    variant : one of ``MITSUBA_VARIANTS``.
+    variant : ``"auto"`` or one of ``MITSUBA_VARIANTS`` (``select_variant``; ``"auto"`` takes
+        ``scalar_rgb`` where a map of the passes has more than ``LLVM_AUTO_MAX_TEXELS``); in
+        ``llvm_ad_rgb`` a render call takes at most ``LLVM_MAX_LANES`` samples, so
+        ``spp_per_pass`` may be cut (the samples in all are the same).
     threads : render threads (default: Mitsuba's, all cores).
     workdir : folder for the half-float copies of map files (default: a temporary folder).
 
     Returns
     -------
-    One FacePasses per view, with ``meta``: variant, spp, size, camera, seconds per pass.
+    One FacePasses per view, with ``meta``: variant, spp, spp_per_call (after the JIT's cut),
+    size, camera, seconds per pass.
     """
     import drjit as dr
 
@@ -418,9 +445,16 @@ def render_face_views(
     if not views:
         raise ValueError("views: at least one framing or camera")
     m = _mesh_arrays(mesh, uv_origin)
+    if variant == "auto":  # the JIT variant's maps cost it about 3 times their half floats
+        maps = ([normals, specular_albedo] if "specular" in passes else []) + \
+            ([diffuse_albedo, diffuse_normals] if "diffuse" in passes else [])
+        if max(map(_texels, maps), default=0) > LLVM_AUTO_MAX_TEXELS:
+            variant = "scalar_rgb"
     v = select_variant(variant)
     import mitsuba as mi
 
+    if v == "llvm_ad_rgb":
+        spp_per_pass = min(spp_per_pass, max(1, LLVM_MAX_LANES // (width * height)))
     if threads:
         dr.set_thread_count(int(threads))
     cams = [c if isinstance(c, Camera) else
@@ -432,7 +466,8 @@ def render_face_views(
         workdir = tmp.name
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
-    metas = [{"variant": v, "spp": spp, "diffuse_spp": dspp, "width": width, "height": height,
+    metas = [{"variant": v, "spp": spp, "diffuse_spp": dspp, "spp_per_call": spp_per_pass,
+              "width": width, "height": height,
               "integrator": "direct (1 light sample, no indirect light)", "camera": cam.__dict__,
               "sampler": _sampler_name(spp, spp_per_pass, dspp),
               "coupling": bool(coupling and "diffuse" in passes),
@@ -539,6 +574,15 @@ def _sampler_name(spp: int, per: int, dspp: int) -> str:
     on a grid), else which calls are independent."""
     sq = [round(math.sqrt(c)) ** 2 == c for n in (spp, dspp) for c in _chunks(n, per)]
     return SAMPLER if all(sq) else ("independent" if not any(sq) else f"{SAMPLER} and independent")
+
+
+def _texels(value: Any) -> int:
+    """A map's texel count for the variant's choice (0: no map, or one the load will refuse)."""
+    try:
+        shape = _map_shape(value)
+    except (OSError, ValueError, RuntimeError):
+        return 0
+    return 0 if shape is None else int(shape[0]) * int(shape[1])
 
 
 def _map_shape(value: Any) -> tuple[int, int] | None:
@@ -663,8 +707,8 @@ def face_figures(
     Returns
     -------
     dict: ``figures`` {stem: {"exr", "png", "panels", "caption"}}, ``skipped`` {stem: why},
-    ``meso_scale_lobes`` (Fig. 10), ``micro_rms_slope``, ``variant``, ``spp``, ``width``,
-    ``seconds`` (per pass and view).
+    ``meso_scale_lobes`` (Fig. 10), ``micro_rms_slope``, ``variant`` (those used, joined by
+    ``+``), ``variants`` and ``seconds`` (per pass and view), ``spp``, ``width``.
 
     Notes
     -----
@@ -704,7 +748,7 @@ def face_figures(
         panels, framing, _ = FIGURES[f]
         needs.setdefault(framing, set()).update(k for _, k in panels if k != "cross")
     keys = sorted(set().union(*needs.values())) if needs else []
-    result: dict[str, Any] = {"figures": {}, "skipped": skipped, "seconds": {}}
+    result: dict[str, Any] = {"figures": {}, "skipped": skipped, "seconds": {}, "variants": {}}
     wide_brdf, wide_regions = base, region_brdfs
     if "meso_wide" in keys:
         disp = synthesis.get("displacement")
@@ -743,6 +787,7 @@ def face_figures(
         for fr, p in zip(views, got):
             images[(key, fr)] = p.specular
             result["seconds"][f"{key}/{fr}"] = p.meta["seconds"]["specular"]
+            result["variants"][f"{key}/{fr}"] = p.meta["variant"]
             meta = p.meta
     # one diffuse pass per framing for every figure, coupled to the synthesis' specular albedo
     # and micro-scale lobes (Fig. 10's wider meso-scale lobes are not coupled separately)
@@ -754,6 +799,7 @@ def face_figures(
     diffuse = {fr: p.diffuse for fr, p in zip(framings, got)}
     for fr, p in zip(framings, got):
         result["seconds"][f"diffuse/{fr}"] = p.meta["seconds"]["diffuse"]
+        result["variants"][f"diffuse/{fr}"] = p.meta["variant"]
     for f in figs:
         panels, framing, caption = FIGURES[f]
         imgs = []
@@ -774,7 +820,8 @@ def face_figures(
             pan[key] = str(imageio.write_png(out / f"{f}_{key}.png", preview.tone_map(img, exposure=exposure)))
         result["figures"][f] = {"exr": str(exr), "png": str(png), "panels": pan, "caption": caption,
                                 "labels": [lb for lb, _ in imgs], "framing": framing}
-    result.update({k: meta.get(k) for k in ("variant", "spp", "width", "height", "integrator")})
+    result.update({k: meta.get(k) for k in ("spp", "width", "height", "integrator")})
+    result["variant"] = "+".join(sorted(set(result["variants"].values())))
     result["polarization"] = "parallel = specular + diffuse / 2, cross = diffuse / 2 (separate passes)"
     (out / "face_renders.json").write_text(json.dumps(result, indent=2))
     progress(1.0, f"{len(result['figures'])} face figures")
