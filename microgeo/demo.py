@@ -54,7 +54,7 @@ def _make_scan(folder: Path, *, size: int) -> tuple[Path, Path, str]:
             mask = np.ascontiguousarray(m[y0:y0 + size, x0:x0 + size])
             pitch = float(data["pixel_size_um"])
             source = f"Lee Perry-Smith scan crop at ({y0}, {x0}), {data.get('attribution', 'CC BY 3.0')}"
-    except Exception as exc:  # the real scan is optional; say why it was not used
+    except Exception as exc:  # noqa: BLE001 - the real scan is optional; say why it was not used
         _say(f"real scan not used ({exc}); using the procedural face")
         disp = None
     if disp is None:
@@ -85,7 +85,7 @@ def _crop_origin(mask: np.ndarray, size: int) -> tuple[int, int]:
 
 def _agent(env: dict, *args: str) -> None:
     r = subprocess.run([sys.executable, "-m", "microgeo.cli", "agent", *args], env=env, text=True,
-                       stderr=subprocess.PIPE, stdout=subprocess.PIPE)
+                       capture_output=True, check=False)
     if r.returncode != 0:
         raise RuntimeError(f"microgeo agent {' '.join(args)} failed: {r.stderr.strip()[-800:]}")
 

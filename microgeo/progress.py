@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 from services.progress import Progress
 
@@ -17,7 +17,7 @@ def cli_bar(desc: str, *, disable: bool = False) -> Iterator[Progress]:
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} {postfix}")
 
     def update(fraction: float, message: str = "") -> None:
-        n = int(round(min(max(fraction, 0.0), 1.0) * 1000))
+        n = round(min(max(fraction, 0.0), 1.0) * 1000)
         if n > bar.n:
             bar.update(n - bar.n)
         if message:

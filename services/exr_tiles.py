@@ -19,7 +19,7 @@ import os
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import OpenImageIO as oiio
@@ -352,7 +352,7 @@ class TiledExrWriter:
         os.replace(self._tmp, self.path)
         return self.path
 
-    def __enter__(self) -> TiledExrWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

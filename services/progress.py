@@ -12,7 +12,7 @@ from collections.abc import Callable
 Progress = Callable[[float, str], None]
 
 
-def noop(fraction: float, message: str = "") -> None:  # noqa: ARG001
+def noop(fraction: float, message: str = "") -> None:
     return None
 
 

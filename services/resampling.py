@@ -53,7 +53,7 @@ def resample_weights(
         radius, sigma = 2, None
     else:
         sigma = 0.5 * ratio
-        radius = int(math.ceil(3.0 * sigma))
+        radius = math.ceil(3.0 * sigma)
     base = np.floor(u).astype(np.int64)
     offs = np.arange(-radius + 1 if sigma is None else -radius, radius + 1)
     idx = base[:, None] + offs[None, :]
@@ -83,7 +83,7 @@ def source_span(
 ) -> tuple[int, int]:
     """The source pixels ``[a, b)`` that ``resample_weights`` needs for a destination span."""
     ratio = dst_pitch / src_pitch
-    radius = 2 if ratio < 1.0 + 1e-9 else int(math.ceil(1.5 * ratio))
+    radius = 2 if ratio < 1.0 + 1e-9 else math.ceil(1.5 * ratio)
     lo = math.floor((dst0 + 0.5) * ratio - 0.5) - radius
     hi = math.floor((dst0 + n_dst - 0.5) * ratio - 0.5) + radius + 1
     return max(0, lo), min(src_size, hi)

@@ -125,7 +125,7 @@ class Settings(BaseSettings):
         return tuple(sources)
 
     @model_validator(mode="after")
-    def _fill_defaults(self) -> "Settings":
+    def _fill_defaults(self) -> Settings:
         home = self.home.expanduser().resolve()
         self.home = home
         if not self.database_url:
@@ -138,12 +138,12 @@ class Settings(BaseSettings):
             import socket
 
             self.machine = socket.gethostname()
-        if self.env == "production":
-            if self.database_url.startswith("sqlite") or self.broker_url.startswith("filesystem"):
-                raise ValueError(
-                    "MICROGEO_ENV=production refuses the embedded defaults: set "
-                    "MICROGEO_DATABASE_URL (PostgreSQL) and MICROGEO_BROKER_URL (Redis)"
-                )
+        embedded = self.database_url.startswith("sqlite") or self.broker_url.startswith("filesystem")
+        if self.env == "production" and embedded:
+            raise ValueError(
+                "MICROGEO_ENV=production refuses the embedded defaults: set "
+                "MICROGEO_DATABASE_URL (PostgreSQL) and MICROGEO_BROKER_URL (Redis)"
+            )
         return self
 
     @property

@@ -51,7 +51,7 @@ def _pg_available() -> bool:
 
         with psycopg.connect(PG_ADMIN_URL, connect_timeout=2, autocommit=True):
             return True
-    except Exception:
+    except Exception:  # noqa: BLE001 - any failure to connect means no server to use
         return False
 
 
@@ -216,7 +216,7 @@ class WorkerProcess:
     def __init__(self, settings, *, queues="measure,synthesis,render", concurrency=1, env_extra=None):
         self.settings = settings
         self.log_path = settings.home / f"worker-{uuid.uuid4().hex[:6]}.log"
-        self._log = open(self.log_path, "wb")
+        self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed when the worker stops
         cmd = [sys.executable, "-m", "microgeo.cli", "worker", "--queues", queues, "--concurrency", str(concurrency),
                "--loglevel", "info"]
         self.proc = subprocess.Popen(cmd, env=subprocess_env(settings, **(env_extra or {})), stdout=self._log,
@@ -237,7 +237,7 @@ class WorkerProcess:
         return self.log_path.read_text(errors="replace")
 
     def children(self) -> list[int]:
-        out = subprocess.run(["pgrep", "-P", str(self.proc.pid)], capture_output=True, text=True).stdout
+        out = subprocess.run(["pgrep", "-P", str(self.proc.pid)], capture_output=True, text=True, check=False).stdout
         return [int(x) for x in out.split()]
 
     def stop(self):
@@ -263,7 +263,7 @@ class ApiServer:
         self.start()
 
     def start(self):
-        self._log = open(self.log_path, "ab")
+        self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed when the server stops
         cmd = [sys.executable, "-m", "microgeo.cli", "serve", "--port", str(self.port)]
         self.proc = subprocess.Popen(cmd, env=subprocess_env(self.settings), stdout=self._log, stderr=subprocess.STDOUT,
                                      start_new_session=True, cwd=str(REPO))

@@ -116,9 +116,9 @@ def test_tiled_writer_refuses_incomplete_misaligned_and_nan(tmp_path):
 
 def test_tiled_writer_aborts_on_exception(tmp_path):
     path = tmp_path / "a.exr"
-    with pytest.raises(RuntimeError):
-        with exr_tiles.TiledExrWriter(path, 64, 64, 1, kind="displacement", pixel_size_um=1.0):
-            raise RuntimeError("boom")
+    with pytest.raises(RuntimeError), exr_tiles.TiledExrWriter(path, 64, 64, 1, kind="displacement",
+                                                               pixel_size_um=1.0):
+        raise RuntimeError("boom")
     assert not path.exists() and not list(tmp_path.glob(".*"))
 
 

@@ -7,7 +7,7 @@ queues come from :mod:`workers.kinds`.
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -38,7 +38,7 @@ def create_job(
         session_id=session_id,
         parent_id=parent_id,
         message="queued",
-        heartbeat_at=datetime.now(timezone.utc),  # while queued: when its message was last sent
+        heartbeat_at=datetime.now(UTC),  # while queued: when its message was last sent
     )
     db.add(job)
     db.flush()
@@ -65,7 +65,7 @@ def request_cancel(db: Session, job: Job) -> Job:
     if job.state == JobState.queued or job.worker == "children":  # nothing of its own runs
         job.message = "cancelled before it started" if job.state == JobState.queued else "cancelled"
         job.state = JobState.cancelled
-        job.finished_at = datetime.now(timezone.utc)
+        job.finished_at = datetime.now(UTC)
         parent = db.get(Job, job.parent_id) if job.parent_id else None
         if (parent is not None and parent.worker == "children" and not parent.state.finished
                 and not parent.cancel_requested):
@@ -90,7 +90,7 @@ def reset_for_retry(db: Session, job: Job) -> Job:
     job.finished_at = None
     job.started_at = None
     job.worker = None
-    job.heartbeat_at = datetime.now(timezone.utc)
+    job.heartbeat_at = datetime.now(UTC)
     return job
 
 

@@ -25,7 +25,7 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -57,12 +57,12 @@ def cache_dir(settings: Settings, root_job_id: str) -> Path:
 
 
 def _now() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 def _aware(t: datetime | None) -> datetime | None:
     if t is not None and t.tzinfo is None:
-        return t.replace(tzinfo=timezone.utc)
+        return t.replace(tzinfo=UTC)
     return t
 
 
@@ -222,7 +222,7 @@ def _heartbeat(job_id: str, settings: Settings, stop: threading.Event) -> None:
                 if job is None or job.state != JobState.running:
                     return
                 job.heartbeat_at = _now()
-        except Exception:  # a missed beat is not fatal; the next one tries again
+        except Exception:  # noqa: BLE001, S110 - a missed beat is not fatal; the next one tries again
             pass
 
 
@@ -593,7 +593,7 @@ def sweep_caches(settings: Settings) -> list[str]:
     try:
         with session_scope(settings.database_url) as db:
             live = {j.id for j in db.query(Job).filter(Job.id.in_(roots)) if not j.state.finished}
-    except Exception:  # the database is unreachable: keep everything, sweep next time
+    except Exception:  # noqa: BLE001 - the database is unreachable: keep everything, sweep next time
         return []
     gone = [r for r in roots if r not in live]
     for r in gone:

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Self
 
 import httpx
 
@@ -42,14 +43,14 @@ class Stack:
         self.env: dict[str, str] = {}
 
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
-        log = open(self.home / f"{name}.log", "ab")
+        log = open(self.home / f"{name}.log", "ab")  # noqa: SIM115 - closed in __exit__
         self.logs.append(log)
         p = subprocess.Popen([sys.executable, "-m", "microgeo.cli", *args], env=self.env, stdout=log,
                              stderr=subprocess.STDOUT, start_new_session=True)
         self.procs.append(p)
         return p
 
-    def __enter__(self) -> "Stack":
+    def __enter__(self) -> Self:
         env = {k: v for k, v in os.environ.items() if not k.startswith("MICROGEO_")}
         env.update({"MICROGEO_HOME": str(self.home), "PYTHONUNBUFFERED": "1"}, **self.extra_env)
         if self.redis:

@@ -25,7 +25,7 @@ from microgeo.bench._stack import Stack
 TUS = {"Tus-Resumable": "1.0.0"}
 
 
-def add_arguments(parser) -> None:  # noqa: D103
+def add_arguments(parser) -> None:
     pass
 
 
@@ -109,7 +109,7 @@ def bench_latency(stack: Stack, token: str, admin: str, *, samples: int) -> dict
             while time.time() < t_end:
                 j = c.get(f"/v1/jobs/{job_id}", headers=adm).json()
                 if j.get("started_at"):
-                    started = datetime.fromisoformat(j["started_at"].replace("Z", "+00:00")).timestamp()
+                    started = datetime.fromisoformat(j["started_at"]).timestamp()
                 if j["state"] in ("succeeded", "failed", "cancelled"):
                     break
                 time.sleep(0.02)

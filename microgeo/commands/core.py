@@ -115,7 +115,7 @@ def _reaper(interval_s: float, parent_pid: int | None = None) -> None:
                 print(f"microgeo worker: retention and gc: outputs of {jobs} job(s) expired, "
                       f"{gc['gc']['removed']} unreferenced object(s) removed "
                       f"({gc['gc']['removed_bytes']} bytes)", file=sys.stderr)
-        except Exception as exc:  # the reaper must never take the worker down
+        except Exception as exc:  # noqa: BLE001 - the reaper must never take the worker down
             print(f"microgeo worker: reaper error: {exc}", file=sys.stderr)
         time.sleep(interval_s)
 

@@ -19,7 +19,7 @@ import numpy as np
 from services.brdf import fresnel_dielectric
 from services.render.cl import opencl_available
 from services.render.geometry import _unit3
-from services.render.inputs import _albedo, Displacement, _Map
+from services.render.inputs import Displacement, _albedo, _Map
 from services.render.lobes import _SET_STRIDE, _lobe_set, _LobeSet
 
 __all__ = ["DEFAULT_DIFFUSE_ALBEDO", "DEFAULT_DIFFUSE_SIGMA_PX", "DEFAULT_LIGHT", "POLARIZATIONS"]
