@@ -87,6 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--width", type=int, default=1024, help="pixels per panel side (default 1024)")
     f.add_argument("--spp", type=int, default=16, help="samples per pixel (default 16)")
     f.add_argument("--diffuse-spp", type=int, default=None, help="samples per pixel of the diffuse pass")
+    f.add_argument("--variant", choices=("auto", "scalar_rgb", "llvm_ad_rgb"), default="auto",
+                   help="Mitsuba variant (auto: llvm_ad_rgb for maps up to 8192^2 where an LLVM 16+ "
+                   "compiles the BSDF, else scalar_rgb; docs/render.md)")
     f.add_argument("--out", required=True, metavar="DIR", help="output folder")
     f.add_argument("--json", action="store_true", help="print the summary as JSON")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -127,7 +130,8 @@ def run_face(args: argparse.Namespace) -> int:
                 region_mask=read_mask_png(args.region_mask) if args.region_mask else None,
                 region_brdfs={label: load_brdf(p) for label, p in args.region_brdf} or None,
                 uv_origin=args.uv_origin, figures=tuple(args.figures or FIGURES), width=args.width,
-                spp=args.spp, diffuse_spp=args.diffuse_spp, workdir=Path(args.out) / ".textures",
+                spp=args.spp, diffuse_spp=args.diffuse_spp, variant=args.variant,
+                workdir=Path(args.out) / ".textures",
                 progress=bar)
         except ValueError as exc:
             raise CliError(str(exc)) from None

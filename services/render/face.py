@@ -680,6 +680,7 @@ def face_figures(
     width: int = 1024,
     spp: int = DEFAULT_SPP,
     diffuse_spp: int | None = None,
+    variant: str = "auto",
     workdir: str | os.PathLike | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
@@ -703,6 +704,7 @@ def face_figures(
     figures : which of ``FIGURES``.
     width, spp, diffuse_spp : each panel's size (square) and samples per pixel (the diffuse
         pass: ``diffuse_spp``, default ``spp``).
+    variant : Mitsuba's, for every render (``render_face_views``: ``"auto"`` chooses per render).
 
     Returns
     -------
@@ -777,7 +779,7 @@ def face_figures(
     steps = len(keys) + 1
     # ``m`` has its texture coordinates flipped after ``uv_origin`` already
     common = {"region_mask": region_mask, "uv_origin": "bottom", "width": width, "spp": spp,
-              "workdir": workdir}
+              "workdir": workdir, "variant": variant}
     images: dict[tuple[str, str], np.ndarray] = {}
     meta: dict[str, Any] = {}
     for i, key in enumerate(keys):
