@@ -170,6 +170,24 @@ def test_validate_inputs_refuses_bad_inputs_before_any_work(inputs, case):
     case(inputs)
 
 
+@pytest.mark.parametrize(("tile", "overlap", "match"), [
+    (200, 16, r"tile must be a positive multiple of 64 .* got 200"),
+    (0, 0, "tile must be a positive multiple of 64"),
+    (128, 65, r"overlap must be an integer within \[0, tile // 2\] = \[0, 64\], got 65"),
+    (128, -1, "overlap must be"),
+])
+def test_a_tiling_the_stitch_cannot_write_is_refused_before_the_plan(inputs, tmp_path, tile,
+                                                                     overlap, match):
+    # The stitch writes 64 x 64 EXR tiles: a tile of 200 used to be planned and synthesized in
+    # full, then refused at the stitch.
+    work = tmp_path / "work"
+    with pytest.raises(ValueError, match=match):
+        face.synthesize_face(inputs["meso"], inputs["mask"], inputs["exemplars"],
+                             out_dir=tmp_path / "out", work_dir=work, tile=tile, overlap=overlap)
+    assert not (work / "plan.json").exists() and not list(work.glob("coarse_*"))
+    assert not (tmp_path / "out").exists()
+
+
 def test_exemplar_without_pitch_is_refused(inputs, tmp_path):
     p = imageio.write_exr(
         tmp_path / "nopitch.exr", np.zeros((400, 400), np.float32), kind="image", pixel_size_um=None

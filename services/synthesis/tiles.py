@@ -24,6 +24,7 @@ share their box arithmetic and the tile file format.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
@@ -78,6 +79,19 @@ class Tile:
     @property
     def shape(self) -> tuple[int, int]:
         return self.box[1] - self.box[0], self.box[3] - self.box[2]
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def check_tiling(tile: int, overlap: int = 0) -> None:
+    """Refuse, before any work, a tiling the face cannot use: ``tile`` a positive multiple of 64
+    (the EXR tile grid ``stitch_tiles`` writes), ``overlap`` within ``[0, tile // 2]``."""
+    if not _is_int(tile) or tile <= 0 or tile % 64:
+        raise ValueError(f"tile must be a positive multiple of 64 (the output's EXR tile grid), got {tile!r}")
+    if not _is_int(overlap) or not 0 <= overlap <= tile // 2:
+        raise ValueError(f"overlap must be an integer within [0, tile // 2] = [0, {tile // 2}], got {overlap!r}")
 
 
 def plan_tiles(
@@ -526,8 +540,7 @@ def stitch_tiles(
     -----
     Memory: one grid tile of each map plus the tile results that touch it (a small LRU cache).
     """
-    if tile % 64:
-        raise ValueError(f"tile must be a multiple of 64, got {tile}")
+    check_tiling(tile)
     out_dir = Path(out_dir)
     files = [Path(f) for f in tile_files]
     index = []

@@ -84,6 +84,7 @@ def plan_face(
     Returns the plan (also ``work_dir/plan.json``); ``plan["items"]`` lists the work items for
     ``run_face_tile``.
     """
+    _tiles.check_tiling(tile, overlap)  # before the coarse solve, not at the stitch
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     prm = inputs.params
