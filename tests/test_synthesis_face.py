@@ -258,3 +258,58 @@ def test_face_report_gives_the_cutoff_chosen_from_the_scan(result):
         ch["cutoff_um"] >= ch["resolution_cutoff_um"] == pytest.approx(3.7734 * B_PITCH, rel=1e-4)
     )
     assert rep["params"]["cutoff_um"] == pytest.approx(ch["cutoff_um"])
+
+
+def test_specks_join_the_nearest_part_and_a_shattered_label_plans_as_one():
+    # A speckled mask (an artist's stray brush dots, a noisy landmark mask) or a hostile one
+    # used to cost a coarse solve and a tile grid per speck: 2400 isolated dots took 589 s on
+    # a 120 x 160 scan. Specks now join the nearest larger part of their label; a label of
+    # more than MAX_COMPONENTS larger parts is one component.
+    from services.synthesis.face import plan as P
+
+    mask = np.zeros((120, 160), np.uint8)
+    mask[10:40, 10:50] = 1  # two forehead parts
+    mask[10:40, 100:150] = 1
+    mask[45, 20] = mask[47, 140] = mask[44, 142] = 1  # specks near each
+    mask[60:120:2, 0:160:2] = 4  # 2400 isolated dots of cheek
+    labels = {1: "forehead", 4: "cheeks"}
+    comps = P._components(mask, labels, feather_px=4.0)
+    fore = [c for c in comps if c["label"] == 1]
+    assert [c["area_px"] for c in fore] == [30 * 40 + 1, 30 * 50 + 2]
+    assert fore[0]["b_box"][1] > 45 and fore[1]["b_box"][1] > 47  # the specks are inside
+    cheek = [c for c in comps if c["label"] == 4]
+    assert len(cheek) == 1 and cheek[0]["area_px"] == 30 * 80
+    for c in comps:  # every labelled pixel is inside its component's weight
+        y0, y1, x0, x1 = c["b_box"]
+        sel = mask[y0:y1, x0:x1] == c["label"]
+        assert np.all(c["weight"][sel] >= 0.5)
+    many = np.zeros((100, 100), np.uint8)
+    for k in range(P.MAX_COMPONENTS + 1):  # 17 parts of 9 x 9 pixels
+        y, x = divmod(k, 6)
+        many[y * 15 : y * 15 + 9, x * 15 : x * 15 + 9] = 4
+    assert len(P._components(many, {4: "cheeks"}, 4.0)) == 1
+    assert len(P._components(many[:, :45], {4: "cheeks"}, 4.0)) == 9  # 3 x 3: each its own
+
+
+def test_tiles_where_a_component_has_no_weight_are_left_out_and_nothing_changes(tmp_path,
+                                                                               monkeypatch):
+    # A disc's box has empty corners: their tiles are not planned, and the output is the same
+    # to the bit as with every tile of the box synthesized.
+    from services.synthesis.face import plan as P
+
+    ex = {"forehead": imageio.write_exr(
+        tmp_path / "f.exr", generate_skin((320, 448), region="forehead", pixel_size_um=EX_PITCH,
+                                          seed=2), kind="displacement", pixel_size_um=EX_PITCH)}
+    disp, _ = generate_face_mesostructure((96, 96), pixel_size_um=B_PITCH, seed=4)
+    yy, xx = np.mgrid[:96, :96]
+    mask = (((yy - 48) ** 2 + (xx - 48) ** 2) < 28**2).astype(np.uint8)
+    got = {}
+    for skip in (True, False):
+        if not skip:
+            monkeypatch.setattr(P, "_touches", lambda *a: True)
+        face.synthesize_face(disp, mask, ex, out_dir=tmp_path / f"o{skip}", meso_pitch_um=B_PITCH,
+                             tile=64, overlap=8, work_dir=tmp_path / f"w{skip}", keep_work=True)
+        plan = P.load_plan(tmp_path / f"w{skip}")
+        got[skip] = (len(plan["items"]), imageio.read_image(tmp_path / f"o{skip}" / "displacement.exr").pixels)
+    assert got[True][0] < got[False][0]
+    np.testing.assert_array_equal(got[True][1], got[False][1])

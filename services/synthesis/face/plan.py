@@ -1,9 +1,13 @@
 """The plan of a face synthesis and its work folder (SPEC section 6).
 
 ``plan_face`` splits the region mask into connected components (``_components``: a box and
-a feathered weight each, from a distance transform of the mask), prepares each exemplar once
+a feathered weight each, from a distance transform of the mask; specks smaller than
+``MIN_COMPONENT_PX`` join the nearest larger component of their label, and a label of more
+than ``MAX_COMPONENTS`` larger ones is planned as one, so a speckled or hostile mask costs
+what its label's box costs, not a coarse solve per speck), prepares each exemplar once
 (``exemplar.prepare_exemplar``), solves every component's coarse levels
-(``tiles.solve_coarse``) and lists the work items (component x output tile). Everything goes
+(``tiles.solve_coarse``) and lists the work items (component x output tile; a tile where the
+component's weight is 0 with the band filter's reach around it is left out). Everything goes
 into the work folder: ``plan.json`` (``load_plan`` / ``write_plan``), ``meso.npy``,
 ``weight_<i>.npy``, ``exemplar_<region>.npz``, ``coarse_<i>.npz`` and, once made, the items'
 results (``item_path``).
@@ -30,9 +34,39 @@ from services.synthesis.bandmatch import exemplar_subband_std
 from services.synthesis.cutoff import CutoffChoice, choose_cutoff
 from services.synthesis.exemplar import prepare_exemplar, save_pyramid
 from services.synthesis.face.inputs import FaceInputs
+from services.synthesis.params import BAND_MARGIN_PX
 from services.synthesis.texels import texel_exemplar
 
-__all__ = ["item_path", "load_plan", "plan_face", "write_json", "write_plan"]
+__all__ = ["MAX_COMPONENTS", "MIN_COMPONENT_PX", "item_path", "load_plan", "plan_face",
+           "write_json", "write_plan"]
+
+#: Connected parts of a label smaller than this many scan pixels are planned with the nearest
+#: larger part of the label (centroid distance), or together when the label has no larger one.
+MIN_COMPONENT_PX = 64
+#: A label with more larger parts than this is planned as one component (its whole box).
+MAX_COMPONENTS = 16
+
+
+def _component_groups(stats: np.ndarray, centroids: np.ndarray) -> list[np.ndarray]:
+    """Which connected parts (1-based ids of ``cv2.connectedComponentsWithStats``) are planned
+    together: each part alone when it has ``MIN_COMPONENT_PX`` pixels or more, the smaller ones
+    with the nearest such part; all in one when there are none or more than ``MAX_COMPONENTS``.
+    Groups come in the order of their first part (a mask without specks plans as before)."""
+    area = stats[1:, 4]
+    n = len(area)
+    major = np.flatnonzero(area >= MIN_COMPONENT_PX)
+    if n == 0:
+        return []
+    if len(major) == 0 or len(major) > MAX_COMPONENTS:
+        return [np.arange(1, n + 1)]
+    owner = np.arange(n)
+    minor = np.flatnonzero(area < MIN_COMPONENT_PX)
+    if len(minor):
+        from scipy.spatial import cKDTree
+
+        _, near = cKDTree(centroids[1:][major]).query(centroids[1:][minor])
+        owner[minor] = major[np.asarray(near)]
+    return [np.flatnonzero(owner == k) + 1 for k in major]
 
 
 def _components(mask: np.ndarray, labels: dict[int, str], feather_px: float) -> list[dict]:
@@ -41,16 +75,22 @@ def _components(mask: np.ndarray, labels: dict[int, str], feather_px: float) -> 
     h, w = mask.shape
     for lab in sorted(labels):
         sel = (mask == lab).astype(np.uint8)
-        n, cc, stats, _ = cv2.connectedComponentsWithStats(sel, connectivity=8)
-        for k in range(1, n):
-            x, y, ww, hh, area = (int(v) for v in stats[k])
+        n, cc, stats, cents = cv2.connectedComponentsWithStats(sel, connectivity=8)
+        for ids in _component_groups(stats, cents):
+            x = int(stats[ids, 0].min())
+            y = int(stats[ids, 1].min())
+            x1 = int((stats[ids, 0] + stats[ids, 2]).max())
+            y1 = int((stats[ids, 1] + stats[ids, 3]).max())
+            area = int(stats[ids, 4].sum())
             box = (
                 max(0, y - margin),
-                min(h, y + hh + margin),
+                min(h, y1 + margin),
                 max(0, x - margin),
-                min(w, x + ww + margin),
+                min(w, x1 + margin),
             )
-            inside = cc[box[0] : box[1], box[2] : box[3]] == k
+            member = np.zeros(n, bool)
+            member[ids] = True
+            inside = member[cc[box[0] : box[1], box[2] : box[3]]]
             d_in = cv2.distanceTransform(inside.astype(np.uint8), cv2.DIST_L2, 5)
             d_out = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 5)
             sd = np.where(inside, d_in - 0.5, -(d_out - 0.5))
@@ -66,6 +106,18 @@ def _components(mask: np.ndarray, labels: dict[int, str], feather_px: float) -> 
                 }
             )
     return comps
+
+
+def _touches(weight: np.ndarray, b_box, outer, scale: float) -> bool:
+    """Whether a component's weight (scan pitch, over ``b_box``) is non-zero anywhere within
+    the band filter's reach (``BAND_MARGIN_PX``) and the bilinear weight's of a tile's
+    ``outer`` box (output pixels): a tile that does not is not worth synthesizing."""
+    reach = math.ceil(BAND_MARGIN_PX / scale) + 2
+    y0 = max(0, math.floor(outer[0] / scale) - reach - b_box[0])
+    y1 = min(weight.shape[0], math.ceil(outer[1] / scale) + reach - b_box[0])
+    x0 = max(0, math.floor(outer[2] / scale) - reach - b_box[2])
+    x1 = min(weight.shape[1], math.ceil(outer[3] / scale) + reach - b_box[2])
+    return y1 > y0 and x1 > x0 and bool(weight[y0:y1, x0:x1].max() > 0)
 
 
 def plan_face(
@@ -104,6 +156,7 @@ def plan_face(
     t0 = time.perf_counter()
     np.save(work / "meso.npy", inputs.meso)
     comps = _components(inputs.mask, inputs.labels, feather_px)
+    weights: dict[int, np.ndarray] = {}
     out_shape = inputs.out_shape
     for i, c in enumerate(comps):
         y0, y1, x0, x1 = c["b_box"]
@@ -114,7 +167,8 @@ def plan_face(
             int(x0 * scale),
             min(out_shape[1], math.ceil(x1 * scale)),
         )
-        np.save(work / f"weight_{i}.npy", c.pop("weight"))
+        weights[i] = c.pop("weight")
+        np.save(work / f"weight_{i}.npy", weights[i])
     if inputs.specular_albedo is not None:
         np.save(work / "scan_specular.npy", inputs.specular_albedo.astype(np.float32))
     timings = {"plan_inputs_s": time.perf_counter() - t0}
@@ -168,6 +222,8 @@ def plan_face(
             co.save(work / f"coarse_{c['index']}.npz")
             t_coarse += time.perf_counter() - t
             for tl in _tiles.plan_tiles(out_shape, tile, overlap, within=c["out_box"]):
+                if not _touches(weights[c["index"]], c["b_box"], tl.outer, scale):
+                    continue
                 items.append(
                     {
                         "index": len(items),
