@@ -41,6 +41,7 @@ from typing import Any
 import cv2
 import numpy as np
 import OpenImageIO as oiio
+from scipy import ndimage as ndi
 
 from services.errors import ImageFileError
 from services.progress import Progress, noop
@@ -327,6 +328,7 @@ def integrate_tangent_normals(
     *,
     pixel_size_um: float,
     erode_px: int = 1,
+    net_slope: dict[str, Any] | None = None,
     progress: Progress | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Displacement from tangent-space normals on the mesh's texture: ``(height_um, mask)``.
@@ -337,6 +339,10 @@ def integrate_tangent_normals(
     frames : ``services.tangent.TextureFrames`` of the same map (texel step lengths, coverage).
     pixel_size_um : the map's pitch (``mesh_pitch_um``).
     erode_px : texels removed at every UV island's border (their triangle is uncertain).
+    net_slope : a dict that receives what was removed (below): ``{"islands", "x", "y"}``, the
+        island count and the texel-weighted mean slopes (texture pixels of rise per pixel step,
+        in the normal map's own x and y; ``x_tilt``, ``y_tilt`` the same as tangent-normal
+        components).
 
     Notes
     -----
@@ -345,6 +351,16 @@ def integrate_tangent_normals(
     is not assumed area-preserving here: ``services.integrate.integrate_gradients`` gets the
     slopes ``p = s_x l_x / pitch``, ``q = s_y l_y / pitch`` and integrates each UV island
     (connected part of the mask) with its own constant. 0 outside the mask.
+
+    Each island's mean slope is removed first. A baked tangent-space map describes the surface
+    against a low-poly one that follows it, so its net slope over an island is the height
+    difference across the island over its length: about zero. An 8-bit map cannot hold a zero
+    tilt (code 127 is -0.0039, 128 is +0.0039) and encoders differ on which they write (the Lee
+    Perry-Smith map's flat texels read 127 in x and y: mean tilts -0.0043, -0.0056), so without
+    this a normal map alone integrates to a ramp across every island (0.004 of its length:
+    0.4 mm over 10 cm). On a cylinder patch with a known height field (tilts of 1 or 2 codes),
+    8-bit normals written by flooring: correlation with the truth 0.42 -> 0.997; by rounding
+    0.68 -> 0.79 (``tests/test_scan_mesh.py``).
     """
     from services.integrate import integrate_gradients
 
@@ -356,6 +372,22 @@ def integrate_tangent_normals(
     nz = np.where(mask, n[..., 2], 1.0)
     p = np.where(mask, -n[..., 0] / nz * frames.step_um_x / pixel_size_um, 0.0)
     q = np.where(mask, -n[..., 1] / nz * frames.step_um_y / pixel_size_um, 0.0)
+    islands, count = ndi.label(mask)  # the integrator's islands (4-connected)
+    if count:
+        idx = np.arange(1, count + 1)
+        mp = np.asarray(ndi.mean(p, islands, idx))
+        mq = np.asarray(ndi.mean(q, islands, idx))
+        p = np.where(mask, p - np.concatenate([[0.0], mp])[islands], 0.0)
+        q = np.where(mask, q - np.concatenate([[0.0], mq])[islands], 0.0)
+        if net_slope is not None:
+            sizes = np.asarray(ndi.sum(mask, islands, idx), np.float64)
+            wx = float(np.sum(mp * sizes) / sizes.sum())
+            wy = float(np.sum(mq * sizes) / sizes.sum())
+            tilt = [float(np.sum(np.asarray(ndi.mean(n[..., k], islands, idx)) * sizes) / sizes.sum())
+                    for k in (0, 1)]
+            net_slope.update(islands=int(count), x=wx, y=wy, x_tilt=tilt[0], y_tilt=tilt[1])
+    elif net_slope is not None:
+        net_slope.update(islands=0, x=0.0, y=0.0, x_tilt=0.0, y_tilt=0.0)
     h = integrate_gradients(p, q, pixel_size_um=pixel_size_um, mask=mask, progress=progress)
     return h, mask
 
@@ -530,8 +562,10 @@ def import_scan(
     times["frames"] = time.perf_counter() - t0
     prog(0.2, "tangent normals")
     t0 = time.perf_counter()
+    net_slope: dict[str, Any] = {}
     integrated, imask = integrate_tangent_normals(
-        tn, frames, pixel_size_um=pitch, progress=lambda f, m: prog(0.2 + 0.4 * f, m)
+        tn, frames, pixel_size_um=pitch, net_slope=net_slope,
+        progress=lambda f, m: prog(0.2 + 0.4 * f, m),
     )
     times["integrate"] = time.perf_counter() - t0
     out: dict[str, Any] = {
@@ -539,6 +573,7 @@ def import_scan(
         "frames": frames,
         "mask": frames.mask,
         "integration_mask": imask,
+        "net_slope_removed": net_slope,
         "pixel_size_um": pitch,
         "integrated_um": integrated,
         "displacement_um": integrated,

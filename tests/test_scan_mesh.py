@@ -16,7 +16,7 @@ import trimesh
 from services import scan_mesh as SM
 from services import tangent as T
 from services.errors import ImageFileError
-from services.imageio import write_exr, write_png
+from services.imageio import read_image, write_exr, write_png
 
 UNIT_UM = 1e4  # 1 mesh unit = 1 cm
 RADIUS, ANGLE, LENGTH = 1.0, 1.0, 2.0
@@ -212,6 +212,28 @@ def test_import_scan_integrates_the_normals_to_the_height(tmp_path, space, ext):
     assert np.corrcoef(z, want)[0, 1] > 0.999
     assert np.sqrt(np.mean((z - z.mean() - want) ** 2)) < 0.02 * want.std()
     assert r["agreement"] is None and r["quantization"] is None
+
+
+@pytest.mark.parametrize(("encode", "corr_min"), [(np.floor, 0.99), (np.rint, 0.77)])
+def test_an_8bit_normal_map_alone_integrates_without_a_ramp(tmp_path, encode, corr_min):
+    # 8 bits hold no zero tilt (127 -> -0.0039, 128 -> +0.0039): integrated as it is, the flat
+    # parts' code became a ramp across the island (correlation with the true height 0.42 when
+    # the encoder floors, 0.68 when it rounds: this field's tilts are 1 or 2 codes). Each
+    # island's net slope is removed: 0.997 and 0.79.
+    files, h, _ = _scan_files(tmp_path)
+    tn = read_image(files["tangent"]).pixels
+    png = write_png(tmp_path / "t8.png", encode((tn + 1.0) / 2.0 * 255.0) / 255.0)
+    r = SM.import_scan(files["mesh"], png, normal_space="tangent", unit_um=UNIT_UM)
+    m = r["integration_mask"]
+    z, want = r["integrated_um"][m], h[m] - h[m].mean()
+    corr = np.corrcoef(z, want)[0, 1]
+    assert corr > corr_min, corr
+    ns = r["net_slope_removed"]
+    assert ns["islands"] == 1
+    bias = -1.0 / 255.0 if encode is np.floor else 0.0  # the codes' mean offset from the truth
+    assert abs(ns["x_tilt"] - bias) < 0.002 and abs(ns["y_tilt"] - bias) < 0.002, ns
+    f = SM.import_scan(files["mesh"], files["tangent"], normal_space="tangent", unit_um=UNIT_UM)
+    assert abs(f["net_slope_removed"]["x_tilt"]) < 1e-3  # the float map: nothing to remove
 
 
 def test_import_scan_reports_agreement_with_a_given_displacement(tmp_path):

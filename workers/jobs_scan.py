@@ -33,7 +33,7 @@ __all__ = ["scan_import"]
 
 #: The report's figures kept in the job's result (the whole report is an artifact of the scan).
 _RESULT_KEYS = ("pixel_size_um", "agreement", "quantization", "height_scale_um",
-                "reconstruction", "uv_coverage", "triangles", "timings_s")
+                "reconstruction", "net_slope_removed", "uv_coverage", "triangles", "timings_s")
 
 
 def scan_import(ctx: JobContext) -> dict[str, Any]:

@@ -139,6 +139,7 @@ def run_import(args: argparse.Namespace) -> int:
         "agreement": r["agreement"],
         "quantization": r["quantization"],
         "reconstruction": r.get("reconstruction"),
+        "net_slope_removed": r["net_slope_removed"],
         "region_mask": _region_mask(args, r, out, files),
         "timings_s": r["timings_s"],
         "files": {k: str(Path(v).name) for k, v in files.items()},
