@@ -50,7 +50,9 @@ __all__ = [
     "MAX_MAP_PIXELS",
     "MAX_MESH_BYTES",
     "MAX_MESH_VERTICES",
+    "REPORT_KEYS",
     "band_agreement",
+    "import_report",
     "import_scan",
     "integrate_tangent_normals",
     "load_mesh",
@@ -469,6 +471,19 @@ def band_agreement(
 
 
 # ------------------------------------------------------------------------------------ import
+
+
+#: What an import report says of ``import_scan``'s result, wherever the report is written
+#: (``microgeo scan import``, the ``scan_import`` job).
+REPORT_KEYS = ("normal_space", "uv_origin", "unit_um", "pixel_size_um",
+               "displacement_pixel_size_um", "triangles", "uv_coverage", "height_scale_um",
+               "agreement", "quantization", "reconstruction", "net_slope_removed", "timings_s")
+
+
+def import_report(result: dict[str, Any]) -> dict[str, Any]:
+    """The figures of an ``import_scan`` result that every import report carries
+    (``REPORT_KEYS``; absent ones as None)."""
+    return {k: result.get(k) for k in REPORT_KEYS}
 
 
 def import_scan(

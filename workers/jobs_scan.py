@@ -47,7 +47,7 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
     files = job_inputs(ctx, p["inputs"], ctx.workdir / "inputs")
     ctx.progress(0.05, "inputs fetched")
     from services.imageio import read_mask_png, write_exr
-    from services.scan_mesh import import_scan, region_texel_aspect
+    from services.scan_mesh import import_report, import_scan, region_texel_aspect
 
     limit = ctx.settings.max_scan_pixels
     r = import_scan(
@@ -89,8 +89,7 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
             spec = path
         else:
             extra.append((kind, f"{kind}.exr", path))
-    report = {k: r.get(k) for k in (*_RESULT_KEYS, "normal_space", "uv_origin", "unit_um",
-                                    "displacement_pixel_size_um")}
+    report = import_report(r)
     report["checked"] = p.get("checked")
     report["specular_resampled"] = resampled
     ctx.progress(0.88, "region mask")

@@ -69,7 +69,7 @@ def run_import(args: argparse.Namespace) -> int:
     from services.files import atomic_write_json, sha256_file
     from services.imageio import srgb_decode, write_exr, write_mask_png
     from services.metrics._common import _json
-    from services.scan_mesh import import_scan
+    from services.scan_mesh import import_report, import_scan
 
     out = Path(args.out)
     for name in ("mesh", "normals", "displacement", "diffuse", "specular", "mask"):
@@ -128,20 +128,8 @@ def run_import(args: argparse.Namespace) -> int:
     report = {
         "inputs": inputs,
         "attribution": attribution,
-        "normal_space": r["normal_space"],
-        "uv_origin": r["uv_origin"],
-        "unit_um": r["unit_um"],
-        "pixel_size_um": pitch,
-        "displacement_pixel_size_um": dpitch,
-        "triangles": r["triangles"],
-        "uv_coverage": r["uv_coverage"],
-        "height_scale_um": r["height_scale_um"],
-        "agreement": r["agreement"],
-        "quantization": r["quantization"],
-        "reconstruction": r.get("reconstruction"),
-        "net_slope_removed": r["net_slope_removed"],
+        **import_report(r),
         "region_mask": _region_mask(args, r, out, files),
-        "timings_s": r["timings_s"],
         "files": {k: str(Path(v).name) for k, v in files.items()},
     }
     if "region_mask" in files:  # the texels' shape per region, for synthesize --texel-aspect
