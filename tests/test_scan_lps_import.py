@@ -29,6 +29,11 @@ def test_lps_integrated_normals_reproduce_the_displacement_band(figures):
     # The height scale fitted here agrees with services.scan's calibration (24.0 um a level).
     assert figures["height_scale_um"] == pytest.approx(S.DEFAULT_HEIGHT_SCALE_UM, rel=0.05)
     assert figures["pixel_size_um"]["displacement"] == pytest.approx(144.7, rel=0.01)
+    # Its flat texels read code 127 (tilt -0.0039): each island's net slope is removed first
+    # (measured: 8 islands, mean tilts -0.0056 in x, -0.0064 in y).
+    ns = figures["net_slope_removed"]
+    assert ns["islands"] == 8
+    assert -0.009 < ns["x_tilt"] < -0.003 and -0.009 < ns["y_tilt"] < -0.003, ns
 
 
 @pytest.mark.shared_data
