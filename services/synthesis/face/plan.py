@@ -51,7 +51,7 @@ def _component_groups(stats: np.ndarray, centroids: np.ndarray) -> list[np.ndarr
     """Which connected parts (1-based ids of ``cv2.connectedComponentsWithStats``) are planned
     together: each part alone when it has ``MIN_COMPONENT_PX`` pixels or more, the smaller ones
     with the nearest such part; all in one when there are none or more than ``MAX_COMPONENTS``.
-    Groups come in the order of their first part (a mask without specks plans as before)."""
+    Groups come in the order of their larger part (a mask without specks plans as before)."""
     area = stats[1:, 4]
     n = len(area)
     major = np.flatnonzero(area >= MIN_COMPONENT_PX)
@@ -109,9 +109,10 @@ def _components(mask: np.ndarray, labels: dict[int, str], feather_px: float) -> 
 
 
 def _touches(weight: np.ndarray, b_box, outer, scale: float) -> bool:
-    """Whether a component's weight (scan pitch, over ``b_box``) is non-zero anywhere within
-    the band filter's reach (``BAND_MARGIN_PX``) and the bilinear weight's of a tile's
-    ``outer`` box (output pixels): a tile that does not is not worth synthesizing."""
+    """Whether a component's weight (scan pitch, over ``b_box``) is non-zero anywhere near a
+    tile's ``outer`` box (output pixels): within the reach of the band filter
+    (``BAND_MARGIN_PX``) and of the weight's bilinear upsampling. A tile where it is not adds
+    nothing to the output and is not planned."""
     reach = math.ceil(BAND_MARGIN_PX / scale) + 2
     y0 = max(0, math.floor(outer[0] / scale) - reach - b_box[0])
     y1 = min(weight.shape[0], math.ceil(outer[1] / scale) + reach - b_box[0])
