@@ -313,3 +313,17 @@ def test_tiles_where_a_component_has_no_weight_are_left_out_and_nothing_changes(
         got[skip] = (len(plan["items"]), imageio.read_image(tmp_path / f"o{skip}" / "displacement.exr").pixels)
     assert got[True][0] < got[False][0]
     np.testing.assert_array_equal(got[True][1], got[False][1])
+
+
+def test_a_region_of_specks_is_synthesized_and_its_report_says_why_it_is_not_measured(inputs,
+                                                                                     tmp_path):
+    # Isolated one-pixel dots never reach full weight (the feather is wider than they are): the
+    # region is synthesized as one component and its report says why it has no measures,
+    # instead of leaving the region out.
+    mask = inputs["mask_array"].copy()
+    mask[mask == 4] = 0
+    mask[40:64:2, 4:30:2] = 4
+    rep = face.synthesize_face(inputs["meso"], mask, inputs["exemplars"], out_dir=tmp_path / "o",
+                               tile=128)
+    assert "clear of its seams" in rep["regions"]["cheeks"]["skipped"]
+    assert "spectrum_distance" in json.dumps(rep["regions"]["forehead"])

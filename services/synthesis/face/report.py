@@ -96,7 +96,9 @@ def region_reports(work: Path, plan: dict, out: Path, max_side: int = 1024) -> d
         wgt = np.load(work / f"weight_{c['index']}.npy")
         try:
             r, cc, hh, ww = metrics.inscribed_window(wgt >= 0.999)
-        except ValueError:
+        except ValueError:  # no pixel of it clear of the seams: say so, do not leave it out
+            reports[region] = {"skipped": "no part of the region is clear of its seams "
+                                          "(weight 1) for the measures"}
             continue
         side_b = min(hh, ww, int(max_side // scale))
         if side_b * scale < 64:
