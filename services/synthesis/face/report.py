@@ -97,12 +97,14 @@ def region_reports(work: Path, plan: dict, out: Path, max_side: int = 1024) -> d
         try:
             r, cc, hh, ww = metrics.inscribed_window(wgt >= 0.999)
         except ValueError:  # no pixel of it clear of the seams: say so, do not leave it out
-            reports[region] = {"skipped": "no part of the region is clear of its seams "
+            reports[region] = {"exemplar": c["exemplar"],
+                               "skipped": "no part of the region is clear of its seams "
                                           "(weight 1) for the measures"}
             continue
         side_b = min(hh, ww, int(max_side // scale))
         if side_b * scale < 64:
-            reports[region] = {"skipped": f"region too small for the measures ({side_b} scan px)"}
+            reports[region] = {"exemplar": c["exemplar"],
+                               "skipped": f"region too small for the measures ({side_b} scan px)"}
             continue
         r += (hh - side_b) // 2
         cc += (ww - side_b) // 2
