@@ -214,6 +214,13 @@ def test_cli_synthesize_reports_bad_input_in_one_line(inputs, capsys, tmp_path):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no exemplar was given" in err[0]
     assert not (tmp_path / "o").exists()
+    rc = cli.main(["synthesize", "--meso", str(inputs["meso"]), "--mask", str(inputs["mask"]),
+                   "--exemplar", f"forehead={inputs['exemplars']['forehead']}",
+                   "--out", str(tmp_path / "o"), "--tile", "200"])
+    assert rc == 2  # the stitch's rule (tiles.check_tiling), before anything is read
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--tile must be a positive multiple of 64" in err[0] and "200" in err[0]
+    assert not (tmp_path / "o").exists()
     with pytest.raises(SystemExit) as exc:  # argparse's own one-line refusal
         cli.main(
             [

@@ -102,9 +102,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from microgeo.cli import CliError
     from microgeo.progress import cli_bar
+    from services.synthesis.tiles import check_tiling
 
-    if args.tile <= 0 or args.tile % 64:
-        raise CliError(f"--tile must be a positive multiple of 64, got {args.tile}")
+    try:  # the one rule for tiles (the stitch's EXR grid), before any input is read
+        check_tiling(args.tile)
+    except ValueError as exc:
+        raise CliError(f"--{exc}") from None
     backend = "auto"
     if args.device:
         if args.device.lower() == "numpy":
