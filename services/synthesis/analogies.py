@@ -497,10 +497,9 @@ def output_band(
     grown = grow_box(box, m, image_shape)
     sg = sigma_for_cutoff(pyr.cutoff_um, pyr.out_pitch_um)
     band = render(coords, origin, grown, fin.ex, sigma=vote_sigma, **vote)
-    low_ex = gaussian_lowpass(np.ascontiguousarray(fin.ex, np.float32), sg)
+    low_ex, low_mean = pyr.finest_lowpass()
     if vote:  # the blend's mean is the low-passed band's own
-        r = fin.r
-        vote["mean"] = float(low_ex[r : low_ex.shape[0] - r, r : low_ex.shape[1] - r].mean())
+        vote["mean"] = low_mean
     low = render(coords, origin, grown, low_ex, sigma=vote_sigma, **vote)
     out = band - gaussian_lowpass(band, sg) + low
     return np.ascontiguousarray(crop_coords(out, (grown[0], grown[2]), box), np.float32)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from services import metrics
-from services.bands import complement_highpass, sigma_for_cutoff
+from services.bands import complement_highpass, gaussian_lowpass, sigma_for_cutoff
 from services.files import atomic_savez
 from services.resampling import resample
 from services.synthesis import pca as _pca
@@ -94,6 +94,20 @@ class ExemplarPyramid:
     a_quantiles: np.ndarray | None = field(default=None, repr=False)  # A's, GUIDE_QUANTILES
     a_psd: np.ndarray | None = field(default=None, repr=False)  # A's radial PSD, guide_edges
     cutoff_choice: dict | None = None  # cutoff.CutoffChoice.as_dict(), None: the former rule
+    _low: tuple[np.ndarray, float] | None = field(default=None, init=False, repr=False,
+                                                  compare=False)
+
+    def finest_lowpass(self) -> tuple[np.ndarray, float]:
+        """``(G * A', mean)``: the finest level's exemplar band low-passed by the cut-off's
+        Gaussian and its mean over the valid area (``analogies.output_band``'s part below the
+        cut-off); made once per pyramid, not once per tile."""
+        if self._low is None:
+            fin = self.levels[-1]
+            sg = sigma_for_cutoff(self.cutoff_um, self.out_pitch_um)
+            low = gaussian_lowpass(np.ascontiguousarray(fin.ex, np.float32), sg)
+            r = fin.r
+            self._low = (low, float(low[r : low.shape[0] - r, r : low.shape[1] - r].mean()))
+        return self._low
 
     @property
     def restore_pitch_um(self) -> float | None:
