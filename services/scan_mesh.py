@@ -375,21 +375,14 @@ def integrate_tangent_normals(
     p = np.where(mask, -n[..., 0] / nz * frames.step_um_x / pixel_size_um, 0.0)
     q = np.where(mask, -n[..., 1] / nz * frames.step_um_y / pixel_size_um, 0.0)
     islands, count = ndi.label(mask)  # the integrator's islands (4-connected)
+    if net_slope is not None:  # the islands' means weighted by their texels: the mask's means
+        net_slope.update(islands=int(count), **{
+            k: float(v[mask].mean()) if count else 0.0
+            for k, v in (("x", p), ("y", q), ("x_tilt", n[..., 0]), ("y_tilt", n[..., 1]))})
     if count:
         idx = np.arange(1, count + 1)
-        mp = np.asarray(ndi.mean(p, islands, idx))
-        mq = np.asarray(ndi.mean(q, islands, idx))
-        p = np.where(mask, p - np.concatenate([[0.0], mp])[islands], 0.0)
-        q = np.where(mask, q - np.concatenate([[0.0], mq])[islands], 0.0)
-        if net_slope is not None:
-            sizes = np.asarray(ndi.sum(mask, islands, idx), np.float64)
-            wx = float(np.sum(mp * sizes) / sizes.sum())
-            wy = float(np.sum(mq * sizes) / sizes.sum())
-            tilt = [float(np.sum(np.asarray(ndi.mean(n[..., k], islands, idx)) * sizes) / sizes.sum())
-                    for k in (0, 1)]
-            net_slope.update(islands=int(count), x=wx, y=wy, x_tilt=tilt[0], y_tilt=tilt[1])
-    elif net_slope is not None:
-        net_slope.update(islands=0, x=0.0, y=0.0, x_tilt=0.0, y_tilt=0.0)
+        for g in (p, q):  # in place: each island's mean slope out
+            g -= np.concatenate([[0.0], ndi.mean(g, islands, idx)])[islands] * mask
     h = integrate_gradients(p, q, pixel_size_um=pixel_size_um, mask=mask, progress=progress)
     return h, mask
 
