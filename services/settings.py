@@ -108,6 +108,9 @@ class Settings(BaseSettings):
     # stitch, for debugging; by default they are deleted once the outputs are stored.
     keep_intermediates: bool = False
     opencl_device: str = ""  # e.g. "pocl:0" or "nvidia:0"; empty: first device, CPU last
+    # A worker on the synthesis queue compiles the synthesis kernels into the driver's disk
+    # cache at start, once per machine (services.synthesis.warmup), so its first tile does not.
+    worker_warmup: bool = True
 
     @classmethod
     def settings_customise_sources(

@@ -173,6 +173,7 @@ def test_synthesis_across_three_machines_with_a_kill_and_a_retry(tmp_path):
         fetched = {m: [t.result["fetch_s"] for t in tiles if t.result["machine"] == m] for m in machines}
         assert all(max(fetched[m]) > 0 for m in machines - {"w1"}), fetched  # its first tile fetched
         assert all(v == 0 for v in fetched["w1"]), fetched  # the planner had every file
+        assert all(t.result["pixels"] > 0 for t in tiles)  # what each solved, for the bench's model
         attempts = {t.id: t.attempts for t in tiles}
 
         # Put the map back (same bytes, same address) and retry the failed face.

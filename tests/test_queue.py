@@ -285,7 +285,9 @@ def test_the_reaper_is_its_own_process_and_ends_with_its_worker(workspace):
     forks pool processes from the worker, and a fork while the reaper thread held an import
     lock left a pool process blocked for ever (the first face in CI never started). Killed
     alone, the worker takes its reaper with it."""
-    w = WorkerProcess(workspace, concurrency=1, env_extra={"MICROGEO_JOB_LEASE_S": "4"})
+    # Without the kernel warm-up, the worker's other spawned process on a machine that has not
+    # compiled them yet (tests/test_synthesis_warmup.py).
+    w = WorkerProcess(workspace, concurrency=1, env_extra={"MICROGEO_JOB_LEASE_S": "4", "MICROGEO_WORKER_WARMUP": "0"})
     try:
         def cmdline(pid):
             try:

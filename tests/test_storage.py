@@ -93,3 +93,37 @@ def test_s3_store_over_http(tmp_path, s3_endpoint):
     _exercise_staged(store, tmp_path)
     unprefixed = open_store("s3://microgeo", s3_endpoint_url=s3_endpoint)
     _exercise_staged(unprefixed, tmp_path)
+
+
+def _exercise_npy_rows(store, tmp_path):
+    """``workers.artifacts.fetch_npy_rows``: rows of a stored ``.npy`` by two ranged reads."""
+    import numpy as np
+
+    from services.errors import InvalidInput
+    from workers.artifacts import fetch_npy_rows
+
+    a = np.arange(300 * 70, dtype=np.float32).reshape(300, 70) * 0.5
+    np.save(tmp_path / "a.npy", a)
+    key, _ = store.put_file(tmp_path / "a.npy")
+    got = fetch_npy_rows(store, key, tmp_path / "rows.npy", 37, 211)
+    np.testing.assert_array_equal(np.load(got), a[37:211])
+    np.testing.assert_array_equal(np.load(fetch_npy_rows(store, key, tmp_path / "all.npy", 0, 300)), a)
+    for r0, r1 in ((0, 301), (5, 5), (-1, 3)):
+        with pytest.raises(InvalidInput, match="rows"):
+            fetch_npy_rows(store, key, tmp_path / f"bad{r0}_{r1}.npy", r0, r1)
+    np.save(tmp_path / "f.npy", np.asfortranarray(a))
+    fkey, _ = store.put_file(tmp_path / "f.npy")
+    with pytest.raises(InvalidInput, match="Fortran"):
+        fetch_npy_rows(store, fkey, tmp_path / "f_rows.npy", 0, 10)
+    assert not list(tmp_path.glob(".*.part"))  # nothing half-written left
+
+
+def test_npy_rows_from_the_local_store(tmp_path):
+    _exercise_npy_rows(LocalStore(tmp_path / "store"), tmp_path)
+
+
+def test_npy_rows_from_s3_over_http(tmp_path, s3_endpoint):
+    import boto3
+
+    boto3.client("s3", endpoint_url=s3_endpoint).create_bucket(Bucket="microgeo")
+    _exercise_npy_rows(open_store("s3://microgeo/p", s3_endpoint_url=s3_endpoint), tmp_path)

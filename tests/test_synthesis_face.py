@@ -334,3 +334,43 @@ def test_a_region_of_specks_is_synthesized_and_its_report_says_why_it_is_not_mea
                                tile=128)
     assert "clear of its seams" in rep["regions"]["cheeks"]["skipped"]
     assert "spectrum_distance" in json.dumps(rep["regions"]["forehead"])
+
+
+def test_a_tile_from_the_scan_rows_it_reads_alone_is_the_tile_from_the_whole_scan(inputs, tmp_path):
+    # A worker that did not plan the face fetches only the rows of meso.npy its item reads
+    # (plan item "scan_rows", tiles.tile_scan_box): each tile made from those rows alone is the
+    # same to the bit, and a rows file one row short is refused, naming the rows.
+    import shutil
+
+    from services.synthesis import tiles
+    from services.synthesis.face import plan as P
+
+    work = tmp_path / "w"
+    disp = generate_face_mesostructure((192, 64), pixel_size_um=B_PITCH, seed=5)[0][:, :48].copy()
+    mask = np.zeros((192, 48), np.uint8)
+    mask[8:184, 4:44] = 1
+    # Two passes at the coarsest level: a tile then reads about half of this tall scan's rows.
+    face.synthesize_face(disp, mask, {"forehead": inputs["exemplars"]["forehead"]}, out_dir=tmp_path / "o",
+                         meso_pitch_um=B_PITCH, tile=128, overlap=8, work_dir=work, keep_work=True,
+                         passes=(2, 1, 1))
+    plan = P.load_plan(work)
+    meso = np.load(work / "meso.npy")
+    rows = [it["scan_rows"] for it in plan["items"]]
+    assert all(0 <= r0 < r1 <= meso.shape[0] for r0, r1 in rows)
+    assert max(r1 - r0 for r0, r1 in rows) < 0.7 * meso.shape[0], rows  # each reads a part only
+    assert any(r0 > 0 for r0, _ in rows) and any(r1 < meso.shape[0] for _, r1 in rows)
+    other = tmp_path / "other"
+    shutil.copytree(work, other, ignore=shutil.ignore_patterns("meso.npy", "tiles"))
+    for it in plan["items"]:
+        r0, r1 = it["scan_rows"]
+        np.save(other / P.meso_rows_name(it), meso[r0:r1])
+        got = tiles.load_tile(face.run_face_tile(other, it["index"]))
+        want = tiles.load_tile(P.item_path(work, it["index"]))
+        for key in ("band", "coords", "stats", "substats"):
+            np.testing.assert_array_equal(got[key], want[key], err_msg=f"item {it['index']} {key}")
+    it = max(plan["items"], key=lambda i: i["scan_rows"][0])
+    r0, r1 = it["scan_rows"]
+    short = tiles.MesoRows(tmp_path / "short.npy", r0 + 1)
+    np.save(short.path, meso[r0 + 1 : r1])
+    with pytest.raises(ValueError, match=rf"scan rows {r0}\.\.{r1} asked"):
+        short.crop((r0, r1, 0, 8))

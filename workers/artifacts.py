@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import io
 import os
 import uuid
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from sqlalchemy.orm import Session
 
 from services.db.models import Artifact
-from services.errors import NotFound
+from services.errors import InvalidInput, NotFound
 from services.storage import content_type
 
 _KIND_BY_NAME = {
@@ -75,6 +77,42 @@ def fetch(store, key: str, dest: Path) -> Path:
     tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex[:8]}.part")
     try:
         store.get_to_file(key, tmp)
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return dest
+
+
+def fetch_npy_rows(store, key: str, dest: Path, row0: int, row1: int) -> Path:
+    """Rows ``row0 .. row1`` (end excluded) of a stored C-order ``.npy`` array, as an ``.npy``
+    of those rows alone at ``dest``: two ranged reads (the header, then the rows' bytes), so a
+    tile that reads a window of the scan does not download all of it. Written under a
+    temporary name and renamed, as ``fetch``."""
+    if dest.exists():
+        return dest
+    head = b"".join(store.open_range(key, 0, 4095))
+    f = io.BytesIO(head)
+    version = np.lib.format.read_magic(f)
+    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read_header(f)
+    if fortran or len(shape) < 1 or not 0 <= row0 < row1 <= shape[0]:
+        raise InvalidInput(f"{key}: rows {row0}..{row1} of a {'Fortran' if fortran else 'C'}-order "
+                           f"array of shape {shape}")
+    offset = f.tell()
+    row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex[:8]}.part")
+    try:
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=(row1 - row0, *shape[1:]))
+        flat = out.reshape(-1).view(np.uint8)
+        at = 0
+        for block in store.open_range(key, offset + row0 * row_bytes, offset + row1 * row_bytes - 1):
+            flat[at:at + len(block)] = np.frombuffer(block, np.uint8)
+            at += len(block)
+        if at != flat.size:
+            raise InvalidInput(f"{key}: {at} of {flat.size} bytes of rows {row0}..{row1} read")
+        out.flush()
+        del out, flat
         os.replace(tmp, dest)
     finally:
         tmp.unlink(missing_ok=True)

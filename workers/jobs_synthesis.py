@@ -23,7 +23,14 @@ from services.db.models import Artifact, Job, JobState
 from services.db.session import session_scope
 from services.errors import InvalidInput, NotFound
 from services.progress import scaled
-from workers.artifacts import delete_artifacts, delete_objects, fetch, store_file, store_folder
+from workers.artifacts import (
+    delete_artifacts,
+    delete_objects,
+    fetch,
+    fetch_npy_rows,
+    store_file,
+    store_folder,
+)
 from workers.inputs import exemplar_folder, scan_files
 from workers.runtime import (
     FanOut,
@@ -67,11 +74,14 @@ def _plan_keys(ctx: JobContext, root: str) -> dict[str, str]:
         return {a.name[len(PLAN_PREFIX):]: a.key for a in arts}
 
 
-def _fetch_plan(ctx: JobContext, root: str, files) -> tuple[Path, float]:
+def _fetch_plan(ctx: JobContext, root: str, files, parts=lambda plan: {}) -> tuple[Path, float]:
     """Bring the plan files ``files(plan)`` names into this machine's cache; (folder, seconds).
 
     ``plan.json`` comes first (it says which other files a step reads); files already here are
-    not fetched again. A machine that planned the face has them all.
+    not fetched again. A machine that planned the face has them all. ``parts(plan)``: the files
+    among them that are rows of a stored ``.npy`` (``{name: (stored name, row0, row1)}``,
+    ``services.synthesis.jobs.item_rows``), fetched by ranged reads; not fetched where the
+    whole stored file is here.
     """
     from services.synthesis import jobs as sj
 
@@ -84,18 +94,45 @@ def _fetch_plan(ctx: JobContext, root: str, files) -> tuple[Path, float]:
             raise InvalidInput(f"synthesis {root} has no stored plan; retry the synthesis job to plan it again")
         fetch(ctx.store, keys["plan.json"], plan_dir / "plan.json")
     plan = sj.load_plan(plan_dir)
-    missing = [n for n in files(plan) if not (plan_dir / n).exists()]
+    part = parts(plan)
+    whole = _whole_instead(plan_dir, plan, part)  # {rows file: the stored file to fetch instead}
+    part = {n: v for n, v in part.items() if n not in whole}
+    wanted = dict.fromkeys(whole.get(n, n) for n in files(plan))
+    missing = [n for n in wanted if not (plan_dir / n).exists()
+               and not (n in part and (plan_dir / part[n][0]).exists())]
     if missing:
         keys = keys or _plan_keys(ctx, root)
-        absent = [n for n in missing if n not in keys]
+        absent = [n for n in missing if (part[n][0] if n in part else n) not in keys]
         if absent:
             raise InvalidInput(f"synthesis {root}: the stored plan has no {absent[0]}")
         store = ctx.store
-        # In parallel: a tile's first fetch is a few objects of very different sizes (the scan,
-        # an exemplar pyramid, a coarse solution), and object stores serve requests concurrently.
+
+        def get(name: str) -> Path:
+            if name in part:
+                stored, r0, r1 = part[name]
+                return fetch_npy_rows(store, keys[stored], plan_dir / name, r0, r1)
+            return fetch(store, keys[name], plan_dir / name)
+
+        # In parallel: a tile's first fetch is a few objects of very different sizes (the scan's
+        # rows, an exemplar pyramid, a coarse solution), and object stores serve requests
+        # concurrently.
         with ThreadPoolExecutor(max_workers=min(8, len(missing))) as pool:
-            list(pool.map(lambda name: fetch(store, keys[name], plan_dir / name), missing))
+            list(pool.map(get, missing))
     return plan_dir, (time.perf_counter() - t0) if (missing or keys) else 0.0
+
+
+def _whole_instead(plan_dir: Path, plan: dict[str, Any], part: dict) -> dict[str, str]:
+    """The rows files of ``part`` not worth fetching alone, each with the stored file to fetch
+    instead: where the rows files this machine already holds of the scan and these rows would
+    add up to more than the whole ``meso.npy``. A machine that runs many of a face's tiles then
+    fetches the whole file once (at most twice its bytes in all); one that runs a few, less."""
+    if not part:
+        return {}
+    h = max(int(plan["meso_shape"][0]), 1)
+    whole = h * int(plan["meso_shape"][1]) * 4  # float32
+    held = sum(p.stat().st_size for p in plan_dir.glob("meso.rows-*.npy"))
+    return {name: stored for name, (stored, r0, r1) in part.items()
+            if held + whole * (r1 - r0) / h > whole and not (plan_dir / name).exists()}
 
 
 def synthesis(ctx: JobContext) -> dict[str, Any]:
@@ -132,14 +169,15 @@ def synthesis_tile(ctx: JobContext) -> dict[str, Any]:
 
     root = ctx.params["root_job_id"]
     idx = int(ctx.params["tile_index"])
-    plan_dir, fetch_s = _fetch_plan(ctx, root, lambda plan: sj.item_files(plan, idx))
+    plan_dir, fetch_s = _fetch_plan(ctx, root, lambda plan: sj.item_files(plan, idx),
+                                    lambda plan: sj.item_rows(plan, idx))
     out = sj.run_tile(plan_dir, idx, progress=ctx.progress)
     with session_scope(ctx.db_url) as db:
         art = store_file(db, ctx.store, Path(out), name=f"tiles/{idx:04d}.npz", kind="tile", job_id=ctx.job_id)
         art_id = art.id
     child_done(ctx, TILES, {"root_job_id": root}, progress=(_PLAN_PROGRESS, 0.95))
     return {"tile_index": idx, "artifact_id": art_id, "machine": ctx.settings.machine,
-            "fetch_s": round(fetch_s, 3)}
+            "fetch_s": round(fetch_s, 3), "pixels": sj.item_pixels(sj.load_plan(plan_dir), idx)}
 
 
 def synthesis_stitch(ctx: JobContext) -> dict[str, Any]:

@@ -8,7 +8,9 @@ dropped ``WITH (FORCE)`` at exit), a moto S3 server with one bucket, one API pro
 start at 1. As root, where mount namespaces work, each worker runs under ``unshare -m`` with a
 read-only empty tmpfs over every other machine's home and the API's (``cluster.isolated``), so
 a job that relies on another machine's local files fails as it would on a real fleet. Every
-process leads its own process group (``os.killpg`` kills a whole machine).
+process leads its own process group (``os.killpg`` kills a whole machine). With
+``own_caches`` each worker also has its own ``XDG_CACHE_HOME`` and ``POCL_CACHE_DIR`` (the kernel
+caches a new machine starts without); tests share the host's.
 """
 
 from __future__ import annotations
@@ -85,10 +87,15 @@ class Cluster:
         app_env: str | None = None,
         extra_env: dict[str, str] | None = None,
         start_workers: list[int] | None = None,
+        own_caches: bool = False,
     ):
         self.base = Path(base).resolve()
         self.n_workers, self.concurrency, self.queues = n_workers, concurrency, queues
         self.want_isolation, self.app_env, self.extra_env = isolate, app_env, extra_env or {}
+        # Each worker with its own machine-wide caches (the OpenCL driver's compiled kernels,
+        # microgeo's warm-up marker) in its home, as a new machine has: the benchmark's first
+        # tiles then pay what a fleet's would. Off by default: tests share this host's.
+        self.own_caches = own_caches
         # The workers ``start`` brings up (1-based; default all); the others wait for start_worker.
         self.start_workers = (
             list(range(1, n_workers + 1)) if start_workers is None else list(start_workers)
@@ -124,6 +131,8 @@ class Cluster:
         )
         if machine != "api":
             env["MICROGEO_MACHINE"] = machine
+            if self.own_caches:
+                env.update(XDG_CACHE_HOME=str(home / ".cache"), POCL_CACHE_DIR=str(home / ".cache" / "pocl"))
         if self.app_env:
             env["MICROGEO_ENV"] = self.app_env
         env.update(self.extra_env)

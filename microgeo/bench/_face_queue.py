@@ -11,7 +11,8 @@ jobs' timestamps, tile count and durations, the worker process tree's peak memor
 ``run_face_cluster`` (``--workers N[,N...]``): the same input through a fresh ``_cluster.Cluster``
 per N (PostgreSQL, Redis, S3, N isolated worker machines); per N the wall time from submit to
 stitched and each machine's tile figures (``cluster_figures``): its first tile against the median
-tile of the planner's machine.
+tile of the planner's machine, and against the same tile warm there (``tile_time_model``). Each
+worker machine has its own kernel caches (``Cluster(own_caches=True)``), as a new machine has.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from microgeo.bench._face import face_inputs, region_figures
 from microgeo.bench._jobs import follow_up, span, stamp, wait_logged
@@ -320,44 +323,88 @@ def _machine(job: dict, seen_workers: list[str], pid_machine: dict[int, str]) ->
     return None
 
 
+def tile_time_model(rows: list[tuple[float, float]]) -> tuple[float, float] | None:
+    """``(a, b)`` of ``seconds = a + b * pixels`` fitted to warm tiles' ``(pixels, seconds)``
+    by non-negative least squares (a: what every tile costs, b: its solve per output pixel);
+    None with fewer than two tiles of different sizes. A face's tiles differ a hundredfold in
+    the pixels they solve (a region's edge clips them), so a median tile is no yardstick for a
+    particular one."""
+    from scipy.optimize import nnls
+
+    if len(rows) < 2 or len({px for px, _ in rows}) < 2:
+        return None
+    px = np.array([r[0] for r in rows], float)
+    t = np.array([r[1] for r in rows], float)
+    scale = px.max()
+    (a, b), _ = nnls(np.stack([np.ones_like(px), px / scale], axis=1), t)
+    return float(a), float(b / scale)
+
+
 def cluster_figures(
     parent: dict, tiles: list[dict], *, seen_workers: list[str], pid_machine: dict[int, str]
 ) -> dict:
-    """Per-machine tile figures and the first-tile ratio of a synthesis job and its tiles."""
+    """Per-machine tile figures and the first-tile ratios of a synthesis job and its tiles.
+
+    ``first_tile_ratio``: the largest first tile of a machine over the planner's median tile
+    (issue 11's goal as worded). ``first_tile_ratio_same_work``: the largest first tile over what
+    the same tile costs warm on the planner's machine, from ``tile_time_model`` fitted to the
+    planner's tiles but its first (each tile's ``pixels`` from its job result): the overhead a
+    new machine adds (fetch, imports, kernel builds), without the first tile's own size."""
     planner = _machine(parent, seen_workers, pid_machine)
     if planner is None and len(set(pid_machine.values())) == 1:
         planner = next(iter(pid_machine.values()))
-    per: dict[str, list[tuple[float, float, float | None]]] = {}
+    per: dict[str, list[tuple[float, float, float | None, int | None]]] = {}
     for k in tiles:
         start, end = stamp(k.get("started_at")), stamp(k.get("finished_at"))
         if start is None or end is None:
             continue
         m = _machine(k, [], pid_machine) or "unknown"
-        per.setdefault(m, []).append((start, end - start, (k.get("result") or {}).get("fetch_s")))
+        res = k.get("result") or {}
+        per.setdefault(m, []).append((start, end - start, res.get("fetch_s"), res.get("pixels")))
     machines = {}
     for m, rows in sorted(per.items()):
         rows.sort()
-        fetch = [f for _, _, f in rows if f is not None]
+        fetch = [r[2] for r in rows if r[2] is not None]
         machines[m] = {
             "tiles": len(rows),
             "first_tile_s": rows[0][1],
-            "median_tile_s": _median([d for _, d, _ in rows]),
+            "first_tile_pixels": rows[0][3],
+            "first_fetch_s": rows[0][2],
+            "median_tile_s": _median([r[1] for r in rows]),
             "fetch_s": sum(fetch) if fetch else None,
         }
     basis = "planner"
-    ref = _median([d for _, d, _ in per.get(planner, [])]) if planner else None
+    ref = _median([r[1] for r in per.get(planner, [])]) if planner else None
+    warm = sorted(per.get(planner, []))[1:] if planner else []
     if ref is None:  # the planner's machine ran no tile: every machine's tiles but its first
         basis = "all_but_first_tiles"
-        ref = _median([d for rows in per.values() for _, d, _ in sorted(rows)[1:]])
+        warm = [r for rows in per.values() for r in sorted(rows)[1:]]
+        ref = _median([r[1] for r in warm])
     ratio = max((v["first_tile_s"] / ref for v in machines.values()), default=None) if ref else None
+    model = tile_time_model([(r[3], r[1]) for r in warm if r[3]])
+    same = None
+    if model is not None:
+        a, b = model
+        for v in machines.values():
+            px = v["first_tile_pixels"]
+            if px:
+                v["first_tile_warm_s"] = a + b * px
+                v["first_tile_ratio_same_work"] = v["first_tile_s"] / v["first_tile_warm_s"]
+        same = max((v["first_tile_ratio_same_work"] for v in machines.values()
+                    if "first_tile_ratio_same_work" in v), default=None)
     return {
         "tiles": len(tiles),
         "planner_machine": planner,
         "planner_median_tile_s": ref,
         "planner_median_basis": basis,
+        "tile_model_s": None if model is None else {"per_tile": model[0], "per_mpx": model[1] * 1e6},
         "machines": machines,
         "first_tile_ratio": ratio,
-        "goals": {"first_tile_ratio": ratio is not None and ratio <= 2.0},
+        "first_tile_ratio_same_work": same,
+        "goals": {
+            "first_tile_ratio": ratio is not None and ratio <= 2.0,
+            "first_tile_ratio_same_work": same is not None and same <= 2.0,
+        },
     }
 
 
@@ -371,7 +418,7 @@ def _cluster_run(
     _log(
         f"cluster: {n} worker machine(s) in {base} (PostgreSQL, Redis, S3; concurrency {concurrency})"
     )
-    with Cluster(base, n, concurrency=concurrency, queues="synthesis,render") as cluster:
+    with Cluster(base, n, concurrency=concurrency, queues="synthesis,render", own_caches=True) as cluster:
         res["isolated"] = cluster.isolated
         res["start_s"] = time.perf_counter() - t0
         _log(f"cluster: started in {res['start_s']:.1f} s (isolated: {cluster.isolated})")
@@ -407,7 +454,8 @@ def _cluster_run(
     res.update(cluster_figures(job, tiles, seen_workers=seen, pid_machine=pid_machine))
     _log(
         f"cluster N={n}: {res['state']} in {res['submit_to_stitched_s']:.1f} s, {res['tiles']} tiles, "
-        f"planner {res['planner_machine']}, first-tile ratio {res['first_tile_ratio']}"
+        f"planner {res['planner_machine']}, first-tile ratio {res['first_tile_ratio']} "
+        f"(same work: {res['first_tile_ratio_same_work']})"
     )
     return res
 
@@ -458,8 +506,7 @@ def run_face_cluster(
         walls["3"] / walls["1"] if walls.get("1") and walls.get("3") else None
     )
     res["goals"] = {
-        "first_tile_ratio": all(
-            r.get("goals", {}).get("first_tile_ratio", False) for r in runs.values()
-        )
+        key: all(r.get("goals", {}).get(key, False) for r in runs.values())
+        for key in ("first_tile_ratio", "first_tile_ratio_same_work")
     }
     return res

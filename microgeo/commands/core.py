@@ -21,6 +21,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loglevel", default="info")
     p.set_defaults(func=worker)
 
+    p = sub.add_parser("warmup", help="compile the synthesis kernels for this machine's OpenCL device "
+                       "(once per machine; a synthesis worker does it at start)")
+    p.add_argument("--force", action="store_true", help="compile even where this machine's marker says it was done")
+    p.set_defaults(func=warmup)
+
     p = sub.add_parser("token", help="manage API tokens")
     tsub = p.add_subparsers(dest="token_command", metavar="ACTION")
     c = tsub.add_parser("create", help="print a new API token")
@@ -120,6 +125,67 @@ def _reaper(interval_s: float, parent_pid: int | None = None) -> None:
         time.sleep(interval_s)
 
 
+#: What a synthesis tile imports, loaded in the worker before Celery forks its pool processes
+#: (about 1.1 s of a first tile otherwise). None of these starts a thread at import (a fork
+#: while a thread holds a lock hangs the child: ``_reaper``); ``pyopencl`` opens no platform
+#: until asked.
+TILE_PRELOAD = ("services.synthesis.jobs", "services.synthesis.cl", "pyopencl")
+
+
+def _warm_kernels(spec: str) -> None:
+    """The warm-up process's body: compile the synthesis kernels once per machine
+    (``services.synthesis.warmup.warm_up_once``) on the worker's device; never raises."""
+    try:
+        from services import opencl
+        from services.synthesis.warmup import warm_up_once
+
+        opencl.configure(spec)
+        got = warm_up_once()
+        if got.get("cached"):
+            print("microgeo worker: synthesis kernels already compiled on this machine", file=sys.stderr)
+        elif "skipped" in got:
+            print(f"microgeo worker: kernel warm-up skipped: {got['skipped']}", file=sys.stderr)
+        else:
+            print(f"microgeo worker: compiled {got['variants']} synthesis kernel variant(s) for "
+                  f"{got['device']} in {got['seconds']:.1f} s", file=sys.stderr)
+    except Exception as exc:  # noqa: BLE001 - a warm-up that fails costs the first tile, nothing else
+        print(f"microgeo worker: kernel warm-up failed: {exc}", file=sys.stderr)
+
+
+def warmup(args: argparse.Namespace) -> int:
+    import json
+
+    from services import opencl
+    from services.settings import get_settings
+    from services.synthesis.warmup import warm_up_once
+
+    opencl.configure(get_settings().opencl_device)
+    got = warm_up_once(force=args.force)
+    print(json.dumps(got, indent=2))
+    return 1 if "skipped" in got else 0
+
+
+def _ready_for_tiles(settings) -> None:
+    """A synthesis worker's start (issue 11's first-tile goal): the tile's modules imported here,
+    before the pool forks, and, with ``worker_warmup``, the kernels compiled into the driver's
+    disk cache by a spawned process while the worker waits for work (not forked from it, as
+    the reaper is not)."""
+    import importlib
+    import multiprocessing
+
+    for name in TILE_PRELOAD:
+        importlib.import_module(name)
+    from services.synthesis.warmup import marker
+
+    if not settings.worker_warmup:
+        return
+    if marker(settings.opencl_device.strip()).is_file():
+        print("microgeo worker: synthesis kernels already compiled on this machine", file=sys.stderr)
+        return
+    multiprocessing.get_context("spawn").Process(
+        target=_warm_kernels, args=(settings.opencl_device,), name="microgeo-warmup", daemon=True).start()
+
+
 def worker(args: argparse.Namespace) -> int:
     settings = _init_db()
     from workers.app import QUEUES, app, ensure_queue_dirs
@@ -135,6 +201,8 @@ def worker(args: argparse.Namespace) -> int:
     reaper = multiprocessing.get_context("spawn").Process(
         target=_reaper, args=(max(settings.job_lease_s / 2, 2.0), os.getpid()), name="microgeo-reaper", daemon=True)
     reaper.start()
+    if "synthesis" in queues:
+        _ready_for_tiles(settings)
     argv = ["worker", "-Q", ",".join(queues), "--loglevel", args.loglevel, "-n", f"microgeo-{os.getpid()}@%h",
             "--without-gossip", "--without-mingle"]
     if args.concurrency:

@@ -29,11 +29,14 @@ from services.synthesis.face import (
     validate_inputs,
     write_plan,
 )
+from services.synthesis.face.plan import meso_rows_name
 from services.synthesis.params import SynthesisParams
 
 __all__ = [
     "exemplar_displacements",
     "item_files",
+    "item_pixels",
+    "item_rows",
     "load_plan",
     "prepare",
     "run_tile",
@@ -111,15 +114,34 @@ def _relative_inputs(tmp: Path, work: Path) -> None:
 
 
 def item_files(plan: dict[str, Any], index: int) -> list[str]:
-    """The plan folder's files that ``run_tile(index)`` reads."""
-    comp = plan["components"][plan["items"][index]["component"]]
+    """The plan folder's files that ``run_tile(index)`` reads: of the scan, the rows file of
+    its ``scan_rows`` (``item_rows``) where the plan has them, else ``meso.npy``."""
+    item = plan["items"][index]
+    comp = plan["components"][item["component"]]
     return [
         "plan.json",
-        "meso.npy",
+        meso_rows_name(item) or "meso.npy",
         f"exemplar_{comp['exemplar']}.npz",
         f"coarse_{comp['index']}.npz",
         f"weight_{comp['index']}.npy",
     ]
+
+
+def item_rows(plan: dict[str, Any], index: int) -> dict[str, tuple[str, int, int]]:
+    """The files of ``item_files`` that are a part of a stored one: ``{name: (stored file,
+    first row, end row)}`` (the scan's rows the item reads, ``tiles.tile_scan_box``)."""
+    item = plan["items"][index]
+    name = meso_rows_name(item)
+    if name is None:
+        return {}
+    r0, r1 = item["scan_rows"]
+    return {name: ("meso.npy", int(r0), int(r1))}
+
+
+def item_pixels(plan: dict[str, Any], index: int) -> int:
+    """Output pixels item ``index`` solves (its outer box): what its time scales with."""
+    y0, y1, x0, x1 = plan["items"][index]["outer"]
+    return int((y1 - y0) * (x1 - x0))
 
 
 def stitch_files(plan: dict[str, Any]) -> list[str]:

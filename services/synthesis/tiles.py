@@ -54,6 +54,7 @@ from services.synthesis.target import b_crop_box
 
 __all__ = [
     "CoarseSolution",
+    "MesoRows",
     "Tile",
     "TileInputs",
     "load_tile",
@@ -63,6 +64,7 @@ __all__ = [
     "solve_coarse",
     "stitch_tiles",
     "synthesize_tile",
+    "tile_scan_box",
 ]
 
 
@@ -200,11 +202,33 @@ class CoarseSolution:
             )
 
 
+@dataclass(frozen=True)
+class MesoRows:
+    """Rows ``row0 .. row0 + n`` of the scan in an ``.npy`` file of those rows alone (what a
+    tile's machine fetched of it: ``tile_scan_box``); a crop outside them raises."""
+
+    path: Path
+    row0: int
+
+    def crop(self, b_box) -> np.ndarray:
+        y0, y1, x0, x1 = b_box
+        rows = np.load(self.path, mmap_mode="r")
+        if y0 < self.row0 or y1 > self.row0 + rows.shape[0]:
+            raise ValueError(
+                f"scan rows {y0}..{y1} asked, {self.path.name} holds rows "
+                f"{self.row0}..{self.row0 + rows.shape[0]}"
+            )
+        return np.asarray(rows[y0 - self.row0 : y1 - self.row0, x0:x1], dtype=np.float32)
+
+
 def _meso_crop(meso, b_box):
-    """A crop of the scan (an array, an ``.npy`` path memory-mapped, or an EXR read by region)."""
+    """A crop of the scan (an array, an ``.npy`` path memory-mapped, ``MesoRows``, or an EXR
+    read by region)."""
     y0, y1, x0, x1 = b_box
     if isinstance(meso, np.ndarray):
         return np.asarray(meso[y0:y1, x0:x1], dtype=np.float32)
+    if isinstance(meso, MesoRows):
+        return meso.crop(b_box)
     p = Path(meso)
     if p.suffix == ".npy":
         return np.asarray(np.load(p, mmap_mode="r")[y0:y1, x0:x1], dtype=np.float32)
@@ -279,8 +303,9 @@ def solve_coarse(
     return CoarseSolution(s, origin, last, float(gain), guide)
 
 
-def _crop_for(meso_b, b_shape, pyr, box_out, out_shape, first_level, last_level=None):
-    """The scan crop that levels ``first_level..last_level`` need for ``box_out``."""
+def _crop_box_for(b_shape, pyr, box_out, first_level, last_level=None):
+    """The scan box (y0, y1, x0, x1) that levels ``first_level..last_level`` read for
+    ``box_out``."""
     plan = pyr.plan
     L = plan.n_levels
     lbox = box_out
@@ -292,8 +317,29 @@ def _crop_for(meso_b, b_shape, pyr, box_out, out_shape, first_level, last_level=
         pad = 4 * max(plan.passes) * plan.windows[l] + plan.windows[l]
         c = b_crop_box(lb, plan.pitches_um[l], pyr.b_pitch_um, b_shape, pyr.cutoff_um, extra=pad)
         y0, y1, x0, x1 = min(y0, c[0]), max(y1, c[1]), min(x0, c[2]), max(x1, c[3])
+    return (y0, y1, x0, x1)
+
+
+def _crop_for(meso_b, b_shape, pyr, box_out, out_shape, first_level, last_level=None):
+    """The scan crop that levels ``first_level..last_level`` need for ``box_out``."""
+    y0, y1, x0, x1 = _crop_box_for(b_shape, pyr, box_out, first_level, last_level)
     crop = _meso_crop(meso_b, (y0, y1, x0, x1))
     return {"crop": crop, "origin": (y0, x0)}
+
+
+def _solved_box(pyr, tile: Tile, out_shape) -> tuple[int, int, int, int]:
+    """A tile's solved box: its outer box grown by what the band's part below the cut-off reads."""
+    return grow_box(tile.outer, low_margin_px(pyr), out_shape)
+
+
+def tile_scan_box(
+    pyr: ExemplarPyramid, coarse_level: int, tile: Tile, b_shape, out_shape
+) -> tuple[int, int, int, int]:
+    """The scan box (y0, y1, x0, x1) ``synthesize_tile`` reads for ``tile`` above a coarse
+    solution of ``coarse_level``: what a machine must have of the scan to run it (a worker
+    fetches those rows alone, ``MesoRows``)."""
+    solved = _solved_box(pyr, tile, out_shape)
+    return _crop_box_for(tuple(b_shape), pyr, solved, coarse_level + 1)
 
 
 def _linear_matrix(dst0, n_dst, ratio, src0, n_src):
@@ -349,8 +395,7 @@ def synthesize_tile(
     pyr = inputs.pyramid
     L = pyr.plan.n_levels
     first = inputs.coarse.level + 1
-    # Solved over the outer box grown by what the band's part below the cut-off reads.
-    solved = grow_box(tile.outer, low_margin_px(pyr), inputs.out_shape)
+    solved = _solved_box(pyr, tile, inputs.out_shape)
     b = _crop_for(inputs.meso, inputs.b_shape, pyr, solved, inputs.out_shape, first)
     s, origin = solve_levels(
         b["crop"],

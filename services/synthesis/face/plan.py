@@ -37,8 +37,8 @@ from services.synthesis.face.inputs import FaceInputs
 from services.synthesis.params import BAND_MARGIN_PX
 from services.synthesis.texels import texel_exemplar
 
-__all__ = ["MAX_COMPONENTS", "MIN_COMPONENT_PX", "item_path", "load_plan", "plan_face",
-           "write_json", "write_plan"]
+__all__ = ["MAX_COMPONENTS", "MIN_COMPONENT_PX", "item_path", "load_plan", "meso_rows_name",
+           "plan_face", "write_json", "write_plan"]
 
 #: Connected parts of a label smaller than this many scan pixels are planned with the nearest
 #: larger part of the label (centroid distance), or together when the label has no larger one.
@@ -225,6 +225,7 @@ def plan_face(
             for tl in _tiles.plan_tiles(out_shape, tile, overlap, within=c["out_box"]):
                 if not _touches(weights[c["index"]], c["b_box"], tl.outer, scale):
                     continue
+                sb = _tiles.tile_scan_box(pyr, co.level, tl, inputs.meso.shape, out_shape)
                 items.append(
                     {
                         "index": len(items),
@@ -233,6 +234,7 @@ def plan_face(
                         "outer": list(tl.outer),
                         "row": tl.row,
                         "col": tl.col,
+                        "scan_rows": [int(sb[0]), int(sb[1])],  # what its tile reads of meso.npy
                     }
                 )
             if progress is not None:
@@ -290,6 +292,14 @@ def load_plan(work_dir) -> dict[str, Any]:
 def write_plan(work_dir, plan: dict[str, Any]) -> None:
     """Replace ``work_dir/plan.json`` atomically."""
     write_json(Path(work_dir) / "plan.json", plan)
+
+
+def meso_rows_name(item: dict) -> str | None:
+    """The work folder's file of the scan rows item ``item`` reads (``scan_rows``), where a
+    machine keeps only those of ``meso.npy`` (``tiles.MesoRows``); None for a plan without
+    them (made before session 14)."""
+    rows = item.get("scan_rows")
+    return None if rows is None else f"meso.rows-{int(rows[0])}-{int(rows[1])}.npy"
 
 
 def item_path(work_dir, index: int) -> Path:

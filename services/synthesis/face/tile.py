@@ -14,7 +14,7 @@ import numpy as np
 
 from services.synthesis import tiles as _tiles
 from services.synthesis.exemplar import load_pyramid
-from services.synthesis.face.plan import item_path, load_plan
+from services.synthesis.face.plan import item_path, load_plan, meso_rows_name
 
 __all__ = ["run_face_tile"]
 
@@ -22,6 +22,16 @@ __all__ = ["run_face_tile"]
 @functools.lru_cache(maxsize=2)
 def _cached_pyramid(path: str, mtime: float):
     return load_pyramid(path)
+
+
+def _meso_source(work: Path, item: dict):
+    """The whole scan where this machine has it (the planner's), else the rows of it the item
+    reads (``plan.meso_rows_name``, fetched alone by a worker)."""
+    whole = work / "meso.npy"
+    name = meso_rows_name(item)
+    if whole.exists() or name is None or not (work / name).exists():
+        return whole
+    return _tiles.MesoRows(work / name, int(item["scan_rows"][0]))
 
 
 def run_face_tile(
@@ -44,7 +54,7 @@ def run_face_tile(
         plan["params"]["scale"],
     )
     inputs = _tiles.TileInputs(
-        work / "meso.npy",
+        _meso_source(work, it),
         tuple(plan["meso_shape"]),
         pyr,
         coarse,
