@@ -130,7 +130,9 @@ def _whole_instead(plan_dir: Path, plan: dict[str, Any], part: dict) -> dict[str
         return {}
     h = max(int(plan["meso_shape"][0]), 1)
     whole = h * int(plan["meso_shape"][1]) * 4  # float32
-    held = sum(p.stat().st_size for p in plan_dir.glob("meso.rows-*.npy"))
+    from services.synthesis.face.plan import MESO_ROWS_GLOB
+
+    held = sum(p.stat().st_size for p in plan_dir.glob(MESO_ROWS_GLOB))
     return {name: stored for name, (stored, r0, r1) in part.items()
             if held + whole * (r1 - r0) / h > whole and not (plan_dir / name).exists()}
 

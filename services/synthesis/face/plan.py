@@ -37,7 +37,7 @@ from services.synthesis.face.inputs import FaceInputs
 from services.synthesis.params import BAND_MARGIN_PX
 from services.synthesis.texels import texel_exemplar
 
-__all__ = ["MAX_COMPONENTS", "MIN_COMPONENT_PX", "item_path", "load_plan", "meso_rows_name",
+__all__ = ["MAX_COMPONENTS", "MESO_ROWS_GLOB", "MIN_COMPONENT_PX", "item_path", "load_plan", "meso_rows_name",
            "plan_face", "write_json", "write_plan"]
 
 #: Connected parts of a label smaller than this many scan pixels are planned with the nearest
@@ -292,6 +292,10 @@ def load_plan(work_dir) -> dict[str, Any]:
 def write_plan(work_dir, plan: dict[str, Any]) -> None:
     """Replace ``work_dir/plan.json`` atomically."""
     write_json(Path(work_dir) / "plan.json", plan)
+
+
+#: The rows files ``meso_rows_name`` names, as a glob (what a machine holds of the scan).
+MESO_ROWS_GLOB = "meso.rows-*.npy"
 
 
 def meso_rows_name(item: dict) -> str | None:
