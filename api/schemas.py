@@ -30,6 +30,7 @@ from services.manifest_models import (
 )
 from services.regions import REGIONS
 from services.render.face import FIGURES as FACE_FIGURES
+from services.synthesis.params import SynthesisParams
 
 
 def _utc(dt: datetime) -> datetime:
@@ -314,7 +315,7 @@ class SynthesisRequest(BaseModel):
                     "scan_id": "4f0c9d3e6b2a4e7f9a1b2c3d4e5f6a7b",
                     "exemplars": {"forehead": "9a1b2c3d4e5f6a7b4f0c9d3e6b2a4e7f"},
                     "alpha": 0.5,
-                    "kappa": 1.0,
+                    "kappa": 2.0,
                     "seed": 0,
                     "scale": 4,
                     "deliverables": ["exr", "tx"],
@@ -338,7 +339,7 @@ class SynthesisRequest(BaseModel):
         "cut-off is then at that resolution and the band synthesized is what the scan does not "
         "hold, so there is nothing in it to follow",
     )
-    kappa: float = Field(1.0, ge=0, le=100, description="coherence")
+    kappa: float = Field(SynthesisParams.kappa, ge=0, le=100, description="coherence")
     seed: int = Field(0, ge=0, le=2**63 - 1)
     scale: Literal[1, 2, 4, 8] = Field(4, description="output size / input size")
     cutoff_um: float | None = Field(

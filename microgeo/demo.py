@@ -138,7 +138,7 @@ def run(args) -> int:
         present = set(scan.get("meta", {}).get("regions") or scan.get("regions") or regions)
         chosen = {r: e for r, e in exemplars.items() if r in present}
         job = api.submit_synthesis({"scan_id": scan["id"], "exemplars": chosen, "alpha": 0.5,
-                                    "kappa": 1.0, "seed": 0, "scale": 4})
+                                    "seed": 0, "scale": 4})
         with cli_bar("synthesis (queue: synthesis)") as bar:
             job = api.wait(job["id"], on_progress=bar, timeout_s=3600)
         if job["state"] != "succeeded":

@@ -60,7 +60,10 @@ def test_scan_and_synthesis_replayed_conflicting_body_409(workspace, client, tok
     req = {"scan_id": r1.json()["id"], "exemplars": {"forehead": ex["id"]}, "scale": 2}
     h = bearer(staff, **{"Idempotency-Key": "syn-1"})
     a = client.post("/v1/synthesis", json=req, headers=h)
-    b = client.post("/v1/synthesis", json={**req, "kappa": 1.0}, headers=h)  # same, by value
+    from services.synthesis.params import SynthesisParams
+
+    same = {**req, "kappa": SynthesisParams.kappa}  # the default, by value
+    b = client.post("/v1/synthesis", json=same, headers=h)
     assert a.status_code == b.status_code == 202, (a.text, b.text)
     assert a.json()["id"] == b.json()["id"] and b.headers["location"] == a.headers["location"]
     assert len(enqueued.calls) == 1 and _rows(workspace, Job) == 1

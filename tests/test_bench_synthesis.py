@@ -15,10 +15,6 @@ def quick_bench():
     return bench.run(argparse.Namespace(quick=True, only="fine-scan,procedural"))
 
 
-def _spread(gains):
-    return max(abs(g - 1.0) for g in gains)
-
-
 def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_bench):
     f = quick_bench["fine_scan"]
     assert f["output_px"] == [512, 512] and f["cutoff"]["limited_by"] == "resolution"
@@ -34,14 +30,19 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
         "band_split_iso",
         "below_cutoff_copy",
         "former_cutoff_480um",
+        "former_matching",
     ):
         assert len(f[name]["subband_gains"]) == 4, name
-    # The default blend (exponent 0.5) needs smaller gains than the mean vote, and the full
-    # blend's finest octave carries the seams' excess power (its gain under 0.9).
-    assert _spread(f["subband_gains"]) < _spread(f["vote_mean"]["subband_gains"]) - 0.04
+    # The default blend (exponent 0.6) keeps the middle octaves the mean vote loses (at this
+    # size gains 1.02 / 1.03 against 1.11 / 1.12), and the full blend's finest octave carries
+    # the seams' excess power (its gain under 0.9).
+    assert max(f["subband_gains"][1:3]) < max(f["vote_mean"]["subband_gains"][1:3]) - 0.05
     assert f["vote_exponent_1"]["subband_gains"][0] < 0.9 < f["subband_gains"][0]
+    # Session 15's matching (kappa 2, 9 x 9 finest windows, the target at 3.5, the vote at 0.6)
+    # keeps more of the middle octaves than the former settings (1.03 / 1.05 here).
+    assert max(f["subband_gains"][1:3]) < max(f["former_matching"]["subband_gains"][1:3]) - 0.01
     # The variance-matched target keeps the middle octaves' amplitude in the matching (at this
-    # size 1.05 / 1.03 against 1.08 / 1.08 without it).
+    # size 1.02 / 1.03 against 1.03 / 1.06 without it).
     mid, mid0 = f["subband_gains"][1:3], f["target_match_0"]["subband_gains"][1:3]
     assert max(mid) < max(mid0) - 0.02
     # The power restored above the cut-off keeps more of the exemplar's fine amplitude than

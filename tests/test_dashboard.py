@@ -1073,9 +1073,13 @@ def test_real_synthesis_progress_moves_and_preview_appears(
     seed_exemplar(workspace, tmp_path, subject="S1", region="cheeks", size=256, seed=2)
     upload_scan(dash, staff_token, tmp_path, size=32)
     sign_in(page, dash, staff_token, "#/synthesis")
+    from services.synthesis.params import SynthesisParams
+
+    # the form starts at the request's defaults, kappa as the API's schema states it
+    expect(page.get_by_label("kappa")).to_have_value(f"{SynthesisParams.kappa:g}")
     page.get_by_role(
         "button", name="Start synthesis"
-    ).click()  # the defaults: alpha 0.5, kappa 1, 4x
+    ).click()  # the defaults: alpha 0.5, kappa 2, 4x
     expect(page.locator("h1")).to_contain_text("Synthesis")
     bar = page.locator(".job-progress [role=progressbar]")
     page.wait_for_function(

@@ -142,14 +142,18 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
     # 0.87 octave by octave, finest first 0.77 / 0.75 / 0.75 / 0.87); with the histogram term
     # 0.86 (1.01 / 0.85 / 0.83 / 0.90); with the variance-preserving blend besides it 1.06
     # (1.32 / 1.06 / 0.99 / 1.13: the finest octave keeps the seams' power). docs/synthesis.md,
-    # "The matching energy". The vote named in each: the default blends at exponent 0.5.
+    # "The matching energy". These steps are taken on the former matching settings (kappa 1,
+    # 13 x 13 finest windows, the blend at exponent 0.5), where they were measured.
     ex, b = data
+    former = {"kappa": 1.0, "window_finest": 13, "vote_exponent": 0.5, "target_match": 2.0}
     got = {}
     for name, kw in (
-        ("l2", {"histogram": 0.0, "vote": "mean", "target_match": 0.0}),
-        ("histogram", {"histogram": 1.0, "vote": "mean", "target_match": 0.0}),
-        ("both", {"histogram": 0.5, "vote": "variance", "vote_exponent": 1.0, "target_match": 0.0}),
-        ("former", {"target_match": 0.0}),
+        ("l2", {**former, "histogram": 0.0, "vote": "mean", "target_match": 0.0}),
+        ("histogram", {**former, "histogram": 1.0, "vote": "mean", "target_match": 0.0}),
+        ("both", {**former, "histogram": 0.5, "vote": "variance", "vote_exponent": 1.0,
+                  "target_match": 0.0}),
+        ("blend", {**former, "target_match": 0.0}),
+        ("target", former),
         ("default", {}),
     ):
         pyr = an.prepare_exemplar(
@@ -163,14 +167,18 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
     assert np.all(got["histogram"][1] > got["l2"][1] + 0.02)
     assert 0.95 <= got["both"][0] <= 1.1
     assert np.all(got["both"][1][1:] > 0.95)
-    # The former default (histogram term, the blend at exponent 0.5): 0.95 (1.15 / 0.94 / 0.90
-    # / 1.00).
-    assert got["histogram"][0] + 0.05 < got["former"][0] < got["both"][0] - 0.05
-    assert np.all((got["former"][1] > 0.85) & (got["former"][1] < 1.2))
-    # The default adds the variance-matched target: more of every octave's amplitude kept,
-    # 1.01 (1.17 / 0.98 / 0.95 / 1.08).
-    assert got["default"][0] > got["former"][0] + 0.02
-    assert np.all(got["default"][1] > got["former"][1])
+    # The histogram term with the blend at exponent 0.5: 0.95 (1.15 / 0.94 / 0.90 / 1.00).
+    assert got["histogram"][0] + 0.05 < got["blend"][0] < got["both"][0] - 0.05
+    assert np.all((got["blend"][1] > 0.85) & (got["blend"][1] < 1.2))
+    # The variance-matched target (session 11): more of every octave's amplitude kept, 1.01
+    # (1.17 / 0.98 / 0.95 / 1.07).
+    assert got["target"][0] > got["blend"][0] + 0.02
+    assert np.all(got["target"][1] > got["blend"][1])
+    # Session 15's defaults (kappa 2, 9 x 9 finest windows, the target at 3.5, the blend at
+    # 0.6): the middle octaves nearer the exemplar's (1.00 / 0.98 against 0.98 / 0.95).
+    mid, mid_before = got["default"][1][1:3], got["target"][1][1:3]
+    assert np.all(np.abs(mid - 1.0) < np.abs(mid_before - 1.0)), (mid, mid_before)
+    assert np.all(np.abs(mid - 1.0) < 0.03), mid
 
 
 def test_tiles_reproduce_one_solve_with_the_usage_terms_the_target_gain_and_the_blend(tmp_path):

@@ -12,6 +12,7 @@ import pytest
 
 from services import opencl
 from services.synthesis import warmup
+from services.synthesis.params import SynthesisParams
 
 pytestmark = pytest.mark.skipif(not opencl.available(), reason="no OpenCL device")
 
@@ -30,10 +31,12 @@ def test_warm_up_once_compiles_then_finds_its_marker(tmp_path, monkeypatch):
     cl._programs.clear()  # this process's builds: the warm-up builds a default face's sets
     first = warmup.warm_up_once()
     assert first["cached"] is False and first["device"] == opencl.describe()
-    # The three levels' correction and projection kernels (windows 5, 9, 13) and the vote.
-    assert first["variants"] >= 7, first
+    # The three levels' correction and projection kernels (the windows of a default face at
+    # the Lee Perry-Smith scan's pitch: 5, 7, 9) and the vote.
+    windows = set(SynthesisParams().plan(143.6).windows)
+    assert len(windows) == 3 and first["variants"] >= 7, (windows, first)
     assert {k[2] for k in cl._programs} >= {"correct", "project", "vote"}
-    assert {dict(k[3])["N"] for k in cl._programs if k[2] == "correct"} >= {5, 9, 13}
+    assert {dict(k[3])["N"] for k in cl._programs if k[2] == "correct"} >= windows
     assert mark.is_file() and json.loads(mark.read_text())["variants"] == first["variants"]
     again = warmup.warm_up_once()
     assert again["cached"] is True and again["device"] == first["device"]

@@ -69,6 +69,9 @@ FULL_FACE_GOAL_GIB = 6.0
 PARTS = ("fine-scan", "procedural", "backends", "real-scan", "full-face", "face-reconstructed")
 AXIS_ENERGY_GOAL = 0.122  # issue 17: 1.1 x an isotropic surface's 0.111
 THROUGHPUT_GOAL_MPX_S = 0.3
+# The matching's settings before session 15 (kappa 1, 13 x 13 finest windows, the variance-
+# matched target at 2, the seam vote at 0.5), reported beside the defaults that replaced them.
+FORMER_MATCHING = {"kappa": 1.0, "window_finest": 13, "target_match": 2.0, "vote_exponent": 0.5}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -363,7 +366,8 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
     # full variance-preserving blend against the default's exponent 0.5; towards the power
     # complement (band_split_k); the split without the power restored above the cut-off
     # (band_split="iso"); the band below the cut-off as the patchwork copies it (session 12's
-    # default takes it from the sources).
+    # default takes it from the sources); the matching's settings before session 15
+    # (FORMER_MATCHING).
     for name, kw in (
         ("histogram_0", {"histogram": 0.0}),
         ("target_match_0", {"target_match": 0.0}),
@@ -372,6 +376,7 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
         ("band_split_k_1.25", {"band_split_k": 1.25}),
         ("band_split_iso", {"band_split": "iso"}),
         ("below_cutoff_copy", {"below_cutoff": "copy"}),
+        ("former_matching", FORMER_MATCHING),
     ):
         r, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1, **kw))
         main[name] = {

@@ -1,7 +1,7 @@
 """``microgeo synthesize``: measured microstructure onto a facial scan (SPEC sections 6 and 7).
 
     microgeo synthesize --meso B.exr --mask M.png --exemplar forehead=DIR --exemplar cheeks=D.exr \\
-        --out DIR [--alpha 0.5] [--kappa 1] [--scale 4] [--seed 0] [--udim] [--device pocl:0]
+        --out DIR [--alpha 0.5] [--kappa 2] [--scale 4] [--seed 0] [--udim] [--device pocl:0]
 
 Every input is checked before any work starts (``services.synthesis.face.validate_inputs``);
 a bad one is reported in one line with exit status 2.
@@ -67,7 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--alpha", type=float, default=0.5, help="A'/B' weight; 1.0 ignores the scan (default 0.5)"
     )
-    p.add_argument("--kappa", type=float, default=1.0, help="coherence (default 1)")
+    p.add_argument(
+        "--kappa", type=float, default=None, help="coherence (default: SynthesisParams', 2)"
+    )
     p.add_argument(
         "--scale", type=float, default=4.0, help="output resolution / scan resolution (default 4)"
     )
@@ -128,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
 
     extra = {}
     params = {"cutoff_um": args.cutoff_um, "levels": args.levels, "pca": not args.no_pca}
+    if args.kappa is not None:
+        params["kappa"] = args.kappa
     # Fail fast, before the bar and before any work (validate_inputs raises InvalidInput).
     validate_inputs(
         args.meso,
@@ -135,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
         exemplars,
         meso_pitch_um=args.meso_pitch,
         params=SynthesisParams(
-            alpha=args.alpha, kappa=args.kappa, scale=args.scale, seed=args.seed, **params
+            alpha=args.alpha, scale=args.scale, seed=args.seed, **params
         ),
         specular_albedo=args.specular_albedo,
         texel_aspect=dict(args.texel_aspect),
@@ -152,7 +156,6 @@ def run(args: argparse.Namespace) -> int:
             exemplars,
             out_dir=args.out,
             alpha=args.alpha,
-            kappa=args.kappa,
             scale=args.scale,
             seed=args.seed,
             tile=args.tile,

@@ -44,7 +44,10 @@ class SynthesisParams:
 
     alpha : weight of the A'/B' neighbourhood term; 1 - alpha weighs the A/B (mesostructure)
         term. 1.0 ignores the mesostructure constraint.
-    kappa : coherence (Hertzmann's kappa).
+    kappa : coherence (Hertzmann's kappa); 2 by default (SPEC and the paper: 1), with the
+        finest window, the target and the vote below the settings of session 15 that keep the
+        band's octaves within 0.9 to 1.1 of the exemplar's before any gain on the benchmark's
+        cases and the 16K face (docs/synthesis.md, "The matching's defaults, session 15").
     scale : output pitch = scan pitch / scale (4: a 4K scan gives a 16K map).
     cutoff_floor_um : the shortest wavelength the scan holds (a reconstruction from a coarser
         normal map: that map's Nyquist wavelength, scan meta ``resolution_um``); a cut-off chosen
@@ -52,7 +55,10 @@ class SynthesisParams:
     cutoff_um : high-pass cut-off (ISO Gaussian, 50 % at this wavelength); default the larger
         of 4 scan pixels and 480 um.
     levels : pyramid levels; default from the cut-off (``pyramid.plan_levels``).
-    window_coarsest, window_finest : window sides (5 and 13 in the paper).
+    window_coarsest, window_finest : window sides (5 and 13 in the paper and SPEC; 5 and 9 by
+        default: 9 x 9 windows at the finest level lose less of the band's middle octaves, the
+        Lee Perry-Smith nose crop's gains 1.13 / 1.15 -> 1.10 / 1.11 at the former settings,
+        and cost about half the finest level's work).
     pca : reduce neighbourhoods by PCA (False: full windows, for comparison).
     pca_dims : dimensions kept; default n for an n x n window.
     passes : correction passes at the (coarsest, middle, finest) levels; the coarsest level
@@ -83,8 +89,8 @@ class SynthesisParams:
         the variance-preserving blend of Heitz & Neyret 2018 (eq. 3), to ``vote_exponent``.
     vote_exponent : with ``vote="variance"``, the power of the blend's denominator
         (``sqrt(sum_ij w_i w_j [p_i = p_j])^e``): 1 Heitz & Neyret's blend (the seam keeps the
-        band's variance and its steps' excess power near Nyquist), 0 the mean; 0.5 (default)
-        between them (docs/synthesis.md, "The seam vote").
+        band's variance and its steps' excess power near Nyquist), 0 the mean; 0.6 (default
+        since session 15; 0.5 before) between them (docs/synthesis.md, "The seam vote").
     band_split_k : the exemplar band's filter ``(1 - G^k)^(1/k)`` against B's low-pass ``G``
         (``services.bands.complement_highpass``): 1 (default) the amplitude complement (the
         ISO high-pass), 2 the power complement; see docs/synthesis.md for the measured trade
@@ -99,10 +105,9 @@ class SynthesisParams:
         of the output before each search step): the B' window every pixel is matched against
         is scaled by ``g^target_match``, ``g`` the exemplar level's std over the std of the
         exemplar values the current map places (``analogies.target_gain``), so the A' term
-        asks for the exemplar's amplitude instead of the washed-out patchwork's; 2 (default
-        since session 11: the sub-band gains within 0.9 to 1.1 on the benchmark's cases,
-        docs/synthesis.md "The variance-matched target"); 0 turns it off (the former
-        matching).
+        asks for the exemplar's amplitude instead of the washed-out patchwork's; 3.5 (default
+        since session 15, with kappa 2; 2 from session 11, docs/synthesis.md "The
+        variance-matched target"); 0 turns it off (the former matching).
     below_cutoff : where the output band's part below the cut-off comes from: ``"source"``
         (default since session 12) the exemplar band's own low-pass at each pixel's source,
         voted as the band is (``analogies.output_band``), so the patchwork's pieces do not add
@@ -111,13 +116,13 @@ class SynthesisParams:
     """
 
     alpha: float = 0.5
-    kappa: float = 1.0
+    kappa: float = 2.0
     scale: float = 4.0
     cutoff_um: float | None = None
     cutoff_floor_um: float | None = None
     levels: int | None = None
     window_coarsest: int = 5
-    window_finest: int = 13
+    window_finest: int = 9
     pca: bool = True
     pca_dims: int | None = None
     passes: tuple[int, int, int] = (16, 2, 1)
@@ -130,10 +135,10 @@ class SynthesisParams:
     occurrence: float = 0.0
     histogram: float = 1.0
     vote: str = "variance"
-    vote_exponent: float = 0.5
+    vote_exponent: float = 0.6
     band_split_k: float = 1.0
     band_split: str = "restore"
-    target_match: float = 2.0
+    target_match: float = 3.5
     below_cutoff: str = "source"
 
     def __post_init__(self) -> None:

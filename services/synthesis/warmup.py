@@ -6,8 +6,8 @@ and a device compiles each set the first time a machine meets it: on PoCL's CPU 
 development VM), more than the tile itself. The driver keeps what it compiled on disk (PoCL's
 kernel cache, ``POCL_CACHE_DIR`` or ``~/.cache/pocl``; NVIDIA's compute cache), so one small
 synthesis at the default parameters, run once per machine in any process, leaves every later
-process a cache hit for the sets a default face uses (its three levels' windows 5, 9 and 13 and
-the vote).
+process a cache hit for the sets a default face uses (its three levels' windows, 5, 7 and 9 on
+the Lee Perry-Smith scan, and the vote).
 
 ``warm_up`` runs that synthesis (a 32^2 procedural scan, 4x, on the process's device);
 ``warm_up_once`` does it unless this machine's marker for these kernel sources and this device

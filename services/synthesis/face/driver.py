@@ -29,10 +29,6 @@ def synthesize_face(
     exemplars: dict[str, Any],
     *,
     out_dir: str | os.PathLike,
-    alpha: float = 0.5,
-    kappa: float = 1.0,
-    scale: float = 4.0,
-    seed: int = 0,
     tile: int = 1024,
     overlap: int = 16,
     progress=None,
@@ -58,7 +54,8 @@ def synthesize_face(
     out_dir : receives ``displacement.exr`` (tiled), ``specular_albedo.exr``, ``normals.exr``,
         ``source_map.exr`` (exemplar x, y in the exemplar's own pixels; -1 outside the
         regions), ``report.json``, ``previews/`` (and ``udim/`` with ``udim=True``).
-    alpha, kappa, scale, seed : see ``SynthesisParams``; ``params`` sets the others.
+    params : ``SynthesisParams`` fields (alpha, kappa, scale, seed, ...); the others keep
+        their defaults, which live there alone.
     tile, overlap : output tiles of the work items and their cross-fade.
     feather_um : width of the seams between regions (default 4 scan pixels).
     backend : ``auto`` (OpenCL where a device exists), ``opencl`` or ``numpy``.
@@ -72,7 +69,7 @@ def synthesize_face(
     >>> rep = synthesize_face("scan.exr", "mask.png", {"forehead": "ex/forehead"},
     ...                       out_dir="out")                                   # doctest: +SKIP
     """
-    prm = SynthesisParams(alpha=alpha, kappa=kappa, scale=scale, seed=seed, **params)
+    prm = SynthesisParams(**params)
     t0 = time.perf_counter()
     inputs = validate_inputs(
         meso_path_or_array,

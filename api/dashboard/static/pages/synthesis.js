@@ -11,6 +11,21 @@ import { lazyImage, previewsByStem } from "./exemplars.js";
 
 const SCALES = ["1", "2", "4", "8"];
 
+// The request's defaults as the API states them (its OpenAPI document), so the form starts
+// where a request without those fields would (kappa lives in SynthesisParams alone).
+let requestDefaults = null;
+async function synthesisDefaults() {
+  if (!requestDefaults) {
+    try {
+      const doc = await (await fetch("/openapi.json")).json();
+      requestDefaults = doc.components.schemas.SynthesisRequest.properties;
+    } catch {
+      requestDefaults = {};
+    }
+  }
+  return requestDefaults;
+}
+
 export async function synthesisPage(ctx) {
   ctx.title("Scans & synthesis");
   const formStatus = h("div", { id: "synthesis-status", "aria-live": "assertive" });
@@ -104,7 +119,8 @@ export async function synthesisPage(ctx) {
   alphaRange.addEventListener("input", () => { alpha.value = alphaRange.value; });
   alpha.addEventListener("input", () => { alphaRange.value = alpha.value; });
   alpha.value = alphaRange.value = scanAlpha(selected);
-  const kappa = h("input", { id: "kappa", name: "kappa", type: "number", min: "0", max: "100", step: "0.1", value: "1", required: "" });
+  const kappaDefault = (await synthesisDefaults()).kappa?.default;
+  const kappa = h("input", { id: "kappa", name: "kappa", type: "number", min: "0", max: "100", step: "0.1", value: kappaDefault === undefined ? "" : String(kappaDefault), required: "" });
   const seed = h("input", { id: "seed", name: "seed", type: "number", min: "0", step: "1", value: "0", required: "" });
   const scale = h("select", { id: "scale", name: "scale" }, ...SCALES.map((s) => h("option", { value: s, selected: s === "4" }, `${s}×`)));
   const submit = h("button", { type: "submit", class: "primary", id: "synthesis-submit" }, "Start synthesis");
