@@ -13,7 +13,8 @@ Sections (each a dict in the result):
   ``band_split_k`` 1.25, the ISO split without the power restored above the cut-off
   (``band_split_iso``, the default before session 10), the variance-matched target off
   (``target_match_0``) and the band below the cut-off as the patchwork copies it
-  (``below_cutoff_copy``, the default before session 12). The procedural case also with
+  (``below_cutoff_copy``, the default before session 12), and the matching's settings before
+  session 15 (``former_matching``: ``FORMER_MATCHING``). The procedural case also with
   ``band_split_iso``. With
   ``--ebsynth PATH``, Ebsynth on the same inputs as a baseline (``ebsynth``: the four
   measures, its wall and CPU time; ``microgeo.bench._ebsynth``).
