@@ -125,6 +125,27 @@ def test_whole_synthesis_matches_numpy(data, pyramids):
     assert abs(a.band.std() - c.band.std()) < 0.02 * a.band.std()
 
 
+@pytest.mark.parametrize("exponent", [0.5, 0.6, 1.0])
+def test_seam_vote_matches_numpy_at_every_exponent(exponent):
+    # The kernel takes the blend's denominator to the power by sqrt at 0.5 and by exp2/log2
+    # elsewhere (the default 0.6); both give NumPy's float64 vote to float32 rounding, on a
+    # patchwork of 8-pixel blocks (every pixel near a seam of independent patches) with a
+    # band mean away from 0 and a three-channel map.
+    rng = np.random.default_rng(3)
+    vals = rng.standard_normal((96, 96, 3)).astype(np.float32)
+    yy, xx = np.mgrid[0:130, 0:130]
+    oy, ox = rng.integers(0, 80, (17, 17)), rng.integers(0, 80, (17, 17))
+    s = np.stack([oy[yy // 8, xx // 8] + yy % 8, ox[yy // 8, xx // 8] + xx % 8], -1)
+    s = s.astype(np.int32)
+    kw = {"sigma": 1.0, "preserve_variance": True, "mean": 0.3, "exponent": exponent}
+    ref = an.render_band(s, (0, 0), (1, 129, 1, 129), vals, **kw)
+    got = cl.render_band(s, (0, 0), (1, 129, 1, 129), vals, **kw)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=2e-6 * float(np.abs(ref).max()))
+    # and the blend is not the mean there
+    mean = an.render_band(s, (0, 0), (1, 129, 1, 129), vals, sigma=1.0)
+    assert float(np.abs(got - mean).max()) > 0.05
+
+
 @pytest.mark.parametrize("local_size", [None, (8, 8), (16, 4), (1, 1)])
 def test_kernel_result_does_not_depend_on_work_group_shape(data, pyramids, local_size, monkeypatch):
     _, b = data

@@ -373,7 +373,7 @@ __kernel void vote(
         }
         d2 /= wsum * wsum;
         den = half_exp == 0.5f ? sqrt(d2)
-            : half_exp == 0.25f ? sqrt(sqrt(d2)) : pow(d2, half_exp);
+            : half_exp == 0.25f ? sqrt(sqrt(d2)) : exp2(half_exp * log2(d2)); /* d2 > 0; pow() took 2.3x the vote's time */
     }
     for (int c = 0; c < nch; ++c) {
         float acc = 0.0f;
