@@ -100,9 +100,11 @@ def test_synthesis_across_three_machines_with_a_kill_and_a_retry(tmp_path):
     from services.mesostructure import generate_face_mesostructure
 
     ex_dir = _exemplar_folder(tmp_path)
-    disp, _ = generate_face_mesostructure((256, 256), pixel_size_um=60.0, seed=1)
+    # 16 tiles of 256^2 (a 1024^2 output): enough of them that w1 is seen mid-tile with tiles
+    # behind it, now that a tile of this size takes 0.15 to 0.5 s (4 tiles were too few).
+    disp, _ = generate_face_mesostructure((512, 512), pixel_size_um=60.0, seed=1)
     d_path = imageio.write_exr(tmp_path / "scan.exr", disp, kind="displacement", pixel_size_um=14.0, units="um")
-    m_path = imageio.write_mask_png(tmp_path / "mask.png", np.ones((256, 256), np.uint8))
+    m_path = imageio.write_mask_png(tmp_path / "mask.png", np.ones((512, 512), np.uint8))
 
     with Cluster(tmp_path / "c", n_workers=3, start_workers=[1],
                  extra_env={"MICROGEO_JOB_LEASE_S": "20"}) as c:
@@ -198,7 +200,7 @@ def test_synthesis_across_three_machines_with_a_kill_and_a_retry(tmp_path):
         assert got.status_code == 200
         (tmp_path / "out.exr").write_bytes(got.content)
         img = imageio.read_map(tmp_path / "out.exr", "displacement")
-        assert img.shape == (512, 512) and img.pixel_size_um == pytest.approx(7.0)
+        assert img.shape == (1024, 1024) and img.pixel_size_um == pytest.approx(7.0)
         assert np.isfinite(img.pixels).all() and float(np.std(img.pixels)) > 0.1
 
         # No job row names a machine's path; the intermediates are gone from the database and S3.
