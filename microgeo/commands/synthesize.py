@@ -65,15 +65,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument(
-        "--alpha", type=float, default=0.5, help="A'/B' weight; 1.0 ignores the scan (default 0.5)"
+        "--alpha", type=float, default=None, help="A'/B' weight; 1.0 ignores the scan (default 0.5)"
     )
     p.add_argument(
-        "--kappa", type=float, default=None, help="coherence (default: SynthesisParams', 2)"
+        "--kappa", type=float, default=None, help="coherence (default 2)"
     )
     p.add_argument(
-        "--scale", type=float, default=4.0, help="output resolution / scan resolution (default 4)"
+        "--scale", type=float, default=None, help="output resolution / scan resolution (default 4)"
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="the random stream (default 0)")
     p.add_argument(
         "--cutoff-um",
         type=float,
@@ -129,18 +129,17 @@ def run(args: argparse.Namespace) -> int:
     from services.synthesis.face import synthesize_face, validate_inputs
 
     extra = {}
-    params = {"cutoff_um": args.cutoff_um, "levels": args.levels, "pca": not args.no_pca}
-    if args.kappa is not None:
-        params["kappa"] = args.kappa
+    # The options given; the rest keep SynthesisParams' defaults (their one home).
+    given = {"alpha": args.alpha, "kappa": args.kappa, "scale": args.scale, "seed": args.seed,
+             "cutoff_um": args.cutoff_um, "levels": args.levels}
+    params = {k: v for k, v in given.items() if v is not None} | {"pca": not args.no_pca}
     # Fail fast, before the bar and before any work (validate_inputs raises InvalidInput).
     validate_inputs(
         args.meso,
         args.mask,
         exemplars,
         meso_pitch_um=args.meso_pitch,
-        params=SynthesisParams(
-            alpha=args.alpha, scale=args.scale, seed=args.seed, **params
-        ),
+        params=SynthesisParams(**params),
         specular_albedo=args.specular_albedo,
         texel_aspect=dict(args.texel_aspect),
     )
@@ -155,9 +154,6 @@ def run(args: argparse.Namespace) -> int:
             args.mask,
             exemplars,
             out_dir=args.out,
-            alpha=args.alpha,
-            scale=args.scale,
-            seed=args.seed,
             tile=args.tile,
             progress=bar,
             meso_pitch_um=args.meso_pitch,
