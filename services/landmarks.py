@@ -3,9 +3,11 @@
 A region mask (SPEC section 3) is usually drawn by an artist. Where none is given, this module
 makes one from the scan itself:
 
-1. :func:`render_frontal`: an orthographic z-buffered render of the textured mesh seen from the
-   front (+z, glTF's forward; the view can be chosen), keeping per pixel the texture coordinate
-   and the depth, so that image positions map back to texture space.
+1. :func:`render_frontal`: an orthographic z-buffered render of the textured mesh, keeping per
+   pixel the texture coordinate and the depth, so that image positions map back to texture
+   space. :func:`find_face_view` finds the axis view the face is upright in whatever the mesh's
+   up and forward (glTF's +z/+y first, then all 24), :func:`frontal_view` turns it to face the
+   eyes (a head turned or rolled on its mesh).
 2. :func:`detect_landmarks`: the 468 face-mesh landmarks of MediaPipe's face-landmark model
    (``face_landmark.tflite`` of the legacy face-mesh solution, Kartynnik et al. 2019), run with
    OpenCV's DNN module (``cv2.dnn.readNetFromTFLite``, no MediaPipe runtime). The face's box is
@@ -205,12 +207,37 @@ def _model(model_path: str | os.PathLike | None):
 
 # ------------------------------------------------------------------------- frontal render
 
-_VIEWS = {  # view -> (image right, image up, towards the camera), in mesh coordinates
-    "+z": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
-    "-z": ((-1, 0, 0), (0, 1, 0), (0, 0, -1)),
-    "+x": ((0, 0, -1), (0, 1, 0), (1, 0, 0)),
-    "-x": ((0, 0, 1), (0, 1, 0), (-1, 0, 0)),
-}
+_AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0),
+         "+z": (0, 0, 1), "-z": (0, 0, -1)}
+#: every axis-aligned view, ``"<towards the camera>/<image up>"`` in mesh coordinates: the
+#: six directions the face may look along times the four ups the image may have
+VIEWS = tuple(f"{t}/{u}" for t in _AXES for u in _AXES if t[1] != u[1])
+#: the views tried first, in this order (glTF and most DCC tools are y-up, glTF faces +z)
+FIRST_VIEWS = ("+z/+y", "-z/+y", "+x/+y", "-x/+y")
+
+
+def view_basis(view: str) -> np.ndarray:
+    """The (3, 3) rows image right, image up, towards the camera of a view name of
+    :data:`VIEWS` (``"-y/+z"``: the face looks along -y, +z up the image), or of a direction
+    alone (``"+z"``: up +y; ``"+y"`` / ``"-y"``: up +z). Right-handed: right = up x towards."""
+    name = str(view)
+    toward, slash, up = name.partition("/")
+    if not slash:
+        up = "+z" if toward in ("+y", "-y") else "+y"
+    if toward not in _AXES or up not in _AXES or toward[1] == up[1]:
+        raise ValueError(f"view must be one of {', '.join(VIEWS)} (or a direction alone: "
+                         f"+x, -x, +y, -y, +z, -z), got {view!r}")
+    t = np.array(_AXES[toward], np.float64)
+    u = np.array(_AXES[up], np.float64)
+    return np.stack([np.cross(u, t), u, t])
+
+
+def _view_name(basis: np.ndarray) -> str:
+    """The :data:`VIEWS` name of an axis-aligned basis (``"pose"`` for any other)."""
+    for v in VIEWS:
+        if np.allclose(view_basis(v), basis, atol=1e-9):
+            return v
+    return "pose"
 
 
 @dataclass
@@ -287,6 +314,7 @@ def render_frontal(
     *,
     size: int = 1024,
     view: str = "+z",
+    basis: np.ndarray | None = None,
 ) -> FrontalRender:
     """Render ``mesh`` (``services.scan_mesh.load_mesh``'s dict, texture coordinates in
     OpenGL's convention, row = (1 - t) H) with ``albedo`` orthographically from ``view``.
@@ -296,7 +324,10 @@ def render_frontal(
     mesh : dict with ``positions``, ``normals``, ``texcoords``, ``indices``.
     albedo : the diffuse albedo map (uint8/uint16: sRGB-coded; float: linear).
     size : the square image's side in pixels; the mesh's extent across the view fills it.
-    view : ``"+z"`` (glTF's front: the face looks along +z), ``"-z"``, ``"+x"``, ``"-x"``.
+    view : a name of :data:`VIEWS` (``"+z/+y"``: the face looks along +z, glTF's front, +y up
+        the image) or a direction alone (:func:`view_basis`).
+    basis : (3, 3) orthonormal rows image right, image up, towards the camera, instead of
+        ``view`` (any direction: the face's own frontal view, :func:`face_basis`).
 
     Returns
     -------
@@ -312,12 +343,18 @@ def render_frontal(
     """
     from services.imageio import srgb_decode, srgb_encode
 
-    if view not in _VIEWS:
-        raise ValueError(f"view must be one of {', '.join(_VIEWS)}, got {view!r}")
+    if basis is None:
+        basis = view_basis(view)
+    else:
+        basis = np.asarray(basis, np.float64)
+        if basis.shape != (3, 3) or not np.allclose(basis @ basis.T, np.eye(3), atol=1e-6) \
+                or np.linalg.det(basis) < 0:
+            raise ValueError("basis must be (3, 3) orthonormal, right-handed rows (right, up, "
+                             "towards the camera)")
+    view = _view_name(basis)
     if not 64 <= int(size) <= 8192:
         raise ValueError(f"size must be 64..8192 pixels, got {size}")
     size = int(size)
-    basis = np.asarray(_VIEWS[view], np.float64)
     p = np.asarray(mesh["positions"], np.float64)
     idx = np.asarray(mesh["indices"], np.int64)
     uv = np.asarray(mesh["texcoords"], np.float64)
@@ -370,8 +407,9 @@ class FaceLandmarks:
 
     ``points`` (468, 2) float64 image x, y in pixels; ``z`` (468,) relative depth in pixels
     (the model's, smaller is nearer); ``score`` the face-presence probability (sigmoid of the
-    model's logit); ``roi`` (centre x, centre y, side, roll in radians) of the last crop;
-    ``iterations`` the refinements run.
+    model's logit, ``logit``: it tells faces apart where the probability rounds to 1);
+    ``roi`` (centre x, centre y, side, roll in radians) of the last crop; ``iterations`` the
+    refinements run.
     """
 
     points: np.ndarray
@@ -379,6 +417,7 @@ class FaceLandmarks:
     score: float
     roi: tuple[float, float, float, float]
     iterations: int = 0
+    logit: float = math.nan
     meta: dict[str, Any] = field(default_factory=dict)
 
 
@@ -401,8 +440,11 @@ def _infer(net, image: np.ndarray, roi: tuple[float, float, float, float]):
     logit = next(o for o in outs if o.size == 1).item()
     lm = next(o for o in outs if o.size == 468 * 3).reshape(468, 3).astype(np.float64)
     pts = lm[:, :2] @ a[:, :2].T + a[:, 2]
-    score = 1.0 / (1.0 + math.exp(-max(min(logit, 60.0), -60.0)))
-    return score, pts, lm[:, 2] * (roi[2] / _INPUT)
+    return float(logit), pts, lm[:, 2] * (roi[2] / _INPUT)
+
+
+def _presence(logit: float) -> float:
+    return 1.0 / (1.0 + math.exp(-max(min(logit, 60.0), -60.0)))
 
 
 def _roi_from_points(pts: np.ndarray) -> tuple[float, float, float, float]:
@@ -419,38 +461,9 @@ def _roi_from_points(pts: np.ndarray) -> tuple[float, float, float, float]:
     return float(centre[0]), float(centre[1]), float(1.5 * (hi - lo).max()), roll
 
 
-def detect_landmarks(
-    image: np.ndarray,
-    *,
-    foreground: np.ndarray | None = None,
-    model_path: str | os.PathLike | None = None,
-    iterations: int = 6,
-) -> FaceLandmarks:
-    """The face-mesh landmarks of the one face in ``image`` (uint8 RGB).
-
-    Parameters
-    ----------
-    image : (H, W, 3) uint8 RGB.
-    foreground : (H, W) bool, optional; the starting crops tile its box (default: the image).
-    model_path : the ``face_landmark.tflite`` file (default :func:`default_model_path`).
-    iterations : refinements of the crop from the landmarks (MediaPipe's tracking loop).
-
-    Returns
-    -------
-    FaceLandmarks
-
-    Notes
-    -----
-    The face-detection stage of MediaPipe is replaced by a search: square crops of 3 sizes
-    (0.3, 0.45, 0.6 of the foreground box's width) on a 4 x 5 grid over its upper part, each
-    scored by the model's face presence; the best start is refined until the crop moves by
-    less than 1% of its side. Raises :class:`NoFaceFound` when the final presence is below
-    :data:`MIN_FACE_SCORE`. Cost: about 70 inferences of 192 x 192 (a few ms each).
-    """
-    img = np.asarray(image)
-    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
-    net = _model(model_path)
+def _best_start(net, img: np.ndarray, foreground: np.ndarray | None):
+    """The best of the starting crops (module docstring of :func:`detect_landmarks`):
+    (logit, roi)."""
     if foreground is not None and np.any(foreground):
         rows, cols = np.nonzero(foreground)
         x0, x1, y0, y1 = cols.min(), cols.max() + 1, rows.min(), rows.max() + 1
@@ -464,21 +477,75 @@ def detect_landmarks(
             for fx in np.linspace(0.3, 0.7, 4):
                 roi = (x0 + fx * width, y0 + fy * min(height, 1.6 * width), side, 0.0)
                 starts.append((_infer(net, img, roi)[0], roi))
-    best_score, roi = max(starts, key=lambda s: s[0])
-    score, pts, z = _infer(net, img, roi)
+    return max(starts, key=lambda s: s[0])
+
+
+def _refine(net, img: np.ndarray, roi, iterations: int) -> FaceLandmarks:
+    """MediaPipe's tracking loop from ``roi``: the next crop from the landmarks until it moves
+    by less than 1 % of its side."""
+    logit, pts, z = _infer(net, img, roi)
     n = 0
     for n in range(1, int(iterations) + 1):
         new = _roi_from_points(pts)
         moved = math.hypot(new[0] - roi[0], new[1] - roi[1]) + abs(new[2] - roi[2])
         roi = new
-        score, pts, z = _infer(net, img, roi)
+        logit, pts, z = _infer(net, img, roi)
         if moved < 0.01 * roi[2]:
             break
-    if score < MIN_FACE_SCORE:
-        raise NoFaceFound(f"no face found in the frontal render (face presence {score:.3f}, "
-                          f"below {MIN_FACE_SCORE}; the best starting crop scored "
-                          f"{best_score:.3f})")
-    return FaceLandmarks(points=pts, z=z, score=float(score), roi=roi, iterations=n)
+    return FaceLandmarks(points=pts, z=z, score=_presence(logit), roi=roi, iterations=n,
+                         logit=logit)
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
+    return img
+
+
+def detect_landmarks(
+    image: np.ndarray,
+    *,
+    foreground: np.ndarray | None = None,
+    model_path: str | os.PathLike | None = None,
+    iterations: int = 6,
+    roi: tuple[float, float, float, float] | None = None,
+) -> FaceLandmarks:
+    """The face-mesh landmarks of the one face in ``image`` (uint8 RGB).
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 RGB.
+    foreground : (H, W) bool, optional; the starting crops tile its box (default: the image).
+    model_path : the ``face_landmark.tflite`` file (default :func:`default_model_path`).
+    iterations : refinements of the crop from the landmarks (MediaPipe's tracking loop).
+    roi : (centre x, centre y, side, roll) to start from instead of the search (a face
+        already found nearby, as MediaPipe's tracking starts from the last frame's).
+
+    Returns
+    -------
+    FaceLandmarks
+
+    Notes
+    -----
+    The face-detection stage of MediaPipe is replaced by a search: square crops of 3 sizes
+    (0.3, 0.45, 0.6 of the foreground box's width) on a 4 x 5 grid over its upper part, each
+    scored by the model's face presence; the best start is refined until the crop moves by
+    less than 1% of its side. Raises :class:`NoFaceFound` when the final presence is below
+    :data:`MIN_FACE_SCORE`. Cost: about 70 inferences of 192 x 192 (a few ms each).
+    """
+    img = _check_image(image)
+    net = _model(model_path)
+    if roi is None:
+        best, roi = _best_start(net, img, foreground)
+        start = f"the best starting crop scored {_presence(best):.3f}"
+    else:
+        start = "started from the given crop"
+    lm = _refine(net, img, roi, iterations)
+    if lm.score < MIN_FACE_SCORE:
+        raise NoFaceFound(f"no face found in the frontal render (face presence {lm.score:.3f}, "
+                          f"below {MIN_FACE_SCORE}; {start})")
+    return lm
 
 
 # ------------------------------------------------------------------------- regions
@@ -601,6 +668,179 @@ def regions_from_landmarks(
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
 
 
+# ------------------------------------------------------------------------- the view
+
+#: a face this sure in one of :data:`FIRST_VIEWS` ends the search (presence logit; 8 is a
+#: presence of 0.99966: the Lee Perry-Smith head reads 19.6 in its front view, its false
+#: faces in turned or upside-down views 2 to 4.4)
+SURE_LOGIT = 8.0
+#: the side of the small renders every axis view is scored on
+SEARCH_PX = 384
+#: the search's best starts refined in full before the view is chosen
+SEARCH_REFINED = 3
+
+
+def _turned(basis: np.ndarray, k: int) -> np.ndarray:
+    """The basis of a render turned by ``np.rot90(image, k)`` (k quarter turns
+    anticlockwise): each turn's right is the former down, its up the former right."""
+    b = np.asarray(basis, np.float64)
+    for _ in range(k % 4):
+        b = np.stack([-b[1], b[0], b[2]])
+    return b
+
+
+def _unproject(render: FrontalRender, pts: np.ndarray) -> np.ndarray:
+    """Mesh positions (n, 3) of image points on the render's surface (NaN off it)."""
+    s = render.image.shape[0]
+    xi = np.clip(np.floor(pts[:, 0]).astype(np.int64), 0, s - 1)
+    yi = np.clip(np.floor(pts[:, 1]).astype(np.int64), 0, s - 1)
+    d = render.depth[yi, xi].astype(np.float64)
+    q = np.stack([(pts[:, 0] - s / 2) / render.scale + render.centre[0],
+                  (s / 2 - pts[:, 1]) / render.scale + render.centre[1],
+                  np.where(np.isfinite(d), d, np.nan)], axis=1)
+    return q @ render.basis
+
+
+def face_basis(render: FrontalRender, landmarks: FaceLandmarks) -> np.ndarray | None:
+    """The face's frontal view from its landmarks on the mesh: image right along the line from
+    the subject's right eye to the left (each eye the mean of its two corners, 33 and 133, 362
+    and 263, found on the mesh), towards the camera the render's own direction made
+    orthogonal to it, image up their cross product (rows, as :func:`render_frontal`'s
+    ``basis``); None when a corner is off the mesh. So the view turns to face the eyes (a head
+    turned or rolled on its mesh) and keeps the render's pitch: the landmarks do not fix one
+    (the plane of the eyes and the mouth's corners leans 12 degrees back from the Lee
+    Perry-Smith head's front, the chin's outline point moves with the view)."""
+    p = _unproject(render, np.asarray(landmarks.points)[[33, 133, 362, 263]])
+    if not np.all(np.isfinite(p)):
+        return None
+    right = (p[2] + p[3] - p[0] - p[1]) / 2
+    if not np.linalg.norm(right) > 0:
+        return None
+    right /= np.linalg.norm(right)
+    toward = render.basis[2] - (render.basis[2] @ right) * right
+    if np.linalg.norm(toward) <= 0.5:  # the eyes' line within 30 degrees of the view: no face
+        return None
+    toward /= np.linalg.norm(toward)
+    return np.stack([right, np.cross(toward, right), toward])
+
+
+def find_face_view(
+    mesh: dict[str, np.ndarray],
+    albedo: np.ndarray,
+    *,
+    render_px: int = 1024,
+    model_path: str | os.PathLike | None = None,
+    times: dict[str, float] | None = None,
+) -> tuple[FrontalRender, FaceLandmarks, dict[str, float]]:
+    """The axis view the face is seen upright in, whatever the mesh's up and forward.
+
+    :data:`FIRST_VIEWS` are tried first, at ``render_px``; the first whose face is sure
+    (:data:`SURE_LOGIT`) is taken. Otherwise every view of :data:`VIEWS` is scored: each of
+    the six directions rendered once at :data:`SEARCH_PX` and turned through its four ups in
+    the image plane, the best starting crop of each (the model's presence logit) ranked, the
+    :data:`SEARCH_REFINED` best refined; the best of those is rendered at ``render_px`` and
+    found again, and the surest face of every full-size try is returned. The model's face
+    presence is not enough alone: it reads 0.98 on the Lee Perry-Smith head upside down and
+    0.89 on a turned view of it, with landmarks that fit nothing; the upright view's logit is
+    several times theirs.
+
+    Returns (render, landmarks, tried): ``tried`` the presence logit of each view tried
+    (``@<px>`` marks the small renders). Raises :class:`NoFaceFound` when no view shows a face.
+    """
+    net = _model(model_path)
+    times = {} if times is None else times
+    tried: dict[str, float] = {}
+    best: tuple[float, FrontalRender, FaceLandmarks] | None = None
+
+    def full(view: str) -> None:
+        nonlocal best
+        t0 = time.perf_counter()
+        render = render_frontal(mesh, albedo, size=render_px, view=view)
+        times[f"render_{view}"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        img = render.image
+        lm = _refine(net, img, _best_start(net, img, render.triangle >= 0)[1], 6)
+        times[f"landmarks_{view}"] = time.perf_counter() - t0
+        tried[view] = lm.logit
+        if best is None or lm.logit > best[0]:
+            best = (lm.logit, render, lm)
+
+    for v in FIRST_VIEWS:
+        full(v)
+        if best[0] >= SURE_LOGIT:
+            return best[1], best[2], tried
+    t0 = time.perf_counter()
+    starts = []
+    for t in _AXES:
+        small = render_frontal(mesh, albedo, size=SEARCH_PX, view=t)
+        if not np.any(small.triangle >= 0):
+            continue
+        for k in range(4):
+            img = np.ascontiguousarray(np.rot90(small.image, k))
+            fg = np.ascontiguousarray(np.rot90(small.triangle >= 0, k))
+            logit, roi = _best_start(net, img, fg)
+            starts.append((logit, _view_name(_turned(small.basis, k)), img, roi))
+    starts.sort(key=lambda c: -c[0])
+    found = []
+    for _, name, img, roi in starts[:SEARCH_REFINED]:
+        lm = _refine(net, img, roi, 6)
+        tried[f"{name}@{SEARCH_PX}"] = lm.logit
+        found.append((lm.logit, name))
+    times["search"] = time.perf_counter() - t0
+    if found:
+        name = max(found)[1]
+        if name not in tried:
+            full(name)
+    if best is None or _presence(best[0]) < MIN_FACE_SCORE:
+        raise NoFaceFound("no face found on the mesh (face presence " + ", ".join(
+            f"{v} {_presence(g):.3f}" for v, g in tried.items()) + f"; below {MIN_FACE_SCORE}"
+            "): give a region mask, or a diffuse albedo the face can be seen in")
+    return best[1], best[2], tried
+
+
+#: the frontal view is taken again from its own landmarks until its direction moves by less
+#: than this (degrees), at most :data:`FRONTAL_STEPS` times (the landmarks of a turned face
+#: place its far eye short, so one step leaves part of the turn)
+FRONTAL_TOLERANCE_DEG = 1.0
+FRONTAL_STEPS = 3
+
+
+def frontal_view(
+    mesh: dict[str, np.ndarray],
+    albedo: np.ndarray,
+    render: FrontalRender,
+    landmarks: FaceLandmarks,
+    *,
+    model_path: str | os.PathLike | None = None,
+) -> tuple[FrontalRender, FaceLandmarks] | None:
+    """The face rendered along its own frontal direction (:func:`face_basis`) and found
+    again there, each time starting from the landmarks carried over (MediaPipe's tracking),
+    until the direction settles (:data:`FRONTAL_TOLERANCE_DEG`); None when the face's frame
+    cannot be read or the model does not see a face in that view. A head turned or tilted on
+    its mesh is then labelled as a frontal one is (the regions' polygons assume the face seen
+    from the front)."""
+    net = _model(model_path)
+    out = None
+    for _ in range(FRONTAL_STEPS):
+        basis = face_basis(render, landmarks)
+        if basis is None:
+            break
+        turn = math.degrees(math.acos(float(np.clip(basis[2] @ render.basis[2], -1.0, 1.0))))
+        if out is not None and turn < FRONTAL_TOLERANCE_DEG:
+            break
+        pose = render_frontal(mesh, albedo, size=render.image.shape[0], basis=basis)
+        p = _unproject(render, np.asarray(landmarks.points))
+        if np.all(np.isfinite(p)):
+            roi = _roi_from_points(pose.project(p)[:, :2])
+        else:
+            roi = _best_start(net, pose.image, pose.triangle >= 0)[1]
+        lm = _refine(net, pose.image, roi, 6)
+        if lm.score < MIN_FACE_SCORE:
+            break
+        out = render, landmarks = pose, lm
+    return out
+
+
 # ------------------------------------------------------------------------- the whole step
 
 def landmark_region_mask(
@@ -610,6 +850,7 @@ def landmark_region_mask(
     *,
     uv_origin: str = "bottom",
     view: str = "auto",
+    frontal: bool = True,
     render_px: int = 1024,
     model_path: str | os.PathLike | None = None,
 ) -> tuple[np.ndarray, dict[str, Any], FrontalRender, FaceLandmarks]:
@@ -622,17 +863,22 @@ def landmark_region_mask(
         ``"top"`` (flipped against it, as ``services.scan_mesh.import_scan``).
     albedo : the diffuse albedo map (uint8/uint16 sRGB-coded, or float linear).
     shape : (rows, cols) of the mask (the scan's displacement).
-    view : ``"auto"`` (``+z`` first, glTF's front, then ``-z``, ``+x``, ``-x`` until a face is
-        found) or one of them.
+    view : ``"auto"`` (:func:`find_face_view`: the face found upright whatever the mesh's up
+        and forward) or a view of :data:`VIEWS`.
+    frontal : render the face again along its own frontal direction (:func:`frontal_view`)
+        and label that render (a head turned on its mesh is labelled as a frontal one is).
     render_px : the render's side.
     model_path : the model file (default :func:`default_model_path`).
 
     Returns
     -------
     (labels, report, render, landmarks)
-        labels (rows, cols) uint8, SPEC section 3; report: ``method``, ``model``, ``view``,
-        ``render_px``, ``landmarks`` (468), ``landmarks_on_mesh`` (how many fall on the
-        rendered mesh), ``face_score`` (the model's face presence, the confidence),
+        labels (rows, cols) uint8, SPEC section 3; report: ``method``, ``model``, ``view`` (the
+        axis view the face was found in) and ``view_logit``, ``views_tried`` ({view: presence
+        logit}), ``frontal`` (the labels come from the face's own frontal render),
+        ``view_direction`` and ``view_up`` (that render's, mesh coordinates), ``render_px``,
+        ``landmarks`` (468), ``landmarks_on_mesh`` (how many fall on the rendered mesh),
+        ``face_score`` (the model's face presence, the confidence) and ``face_logit``,
         ``refinements``, ``regions`` ({name: fraction of the mask's texels}), ``timings_s``;
         the render and landmarks used (for :func:`landmark_view`).
 
@@ -644,31 +890,33 @@ def landmark_region_mask(
         uv = np.array(mesh["texcoords"], np.float64)
         uv[:, 1] = 1.0 - uv[:, 1]
         mesh = dict(mesh, texcoords=uv)
-    views = ("+z", "-z", "+x", "-x") if view == "auto" else (view,)
     times: dict[str, float] = {}
-    tried: list[str] = []
-    found = None
-    for v in views:
+    if view == "auto":
+        render, lm, tried = find_face_view(mesh, albedo, render_px=render_px,
+                                           model_path=model_path, times=times)
+    else:
         t0 = time.perf_counter()
-        render = render_frontal(mesh, albedo, size=render_px, view=v)
-        times[f"render_{v}"] = time.perf_counter() - t0
+        render = render_frontal(mesh, albedo, size=render_px, view=view)
+        times[f"render_{render.view}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         try:
             lm = detect_landmarks(render.image, foreground=render.triangle >= 0,
                                   model_path=model_path)
         except NoFaceFound as exc:
-            tried.append(f"{v}: {exc}")
             if "not installed" in str(exc):
                 raise
-            continue
+            raise NoFaceFound(f"no face found on the mesh ({render.view}: {exc}): give a "
+                              "region mask, or a diffuse albedo the face can be seen in") from exc
         finally:
-            times[f"landmarks_{v}"] = time.perf_counter() - t0
-        found = (render, lm)
-        break
-    if found is None:
-        raise NoFaceFound("no face found on the mesh (" + "; ".join(tried) + "): give a region "
-                          "mask, or a diffuse albedo the face can be seen in")
-    render, lm = found
+            times[f"landmarks_{render.view}"] = time.perf_counter() - t0
+        tried = {render.view: lm.logit}
+    axis_view, axis_logit, posed = render.view, lm.logit, None
+    if frontal:
+        t0 = time.perf_counter()
+        posed = frontal_view(mesh, albedo, render, lm, model_path=model_path)
+        times["frontal_view"] = time.perf_counter() - t0
+        if posed is not None:
+            render, lm = posed
     t0 = time.perf_counter()
     labels = regions_from_landmarks(render, mesh, lm, shape)
     times["regions"] = time.perf_counter() - t0
@@ -680,11 +928,17 @@ def landmark_region_mask(
         "method": "landmarks",
         "model": f"MediaPipe {MEDIAPIPE_VERSION} {MODEL_FILE} (sha256 {MODEL_SHA256[:12]}), "
                  "OpenCV DNN",
-        "view": render.view,
+        "view": axis_view,
+        "view_logit": float(axis_logit),
+        "views_tried": {k: float(v) for k, v in tried.items()},
+        "frontal": posed is not None,
+        "view_direction": [float(v) for v in render.basis[2]],
+        "view_up": [float(v) for v in render.basis[1]],
         "render_px": s,
         "landmarks": int(lm.points.shape[0]),
         "landmarks_on_mesh": on_mesh,
         "face_score": float(lm.score),
+        "face_logit": float(lm.logit),
         "refinements": int(lm.iterations),
         "regions": {name: float(counts[i + 1] / labels.size) for i, name in enumerate(REGIONS)},
         "timings_s": times,

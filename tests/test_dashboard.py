@@ -1201,8 +1201,8 @@ def test_scan_page_shows_the_region_mask_over_the_albedo(workspace, dash, page, 
     write_png(tmp_path / "region_overlay.png", overlay(albedo, labels))
     write_png(tmp_path / "landmarks.png", np.full((32, 32, 3), 0.5, np.float32))
     info = {"method": "landmarks", "model": "MediaPipe 0.10.21 face_landmark.tflite",
-            "view": "+z", "render_px": 1024, "landmarks": 468, "landmarks_on_mesh": 468,
-            "face_score": 0.99991, "refinements": 3}
+            "view": "-y/+z", "frontal": True, "render_px": 1024, "landmarks": 468,
+            "landmarks_on_mesh": 468, "face_score": 0.99991, "refinements": 3}
     store = open_store(workspace.store_url)
     with _db(workspace) as db:
         files = {name: store_file(db, store, tmp_path / name, name=name, kind="preview",
@@ -1215,7 +1215,8 @@ def test_scan_page_shows_the_region_mask_over_the_albedo(workspace, dash, page, 
     expect(listed).to_contain_text("found from facial landmarks")
     listed.get_by_role("link", name="face L").click()
     expect(page.get_by_role("heading", name="Scan face L")).to_be_visible()
-    expect(page.locator(".facts")).to_contain_text("468 (468 on the mesh), view +z")
+    expect(page.locator(".facts")).to_contain_text(
+        "468 (468 on the mesh), view -y/+z, turned to face the eyes")
     expect(page.locator(".facts")).to_contain_text("0.9999")
     review = page.locator("#scan-review figure")
     expect(review.locator("figcaption")).to_have_text(

@@ -186,6 +186,53 @@ def test_import_with_a_mask_keeps_it_and_shows_it_over_the_albedo(client, worksp
 
 @needs_model
 @pytest.mark.shared_data
+def _rotation(axis: str, deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
+    r = np.eye(3)
+    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+    return r
+
+
+#: the hand mask's floors (measured at 1024^2 with the face's frontal view: 0.62 / 0.40 / 0.58 /
+#: 0.42 / 0.52 / 0.16; docs/scan-import.md at 4096^2); the eyelids differ by design (the hand
+#: mask keeps only the lid, these reach the brow)
+LPS_FLOORS = {"forehead": 0.6, "temples": 0.3, "nose": 0.53, "cheeks": 0.38, "chin": 0.45,
+              "upper_eyelids": 0.08}
+
+
+def test_view_names_cover_every_axis_view():
+    assert len(L.VIEWS) == 24 and len(set(L.VIEWS)) == 24
+    for v in L.VIEWS:
+        b = L.view_basis(v)
+        assert np.allclose(b @ b.T, np.eye(3)) and np.linalg.det(b) == pytest.approx(1.0)
+        assert L._view_name(b) == v
+    # A direction alone keeps the former names: up +y (+z for the y directions).
+    assert np.array_equal(L.view_basis("+z"), [[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    assert np.array_equal(L.view_basis("+x"), [[0, 0, -1], [0, 1, 0], [1, 0, 0]])
+    assert np.array_equal(L.view_basis("-y"), L.view_basis("-y/+z"))
+    for bad in ("+z/-z", "up", "+w/+y", "+z/"):
+        with pytest.raises(ValueError, match="view"):
+            L.view_basis(bad)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_a_turned_basis_renders_the_turned_image(k):
+    # An L of two squares, so that every quarter turn of it differs.
+    mesh = _mesh(_quad(0.0, -1, 0, 0, 0.5), _quad(0.0, 0, 1, 0.5, 1))
+    mesh["positions"][4:, 1] = mesh["positions"][4:, 1] * 0.5 - 0.5
+    albedo = np.zeros((8, 8, 3), np.uint8)
+    base = L.render_frontal(mesh, albedo, size=256)
+    turned = L.render_frontal(mesh, albedo, size=256, basis=L._turned(base.basis, k))
+    a = np.rot90(base.triangle >= 0, k)
+    b = turned.triangle >= 0
+    # (the fill's edge rule moves an edge by up to a pixel: 2 % of this L's pixels)
+    assert np.count_nonzero(a & b) / np.count_nonzero(a | b) > 0.97
+    with pytest.raises(ValueError, match="basis"):
+        L.render_frontal(mesh, albedo, size=96, basis=np.diag([1.0, 1.0, -1.0]))
+
+
 def test_lee_perry_smith_regions_agree_with_the_hand_drawn_mask():
     import cv2
 
@@ -199,7 +246,7 @@ def test_lee_perry_smith_regions_agree_with_the_hand_drawn_mask():
     albedo = cv2.imread(str(d / "Map-COL.jpg"))[..., ::-1].copy()
     shape = (1024, 1024)
     labels, report, _, lm = L.landmark_region_mask(mesh, albedo, shape, uv_origin="top")
-    assert report["view"] == "+z" and report["face_score"] > 0.99
+    assert report["view"] == "+z/+y" and report["face_score"] > 0.99 and report["frontal"]
     assert report["landmarks"] == report["landmarks_on_mesh"] == 468
     assert "regions_missing" not in report
     # The eyes' outer corners are level and either side of the nose's bridge (168).
@@ -207,11 +254,7 @@ def test_lee_perry_smith_regions_agree_with_the_hand_drawn_mask():
     assert abs(p[33, 1] - p[263, 1]) < 5 and p[33, 0] < p[168, 0] < p[263, 0]
     agree = L.region_agreement(labels, lps.region_mask(shape))
     print(json.dumps(agree))
-    # Measured 0.68 / 0.38 / 0.59 / 0.44 / 0.50 / 0.15 at 1024^2 (docs/scan-import.md: 4096^2);
-    # the eyelids differ by design (the hand mask keeps only the lid, these reach the brow).
-    floors = {"forehead": 0.6, "temples": 0.3, "nose": 0.53, "cheeks": 0.38, "chin": 0.45,
-              "upper_eyelids": 0.08}
-    for name, floor in floors.items():
+    for name, floor in LPS_FLOORS.items():
         assert agree[name]["iou"] > floor, (name, agree[name])
     assert agree["labelled_agree"] > 0.8
     # Paired regions come out on both sides of the face's middle (texture x = 0.5 here).
@@ -246,3 +289,37 @@ def test_cli_import_keeps_a_given_mask_and_refuses_a_faceless_one(tmp_path, scan
     assert main([*base, "--no-region-mask", "--out", str(tmp_path / "c")]) == 0
     report = json.loads((tmp_path / "c" / "report.json").read_text())
     assert report["region_mask"] is None and "region_mask" not in report["files"]
+
+
+@needs_model
+@pytest.mark.parametrize("pose", ["z-up, turned 30 degrees", "z-down, turned and rolled",
+                                  "upside down"])
+def test_lee_perry_smith_regions_whatever_the_meshs_axes(pose):
+    """The same head with other up and forward axes (a z-up export, a head turned and rolled
+    on its mesh, one upside down): the face is found upright, the view turned to face it, and
+    the mask agrees with the hand-drawn one as the head's own axes' does. Before the search
+    over every axis view the z-up head gave a face presence of 0.89 in its +x view and the
+    upside-down one 0.98 in +z, both with masks that missed every region."""
+    import cv2
+
+    from services import scan as lps
+    from services.scan_mesh import load_mesh
+
+    d = lps.lps_data_dir()
+    if d is None:
+        pytest.skip("../shared/data/lee-perry-smith absent")
+    rot = {"z-up, turned 30 degrees": _rotation("x", 90) @ _rotation("y", 30),
+           "z-down, turned and rolled": _rotation("x", -90) @ _rotation("y", -25)
+           @ _rotation("z", 10),
+           "upside down": _rotation("z", 180)}[pose]
+    mesh = load_mesh(d / "LeePerrySmith.glb")
+    mesh = dict(mesh, positions=mesh["positions"] @ rot.T, normals=mesh["normals"] @ rot.T)
+    albedo = cv2.imread(str(d / "Map-COL.jpg"))[..., ::-1].copy()
+    shape = (1024, 1024)
+    labels, report, _, _ = L.landmark_region_mask(mesh, albedo, shape, uv_origin="top")
+    assert report["frontal"] and report["face_score"] > 0.99
+    # The view, in the head's own axes, within 5 degrees of its front (+z).
+    assert (np.array(report["view_direction"]) @ rot)[2] > np.cos(np.radians(5.0)), report
+    agree = L.region_agreement(labels, lps.region_mask(shape))
+    for name, floor in LPS_FLOORS.items():
+        assert agree[name]["iou"] > floor, (pose, name, agree[name])

@@ -75,7 +75,8 @@ export async function scanPage(ctx) {
   ];
   if (info && info.method === "landmarks") {
     facts.push(
-      ["Landmarks", `${info.landmarks} (${info.landmarks_on_mesh} on the mesh), view ${info.view}`],
+      ["Landmarks", `${info.landmarks} (${info.landmarks_on_mesh} on the mesh), view ${info.view}` +
+        (info.frontal ? ", turned to face the eyes" : "")],
       ["Face presence", fmtNumber(info.face_score, 4)],
       ["Model", info.model],
     );
