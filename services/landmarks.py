@@ -59,15 +59,20 @@ from services.regions import REGION_LABELS, REGIONS
 __all__ = [
     "EXCLUDED",
     "FACE_OVAL",
+    "FIRST_VIEWS",
     "MEDIAPIPE_VERSION",
     "MODEL_FILE",
     "MODEL_SHA256",
     "REGION_POLYGONS",
+    "VIEWS",
     "FaceLandmarks",
     "FrontalRender",
     "NoFaceFound",
     "default_model_path",
     "detect_landmarks",
+    "face_basis",
+    "find_face_view",
+    "frontal_view",
     "image_regions",
     "install_model",
     "landmark_region_mask",
@@ -76,6 +81,8 @@ __all__ = [
     "region_agreement",
     "regions_from_landmarks",
     "render_frontal",
+    "scan_front",
+    "view_basis",
 ]
 
 MEDIAPIPE_VERSION = "0.10.21"
@@ -225,8 +232,8 @@ def view_basis(view: str) -> np.ndarray:
     if not slash:
         up = "+z" if toward in ("+y", "-y") else "+y"
     if toward not in _AXES or up not in _AXES or toward[1] == up[1]:
-        raise ValueError(f"view must be one of {', '.join(VIEWS)} (or a direction alone: "
-                         f"+x, -x, +y, -y, +z, -z), got {view!r}")
+        raise ValueError(f"view must be <towards the camera>/<image up>, two different axes "
+                         f"of +x -x +y -y +z -z (e.g. -y/+z), or a direction alone, got {view!r}")
     t = np.array(_AXES[toward], np.float64)
     u = np.array(_AXES[up], np.float64)
     return np.stack([np.cross(u, t), u, t])
@@ -876,7 +883,8 @@ def landmark_region_mask(
         labels (rows, cols) uint8, SPEC section 3; report: ``method``, ``model``, ``view`` (the
         axis view the face was found in) and ``view_logit``, ``views_tried`` ({view: presence
         logit}), ``frontal`` (the labels come from the face's own frontal render),
-        ``view_direction`` and ``view_up`` (that render's, mesh coordinates), ``render_px``,
+        ``front`` (that render's basis, rows right, up, towards the camera in mesh axes: the
+        face's front, which the face renders take, ``services.render.face``), ``render_px``,
         ``landmarks`` (468), ``landmarks_on_mesh`` (how many fall on the rendered mesh),
         ``face_score`` (the model's face presence, the confidence) and ``face_logit``,
         ``refinements``, ``regions`` ({name: fraction of the mask's texels}), ``timings_s``;
@@ -932,8 +940,7 @@ def landmark_region_mask(
         "view_logit": float(axis_logit),
         "views_tried": {k: float(v) for k, v in tried.items()},
         "frontal": posed is not None,
-        "view_direction": [float(v) for v in render.basis[2]],
-        "view_up": [float(v) for v in render.basis[1]],
+        "front": [[float(v) for v in row] for row in render.basis],
         "render_px": s,
         "landmarks": int(lm.points.shape[0]),
         "landmarks_on_mesh": on_mesh,
@@ -947,6 +954,20 @@ def landmark_region_mask(
     if missing:
         report["regions_missing"] = missing
     return labels, report, render, lm
+
+
+def scan_front(given: str | None, region_mask: dict[str, Any] | None) -> dict[str, Any]:
+    """What a scan import records of the face's front (the face renders' camera,
+    ``services.render.face.front_basis``): ``front`` (rows image right, up, towards the camera
+    in the mesh's axes) and ``front_from``: ``given`` (the import's ``front``, a view name),
+    ``landmarks`` (the view they were found in, turned to face the eyes), or nothing (the mesh's
+    own axes: +z front, +y up). The view given also starts the landmarks' search."""
+    info = region_mask or {}
+    if info.get("method") == "landmarks" and info.get("front") is not None:
+        return {"front": info["front"], "front_from": "landmarks"}
+    if given is not None:
+        return {"front": view_basis(given).tolist(), "front_from": "given"}
+    return {}
 
 
 def region_agreement(labels: np.ndarray, reference: np.ndarray) -> dict[str, Any]:

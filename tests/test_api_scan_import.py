@@ -75,7 +75,7 @@ def test_import_tangent_space_gives_a_scan(client, workspace, tokens, enqueued, 
     staff = tokens["staff"]
     upload = {"mesh": files["glb"], "normals": files["tangent"], "mask": files["mask"],
               "displacement": files["disp8"], "specular_albedo": files["spec8"]}
-    r = _post(client, staff, upload, normal_space="tangent", subject_id="S9")
+    r = _post(client, staff, upload, normal_space="tangent", subject_id="S9", front="-y/+z")
     assert r.status_code == 202, r.text
     job = r.json()
     assert job["kind"] == "scan_import" and job["state"] == "queued"
@@ -100,6 +100,10 @@ def test_import_tangent_space_gives_a_scan(client, workspace, tokens, enqueued, 
     assert done["state"] == "succeeded", done
     report = done["result"]["report"]
     assert report["agreement"]["corr"] > 0.98
+    imported = client.get(f"/v1/scans/{done['result']['scan_id']}", headers=bearer(staff)).json()
+    # the front stated (a z-up mesh facing -y) is what the face renders will look at
+    assert imported["meta"]["import"]["front_from"] == "given"
+    assert imported["meta"]["import"]["front"] == [[1, 0, 0], [0, 0, 1], [0, -1, 0]]
     assert report["quantization"]["quantized"] and report["quantization"]["step"] == 1.0
     assert report["height_scale_um"] == pytest.approx(2.0, rel=0.05)
     scan_id = done["result"]["scan_id"]
@@ -178,7 +182,7 @@ def _no_uv_obj() -> bytes:
 
 
 @pytest.mark.parametrize("case", ["not_a_mesh", "empty_mesh", "no_uvs", "normals_too_large",
-                                  "mask_size", "implausible_unit"])
+                                  "mask_size", "implausible_unit", "bad_front"])
 def test_import_refusals_store_nothing(client, api_app, workspace, tokens, enqueued,
                                        scan_inputs, snapshot, case):
     files, _, _ = scan_inputs
@@ -201,6 +205,9 @@ def test_import_refusals_store_nothing(client, api_app, workspace, tokens, enque
             files["mask"].parent / "half.exr", np.zeros((SIZE // 2, SIZE // 2), np.float32),
             kind="displacement", pixel_size_um=200.0).read_bytes())
         field, text = "mask", "mask (mask.png): is 64x64, the displacement will be 32x32"
+    elif case == "bad_front":
+        data["front"] = "+z/-z"
+        field, text = "front", "front: view must be <towards the camera>/<image up>"
     else:
         data["unit_um"] = "1"
         field, text = "unit_um", "unit_um: the scan's pitch"

@@ -319,7 +319,9 @@ def test_lee_perry_smith_regions_whatever_the_meshs_axes(pose):
     labels, report, _, _ = L.landmark_region_mask(mesh, albedo, shape, uv_origin="top")
     assert report["frontal"] and report["face_score"] > 0.99
     # The view, in the head's own axes, within 5 degrees of its front (+z).
-    assert (np.array(report["view_direction"]) @ rot)[2] > np.cos(np.radians(5.0)), report
+    front = np.array(report["front"])
+    assert np.allclose(front @ front.T, np.eye(3), atol=1e-9)
+    assert (front[2] @ rot)[2] > np.cos(np.radians(5.0)), report
     agree = L.region_agreement(labels, lps.region_mask(shape))
     for name, floor in LPS_FLOORS.items():
         assert agree[name]["iou"] > floor, (pose, name, agree[name])

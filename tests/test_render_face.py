@@ -308,6 +308,21 @@ def test_bad_inputs_are_named():
         face.render_face({"positions": np.zeros((3, 3))}, camera=cam, width=8)
 
 
+def test_front_puts_the_mesh_in_the_faces_frame():
+    rng = np.random.default_rng(1)
+    m = {"positions": rng.normal(size=(20, 3)), "normals": rng.normal(size=(20, 3)),
+         "texcoords": rng.uniform(size=(20, 2)), "indices": np.zeros((1, 3), np.int64)}
+    rot = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # a z-up export of the mesh
+    turned = dict(m, positions=m["positions"] @ rot.T, normals=m["normals"] @ rot.T)
+    for front in ("-y/+z", rot.T):
+        back = face._mesh_arrays(turned, "bottom", front)
+        assert np.allclose(back["positions"], m["positions"]) and np.allclose(back["normals"], m["normals"])
+    assert face.front_basis(None) is None
+    for bad in (np.eye(3) * 2, np.diag([1.0, 1.0, -1.0]), "+q/+y"):
+        with pytest.raises(ValueError, match="front|view"):
+            face.front_basis(bad)
+
+
 def test_face_camera_frames_the_head_of_a_bust():
     rng = np.random.default_rng(0)
     shoulders = rng.uniform([-4, -4, -2], [4, -1, 0], (500, 3))
@@ -408,7 +423,8 @@ def _stored_synthesis(client, workspace, staff, scan_inputs, tmp_path):  # noqa:
     files, h, _ = scan_inputs
     r = _post(client, staff, {"mesh": files["glb"], "normals": files["tangent"], "mask": files["mask"],
                               "displacement": files["disp8"], "specular_albedo": files["spec8"],
-                              "diffuse_albedo": files["diffuse8"]}, normal_space="tangent")
+                              "diffuse_albedo": files["diffuse8"]}, normal_space="tangent",
+              front="+z/+y")
     assert r.status_code == 202, r.text
     assert _run(workspace, r.json()["id"]) == "succeeded"
     with session_scope(workspace.database_url) as db:
@@ -477,6 +493,7 @@ def test_face_render_job_through_the_api(client, workspace, tokens, enqueued, sc
     assert res["face_figures"] == asked
     assert res["variant"] == AUTO and res["spp"] == 2
     assert res["skipped"] == {"fig09_alpha": "not asked for"}
+    assert res["front"] == [[1, 0, 0], [0, 1, 0], [0, 0, 1]]  # the import's, stated there
     synth = client.get(f"/v1/jobs/{synth_id}", headers=s).json()
     named = synth["result"]["face_renders"]
     for stem in res["face_figures"]:
@@ -723,6 +740,24 @@ def test_cli_render_face(tmp_path, capsys):
     r = json.loads(capsys.readouterr().out)
     assert list(r["figures"]) == ["fig08_meso_vs_synthesized"] and r["width"] == 24
     assert (out / "fig08_meso_vs_synthesized.exr").is_file() and not (out / ".textures").exists()
+    # The same dome exported z-up (facing -y): with its front stated it renders as the y-up one.
+    rot = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # +y -> +z, +z -> -y
+    zup = _write_mesh(tmp_path / "dome_zup.glb", d["positions"] @ rot.T, d["normals"] @ rot.T,
+                      d["texcoords"], d["indices"])
+    out_z = tmp_path / "out_zup"
+    args_z = [zup if a == str(mesh) else out_z if a == str(out) else a for a in args]
+    assert main([str(a) for a in args_z] + ["--front=-y/+z"]) == 0
+    capsys.readouterr()
+    same = imageio.read_image(out / "fig08_meso_vs_synthesized.exr").pixels
+    turned = imageio.read_image(out_z / "fig08_meso_vs_synthesized.exr").pixels
+    assert same.max() > 0 and np.abs(turned - same).max() < 1e-3 * same.max()
+    # without it the camera looks at the dome's edge from +z
+    assert main([str(a) for a in args_z]) == 0
+    capsys.readouterr()
+    edge = imageio.read_image(out_z / "fig08_meso_vs_synthesized.exr").pixels
+    assert np.abs(edge - same).max() > 0.1 * same.max()
+    assert main(args + ["--front", "+z/-z"]) == 2
+    assert "front" in capsys.readouterr().err
     (synth / "normals.exr").unlink()
     assert main(args) == 2
     assert "normals.exr: no such file" in capsys.readouterr().err

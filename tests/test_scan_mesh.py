@@ -284,10 +284,12 @@ def test_cli_scan_import_writes_maps_and_report(tmp_path, capsys):
     out = tmp_path / "out"
     rc = main(["scan", "import", str(files["mesh"]), "--normals", str(files["world"]),
                "--normal-space", "world", "--displacement", str(files["disp"]),
-               "--unit-um", str(UNIT_UM), "--out", str(out), "--json"])
+               "--unit-um", str(UNIT_UM), "--out", str(out), "--json", "--front=+x/+y"])
     assert rc == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["agreement"]["corr"] > 0.99
+    # the face's front stated, for render-face (rows right, up, towards the camera)
+    assert rep["front_from"] == "given" and rep["front"] == [[0, 0, -1], [0, 1, 0], [1, 0, 0]]
     assert json.loads((out / "report.json").read_text())["agreement"] == rep["agreement"]
     n = read_map(out / "normals.exr", "normal")
     assert n.pixels.shape == (64, 64, 3) and n.pixel_size_um == pytest.approx(rep["pixel_size_um"])
@@ -296,3 +298,6 @@ def test_cli_scan_import_writes_maps_and_report(tmp_path, capsys):
     rc = main(["scan", "import", str(files["mesh"]), "--normals", str(tmp_path / "none.png"),
                "--normal-space", "world", "--out", str(out)])
     assert rc == 2
+    rc = main(["scan", "import", str(files["mesh"]), "--normals", str(files["world"]),
+               "--normal-space", "world", "--out", str(out), "--front", "+x/+x"])
+    assert rc == 2 and "--front: view must be" in capsys.readouterr().err

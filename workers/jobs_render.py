@@ -153,7 +153,10 @@ def _face_figures(ctx: JobContext, params: dict[str, Any], *, figures: list[str]
         if scan is None:
             raise NotFound(f"face scan {sp.get('scan_id')} no longer exists")
         files = dict((scan.meta or {}).get("files") or {})
-        uv_origin = ((scan.meta or {}).get("import") or {}).get("uv_origin") or "bottom"
+        imported = (scan.meta or {}).get("import") or {}
+        uv_origin = imported.get("uv_origin") or "bottom"
+        # the face's front, given or found with the landmarks at import (else the mesh's axes)
+        front = imported.get("front")
         mesh_name = next((n for n in files if n.startswith("mesh.")), None)
         if mesh_name is None:
             raise InvalidInput(f"scan {scan.id} has no mesh: face renders need a scan imported as "
@@ -177,7 +180,8 @@ def _face_figures(ctx: JobContext, params: dict[str, Any], *, figures: list[str]
         or scan_files(ctx, scan_id, dest / "scan", only=("displacement",))["displacement"],
         compare=compare, alpha=sp.get("alpha"), diffuse_albedo=diffuse,
         region_mask=context.get("region_mask"), region_brdfs=context.get("region_brdfs"),
-        uv_origin=uv_origin, figures=figures, width=int(params.get("face_width") or 1024),
+        uv_origin=uv_origin, front=front, figures=figures,
+        width=int(params.get("face_width") or 1024),
         spp=int(params.get("face_spp") or 16), workdir=dest / "textures",
         progress=scaled(ctx.progress, 0.08, 0.95))
     result["skipped"] = {**{f: "not asked for" for f in FACE_FIGURES if f not in figures},
@@ -189,7 +193,7 @@ def _face_figures(ctx: JobContext, params: dict[str, Any], *, figures: list[str]
         if target is not None:
             target.result = {**(target.result or {}), "face_renders": stored}
     summary = {k: result.get(k) for k in ("variant", "spp", "width", "height", "skipped",
-                                          "micro_rms_slope", "seconds")}
+                                          "micro_rms_slope", "front", "seconds")}
     if compare:
         summary["compare_job_id"] = compare_id
     return {"artifacts": stored, "face_figures": sorted(result["figures"]), **summary}

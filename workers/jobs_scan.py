@@ -93,7 +93,10 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
     report["checked"] = p.get("checked")
     report["specular_resampled"] = resampled
     ctx.progress(0.88, "region mask")
-    mask, report["region_mask"], previews = _region_mask(files, r, out)
+    mask, report["region_mask"], previews = _region_mask(files, r, out, p.get("front"))
+    from services.landmarks import scan_front
+
+    report.update(scan_front(p.get("front"), report["region_mask"]))
     extra.extend(previews)
     # the texels' shape per region on the face: the synthesis puts its exemplars on them
     texel_aspect = region_texel_aspect(r["frames"], read_mask_png(mask))
@@ -115,11 +118,12 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
     return {"scan_id": scan_id, "report": _summary(report)}
 
 
-def _region_mask(files: dict[str, Path], r: dict[str, Any],
-                 out: Path) -> tuple[Path, dict[str, Any], list[tuple[str, str, Path]]]:
+def _region_mask(files: dict[str, Path], r: dict[str, Any], out: Path,
+                 front: str | None = None) -> tuple[Path, dict[str, Any], list[tuple[str, str, Path]]]:
     """The scan's region mask: the given one, else found from landmarks on the diffuse albedo
-    (``services.landmarks``; ``NoFaceFound`` fails the job naming why); with the review
-    previews (the mask over the albedo, the landmarks on the render) as extra artifacts."""
+    (``services.landmarks``, seen from ``front`` when the import gives it; ``NoFaceFound``
+    fails the job naming why); with the review previews (the mask over the albedo, the
+    landmarks on the render) as extra artifacts."""
     from services import landmarks
     from services.imageio import read_mask_png, write_mask_png, write_png
     from services.scan_mesh import load_mesh
@@ -136,7 +140,8 @@ def _region_mask(files: dict[str, Path], r: dict[str, Any],
                                         "the face's landmarks in")
         mesh = load_mesh(files["mesh"])
         labels, info, render, lm = landmarks.landmark_region_mask(
-            mesh, albedo, r["mesostructure_um"].shape, uv_origin=r["uv_origin"])
+            mesh, albedo, r["mesostructure_um"].shape, uv_origin=r["uv_origin"],
+            view=front or "auto")
         path = write_mask_png(out / "mask.png", labels)
         previews.append(("preview", "landmarks.png",
                          write_png(out / "landmarks.png", landmarks.landmark_view(render, lm))))

@@ -267,6 +267,13 @@ def import_scan(
     unit_um: Annotated[
         float, Form(gt=0, le=1e9, description="micrometres per mesh unit (glTF's metre: 1e6)")
     ] = 1e6,
+    front: Annotated[
+        str | None,
+        Form(max_length=8, description="the face's front in the mesh's axes, <towards the "
+             "camera>/<image up> (-y/+z: a z-up mesh facing -y); the face renders look at it "
+             "and the landmarks start from it; default: found with the landmarks (a given "
+             "mask: +z/+y, glTF's)"),
+    ] = None,
     subject_id: Annotated[Text | None, Form(min_length=1, max_length=100)] = None,
     idempotency_key: IdempotencyKeyHeader = None,
 ) -> JobOut:
@@ -285,8 +292,15 @@ def import_scan(
     idem = None
     try:
         paths = {k: _save(u, folder, f"{k}{_suffix(u, k)}") for k, u in uploads.items()}
+        if front is not None:
+            from services.landmarks import view_basis
+
+            try:
+                view_basis(front)
+            except ValueError as exc:
+                raise _problem(ScanFileError("front", f"front: {exc}", str(exc))) from None
         options = {"name": name, "subject_id": subject_id, "normal_space": normal_space,
-                   "uv_origin": uv_origin, "unit_um": unit_um}
+                   "uv_origin": uv_origin, "unit_um": unit_um, "front": front}
         content = {**options, "files": {k: sha256_file(p) for k, p in paths.items()}}
         idem = Idempotency(db, token, "import_scan", idempotency_key, content)
         if (replay := idem.begin()) is not None:

@@ -163,7 +163,7 @@ def landmark_figures(d: Path, shape: tuple[int, int]) -> dict[str, Any]:
     agree = landmarks.region_agreement(labels, lps.region_mask(shape))
     return {"size": list(shape), "wall_s": time.perf_counter() - t0, "face_score": report["face_score"],
             "landmarks_on_mesh": report["landmarks_on_mesh"], "view": report["view"],
-            "frontal": report["frontal"], "view_direction": report["view_direction"],
+            "frontal": report["frontal"], "front": report["front"],
             "timings_s": report.get("timings_s"), "agreement_with_hand_mask": agree}
 
 

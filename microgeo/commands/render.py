@@ -82,6 +82,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="lobes for one region label (repeatable; needs --region-mask)")
     f.add_argument("--uv-origin", choices=("bottom", "top"), default="bottom",
                    help="which row of the maps holds t = 0 (services.scan_mesh; the Lee Perry-Smith maps: top)")
+    f.add_argument("--front", default=None, metavar="VIEW",
+                   help="the face's front in the mesh's axes, <towards the camera>/<image up> "
+                   "(--front=-y/+z for a z-up mesh facing -y, with the = as the value starts "
+                   "with a minus; default +z/+y, glTF's); a scan import's report gives it as "
+                   "region_mask.front")
     f.add_argument("--figures", nargs="+", default=None, metavar="FIG",
                    help="some of fig08_meso_vs_synthesized fig09_alpha fig10_brdf_scales fig12_face")
     f.add_argument("--width", type=int, default=1024, help="pixels per panel side (default 1024)")
@@ -129,7 +134,8 @@ def run_face(args: argparse.Namespace) -> int:
                 alpha=args.alpha, diffuse_albedo=diffuse, brdf=load_brdf(args.brdf) if args.brdf else None,
                 region_mask=read_mask_png(args.region_mask) if args.region_mask else None,
                 region_brdfs={label: load_brdf(p) for label, p in args.region_brdf} or None,
-                uv_origin=args.uv_origin, figures=tuple(args.figures or FIGURES), width=args.width,
+                uv_origin=args.uv_origin, front=args.front, figures=tuple(args.figures or FIGURES),
+                width=args.width,
                 spp=args.spp, diffuse_spp=args.diffuse_spp, variant=args.variant,
                 workdir=Path(args.out) / ".textures",
                 progress=bar)

@@ -57,6 +57,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.add_argument("--attribution", default=None,
                    help="attribution kept in every output (default: the Lee Perry-Smith line for "
                    "its mesh)")
+    i.add_argument("--front", default=None, metavar="VIEW",
+                   help="the face's front in the mesh's axes, <towards the camera>/<image up> "
+                   "(--front=-y/+z for a z-up mesh facing -y); the landmarks start from it and "
+                   "render-face takes it from the report; default: found with the landmarks "
+                   "(a given mask: +z/+y, glTF's)")
     i.add_argument("--out", required=True, metavar="DIR", help="output folder")
     i.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     i.set_defaults(func=run_import)
@@ -72,6 +77,13 @@ def run_import(args: argparse.Namespace) -> int:
     from services.scan_mesh import import_report, import_scan
 
     out = Path(args.out)
+    if args.front is not None:
+        from services.landmarks import view_basis
+
+        try:
+            view_basis(args.front)
+        except ValueError as exc:
+            raise ValueError(f"--front: {exc}") from None
     for name in ("mesh", "normals", "displacement", "diffuse", "specular", "mask"):
         v = getattr(args, name)
         if v is not None and not Path(v).is_file():
@@ -130,8 +142,11 @@ def run_import(args: argparse.Namespace) -> int:
         "attribution": attribution,
         **import_report(r),
         "region_mask": _region_mask(args, r, out, files),
-        "files": {k: str(Path(v).name) for k, v in files.items()},
     }
+    from services.landmarks import scan_front
+
+    report.update(scan_front(args.front, report["region_mask"]))
+    report["files"] = {k: str(Path(v).name) for k, v in files.items()}
     if "region_mask" in files:  # the texels' shape per region, for synthesize --texel-aspect
         from services.imageio import read_mask_png
         from services.scan_mesh import region_texel_aspect
@@ -177,8 +192,8 @@ def _region_mask(args: argparse.Namespace, r: dict, out: Path, files: dict) -> d
         return None
     else:
         mesh = load_mesh(args.mesh)
-        labels, info, render, lm = landmarks.landmark_region_mask(mesh, albedo, shape,
-                                                                  uv_origin=args.uv_origin)
+        labels, info, render, lm = landmarks.landmark_region_mask(
+            mesh, albedo, shape, uv_origin=args.uv_origin, view=args.front or "auto")
         files["landmarks"] = write_png(out / "landmarks.png", landmarks.landmark_view(render, lm))
     files["region_mask"] = write_mask_png(out / "region_mask.png", labels)
     if albedo is not None:

@@ -136,13 +136,41 @@ def select_variant(variant: str = "auto") -> str:
 # ------------------------------------------------------------------------------- inputs
 
 
-def _mesh_arrays(mesh: Any, uv_origin: str) -> dict[str, np.ndarray]:
+def front_basis(front: Any) -> np.ndarray | None:
+    """The face's front as a (3, 3) basis, rows image right, image up, towards the camera in
+    the mesh's axes: a view name (``"-y/+z"``: a z-up mesh facing -y;
+    ``services.landmarks.view_basis``) or rows (a scan import's ``region_mask.front``, found
+    from the landmarks); None: the mesh's own axes (+z front, +y up, glTF's)."""
+    if front is None:
+        return None
+    if isinstance(front, str):
+        from services.landmarks import view_basis
+
+        try:
+            return view_basis(front)
+        except ValueError as exc:
+            raise ValueError(f"front: {exc}") from None
+    b = np.asarray(front, np.float64)
+    if b.shape != (3, 3) or not np.all(np.isfinite(b)) \
+            or not np.allclose(b @ b.T, np.eye(3), atol=1e-5) or np.linalg.det(b) < 0:
+        raise ValueError("front: rows right, up, towards the camera must be an orthonormal, "
+                         "right-handed (3, 3) basis")
+    return b
+
+
+def _mesh_arrays(mesh: Any, uv_origin: str, front: Any = None) -> dict[str, np.ndarray]:
+    """The mesh's arrays, its positions and normals in the face's frame (``front_basis``:
+    x right, y up, z towards the camera), which the cameras assume."""
     from services.scan_mesh import _flip_uv, load_mesh
 
     m = load_mesh(mesh) if isinstance(mesh, (str, os.PathLike)) else dict(mesh)
     for key in ("positions", "normals", "texcoords", "indices"):
         if key not in m:
             raise ValueError(f"mesh: missing {key!r} (services.scan_mesh.load_mesh returns them)")
+    b = front_basis(front)
+    if b is not None:
+        m["positions"] = np.asarray(m["positions"], np.float64) @ b.T
+        m["normals"] = np.asarray(m["normals"], np.float64) @ b.T
     return _flip_uv(m, uv_origin)
 
 
@@ -378,6 +406,7 @@ def render_face_views(
     diffuse_albedo: Any = 0.5,
     diffuse_normals: Any = None,
     uv_origin: str = "bottom",
+    front: Any = None,
     width: int = 1024,
     height: int | None = None,
     spp: int = DEFAULT_SPP,
@@ -406,6 +435,8 @@ def render_face_views(
     diffuse_albedo : the scan's diffuse albedo (float or map, linear).
     diffuse_normals : tangent-space normals of the diffuse pass (the 4K mesostructure's), or None.
     uv_origin : ``bottom`` or ``top``: which row of the maps holds t = 0 (``services.scan_mesh``).
+    front : the face's front (``front_basis``: a view name such as ``"-y/+z"`` or a scan
+        import's ``region_mask.front``); None: +z front, +y up. The framings look at it.
     width, height : image size (height default: width).
     spp, spp_per_pass : samples per pixel in all, and per Mitsuba render call (the calls are
         averaged; progress is reported after each).
@@ -444,7 +475,7 @@ def render_face_views(
         raise ValueError(f"passes must be a non-empty subset of {FACE_PASSES}, got {passes!r}")
     if not views:
         raise ValueError("views: at least one framing or camera")
-    m = _mesh_arrays(mesh, uv_origin)
+    m = _mesh_arrays(mesh, uv_origin, front)
     if variant == "auto":  # the JIT variant's maps cost it about 3 times their half floats
         maps = ([normals, specular_albedo] if "specular" in passes else []) + \
             ([diffuse_albedo, diffuse_normals] if "diffuse" in passes else [])
@@ -676,6 +707,7 @@ def face_figures(
     region_mask: Any = None,
     region_brdfs: Mapping[int, Any] | None = None,
     uv_origin: str = "bottom",
+    front: Any = None,
     figures: Sequence[str] = tuple(FIGURES),
     width: int = 1024,
     spp: int = DEFAULT_SPP,
@@ -700,7 +732,8 @@ def face_figures(
     compare : Fig. 9's alpha 1.0 synthesis (``normals``, ``specular_albedo``); without it
         Fig. 9 is skipped (named in ``skipped``).
     alpha : this synthesis' alpha (Fig. 9's label).
-    diffuse_albedo, brdf, region_mask, region_brdfs, uv_origin : as ``render_face_views``.
+    diffuse_albedo, brdf, region_mask, region_brdfs, uv_origin, front : as
+        ``render_face_views``.
     figures : which of ``FIGURES``.
     width, spp, diffuse_spp : each panel's size (square) and samples per pixel (the diffuse
         pass: ``diffuse_spp``, default ``spp``).
@@ -709,7 +742,8 @@ def face_figures(
     Returns
     -------
     dict: ``figures`` {stem: {"exr", "png", "panels", "caption"}}, ``skipped`` {stem: why},
-    ``meso_scale_lobes`` (Fig. 10), ``micro_rms_slope``, ``variant`` (those used, joined by
+    ``meso_scale_lobes`` (Fig. 10), ``micro_rms_slope``, ``front`` (the face's front the
+    cameras looked at, None: the mesh's axes), ``variant`` (those used, joined by
     ``+``), ``variants`` and ``seconds`` (per pass and view), ``spp``, ``width``.
 
     Notes
@@ -742,7 +776,7 @@ def face_figures(
     meso = Displacement(meso_displacement, None)
     meso_n = normals_from_displacement(meso.block(0, meso.shape[0], 0, meso.shape[1], 0),
                                        pixel_size_um=meso.dx)
-    m = _mesh_arrays(mesh, uv_origin)
+    m = _mesh_arrays(mesh, uv_origin, front)
     base = brdf if brdf is not None else {"lobes": list(DEFAULT_LOBES)}
     # which specular renders each framing needs
     needs: dict[str, set[str]] = {}
@@ -750,7 +784,9 @@ def face_figures(
         panels, framing, _ = FIGURES[f]
         needs.setdefault(framing, set()).update(k for _, k in panels if k != "cross")
     keys = sorted(set().union(*needs.values())) if needs else []
-    result: dict[str, Any] = {"figures": {}, "skipped": skipped, "seconds": {}, "variants": {}}
+    fb = front_basis(front)
+    result: dict[str, Any] = {"figures": {}, "skipped": skipped, "seconds": {}, "variants": {},
+                              "front": None if fb is None else fb.tolist()}
     wide_brdf, wide_regions = base, region_brdfs
     if "meso_wide" in keys:
         disp = synthesis.get("displacement")
