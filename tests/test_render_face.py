@@ -335,6 +335,40 @@ def test_face_camera_frames_the_head_of_a_bust():
     assert angle == pytest.approx(face.DEFAULT_LIGHT_OFFSET_DEG)
 
 
+def _in_frame(cam, pts) -> np.ndarray:
+    """Which points a square frame of ``cam`` (looking along -z, +y up) holds."""
+    d = np.asarray(pts) - np.array(cam.origin)
+    t = math.tan(math.radians(cam.fov_deg) / 2)
+    return (np.abs(d[:, 0]) <= t * -d[:, 2]) & (np.abs(d[:, 1]) <= t * -d[:, 2])
+
+
+def test_face_camera_frames_the_labelled_face_of_any_mesh():
+    """A head without shoulders: the bust rule (the top 62% of the height) cuts the chin off;
+    the face's regions frame it whole, and the closeup holds the nose and cheeks."""
+    from services.regions import REGION_LABELS
+
+    rng = np.random.default_rng(3)
+    head = rng.uniform([-1.2, -1.5, -1], [1.2, 2.0, 1.2], (4000, 3))
+    labels = np.zeros(len(head), np.int64)
+    front = head[:, 2] > 0.6
+    labels[front & (head[:, 1] > 0.9)] = REGION_LABELS["forehead"]
+    labels[front & (head[:, 1] <= 0.9) & (np.abs(head[:, 0]) < 0.3)] = REGION_LABELS["nose"]
+    labels[front & (head[:, 1] <= 0.9) & (head[:, 1] > -0.6) & (np.abs(head[:, 0]) >= 0.3)] = \
+        REGION_LABELS["cheeks"]
+    labels[front & (head[:, 1] <= -0.6) & (head[:, 1] > -1.4) & (np.abs(head[:, 0]) >= 0.3)] = \
+        REGION_LABELS["chin"]
+    face_pts = head[labels > 0]
+    bust = face.face_camera(head, width=64, height=64)
+    assert not _in_frame(bust, face_pts).all()  # the chin is cut
+    cam = face.face_camera(head, width=64, height=64, labels=labels)
+    assert _in_frame(cam, face_pts).all()
+    nose = head[labels == REGION_LABELS["nose"]]
+    close = face.face_camera(head, framing="closeup", width=64, height=64, labels=labels)
+    assert _in_frame(close, nose).all() and not _in_frame(close, face_pts).all()
+    with pytest.raises(ValueError, match="labels"):
+        face.face_camera(head, labels=labels[:10])
+
+
 def _dome(n=9):
     """A shallow dome over [-1, 1]^2 facing +z, t = 0 at the bottom, with its vertex normals."""
     t = np.linspace(0, 1, n)

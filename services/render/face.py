@@ -78,6 +78,7 @@ import numpy as np
 
 from services.brdf import DEFAULT_LOBES, load_brdf
 from services.progress import Progress, noop
+from services.regions import REGION_LABELS
 from services.render import llvm
 from services.render.coupling import MAX_SIDE, DiffuseCoupling, read_map
 from services.render.setup import POLARIZATIONS
@@ -185,13 +186,40 @@ class Camera:
     light: tuple[float, float, float]
 
 
+#: the share of the face regions' box added on each side by the ``face`` framing
+FACE_MARGIN = 0.08
+#: the ``closeup`` framing's square side over the height of the nose region it is centred on
+#: (eyes to mouth: the nose and the cheeks beside it, where the glints show)
+CLOSEUP_NOSE_HEIGHTS = 1.6
+
+
+def _vertex_labels(m: dict[str, np.ndarray], region_mask: Any) -> np.ndarray | None:
+    """Each vertex's region label, read from ``region_mask`` at its texture coordinate (the
+    mesh's coordinates after ``uv_origin``: row ``(1 - t) H``); None without a mask."""
+    if region_mask is None:
+        return None
+    mask = np.asarray(region_mask)
+    if mask.ndim == 3:
+        mask = mask[..., 0]
+    h, w = mask.shape[:2]
+    uv = np.asarray(m["texcoords"], np.float64)
+    col = np.clip(np.floor(uv[:, 0] * w), 0, w - 1).astype(np.int64)
+    row = np.clip(np.floor((1.0 - uv[:, 1]) * h), 0, h - 1).astype(np.int64)
+    return mask[row, col]
+
+
 def face_camera(positions: np.ndarray, *, framing: str = "face", width: int = 1, height: int = 1,
-                light_offset_deg: float = DEFAULT_LIGHT_OFFSET_DEG) -> Camera:
+                light_offset_deg: float = DEFAULT_LIGHT_OFFSET_DEG,
+                labels: np.ndarray | None = None) -> Camera:
     """Frame a head seen from +z (the face towards +z, +y up).
 
-    ``framing``: ``face`` (a bust's head: the top 62% of the mesh's height, the Lee Perry-Smith
-    scan down to the chin), ``closeup`` (eyes to mouth across the middle 44% of the head's
-    width: cheeks and nose) or ``mesh`` (everything). ``positions`` (n, 3) in the mesh's units. The light is
+    ``framing``: ``face`` (the face), ``closeup`` (cheeks and nose) or ``mesh`` (everything).
+    With ``labels`` (each position's region label, SPEC section 3; ``_vertex_labels``) the face
+    is what the region mask labels, ``FACE_MARGIN`` of its box added on each side, and the
+    closeup a square ``CLOSEUP_NOSE_HEIGHTS`` times the nose region's height centred on it,
+    whatever else the mesh holds (a bust, a head alone, a face cut out). Without them a bust is assumed: the face is the top 62% of the mesh's
+    height (the Lee Perry-Smith scan down to the chin), the closeup eyes to mouth across the
+    middle 44% of the head's width. ``positions`` (n, 3) in the mesh's units. The light is
     ``light_offset_deg`` above the lens, both aimed at the box's centre (on the front quarter
     of its depth); the point light's irradiance is 1 at normal incidence there.
     """
@@ -201,19 +229,33 @@ def face_camera(positions: np.ndarray, *, framing: str = "face", width: int = 1,
     lo, hi = p.min(0), p.max(0)
     tall = hi[1] - lo[1]
     sel = p
-    if framing != "mesh":
+    lab = None if labels is None else np.asarray(labels).ravel()
+    if lab is not None and lab.shape[0] != p.shape[0]:
+        raise ValueError(f"labels: one per position expected, got {lab.shape[0]} for {p.shape[0]}")
+    face = None if lab is None else lab > 0
+    margin = 0.0
+    if framing == "face" and face is not None and np.count_nonzero(face) >= 3:
+        sel, margin = p[face], FACE_MARGIN
+    elif framing == "closeup" and lab is not None and np.count_nonzero(
+            nose := lab == REGION_LABELS["nose"]) >= 3:
+        n_lo, n_hi = p[nose].min(0), p[nose].max(0)
+        c, half_side = 0.5 * (n_lo + n_hi), 0.5 * CLOSEUP_NOSE_HEIGHTS * (n_hi[1] - n_lo[1])
+        near = np.all(np.abs(p[:, :2] - c[:2]) <= half_side, axis=1) & (lab > 0)
+        sel = np.concatenate([p[near], [c - [half_side, half_side, 0], c + [half_side, half_side, 0]]])
+    elif framing != "mesh":
         # a head and shoulders bust: the head is the top 62% (chin down to ~0.6 of the height)
         sel = p[p[:, 1] > hi[1] - 0.62 * tall]
-    if framing == "closeup":
-        # eyes to mouth (a quarter of a bust's height below its top to a half), the middle of
-        # the head's width: cheeks and nose, where the glints show the microstructure
-        xc = 0.5 * (sel[:, 0].min() + sel[:, 0].max())
-        wid = sel[:, 0].max() - sel[:, 0].min()
-        y = sel[:, 1]
-        sel = sel[(y < hi[1] - 0.24 * tall) & (y > hi[1] - 0.5 * tall) & (np.abs(sel[:, 0] - xc) < 0.22 * wid)]
+        if framing == "closeup":
+            # eyes to mouth (a quarter of a bust's height below its top to a half), the middle
+            # of the head's width: cheeks and nose, where the glints show the microstructure
+            xc = 0.5 * (sel[:, 0].min() + sel[:, 0].max())
+            wid = sel[:, 0].max() - sel[:, 0].min()
+            y = sel[:, 1]
+            sel = sel[(y < hi[1] - 0.24 * tall) & (y > hi[1] - 0.5 * tall)
+                      & (np.abs(sel[:, 0] - xc) < 0.22 * wid)]
     blo, bhi = sel.min(0), sel.max(0)
     centre = 0.5 * (blo + bhi)
-    half = 0.5 * (bhi - blo)[:2] * 1.05
+    half = 0.5 * (bhi - blo)[:2] * (1.05 + 2 * margin)
     aspect = width / height
     fov = 30.0
     # distance so that the box fills the frame (the wider side carries the fov)
@@ -488,9 +530,10 @@ def render_face_views(
         spp_per_pass = min(spp_per_pass, max(1, LLVM_MAX_LANES // (width * height)))
     if threads:
         dr.set_thread_count(int(threads))
+    labels = _vertex_labels(m, region_mask)
     cams = [c if isinstance(c, Camera) else
             face_camera(m["positions"], framing=c, width=width, height=height,
-                        light_offset_deg=light_offset_deg) for c in views]
+                        light_offset_deg=light_offset_deg, labels=labels) for c in views]
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="microgeo-face-")
