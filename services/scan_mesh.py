@@ -215,12 +215,30 @@ def load_mesh(
     return out
 
 
+#: how far outside [0, 1] a texture coordinate may lie and still be on the map (rounding)
+UV_TOLERANCE = 1e-4
+
+
+def triangles_on_map(mesh: dict[str, np.ndarray]) -> np.ndarray:
+    """Which triangles lie on the map: every texture coordinate within [0, 1] (to
+    ``UV_TOLERANCE``). Those outside (a UDIM tile other than 1001, a tiled or mirrored layout)
+    get none of the map's texels."""
+    uv = np.asarray(mesh["texcoords"], np.float64)[np.asarray(mesh["indices"], np.int64)]
+    return np.all((uv >= -UV_TOLERANCE) & (uv <= 1.0 + UV_TOLERANCE), axis=(1, 2))
+
+
 def mesh_pitch_um(mesh: dict[str, np.ndarray], shape: tuple[int, int], *, unit_um: float) -> float:
     """Area-preserving pixel pitch of a map of ``shape`` on the mesh (Graham et al. 2013, s. 6).
 
-    ``sqrt(sum 3-D triangle area / sum texture-space triangle area in pixels) * unit_um``.
+    ``sqrt(sum 3-D triangle area / sum texture-space triangle area in pixels) * unit_um``, over
+    the triangles on the map (``triangles_on_map``: a head whose back lies in another UDIM tile
+    is measured by its face alone).
     """
-    p, uv, idx = mesh["positions"], mesh["texcoords"], mesh["indices"]
+    on = triangles_on_map(mesh)
+    if not np.any(on):
+        raise ValueError("no triangle's texture coordinates lie within [0, 1], where the maps "
+                         "are (UDIM tiles other than 1001 are not read)")
+    p, uv, idx = mesh["positions"], mesh["texcoords"], np.asarray(mesh["indices"])[on]
     a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
     area3 = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
     t = uv[idx] * np.array([shape[1], shape[0]], np.float64)
@@ -469,7 +487,8 @@ def band_agreement(
 #: What an import report says of ``import_scan``'s result, wherever the report is written
 #: (``microgeo scan import``, the ``scan_import`` job).
 REPORT_KEYS = ("normal_space", "uv_origin", "unit_um", "pixel_size_um",
-               "displacement_pixel_size_um", "triangles", "uv_coverage", "height_scale_um",
+               "displacement_pixel_size_um", "triangles", "triangles_off_map", "uv_coverage",
+               "height_scale_um",
                "agreement", "quantization", "reconstruction", "net_slope_removed", "timings_s")
 
 
@@ -595,6 +614,7 @@ def import_scan(
         "unit_um": float(unit_um),
         "normal_space": normal_space,
         "triangles": int(mesh["indices"].shape[0]),
+        "triangles_off_map": int(np.count_nonzero(~triangles_on_map(mesh))),
         "uv_coverage": float(frames.mask.mean()),
     }
     if displacement_path is not None:

@@ -301,3 +301,27 @@ def test_cli_scan_import_writes_maps_and_report(tmp_path, capsys):
     rc = main(["scan", "import", str(files["mesh"]), "--normals", str(files["world"]),
                "--normal-space", "world", "--out", str(out), "--front", "+x/+x"])
     assert rc == 2 and "--front: view must be" in capsys.readouterr().err
+
+
+def test_triangles_off_the_map_do_not_count_in_the_pitch():
+    """A head whose back lies in a second UDIM tile (u in [1, 2]): the pitch is the face's,
+    the triangles off the map are counted, and a mesh with none on the map is refused."""
+    from services.scan_mesh import mesh_pitch_um, triangles_on_map
+
+    def quad(x0, u0, size):
+        pos = np.array([[x0, 0, 0], [x0 + size, 0, 0], [x0 + size, size, 0], [x0, size, 0]], float)
+        uv = np.array([[u0, 0], [u0 + 1, 0], [u0 + 1, 1], [u0, 1]], float)
+        return pos, uv
+
+    p1, t1 = quad(0.0, 0.0, 1.0)
+    p2, t2 = quad(5.0, 1.0, 3.0)  # another tile, 9 times the area
+    idx = np.array([[0, 1, 2], [0, 2, 3]])
+    face_only = {"positions": p1, "texcoords": t1, "indices": idx}
+    both = {"positions": np.concatenate([p1, p2]), "texcoords": np.concatenate([t1, t2]),
+            "indices": np.concatenate([idx, idx + 4])}
+    assert triangles_on_map(both).tolist() == [True, True, False, False]
+    want = mesh_pitch_um(face_only, (100, 100), unit_um=1e4)
+    assert want == pytest.approx(100.0)  # 1 unit = 1e4 um over 100 px
+    assert mesh_pitch_um(both, (100, 100), unit_um=1e4) == pytest.approx(want)
+    with pytest.raises(ValueError, match="UDIM"):
+        mesh_pitch_um({"positions": p2, "texcoords": t2, "indices": idx}, (100, 100), unit_um=1e4)
