@@ -150,8 +150,11 @@ def load_mesh(
         ``positions`` (n, 3) float64 in the file's units, each node's world transform applied;
         ``normals`` (n, 3) float64 unit vertex normals (the file's, else trimesh's
         angle-weighted ones), transformed by the inverse transpose; ``texcoords`` (n, 2)
-        float64 in OpenGL's convention (t = 0 at the image bottom); ``indices`` (f, 3) int64;
-        all meshes of the scene joined.
+        float64 in OpenGL's convention (t = 0 at the image bottom); ``indices`` (f, 3) int64:
+        the scene's meshes that share one texture space joined, largest surface first
+        (``_one_texture_space``); ``skipped`` (when any): the others, each ``{"name",
+        "triangles", "why"}`` (no texture coordinates; texels that the face's already cover:
+        eyes, teeth with maps of their own).
 
     Notes
     -----
@@ -182,7 +185,7 @@ def load_mesh(
             scene = trimesh.load(str(path), process=False, force="scene")
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types on malformed files
         raise ImageFileError(path, f"not a readable {ext[1:].upper()} mesh ({exc})") from None
-    pos_all, nrm_all, uv_all, idx_all, base = [], [], [], [], 0
+    parts, skipped = [], []
     for node in scene.graph.nodes_geometry:
         mat, name = scene.graph[node]
         geom = scene.geometry[name]
@@ -190,29 +193,77 @@ def load_mesh(
             continue
         uv = getattr(geom.visual, "uv", None)
         if uv is None or len(uv) != len(geom.vertices):
-            raise ImageFileError(path, f"mesh {name!r} has no texture coordinates")
+            skipped.append({"name": str(name), "triangles": len(geom.faces),
+                            "why": "no texture coordinates"})
+            continue
         mat = np.asarray(mat, np.float64)
         pos = np.asarray(geom.vertices, np.float64) @ mat[:3, :3].T + mat[:3, 3]
         nrm = np.asarray(geom.vertex_normals, np.float64) @ np.linalg.inv(mat[:3, :3])
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-20)
-        pos_all.append(pos)
-        nrm_all.append(nrm)
-        uv_all.append(np.asarray(uv, np.float64))
-        idx_all.append(np.asarray(geom.faces, np.int64) + base)
-        base += len(pos)
-    if not idx_all:
+        parts.append((str(name), pos, nrm, np.asarray(uv, np.float64),
+                      np.asarray(geom.faces, np.int64)))
+    if not parts:
+        if skipped:
+            raise ImageFileError(path, f"mesh {skipped[0]['name']!r} has no texture coordinates")
         raise ImageFileError(path, "no triangle mesh")
+    parts, overlapping = _one_texture_space(parts)
+    skipped += overlapping
+    base = sum(len(pt[1]) for pt in parts)
     if base > int(max_vertices):
         raise ImageFileError(path, f"has {base} vertices, above the limit of {int(max_vertices)}")
+    offsets = np.cumsum([0] + [len(pt[1]) for pt in parts])
     out = {
-        "positions": np.concatenate(pos_all),
-        "normals": np.concatenate(nrm_all),
-        "texcoords": np.concatenate(uv_all),
-        "indices": np.concatenate(idx_all),
+        "positions": np.concatenate([pt[1] for pt in parts]),
+        "normals": np.concatenate([pt[2] for pt in parts]),
+        "texcoords": np.concatenate([pt[3] for pt in parts]),
+        "indices": np.concatenate([pt[4] + o for pt, o in zip(parts, offsets)]),
     }
     if not all(np.all(np.isfinite(v)) for v in out.values()):
         raise ImageFileError(path, "non-finite vertex attributes")
+    if skipped:
+        out["skipped"] = skipped
     return out
+
+
+#: side of the texture-space raster on which the meshes' coverages are compared
+_OVERLAP_PX = 256
+#: a mesh whose texels overlap the kept ones' by more than this share of its own is skipped
+_OVERLAP_MAX = 0.02
+
+
+def _one_texture_space(parts: list[tuple]) -> tuple[list[tuple], list[dict[str, Any]]]:
+    """The scene's meshes that share one texture space: largest surface first, each further
+    one kept only where its texture coordinates do not cover the kept ones' texels (a head in
+    parts laid out side by side), else skipped (eyes, teeth, a second copy of a mesh: surfaces
+    with maps of their own, whose triangles would otherwise be written over the face's texels).
+    Returns (kept parts, what was skipped and why)."""
+    if len(parts) == 1:
+        return parts, []
+
+    def area(pt):
+        p, f = pt[1], pt[4]
+        return float(0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]),
+                                          axis=1).sum())
+
+    n = _OVERLAP_PX
+    union = np.zeros((n, n), np.uint8)
+    kept, skipped = [], []
+    for pt in sorted(parts, key=area, reverse=True):
+        uv, f = pt[3], pt[4]
+        tri = np.stack([uv[f][..., 0] * n, (1.0 - uv[f][..., 1]) * n], axis=-1)
+        cover = np.zeros((n, n), np.uint8)
+        cv2.fillPoly(cover, list(np.round(tri * 16).astype(np.int32)), 1, lineType=cv2.LINE_8,
+                     shift=4)
+        own = int(np.count_nonzero(cover))
+        shared = int(np.count_nonzero(cover & union))
+        if kept and own and shared > _OVERLAP_MAX * own:
+            skipped.append({"name": pt[0], "triangles": len(f),
+                            "why": f"its texture coordinates cover {shared / own:.0%} of its texels "
+                                   f"where {kept[0][0]!r} has its own: a surface with maps of its own"})
+            continue
+        kept.append(pt)
+        union |= cover
+    return kept, skipped
 
 
 #: how far outside [0, 1] a texture coordinate may lie and still be on the map (rounding)
@@ -487,7 +538,8 @@ def band_agreement(
 #: What an import report says of ``import_scan``'s result, wherever the report is written
 #: (``microgeo scan import``, the ``scan_import`` job).
 REPORT_KEYS = ("normal_space", "uv_origin", "unit_um", "pixel_size_um",
-               "displacement_pixel_size_um", "triangles", "triangles_off_map", "uv_coverage",
+               "displacement_pixel_size_um", "triangles", "triangles_off_map", "meshes_skipped",
+               "uv_coverage",
                "height_scale_um",
                "agreement", "quantization", "reconstruction", "net_slope_removed", "timings_s")
 
@@ -615,6 +667,7 @@ def import_scan(
         "normal_space": normal_space,
         "triangles": int(mesh["indices"].shape[0]),
         "triangles_off_map": int(np.count_nonzero(~triangles_on_map(mesh))),
+        "meshes_skipped": list(mesh.get("skipped", [])),
         "uv_coverage": float(frames.mask.mean()),
     }
     if displacement_path is not None:

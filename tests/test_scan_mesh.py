@@ -325,3 +325,35 @@ def test_triangles_off_the_map_do_not_count_in_the_pitch():
     assert mesh_pitch_um(both, (100, 100), unit_um=1e4) == pytest.approx(want)
     with pytest.raises(ValueError, match="UDIM"):
         mesh_pitch_um({"positions": p2, "texcoords": t2, "indices": idx}, (100, 100), unit_um=1e4)
+
+
+def test_load_mesh_keeps_the_meshes_of_one_texture_space(tmp_path):
+    """A GLB of a face, its back laid out beside it in the same texture, an eye whose texture
+    coordinates cover the face's texels (a surface with maps of its own) and a mesh without
+    texture coordinates: the face and its back are joined, the other two skipped and named."""
+    import trimesh
+
+    from services.scan_mesh import load_mesh
+
+    def part(x0, size, uv0, uv1, with_uv=True):
+        v = np.array([[x0, 0, 0], [x0 + size, 0, 0], [x0 + size, size, 0], [x0, size, 0]], float)
+        uv = np.array([[uv0[0], uv0[1]], [uv1[0], uv0[1]], [uv1[0], uv1[1]], [uv0[0], uv1[1]]])
+        m = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+        if with_uv:
+            m.visual = trimesh.visual.TextureVisuals(uv=uv)
+        return m
+
+    scene = trimesh.Scene()
+    scene.add_geometry(part(0.0, 2.0, (0.0, 0.0), (0.5, 1.0)), geom_name="face")
+    scene.add_geometry(part(5.0, 1.0, (0.5, 0.0), (1.0, 1.0)), geom_name="back")
+    scene.add_geometry(part(9.0, 0.3, (0.1, 0.2), (0.4, 0.6)), geom_name="eye")
+    scene.add_geometry(part(12.0, 0.3, (0, 0), (1, 1), with_uv=False), geom_name="teeth")
+    path = tmp_path / "head.glb"
+    path.write_bytes(scene.export(file_type="glb"))
+    mesh = load_mesh(path)
+    assert mesh["indices"].shape == (4, 3) and len(mesh["positions"]) == 8
+    assert mesh["positions"][:4, 0].max() == pytest.approx(2.0)  # the largest surface first
+    skipped = {s["name"]: s for s in mesh["skipped"]}
+    assert set(skipped) == {"eye", "teeth"}
+    assert "cover 100% of its texels where 'face'" in skipped["eye"]["why"]
+    assert skipped["teeth"]["why"] == "no texture coordinates"
