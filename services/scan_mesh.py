@@ -393,6 +393,79 @@ def _flip_uv(mesh: dict[str, np.ndarray], uv_origin: str) -> dict[str, np.ndarra
 # ------------------------------------------------------------------------------------ integration
 
 
+#: the conventions of a tangent-space map's green channel: +y along the bitangent (OpenGL,
+#: MikkTSpace's, Blender's, Maya's) or along minus it (DirectX: Unreal, Substance's default)
+NORMAL_GREEN = ("auto", "opengl", "directx")
+#: a detected convention needs the other one's curl this many times the chosen one's
+GREEN_CURL_MARGIN = 2.0
+#: the curl is compared on blocks so that the map is at most this many blocks a side (the
+#: 8-bit codes' noise, which is curl in both conventions alike, averages out)
+GREEN_BLOCKS = 512
+
+
+def green_curl_ratio(tangent_normals: np.ndarray, frames, *, pixel_size_um: float) -> float | None:
+    """How much less integrable a tangent-space map is as read than with its green channel
+    flipped: the mean square curl ``dp/drow + dq/dcol`` of its slopes (those
+    ``integrate_tangent_normals`` integrates) over that of the flipped map's, on blocks of the
+    map (``GREEN_BLOCKS``). Under 1: the map reads as OpenGL's convention, over 1 as
+    DirectX's (a height field's slopes have no curl; flipping one slope's sign gives them
+    ``2 dp/drow``). None where too few blocks are covered. The Lee Perry-Smith map: 0.19."""
+    n = np.asarray(tangent_normals, np.float64)
+    mask = frames.mask & (n[..., 2] > 0.05)
+    nz = np.where(mask, n[..., 2], 1.0)
+    p = np.where(mask, -n[..., 0] / nz * frames.step_um_x / pixel_size_um, 0.0)
+    q = np.where(mask, -n[..., 1] / nz * frames.step_um_y / pixel_size_um, 0.0)
+    h, w = mask.shape
+    k = max(1, math.ceil(max(h, w) / GREEN_BLOCKS))
+    hb, wb = h // k, w // k
+    if hb < 8 or wb < 8:
+        return None
+
+    def blocks(a):
+        return a[: hb * k, : wb * k].reshape(hb, k, wb, k).mean(axis=(1, 3))
+
+    cover = blocks(mask.astype(np.float64))
+    full = cover > 0.999
+    ps, qs = blocks(p), blocks(q)
+    dp = np.zeros_like(ps)
+    dq = np.zeros_like(qs)
+    dp[1:-1] = (ps[2:] - ps[:-2]) / 2
+    dq[:, 1:-1] = (qs[:, 2:] - qs[:, :-2]) / 2
+    ok = full.copy()
+    ok[1:-1] &= full[2:] & full[:-2]
+    ok[:, 1:-1] &= full[:, 2:] & full[:, :-2]
+    ok[0] = ok[-1] = False
+    ok[:, 0] = ok[:, -1] = False
+    if np.count_nonzero(ok) < 64:
+        return None
+    read = float(np.mean((dp + dq)[ok] ** 2))
+    flipped = float(np.mean((dp - dq)[ok] ** 2))
+    if flipped <= 0:
+        return None
+    return read / flipped
+
+
+def choose_green(ratio: float | None, stated: str) -> dict[str, Any]:
+    """The green channel's convention of a tangent-space map: ``stated`` unless ``"auto"``,
+    then DirectX's where the map's curl as read is over ``GREEN_CURL_MARGIN`` times the flipped
+    map's, else OpenGL's. Returns ``{"convention", "from" ("stated" or "curl"), "curl_ratio",
+    "warning" (a stated convention the curl contradicts by the margin)}``."""
+    if stated not in NORMAL_GREEN:
+        raise ValueError(f"normal_green must be one of {', '.join(NORMAL_GREEN)}, got {stated!r}")
+    out: dict[str, Any] = {"curl_ratio": ratio}
+    if stated == "auto":
+        directx = ratio is not None and ratio > GREEN_CURL_MARGIN
+        out.update(convention="directx" if directx else "opengl", **{"from": "curl"})
+        return out
+    out.update(convention=stated, **{"from": "stated"})
+    if ratio is not None:
+        other = ratio > GREEN_CURL_MARGIN if stated == "opengl" else ratio < 1 / GREEN_CURL_MARGIN
+        if other:
+            out["warning"] = (f"the map integrates better in the other convention (curl as read "
+                              f"{ratio:.3g} times the flipped map's)")
+    return out
+
+
 def integrate_tangent_normals(
     tangent_normals: np.ndarray,
     frames,
@@ -537,7 +610,7 @@ def band_agreement(
 
 #: What an import report says of ``import_scan``'s result, wherever the report is written
 #: (``microgeo scan import``, the ``scan_import`` job).
-REPORT_KEYS = ("normal_space", "uv_origin", "unit_um", "pixel_size_um",
+REPORT_KEYS = ("normal_space", "normal_green", "uv_origin", "unit_um", "pixel_size_um",
                "displacement_pixel_size_um", "triangles", "triangles_off_map", "meshes_skipped",
                "uv_coverage",
                "height_scale_um",
@@ -559,6 +632,7 @@ def import_scan(
     diffuse_path: str | os.PathLike | None = None,
     specular_path: str | os.PathLike | None = None,
     uv_origin: str = "bottom",
+    normal_green: str = "auto",
     unit_um: float = 1e6,
     displacement_scale_um: float | None = None,
     displacement_mid: float | None = None,
@@ -579,6 +653,9 @@ def import_scan(
     diffuse_path, specular_path : optional albedo maps (header-checked, returned as read).
     uv_origin : ``"bottom"`` (maps follow the mesh format's convention) or ``"top"`` (flipped
         against it, e.g. the Lee Perry-Smith files).
+    normal_green : a tangent-space map's green channel: ``"opengl"`` (+y along the bitangent,
+        MikkTSpace's), ``"directx"`` (flipped), or ``"auto"`` (``choose_green``: the one whose
+        slopes have the less curl; reported as ``normal_green``).
     unit_um : micrometres per mesh unit (glTF's unit is the metre: 1e6; Lee Perry-Smith at 17 cm
         ear to ear: 47040).
     displacement_scale_um, displacement_mid : the given displacement is ``(value - mid) *
@@ -611,6 +688,9 @@ def import_scan(
     prog = progress or noop
     if normal_space not in ("world", "tangent"):
         raise ValueError(f"normal_space must be 'world' or 'tangent', got {normal_space!r}")
+    if normal_green not in NORMAL_GREEN:
+        raise ValueError(f"normal_green must be one of {', '.join(NORMAL_GREEN)}, got "
+                         f"{normal_green!r}")
     if not (math.isfinite(float(unit_um)) and float(unit_um) > 0):
         raise ValueError(f"unit_um must be a positive number, got {unit_um!r}")
     times: dict[str, float] = {}
@@ -636,7 +716,14 @@ def import_scan(
         unit_um=unit_um,
     )
     decoded = _decode_normals(px, hdr)
-    tn = tangent.world_to_tangent(decoded, frames) if normal_space == "world" else decoded
+    green = None
+    if normal_space == "world":
+        tn = tangent.world_to_tangent(decoded, frames)
+    else:
+        green = choose_green(green_curl_ratio(decoded, frames, pixel_size_um=pitch), normal_green)
+        tn = decoded
+        if green["convention"] == "directx":
+            tn = tn * np.array([1.0, -1.0, 1.0])
     tn = tn.astype(np.float32)
     times["frames"] = time.perf_counter() - t0
     prog(0.2, "tangent normals")
@@ -665,6 +752,7 @@ def import_scan(
         "uv_origin": uv_origin,
         "unit_um": float(unit_um),
         "normal_space": normal_space,
+        "normal_green": green,
         "triangles": int(mesh["indices"].shape[0]),
         "triangles_off_map": int(np.count_nonzero(~triangles_on_map(mesh))),
         "meshes_skipped": list(mesh.get("skipped", [])),

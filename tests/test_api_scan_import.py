@@ -104,6 +104,8 @@ def test_import_tangent_space_gives_a_scan(client, workspace, tokens, enqueued, 
     # the front stated (a z-up mesh facing -y) is what the face renders will look at
     assert imported["meta"]["import"]["front_from"] == "given"
     assert imported["meta"]["import"]["front"] == [[1, 0, 0], [0, 0, 1], [0, -1, 0]]
+    green = imported["meta"]["import"]["normal_green"]  # the float map: no curl as read
+    assert green["convention"] == "opengl" and green["from"] == "curl" and green["curl_ratio"] < 0.1
     assert report["quantization"]["quantized"] and report["quantization"]["step"] == 1.0
     assert report["height_scale_um"] == pytest.approx(2.0, rel=0.05)
     scan_id = done["result"]["scan_id"]

@@ -357,3 +357,34 @@ def test_load_mesh_keeps_the_meshes_of_one_texture_space(tmp_path):
     assert set(skipped) == {"eye", "teeth"}
     assert "cover 100% of its texels where 'face'" in skipped["eye"]["why"]
     assert skipped["teeth"]["why"] == "no texture coordinates"
+
+
+def test_import_scan_finds_a_directx_normal_map(tmp_path):
+    """A tangent-space map with its green channel flipped (DirectX's convention, Unreal's and
+    Substance's default) is told from its curl and read as such; stated wrongly, it is read as
+    stated and the report warns."""
+    files, h, _ = _scan_files(tmp_path)
+    tn = read_image(files["tangent"]).pixels
+    dx = write_exr(tmp_path / "tangent_dx.exr", tn * np.array([1, -1, 1], np.float32),
+                   kind="normal", pixel_size_um=1.0)
+
+    def corr(r):
+        m = r["integration_mask"]
+        return np.corrcoef(r["integrated_um"][m], h[m])[0, 1]
+
+    gl = SM.import_scan(files["mesh"], files["tangent"], normal_space="tangent", unit_um=UNIT_UM)
+    assert gl["normal_green"]["convention"] == "opengl" and gl["normal_green"]["curl_ratio"] < 0.1
+    auto = SM.import_scan(files["mesh"], dx, normal_space="tangent", unit_um=UNIT_UM)
+    g = auto["normal_green"]
+    assert g["convention"] == "directx" and g["from"] == "curl" and g["curl_ratio"] > 10, g
+    assert corr(auto) > 0.999 and np.allclose(auto["tangent_normals"], gl["tangent_normals"], atol=1e-6)
+    wrong = SM.import_scan(files["mesh"], dx, normal_space="tangent", unit_um=UNIT_UM,
+                           normal_green="opengl")
+    assert "other convention" in wrong["normal_green"]["warning"] and corr(wrong) < 0.99
+    stated = SM.import_scan(files["mesh"], dx, normal_space="tangent", unit_um=UNIT_UM,
+                            normal_green="directx")
+    assert stated["normal_green"]["from"] == "stated" and "warning" not in stated["normal_green"]
+    with pytest.raises(ValueError, match="normal_green"):
+        SM.import_scan(files["mesh"], dx, normal_space="tangent", unit_um=UNIT_UM, normal_green="y")
+    w = SM.import_scan(files["mesh"], files["world"], normal_space="world", unit_um=UNIT_UM)
+    assert w["normal_green"] is None  # a world-space map has no green convention

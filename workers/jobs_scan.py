@@ -33,7 +33,8 @@ __all__ = ["scan_import"]
 
 #: The report's figures kept in the job's result (the whole report is an artifact of the scan).
 _RESULT_KEYS = ("pixel_size_um", "agreement", "quantization", "height_scale_um",
-                "reconstruction", "net_slope_removed", "uv_coverage", "triangles", "timings_s")
+                "reconstruction", "net_slope_removed", "normal_green", "uv_coverage",
+                "triangles", "timings_s")
 
 
 def scan_import(ctx: JobContext) -> dict[str, Any]:
@@ -54,6 +55,7 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
         files["mesh"], files["normals"], normal_space=p["normal_space"],
         displacement_path=files.get("displacement"), diffuse_path=files.get("diffuse_albedo"),
         specular_path=files.get("specular_albedo"), uv_origin=p["uv_origin"],
+        normal_green=p.get("normal_green") or "auto",
         unit_um=float(p["unit_um"]), max_pixels=limit,
         progress=scaled(ctx.progress, 0.05, 0.85),
     )

@@ -259,6 +259,12 @@ def import_scan(
         File(description="specular albedo map (8/16-bit: sRGB), resampled to the "
              "displacement's size"),
     ] = None,
+    normal_green: Annotated[
+        Literal["auto", "opengl", "directx"],
+        Form(description="a tangent-space normal map's green channel: opengl (+y along the "
+             "bitangent, MikkTSpace's), directx (flipped: Unreal's, Substance's default) or "
+             "auto (the one whose slopes integrate: the report says which)"),
+    ] = "auto",
     uv_origin: Annotated[
         Literal["bottom", "top"],
         Form(description="bottom: the maps follow the mesh format's convention; top: flipped "
@@ -300,7 +306,8 @@ def import_scan(
             except ValueError as exc:
                 raise _problem(ScanFileError("front", f"front: {exc}", str(exc))) from None
         options = {"name": name, "subject_id": subject_id, "normal_space": normal_space,
-                   "uv_origin": uv_origin, "unit_um": unit_um, "front": front}
+                   "uv_origin": uv_origin, "unit_um": unit_um, "front": front,
+                   "normal_green": normal_green}
         content = {**options, "files": {k: sha256_file(p) for k, p in paths.items()}}
         idem = Idempotency(db, token, "import_scan", idempotency_key, content)
         if (replay := idem.begin()) is not None:

@@ -39,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "mesh rendered with --diffuse")
     i.add_argument("--no-region-mask", action="store_true",
                    help="make no region mask (no landmark search)")
+    i.add_argument("--normal-green", choices=("auto", "opengl", "directx"), default="auto",
+                   help="a tangent-space map's green channel: opengl (MikkTSpace's +y), directx "
+                   "(flipped) or auto (the one whose slopes integrate; default)")
     i.add_argument("--uv-origin", choices=("bottom", "top"), default="bottom",
                    help="top: the maps are flipped against the mesh format's texture convention "
                    "(the Lee Perry-Smith files); default bottom")
@@ -96,6 +99,7 @@ def run_import(args: argparse.Namespace) -> int:
         diffuse_path=args.diffuse,
         specular_path=args.specular,
         uv_origin=args.uv_origin,
+        normal_green=args.normal_green,
         unit_um=args.unit_um,
         displacement_scale_um=args.height_scale_um,
         displacement_mid=args.displacement_mid,
