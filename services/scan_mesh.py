@@ -400,7 +400,7 @@ NORMAL_GREEN = ("auto", "opengl", "directx")
 GREEN_CURL_MARGIN = 2.0
 #: the curl is compared on blocks so that the map is at most this many blocks a side (the
 #: 8-bit codes' noise, which is curl in both conventions alike, averages out)
-GREEN_BLOCKS = 512
+GREEN_BLOCKS = 256
 
 
 def green_curl_ratio(tangent_normals: np.ndarray, frames, *, pixel_size_um: float) -> float | None:
@@ -409,7 +409,7 @@ def green_curl_ratio(tangent_normals: np.ndarray, frames, *, pixel_size_um: floa
     ``integrate_tangent_normals`` integrates) over that of the flipped map's, on blocks of the
     map (``GREEN_BLOCKS``). Under 1: the map reads as OpenGL's convention, over 1 as
     DirectX's (a height field's slopes have no curl; flipping one slope's sign gives them
-    ``2 dp/drow``). None where too few blocks are covered. The Lee Perry-Smith map: 0.19."""
+    ``2 dp/drow``). None where too few blocks are covered. The Lee Perry-Smith map: 0.17."""
     n = np.asarray(tangent_normals, np.float64)
     mask = frames.mask & (n[..., 2] > 0.05)
     nz = np.where(mask, n[..., 2], 1.0)
