@@ -34,6 +34,10 @@ def test_lps_integrated_normals_reproduce_the_displacement_band(figures):
     ns = figures["net_slope_removed"]
     assert ns["islands"] == 8
     assert -0.009 < ns["x_tilt"] < -0.003 and -0.009 < ns["y_tilt"] < -0.003, ns
+    # The map is OpenGL's convention, told from the curl of its slopes (measured 0.17; its
+    # green flipped reads 6.0).
+    g = figures["normal_green"]
+    assert g["convention"] == "opengl" and g["from"] == "curl" and g["curl_ratio"] < 0.3, g
 
 
 @pytest.mark.shared_data
