@@ -468,9 +468,9 @@ def _roi_from_points(pts: np.ndarray) -> tuple[float, float, float, float]:
     return float(centre[0]), float(centre[1]), float(1.5 * (hi - lo).max()), roll
 
 
-def _best_start(net, img: np.ndarray, foreground: np.ndarray | None):
-    """The best of the starting crops (module docstring of :func:`detect_landmarks`):
-    (logit, roi)."""
+def _best_start(net, img: np.ndarray, foreground: np.ndarray | None, grid: tuple[int, int] = (4, 5)):
+    """The best of the starting crops (module docstring of :func:`detect_landmarks`; ``grid``
+    their columns and rows of centres for each of the three sizes): (logit, roi)."""
     if foreground is not None and np.any(foreground):
         rows, cols = np.nonzero(foreground)
         x0, x1, y0, y1 = cols.min(), cols.max() + 1, rows.min(), rows.max() + 1
@@ -480,8 +480,8 @@ def _best_start(net, img: np.ndarray, foreground: np.ndarray | None):
     starts = []
     for frac in (0.3, 0.45, 0.6):
         side = frac * max(width, 1.0)
-        for fy in np.linspace(0.2, 0.8, 5):
-            for fx in np.linspace(0.3, 0.7, 4):
+        for fy in np.linspace(0.2, 0.8, grid[1]):
+            for fx in np.linspace(0.3, 0.7, grid[0]):
                 roi = (x0 + fx * width, y0 + fy * min(height, 1.6 * width), side, 0.0)
                 starts.append((_infer(net, img, roi)[0], roi))
     return max(starts, key=lambda s: s[0])
@@ -685,6 +685,8 @@ SURE_LOGIT = 8.0
 SEARCH_PX = 384
 #: the search's best starts refined in full before the view is chosen
 SEARCH_REFINED = 3
+#: the search's starting crops: columns and rows of centres for each of three sizes
+SEARCH_GRID = (3, 3)
 
 
 def _turned(basis: np.ndarray, k: int) -> np.ndarray:
@@ -708,17 +710,26 @@ def _unproject(render: FrontalRender, pts: np.ndarray) -> np.ndarray:
     return q @ render.basis
 
 
+#: how far the face's front leans forward of the normal of the plane through the eyes'
+#: corners and the mouth's (degrees; measured on the Lee Perry-Smith head in its own front view)
+FACE_PLANE_LEAN_DEG = 11.6
+#: the render's pitch is kept unless that front differs from it by more than this (degrees):
+#: the plane's lean varies from face to face, the mesh's up is usually the head's
+PITCH_KEPT_DEG = 15.0
+
+
 def face_basis(render: FrontalRender, landmarks: FaceLandmarks) -> np.ndarray | None:
-    """The face's frontal view from its landmarks on the mesh: image right along the line from
-    the subject's right eye to the left (each eye the mean of its two corners, 33 and 133, 362
-    and 263, found on the mesh), towards the camera the render's own direction made
-    orthogonal to it, image up their cross product (rows, as :func:`render_frontal`'s
-    ``basis``); None when a corner is off the mesh. So the view turns to face the eyes (a head
-    turned or rolled on its mesh) and keeps the render's pitch: the landmarks do not fix one
-    (the plane of the eyes and the mouth's corners leans 12 degrees back from the Lee
-    Perry-Smith head's front, the chin's outline point moves with the view)."""
-    p = _unproject(render, np.asarray(landmarks.points)[[33, 133, 362, 263]])
-    if not np.all(np.isfinite(p)):
+    """The face's frontal view from its landmarks on the mesh (rows, as :func:`render_frontal`'s
+    ``basis``): image right along the line from the subject's right eye to the left (each eye
+    the mean of its two corners, 33 and 133, 362 and 263, found on the mesh through the
+    z-buffer), towards the camera the render's own direction made orthogonal to it, image up
+    their cross product: the view turns to face the eyes (a head turned or rolled on its mesh)
+    and keeps the render's pitch, unless the front from the plane of the eyes' and the mouth's
+    corners (61, 291), leant forward by :data:`FACE_PLANE_LEAN_DEG`, differs from it by more
+    than :data:`PITCH_KEPT_DEG` (a head pitched on its mesh), when that front is taken. None
+    when a corner is off the mesh."""
+    p = _unproject(render, np.asarray(landmarks.points)[[33, 133, 362, 263, 61, 291]])
+    if not np.all(np.isfinite(p[:4])):
         return None
     right = (p[2] + p[3] - p[0] - p[1]) / 2
     if not np.linalg.norm(right) > 0:
@@ -728,6 +739,15 @@ def face_basis(render: FrontalRender, landmarks: FaceLandmarks) -> np.ndarray | 
     if np.linalg.norm(toward) <= 0.5:  # the eyes' line within 30 degrees of the view: no face
         return None
     toward /= np.linalg.norm(toward)
+    if np.all(np.isfinite(p[4:])):
+        up = (p[0] + p[1] + p[2] + p[3]) / 4 - (p[4] + p[5]) / 2
+        up -= (up @ right) * right
+        if np.linalg.norm(up) > 0:
+            up /= np.linalg.norm(up)
+            a = math.radians(FACE_PLANE_LEAN_DEG)
+            front = math.cos(a) * np.cross(right, up) - math.sin(a) * up
+            if front @ toward < math.cos(math.radians(PITCH_KEPT_DEG)):
+                toward = front / np.linalg.norm(front)
     return np.stack([right, np.cross(toward, right), toward])
 
 
@@ -742,9 +762,10 @@ def find_face_view(
     """The axis view the face is seen upright in, whatever the mesh's up and forward.
 
     :data:`FIRST_VIEWS` are tried first, at ``render_px``; the first whose face is sure
-    (:data:`SURE_LOGIT`) is taken. Otherwise every view of :data:`VIEWS` is scored: each of
-    the six directions rendered once at :data:`SEARCH_PX` and turned through its four ups in
-    the image plane, the best starting crop of each (the model's presence logit) ranked, the
+    (:data:`SURE_LOGIT`) is taken. Otherwise the other views of :data:`VIEWS` are scored: each
+    of the six directions rendered once at :data:`SEARCH_PX` and turned through its four ups in
+    the image plane, the best of :data:`SEARCH_GRID` starting crops of each (the model's
+    presence logit) ranked, the
     :data:`SEARCH_REFINED` best refined; the best of those is rendered at ``render_px`` and
     found again, and the surest face of every full-size try is returned. The model's face
     presence is not enough alone: it reads 0.98 on the Lee Perry-Smith head upside down and
@@ -783,10 +804,13 @@ def find_face_view(
         if not np.any(small.triangle >= 0):
             continue
         for k in range(4):
+            name = _view_name(_turned(small.basis, k))
+            if name in tried:  # one of the first views, already tried in full
+                continue
             img = np.ascontiguousarray(np.rot90(small.image, k))
             fg = np.ascontiguousarray(np.rot90(small.triangle >= 0, k))
-            logit, roi = _best_start(net, img, fg)
-            starts.append((logit, _view_name(_turned(small.basis, k)), img, roi))
+            logit, roi = _best_start(net, img, fg, SEARCH_GRID)
+            starts.append((logit, name, img, roi))
     starts.sort(key=lambda c: -c[0])
     found = []
     for _, name, img, roi in starts[:SEARCH_REFINED]:
@@ -821,9 +845,9 @@ def frontal_view(
     model_path: str | os.PathLike | None = None,
 ) -> tuple[FrontalRender, FaceLandmarks] | None:
     """The face rendered along its own frontal direction (:func:`face_basis`) and found
-    again there, each time starting from the landmarks carried over (MediaPipe's tracking),
-    until the direction settles (:data:`FRONTAL_TOLERANCE_DEG`); None when the face's frame
-    cannot be read or the model does not see a face in that view. A head turned or tilted on
+    again there (the starting crops' search, then MediaPipe's tracking loop), until the
+    direction settles (:data:`FRONTAL_TOLERANCE_DEG`); None when the face's frame cannot be
+    read or the model does not see a face in that view. A head turned or tilted on
     its mesh is then labelled as a frontal one is (the regions' polygons assume the face seen
     from the front)."""
     net = _model(model_path)
@@ -836,12 +860,10 @@ def frontal_view(
         if out is not None and turn < FRONTAL_TOLERANCE_DEG:
             break
         pose = render_frontal(mesh, albedo, size=render.image.shape[0], basis=basis)
-        p = _unproject(render, np.asarray(landmarks.points))
-        if np.all(np.isfinite(p)):
-            roi = _roi_from_points(pose.project(p)[:, :2])
-        else:
-            roi = _best_start(net, pose.image, pose.triangle >= 0)[1]
-        lm = _refine(net, pose.image, roi, 6)
+        # Found afresh, not from the landmarks carried over: a poor fit in a turned view
+        # (a head 45 degrees between two axis views) carried over converges to a shifted one
+        # that the model is as sure of.
+        lm = _refine(net, pose.image, _best_start(net, pose.image, pose.triangle >= 0)[1], 6)
         if lm.score < MIN_FACE_SCORE:
             break
         out = render, landmarks = pose, lm

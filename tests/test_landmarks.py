@@ -195,8 +195,8 @@ def _rotation(axis: str, deg: float) -> np.ndarray:
     return r
 
 
-#: the hand mask's floors (measured at 1024^2 with the face's frontal view: 0.62 / 0.40 / 0.58 /
-#: 0.42 / 0.52 / 0.16; docs/scan-import.md at 4096^2); the eyelids differ by design (the hand
+#: the hand mask's floors (measured at 1024^2 with the face's frontal view: 0.67 / 0.41 / 0.58 /
+#: 0.43 / 0.50 / 0.15; docs/scan-import.md at 4096^2); the eyelids differ by design (the hand
 #: mask keeps only the lid, these reach the brow)
 LPS_FLOORS = {"forehead": 0.6, "temples": 0.3, "nose": 0.53, "cheeks": 0.38, "chin": 0.45,
               "upper_eyelids": 0.08}
@@ -293,11 +293,11 @@ def test_cli_import_keeps_a_given_mask_and_refuses_a_faceless_one(tmp_path, scan
 
 @needs_model
 @pytest.mark.parametrize("pose", ["z-up, turned 30 degrees", "z-down, turned and rolled",
-                                  "upside down"])
+                                  "upside down", "pitched 40 degrees"])
 def test_lee_perry_smith_regions_whatever_the_meshs_axes(pose):
     """The same head with other up and forward axes (a z-up export, a head turned and rolled
-    on its mesh, one upside down): the face is found upright, the view turned to face it, and
-    the mask agrees with the hand-drawn one as the head's own axes' does. Before the search
+    on its mesh, one upside down, one pitched): the face is found upright, the view turned to
+    face it, and the mask agrees with the hand-drawn one as the head's own axes' does. Before the search
     over every axis view the z-up head gave a face presence of 0.89 in its +x view and the
     upside-down one 0.98 in +z, both with masks that missed every region."""
     import cv2
@@ -311,7 +311,8 @@ def test_lee_perry_smith_regions_whatever_the_meshs_axes(pose):
     rot = {"z-up, turned 30 degrees": _rotation("x", 90) @ _rotation("y", 30),
            "z-down, turned and rolled": _rotation("x", -90) @ _rotation("y", -25)
            @ _rotation("z", 10),
-           "upside down": _rotation("z", 180)}[pose]
+           "upside down": _rotation("z", 180),
+           "pitched 40 degrees": _rotation("x", 40)}[pose]
     mesh = load_mesh(d / "LeePerrySmith.glb")
     mesh = dict(mesh, positions=mesh["positions"] @ rot.T, normals=mesh["normals"] @ rot.T)
     albedo = cv2.imread(str(d / "Map-COL.jpg"))[..., ::-1].copy()
