@@ -68,6 +68,7 @@ __all__ = [
     "FaceLandmarks",
     "FrontalRender",
     "NoFaceFound",
+    "as_basis",
     "default_model_path",
     "detect_landmarks",
     "face_basis",
@@ -239,6 +240,20 @@ def view_basis(view: str) -> np.ndarray:
     return np.stack([np.cross(u, t), u, t])
 
 
+def as_basis(view: Any) -> np.ndarray:
+    """A view as its (3, 3) basis (rows image right, image up, towards the camera in the
+    mesh's axes): a name for :func:`view_basis`, or the rows themselves, which must be
+    orthonormal and right-handed (a face's front found by :func:`face_basis`)."""
+    if isinstance(view, str):
+        return view_basis(view)
+    b = np.asarray(view, np.float64)
+    if b.shape != (3, 3) or not np.all(np.isfinite(b)) \
+            or not np.allclose(b @ b.T, np.eye(3), atol=1e-5) or np.linalg.det(b) < 0:
+        raise ValueError("a view's basis must be (3, 3) orthonormal, right-handed rows (right, "
+                         "up, towards the camera)")
+    return b
+
+
 def _view_name(basis: np.ndarray) -> str:
     """The :data:`VIEWS` name of an axis-aligned basis (``"pose"`` for any other)."""
     for v in VIEWS:
@@ -350,14 +365,7 @@ def render_frontal(
     """
     from services.imageio import srgb_decode, srgb_encode
 
-    if basis is None:
-        basis = view_basis(view)
-    else:
-        basis = np.asarray(basis, np.float64)
-        if basis.shape != (3, 3) or not np.allclose(basis @ basis.T, np.eye(3), atol=1e-6) \
-                or np.linalg.det(basis) < 0:
-            raise ValueError("basis must be (3, 3) orthonormal, right-handed rows (right, up, "
-                             "towards the camera)")
+    basis = as_basis(view if basis is None else basis)
     view = _view_name(basis)
     if not 64 <= int(size) <= 8192:
         raise ValueError(f"size must be 64..8192 pixels, got {size}")
@@ -503,11 +511,12 @@ def _refine(net, img: np.ndarray, roi, iterations: int) -> FaceLandmarks:
                          logit=logit)
 
 
-def _check_image(image: np.ndarray) -> np.ndarray:
-    img = np.asarray(image)
-    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
-    return img
+def _find(net, img: np.ndarray, foreground: np.ndarray | None,
+          iterations: int = 6) -> tuple[float, FaceLandmarks]:
+    """The starting crops' search, then the tracking loop from the best: (the best start's
+    logit, the landmarks)."""
+    start, roi = _best_start(net, img, foreground)
+    return start, _refine(net, img, roi, iterations)
 
 
 def detect_landmarks(
@@ -516,7 +525,6 @@ def detect_landmarks(
     foreground: np.ndarray | None = None,
     model_path: str | os.PathLike | None = None,
     iterations: int = 6,
-    roi: tuple[float, float, float, float] | None = None,
 ) -> FaceLandmarks:
     """The face-mesh landmarks of the one face in ``image`` (uint8 RGB).
 
@@ -526,8 +534,6 @@ def detect_landmarks(
     foreground : (H, W) bool, optional; the starting crops tile its box (default: the image).
     model_path : the ``face_landmark.tflite`` file (default :func:`default_model_path`).
     iterations : refinements of the crop from the landmarks (MediaPipe's tracking loop).
-    roi : (centre x, centre y, side, roll) to start from instead of the search (a face
-        already found nearby, as MediaPipe's tracking starts from the last frame's).
 
     Returns
     -------
@@ -541,17 +547,14 @@ def detect_landmarks(
     less than 1% of its side. Raises :class:`NoFaceFound` when the final presence is below
     :data:`MIN_FACE_SCORE`. Cost: about 70 inferences of 192 x 192 (a few ms each).
     """
-    img = _check_image(image)
-    net = _model(model_path)
-    if roi is None:
-        best, roi = _best_start(net, img, foreground)
-        start = f"the best starting crop scored {_presence(best):.3f}"
-    else:
-        start = "started from the given crop"
-    lm = _refine(net, img, roi, iterations)
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
+    start, lm = _find(_model(model_path), img, foreground, iterations)
     if lm.score < MIN_FACE_SCORE:
         raise NoFaceFound(f"no face found in the frontal render (face presence {lm.score:.3f}, "
-                          f"below {MIN_FACE_SCORE}; {start})")
+                          f"below {MIN_FACE_SCORE}; the best starting crop scored "
+                          f"{_presence(start):.3f})")
     return lm
 
 
@@ -786,8 +789,7 @@ def find_face_view(
         render = render_frontal(mesh, albedo, size=render_px, view=view)
         times[f"render_{view}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        img = render.image
-        lm = _refine(net, img, _best_start(net, img, render.triangle >= 0)[1], 6)
+        lm = _find(net, render.image, render.triangle >= 0)[1]
         times[f"landmarks_{view}"] = time.perf_counter() - t0
         tried[view] = lm.logit
         if best is None or lm.logit > best[0]:
@@ -863,7 +865,7 @@ def frontal_view(
         # Found afresh, not from the landmarks carried over: a poor fit in a turned view
         # (a head 45 degrees between two axis views) carried over converges to a shifted one
         # that the model is as sure of.
-        lm = _refine(net, pose.image, _best_start(net, pose.image, pose.triangle >= 0)[1], 6)
+        lm = _find(net, pose.image, pose.triangle >= 0)[1]
         if lm.score < MIN_FACE_SCORE:
             break
         out = render, landmarks = pose, lm

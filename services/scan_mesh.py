@@ -240,15 +240,10 @@ def _one_texture_space(parts: list[tuple]) -> tuple[list[tuple], list[dict[str, 
     if len(parts) == 1:
         return parts, []
 
-    def area(pt):
-        p, f = pt[1], pt[4]
-        return float(0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]),
-                                          axis=1).sum())
-
     n = _OVERLAP_PX
     union = np.zeros((n, n), np.uint8)
     kept, skipped = [], []
-    for pt in sorted(parts, key=area, reverse=True):
+    for pt in sorted(parts, key=lambda pt: _surface_area(pt[1], pt[4]), reverse=True):
         uv, f = pt[3], pt[4]
         tri = np.stack([uv[f][..., 0] * n, (1.0 - uv[f][..., 1]) * n], axis=-1)
         cover = np.zeros((n, n), np.uint8)
@@ -264,6 +259,12 @@ def _one_texture_space(parts: list[tuple]) -> tuple[list[tuple], list[dict[str, 
         kept.append(pt)
         union |= cover
     return kept, skipped
+
+
+def _surface_area(positions: np.ndarray, indices: np.ndarray) -> float:
+    """The triangles' 3-D area, in the mesh's units squared."""
+    a, b, c = (positions[indices[:, k]] for k in range(3))
+    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
 
 
 #: how far outside [0, 1] a texture coordinate may lie and still be on the map (rounding)
@@ -290,8 +291,7 @@ def mesh_pitch_um(mesh: dict[str, np.ndarray], shape: tuple[int, int], *, unit_u
         raise ValueError("no triangle's texture coordinates lie within [0, 1], where the maps "
                          "are (UDIM tiles other than 1001 are not read)")
     p, uv, idx = mesh["positions"], mesh["texcoords"], np.asarray(mesh["indices"])[on]
-    a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
-    area3 = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    area3 = _surface_area(p, idx)
     t = uv[idx] * np.array([shape[1], shape[0]], np.float64)
     e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
     area_t = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
@@ -393,6 +393,15 @@ def _flip_uv(mesh: dict[str, np.ndarray], uv_origin: str) -> dict[str, np.ndarra
 # ------------------------------------------------------------------------------------ integration
 
 
+def _slopes(n: np.ndarray, mask: np.ndarray, frames, pixel_size_um: float):
+    """The height's slopes in texture pixels from tangent normals (0 off ``mask``):
+    ``p = s_x l_x / pitch``, ``q = s_y l_y / pitch`` (``integrate_tangent_normals``' notes)."""
+    nz = np.where(mask, n[..., 2], 1.0)
+    p = np.where(mask, -n[..., 0] / nz * frames.step_um_x / pixel_size_um, 0.0)
+    q = np.where(mask, -n[..., 1] / nz * frames.step_um_y / pixel_size_um, 0.0)
+    return p, q
+
+
 #: the conventions of a tangent-space map's green channel: +y along the bitangent (OpenGL,
 #: MikkTSpace's, Blender's, Maya's) or along minus it (DirectX: Unreal, Substance's default)
 NORMAL_GREEN = ("auto", "opengl", "directx")
@@ -412,9 +421,7 @@ def green_curl_ratio(tangent_normals: np.ndarray, frames, *, pixel_size_um: floa
     ``2 dp/drow``). None where too few blocks are covered. The Lee Perry-Smith map: 0.17."""
     n = np.asarray(tangent_normals, np.float64)
     mask = frames.mask & (n[..., 2] > 0.05)
-    nz = np.where(mask, n[..., 2], 1.0)
-    p = np.where(mask, -n[..., 0] / nz * frames.step_um_x / pixel_size_um, 0.0)
-    q = np.where(mask, -n[..., 1] / nz * frames.step_um_y / pixel_size_um, 0.0)
+    p, q = _slopes(n, mask, frames, pixel_size_um)
     h, w = mask.shape
     k = max(1, math.ceil(max(h, w) / GREEN_BLOCKS))
     hb, wb = h // k, w // k
@@ -513,9 +520,7 @@ def integrate_tangent_normals(
     if erode_px > 0:
         k = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
         mask = cv2.erode(mask.astype(np.uint8), k).astype(bool)
-    nz = np.where(mask, n[..., 2], 1.0)
-    p = np.where(mask, -n[..., 0] / nz * frames.step_um_x / pixel_size_um, 0.0)
-    q = np.where(mask, -n[..., 1] / nz * frames.step_um_y / pixel_size_um, 0.0)
+    p, q = _slopes(n, mask, frames, pixel_size_um)
     islands, count = ndi.label(mask)  # the integrator's islands (4-connected)
     if net_slope is not None:  # the islands' means weighted by their texels: the mask's means
         net_slope.update(islands=int(count), **{
@@ -612,8 +617,7 @@ def band_agreement(
 #: (``microgeo scan import``, the ``scan_import`` job).
 REPORT_KEYS = ("normal_space", "normal_green", "uv_origin", "unit_um", "pixel_size_um",
                "displacement_pixel_size_um", "triangles", "triangles_off_map", "meshes_skipped",
-               "uv_coverage",
-               "height_scale_um",
+               "uv_coverage", "height_scale_um",
                "agreement", "quantization", "reconstruction", "net_slope_removed", "timings_s")
 
 

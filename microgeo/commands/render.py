@@ -86,7 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the face's front in the mesh's axes, <towards the camera>/<image up> "
                    "(--front=-y/+z for a z-up mesh facing -y, with the = as the value starts "
                    "with a minus; default +z/+y, glTF's); a scan import's report gives it as "
-                   "region_mask.front")
+                   "front")
     f.add_argument("--figures", nargs="+", default=None, metavar="FIG",
                    help="some of fig08_meso_vs_synthesized fig09_alpha fig10_brdf_scales fig12_face")
     f.add_argument("--width", type=int, default=1024, help="pixels per panel side (default 1024)")

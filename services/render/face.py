@@ -139,24 +139,17 @@ def select_variant(variant: str = "auto") -> str:
 
 def front_basis(front: Any) -> np.ndarray | None:
     """The face's front as a (3, 3) basis, rows image right, image up, towards the camera in
-    the mesh's axes: a view name (``"-y/+z"``: a z-up mesh facing -y;
-    ``services.landmarks.view_basis``) or rows (a scan import's ``region_mask.front``, found
-    from the landmarks); None: the mesh's own axes (+z front, +y up, glTF's)."""
+    the mesh's axes (``services.landmarks.as_basis``): a view name (``"-y/+z"``: a z-up mesh
+    facing -y) or rows (a scan import's ``front``, found from the landmarks or stated); None:
+    the mesh's own axes (+z front, +y up, glTF's)."""
     if front is None:
         return None
-    if isinstance(front, str):
-        from services.landmarks import view_basis
+    from services.landmarks import as_basis
 
-        try:
-            return view_basis(front)
-        except ValueError as exc:
-            raise ValueError(f"front: {exc}") from None
-    b = np.asarray(front, np.float64)
-    if b.shape != (3, 3) or not np.all(np.isfinite(b)) \
-            or not np.allclose(b @ b.T, np.eye(3), atol=1e-5) or np.linalg.det(b) < 0:
-        raise ValueError("front: rows right, up, towards the camera must be an orthonormal, "
-                         "right-handed (3, 3) basis")
-    return b
+    try:
+        return as_basis(front)
+    except ValueError as exc:
+        raise ValueError(f"front: {exc}") from None
 
 
 def _mesh_arrays(mesh: Any, uv_origin: str, front: Any = None) -> dict[str, np.ndarray]:
@@ -217,9 +210,9 @@ def face_camera(positions: np.ndarray, *, framing: str = "face", width: int = 1,
     With ``labels`` (each position's region label, SPEC section 3; ``_vertex_labels``) the face
     is what the region mask labels, ``FACE_MARGIN`` of its box added on each side, and the
     closeup a square ``CLOSEUP_NOSE_HEIGHTS`` times the nose region's height centred on it,
-    whatever else the mesh holds (a bust, a head alone, a face cut out). Without them a bust is assumed: the face is the top 62% of the mesh's
-    height (the Lee Perry-Smith scan down to the chin), the closeup eyes to mouth across the
-    middle 44% of the head's width. ``positions`` (n, 3) in the mesh's units. The light is
+    whatever else the mesh holds (a bust, a head alone, a face cut out). Without them a bust is
+    assumed: the face is the top 62% of the mesh's height (the Lee Perry-Smith scan down to the
+    chin), the closeup eyes to mouth across the middle 44% of the head's width. ``positions`` (n, 3) in the mesh's units. The light is
     ``light_offset_deg`` above the lens, both aimed at the box's centre (on the front quarter
     of its depth); the point light's irradiance is 1 at normal incidence there.
     """
@@ -478,7 +471,7 @@ def render_face_views(
     diffuse_normals : tangent-space normals of the diffuse pass (the 4K mesostructure's), or None.
     uv_origin : ``bottom`` or ``top``: which row of the maps holds t = 0 (``services.scan_mesh``).
     front : the face's front (``front_basis``: a view name such as ``"-y/+z"`` or a scan
-        import's ``region_mask.front``); None: +z front, +y up. The framings look at it.
+        import's ``front``); None: +z front, +y up. The framings look at it.
     width, height : image size (height default: width).
     spp, spp_per_pass : samples per pixel in all, and per Mitsuba render call (the calls are
         averaged; progress is reported after each).
@@ -819,7 +812,8 @@ def face_figures(
     meso = Displacement(meso_displacement, None)
     meso_n = normals_from_displacement(meso.block(0, meso.shape[0], 0, meso.shape[1], 0),
                                        pixel_size_um=meso.dx)
-    m = _mesh_arrays(mesh, uv_origin, front)
+    fb = front_basis(front)
+    m = _mesh_arrays(mesh, uv_origin, fb)
     base = brdf if brdf is not None else {"lobes": list(DEFAULT_LOBES)}
     # which specular renders each framing needs
     needs: dict[str, set[str]] = {}
@@ -827,7 +821,6 @@ def face_figures(
         panels, framing, _ = FIGURES[f]
         needs.setdefault(framing, set()).update(k for _, k in panels if k != "cross")
     keys = sorted(set().union(*needs.values())) if needs else []
-    fb = front_basis(front)
     result: dict[str, Any] = {"figures": {}, "skipped": skipped, "seconds": {}, "variants": {},
                               "front": None if fb is None else fb.tolist()}
     wide_brdf, wide_regions = base, region_brdfs
