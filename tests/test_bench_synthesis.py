@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
 import pytest
 
 
@@ -29,6 +30,7 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
         "band_split_k_1.25",
         "band_split_iso",
         "below_cutoff_copy",
+        "leakage_kept",
         "former_cutoff_480um",
         "former_matching",
     ):
@@ -54,6 +56,12 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
     copy = f["below_cutoff_copy"]
     assert copy["subband_gains"][3] + 0.02 < f["subband_gains"][3]
     assert copy["high_std_ratio"] + 0.005 < f["high_std_ratio"]
+    # That part high-passed at three cut-offs (session 17): the pieces' leakage no longer
+    # needs the coarsest octave's gain as far under 1 (at this size 0.96 against 0.92), the
+    # finer octaves as they were.
+    kept = f["leakage_kept"]["subband_gains"]
+    assert kept[3] + 0.02 < f["subband_gains"][3]
+    assert np.allclose(kept[:3], f["subband_gains"][:3], atol=0.015), (kept, f["subband_gains"])
     # Alpha: the mesostructure term is what the mid band's correlation rests on.
     curve = f["alpha_curve"]
     assert curve["0.5"]["mid_corr"] > curve["1.0"]["mid_corr"] + 0.1

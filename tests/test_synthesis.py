@@ -435,3 +435,62 @@ def test_band_below_the_cutoff_from_the_sources_removes_the_patchworks_leakage()
     ms = q_src["microstructure"]["spectrum_distance"]
     assert ms <= q_copy["microstructure"]["spectrum_distance"] + 0.002, (q_src, q_copy)
     assert q_src["mesostructure"]["corr"] >= q_copy["mesostructure"]["corr"] - 1e-4
+
+
+def test_the_sources_low_pass_loses_its_pieces_leakage_beyond_the_cutoff():
+    # Session 17: the sources' low-pass, cut into pieces of about ten pixels, still varies from
+    # piece to piece at wavelengths the band holds little of: on the fine-scan shape's nose
+    # (a 128^2 scan at 28 um, 512^2 out) the band has 1.50 times the exemplar band's power at
+    # 1.5 to 3 cut-offs and the coarsest sub-band needs a gain of 0.88. High-passed at three
+    # cut-offs (the default), 1.08 and 0.96, the finer octaves as they were; the price is most
+    # of the band's little power beyond three cut-offs (0.44 of the exemplar's there).
+    from microgeo.bench.synthesis import FINE_B_PITCH, FINE_EX_PITCH
+    from services.metrics.spectra import radial_power_spectrum
+    from services.synthesis.pyramid import resample
+
+    ex = generate_skin((512, 512), region="nose", pixel_size_um=FINE_EX_PITCH, seed=41)
+    big = generate_skin((528, 528), region="nose", pixel_size_um=FINE_EX_PITCH, seed=42)
+    b = resample(big, src_pitch=FINE_EX_PITCH, dst_pitch=FINE_B_PITCH, dst_box=(0, 128, 0, 128))
+    got = {}
+    for k in (0.0, 3.0):
+        prm = an.SynthesisParams(leakage_cutoffs=k)
+        pyr = an.prepare_exemplar(ex, FINE_EX_PITCH, b_pitch_um=FINE_B_PITCH, params=prm, meso_b=b)
+        assert pyr.params.leakage_cutoffs == k
+        res = an.synthesize(b, FINE_B_PITCH, pyr)
+        h, w = res.displacement.shape
+        band = an.output_band(res.coords, (0, 0), (0, h, 0, w), pyr, (h, w))
+        fin = pyr.levels[-1]
+        exb = np.ascontiguousarray(fin.ex[fin.r : -fin.r, fin.r : -fin.r])
+        c = pyr.cutoff_um
+        edges = np.array([1 / (8 * c), 1 / (3 * c), 1 / (1.5 * c)])
+        _, po = radial_power_spectrum(band, pixel_size_um=pyr.out_pitch_um, bin_edges=edges)
+        _, pe = radial_power_spectrum(exb, pixel_size_um=pyr.out_pitch_um, bin_edges=edges)
+        got[k] = (po / pe, np.asarray(res.subband_gains))
+    (kept, g_kept), (cut, g_cut) = got[0.0], got[3.0]
+    assert kept[1] > 1.35 and 0.9 <= cut[1] <= 1.15, (kept, cut)  # 1.5 to 3 cut-offs
+    assert 0.3 <= cut[0] <= 0.6 < kept[0], (kept, cut)  # beyond 3 cut-offs
+    assert g_kept[3] < 0.9 and 0.94 <= g_cut[3] <= 1.05, (g_kept, g_cut)
+    np.testing.assert_allclose(g_cut[:3], g_kept[:3], atol=0.015)
+
+
+def test_a_pyramid_written_before_session_17_keeps_the_leakage(tmp_path, pyr):
+    # Its plan's coarse solutions have room for the cut-off's Gaussian only: a worker that
+    # reads it keeps the sources' low-pass as it was, so its tiles still fit those solutions.
+    import json
+
+    p = an.save_pyramid(pyr, tmp_path / "p.npz")
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(bytes(arrays["meta"]).decode())
+    del meta["params"]["leakage_cutoffs"]
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(tmp_path / "old.npz", **arrays)
+    old = an.load_pyramid(tmp_path / "old.npz")
+    assert old.params.leakage_cutoffs == 0 and old.params.below_cutoff == "source"
+    assert 0 < an.low_margin_px(old) < an.low_margin_px(pyr)
+    assert an.load_pyramid(p).params.leakage_cutoffs == 3.0
+
+
+def test_leakage_cutoffs_between_0_and_1_is_refused():
+    with pytest.raises(ValueError, match="leakage_cutoffs"):
+        an.SynthesisParams(leakage_cutoffs=0.5)

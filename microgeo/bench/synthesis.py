@@ -13,7 +13,8 @@ Sections (each a dict in the result):
   ``band_split_k`` 1.25, the ISO split without the power restored above the cut-off
   (``band_split_iso``, the default before session 10), the variance-matched target off
   (``target_match_0``) and the band below the cut-off as the patchwork copies it
-  (``below_cutoff_copy``, the default before session 12), and the matching's settings before
+  (``below_cutoff_copy``, the default before session 12), its leakage beyond three cut-offs
+  kept (``leakage_kept``, the default before session 17), and the matching's settings before
   session 15 (``former_matching``: ``FORMER_MATCHING``). The procedural case also with
   ``band_split_iso``. With
   ``--ebsynth PATH``, Ebsynth on the same inputs as a baseline (``ebsynth``: the four
@@ -367,8 +368,8 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
     # full variance-preserving blend against the default's exponent 0.5; towards the power
     # complement (band_split_k); the split without the power restored above the cut-off
     # (band_split="iso"); the band below the cut-off as the patchwork copies it (session 12's
-    # default takes it from the sources); the matching's settings before session 15
-    # (FORMER_MATCHING).
+    # default takes it from the sources); that part's leakage beyond three cut-offs kept (the
+    # default before session 17); the matching's settings before session 15 (FORMER_MATCHING).
     for name, kw in (
         ("histogram_0", {"histogram": 0.0}),
         ("target_match_0", {"target_match": 0.0}),
@@ -377,6 +378,7 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
         ("band_split_k_1.25", {"band_split_k": 1.25}),
         ("band_split_iso", {"band_split": "iso"}),
         ("below_cutoff_copy", {"below_cutoff": "copy"}),
+        ("leakage_kept", {"leakage_cutoffs": 0.0}),
         ("former_matching", FORMER_MATCHING),
     ):
         r, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1, **kw))

@@ -458,11 +458,13 @@ def grow_box(
 
 
 def low_margin_px(pyr: ExemplarPyramid) -> int:
-    """Pixels beyond a box that ``output_band`` reads (the cut-off's Gaussian support), 0 with
-    ``below_cutoff="copy"``: a tile solves its box grown by this much."""
+    """Pixels beyond a box that ``output_band`` reads (the support of the cut-off's Gaussian,
+    or of the leakage's at ``leakage_cutoffs`` cut-offs), 0 with ``below_cutoff="copy"``: a
+    tile solves its box grown by this much."""
     if pyr.params.below_cutoff != "source":
         return 0
-    return max(1, math.ceil(4.0 * sigma_for_cutoff(pyr.cutoff_um, pyr.out_pitch_um)))
+    reach = max(1.0, pyr.params.leakage_cutoffs) * pyr.cutoff_um
+    return max(1, math.ceil(4.0 * sigma_for_cutoff(reach, pyr.out_pitch_um)))
 
 
 def output_band(
@@ -484,7 +486,11 @@ def output_band(
     carries each piece's local mean, which adds power at wavelengths longer than the pieces,
     under the cut-off, where the band holds little (the Lee Perry-Smith temples: the coarsest
     sub-band at 1.28 of the exemplar's); inside one coherent patch the two forms agree, and the
-    exemplar's own low-pass at the sources keeps its share there. ``coords`` (global
+    exemplar's own low-pass at the sources keeps its share there. That part is then high-passed
+    at ``params.leakage_cutoffs`` cut-offs: the band holds almost nothing at wavelengths over 3
+    cut-offs, while the sources' low-pass, cut into pieces of about 10 pixels, still varies
+    from piece to piece (the fine-scan shape's nose: the coarsest sub-band's gain 0.885 ->
+    0.963). ``coords`` (global
     ``origin``) must be exact over ``box`` grown by ``low_margin_px(pyr)`` (clipped to
     ``image_shape``) plus the vote's pixel; the result is exact over ``box``.
     """
@@ -501,6 +507,10 @@ def output_band(
     if vote:  # the blend's mean is the low-passed band's own
         vote["mean"] = low_mean
     low = render(coords, origin, grown, low_ex, sigma=vote_sigma, **vote)
+    if pyr.params.leakage_cutoffs > 0:
+        low = low - gaussian_lowpass(
+            low, sigma_for_cutoff(pyr.params.leakage_cutoffs * pyr.cutoff_um, pyr.out_pitch_um)
+        )
     out = band - gaussian_lowpass(band, sg) + low
     return np.ascontiguousarray(crop_coords(out, (grown[0], grown[2]), box), np.float32)
 

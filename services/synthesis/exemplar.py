@@ -380,6 +380,9 @@ def load_pyramid(path: str | os.PathLike) -> ExemplarPyramid:
         # A pyramid written before session 12 belongs to a plan whose coarse solutions were
         # solved without the band's low margin: its tiles keep the band as copied.
         prm.setdefault("below_cutoff", "copy")
+        # One written before session 17 was planned with the margin of the cut-off's Gaussian
+        # alone: its tiles keep the sources' low-pass as it was.
+        prm.setdefault("leakage_cutoffs", 0.0)
         params = SynthesisParams(**prm)
         levels = []
         for i, lm in enumerate(meta["levels"]):

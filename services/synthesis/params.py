@@ -113,6 +113,11 @@ class SynthesisParams:
         voted as the band is (``analogies.output_band``), so the patchwork's pieces do not add
         their local means there (the leakage: the Lee Perry-Smith temples' coarsest sub-band
         at 1.28 of the exemplar's); ``"copy"`` the patchwork as copied (before session 12).
+    leakage_cutoffs : with ``below_cutoff="source"``, the sources' low-pass part is
+        high-passed at this many cut-offs (``analogies.output_band``): the band holds less
+        than 0.6 % of the exemplar's power at wavelengths over 3 cut-offs (the cut-off's
+        high-pass), so what the patchwork's pieces put there (their local means) is leakage;
+        3 by default (session 17), 0 keeps it (sessions 12 to 16).
     """
 
     alpha: float = 0.5
@@ -140,6 +145,7 @@ class SynthesisParams:
     band_split: str = "restore"
     target_match: float = 3.5
     below_cutoff: str = "source"
+    leakage_cutoffs: float = 3.0
 
     def __post_init__(self) -> None:
         if self.band_match not in BAND_MATCHES:
@@ -171,6 +177,10 @@ class SynthesisParams:
         if self.below_cutoff not in BELOW_CUTOFF:
             raise ValueError(
                 f"below_cutoff must be one of {', '.join(BELOW_CUTOFF)}, got {self.below_cutoff!r}"
+            )
+        if not (self.leakage_cutoffs == 0 or self.leakage_cutoffs >= 1):
+            raise ValueError(
+                f"leakage_cutoffs must be 0 (off) or at least 1, got {self.leakage_cutoffs!r}"
             )
         if not self.band_split_k > 0:
             raise ValueError(f"band_split_k must be positive, got {self.band_split_k}")
