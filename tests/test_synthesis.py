@@ -244,19 +244,25 @@ def test_pyramid_save_load_round_trip(tmp_path, pyr):
         np.testing.assert_array_equal(a.basis_p.filters, b.basis_p.filters)
 
 
-def test_a_pyramid_written_before_the_band_below_the_cutoff_keeps_the_copy(tmp_path, pyr):
-    # Its plan's coarse solutions were solved without the band's low margin (session 12): a
-    # worker that reads it keeps the band as copied, so its tiles still fit those solutions.
+def _pyramid_without(tmp_path, pyr, param):
+    """(the saved pyramid's path, the pyramid read back from a copy whose meta lacks the
+    parameter ``param``, as one written before that parameter existed)."""
     import json
 
     p = an.save_pyramid(pyr, tmp_path / "p.npz")
     with np.load(p) as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads(bytes(arrays["meta"]).decode())
-    del meta["params"]["below_cutoff"]
+    del meta["params"][param]
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     np.savez(tmp_path / "old.npz", **arrays)
-    old = an.load_pyramid(tmp_path / "old.npz")
+    return p, an.load_pyramid(tmp_path / "old.npz")
+
+
+def test_a_pyramid_written_before_the_band_below_the_cutoff_keeps_the_copy(tmp_path, pyr):
+    # Its plan's coarse solutions were solved without the band's low margin (session 12): a
+    # worker that reads it keeps the band as copied, so its tiles still fit those solutions.
+    p, old = _pyramid_without(tmp_path, pyr, "below_cutoff")
     assert old.params.below_cutoff == "copy" and an.low_margin_px(old) == 0
     assert an.load_pyramid(p).params.below_cutoff == "source" and an.low_margin_px(pyr) > 0
 
@@ -476,16 +482,7 @@ def test_the_sources_low_pass_loses_its_pieces_leakage_beyond_the_cutoff():
 def test_a_pyramid_written_before_session_17_keeps_the_leakage(tmp_path, pyr):
     # Its plan's coarse solutions have room for the cut-off's Gaussian only: a worker that
     # reads it keeps the sources' low-pass as it was, so its tiles still fit those solutions.
-    import json
-
-    p = an.save_pyramid(pyr, tmp_path / "p.npz")
-    with np.load(p) as z:
-        arrays = {k: z[k] for k in z.files}
-    meta = json.loads(bytes(arrays["meta"]).decode())
-    del meta["params"]["leakage_cutoffs"]
-    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    np.savez(tmp_path / "old.npz", **arrays)
-    old = an.load_pyramid(tmp_path / "old.npz")
+    p, old = _pyramid_without(tmp_path, pyr, "leakage_cutoffs")
     assert old.params.leakage_cutoffs == 0 and old.params.below_cutoff == "source"
     assert 0 < an.low_margin_px(old) < an.low_margin_px(pyr)
     assert an.load_pyramid(p).params.leakage_cutoffs == 3.0
