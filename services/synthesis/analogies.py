@@ -487,10 +487,10 @@ def output_band(
     under the cut-off, where the band holds little (the Lee Perry-Smith temples: the coarsest
     sub-band at 1.28 of the exemplar's); inside one coherent patch the two forms agree, and the
     exemplar's own low-pass at the sources keeps its share there. That part is then high-passed
-    at ``params.leakage_cutoffs`` cut-offs: the band holds almost nothing at wavelengths over 3
-    cut-offs, while the sources' low-pass, cut into pieces of about 10 pixels, still varies
-    from piece to piece (the fine-scan shape's nose: the coarsest sub-band's gain 0.885 ->
-    0.963). ``coords`` (global
+    at ``params.leakage_cutoffs`` cut-offs (the Gaussian's 50 % there): the sources' low-pass,
+    cut into pieces of about 10 pixels, still varies from piece to piece, 1.2 to 1.5 times the
+    exemplar band's power at 1.5 to 3 cut-offs (0.92 to 1.08 high-passed; the fine-scan
+    shape's nose: the coarsest sub-band's gain 0.885 -> 0.963). ``coords`` (global
     ``origin``) must be exact over ``box`` grown by ``low_margin_px(pyr)`` (clipped to
     ``image_shape``) plus the vote's pixel; the result is exact over ``box``.
     """

@@ -114,10 +114,10 @@ class SynthesisParams:
         their local means there (the leakage: the Lee Perry-Smith temples' coarsest sub-band
         at 1.28 of the exemplar's); ``"copy"`` the patchwork as copied (before session 12).
     leakage_cutoffs : with ``below_cutoff="source"``, the sources' low-pass part is
-        high-passed at this many cut-offs (``analogies.output_band``): the band holds less
-        than 0.6 % of the exemplar's power at wavelengths over 3 cut-offs (the cut-off's
-        high-pass), so what the patchwork's pieces put there (their local means) is leakage;
-        3 by default (session 17), 0 keeps it (sessions 12 to 16).
+        high-passed at this many cut-offs (``analogies.output_band``): its pieces put 1.2 to
+        1.5 times the exemplar band's power at 1.5 to 3 cut-offs (the leakage), where the
+        cut-off's high-pass leaves the band little; 3 by default (session 17), 0 keeps it
+        (sessions 12 to 16).
     """
 
     alpha: float = 0.5
