@@ -22,6 +22,9 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
     for key in ("low_corr", "mid_corr", "high_std_ratio", "spectrum_distance"):
         assert key in f["goals"]
     assert f["low_corr"] > 0.995 and f["mid_corr"] > 0.9
+    # Its time: runs after the process's first (which also pays for the device's first use).
+    assert f["timed_runs"] == 1 and f["first_run"]["wall_s"] > 0 and f["wall_s"] > 0
+    assert set(f["stages_s"]) == set(f["first_run"]["stages_s"])
     for name in (
         "vote_mean",
         "vote_exponent_1",

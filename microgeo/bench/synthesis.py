@@ -7,7 +7,7 @@ Sections (each a dict in the result):
   downsampled), 4x to 2048^2 at 7 um, alpha 0.5, seed 1 (``--quick``: 128^2 scan). The four
   measures of ``services.metrics.scan_band_measures`` (low and mid band correlation with the
   scan, high band std and log-spectrum distance against the exemplar), wall and CPU time per
-  stage, the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
+  stage (medians of 3 runs after the first, ``first_run`` that one; ``--quick``: 1), the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
   former cut-off (480 um); the matching energy's histogram term off (``histogram_0``), the
   seam vote's mean and full variance-preserving blend (``vote_mean``, ``vote_exponent_1``),
   ``band_split_k`` 1.25, the ISO split without the power restored above the cut-off
@@ -337,6 +337,18 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
     _log(f"fine scan: exemplar 512^2 @ 7 um, scan {n}^2 @ 28 um -> {4 * n}^2 @ 7 um")
     ex, b = fine_scan_inputs(n)
     main, _ = _fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1))
+    # Time: the median of further runs of the same synthesis. The process's first one also
+    # pays for its first use of the device and its buffers (session 17, this VM: 10.5 s
+    # against 6.3 s for the next ones), which a worker pays once.
+    first = {k: main[k] for k in ("wall_s", "cpu_s", "stages_s")}
+    reps = [_fine_one(b, ex, SynthesisParams(alpha=0.5, seed=1))[0] for _ in range(1 if quick else 3)]
+    for k in ("wall_s", "cpu_s"):
+        main[k] = float(np.median([r[k] for r in reps]))
+    main["stages_s"] = {
+        k: float(np.median([r["stages_s"][k] for r in reps])) for k in reps[0]["stages_s"]
+    }
+    main["first_run"] = first
+    main["timed_runs"] = len(reps)
     _log(
         "fine scan: low {:.4f} mid {:.3f} high std {:.3f} spectrum {:.3f}, gains {}, {:.1f} s wall,"
         " {:.1f} s CPU".format(
