@@ -74,6 +74,7 @@ __all__ = [
     "face_basis",
     "find_face_view",
     "frontal_view",
+    "given_mask_front",
     "image_regions",
     "install_model",
     "landmark_region_mask",
@@ -761,6 +762,7 @@ def find_face_view(
     render_px: int = 1024,
     model_path: str | os.PathLike | None = None,
     times: dict[str, float] | None = None,
+    first_views_only: bool = False,
 ) -> tuple[FrontalRender, FaceLandmarks, dict[str, float]]:
     """The axis view the face is seen upright in, whatever the mesh's up and forward.
 
@@ -776,7 +778,8 @@ def find_face_view(
     several times theirs.
 
     Returns (render, landmarks, tried): ``tried`` the presence logit of each view tried
-    (``@<px>`` marks the small renders). Raises :class:`NoFaceFound` when no view shows a face.
+    (``@<px>`` marks the small renders). Raises :class:`NoFaceFound` when no view shows a face,
+    or with ``first_views_only`` when none of :data:`FIRST_VIEWS` shows a sure one.
     """
     net = _model(model_path)
     times = {} if times is None else times
@@ -799,6 +802,12 @@ def find_face_view(
         full(v)
         if best[0] >= SURE_LOGIT:
             return best[1], best[2], tried
+    if first_views_only:
+        raise NoFaceFound(
+            "no sure face in the y-up views ("
+            + ", ".join(f"{k} {v:.1f}" for k, v in tried.items())
+            + f"; sure from a presence logit of {SURE_LOGIT:g})"
+        )
     t0 = time.perf_counter()
     starts = []
     for t in _AXES:
@@ -916,12 +925,7 @@ def landmark_region_mask(
 
     Raises :class:`NoFaceFound` when no view shows a face.
     """
-    if uv_origin not in ("bottom", "top"):
-        raise ValueError(f"uv_origin must be 'bottom' or 'top', got {uv_origin!r}")
-    if uv_origin == "top":
-        uv = np.array(mesh["texcoords"], np.float64)
-        uv[:, 1] = 1.0 - uv[:, 1]
-        mesh = dict(mesh, texcoords=uv)
+    mesh = _maps_uv(mesh, uv_origin)
     times: dict[str, float] = {}
     if view == "auto":
         render, lm, tried = find_face_view(mesh, albedo, render_px=render_px,
@@ -980,6 +984,52 @@ def landmark_region_mask(
     return labels, report, render, lm
 
 
+def _maps_uv(mesh: dict[str, np.ndarray], uv_origin: str) -> dict[str, np.ndarray]:
+    """The mesh with texture coordinates that address the maps as read (``uv_origin``
+    ``"top"``: flipped against the mesh format's convention)."""
+    if uv_origin not in ("bottom", "top"):
+        raise ValueError(f"uv_origin must be 'bottom' or 'top', got {uv_origin!r}")
+    if uv_origin == "bottom":
+        return mesh
+    uv = np.array(mesh["texcoords"], np.float64)
+    uv[:, 1] = 1.0 - uv[:, 1]
+    return dict(mesh, texcoords=uv)
+
+
+def given_mask_front(
+    mesh: dict[str, np.ndarray],
+    albedo: np.ndarray,
+    *,
+    uv_origin: str = "bottom",
+    render_px: int = 1024,
+    model_path: str | os.PathLike | None = None,
+) -> dict[str, Any]:
+    """The face's front of a scan whose region mask is given (the mask needs no landmarks, the
+    face renders need the front): the face found in :data:`FIRST_VIEWS` (a sure face, the y-up
+    views glTF and the DCC tools' defaults export) and turned to face the eyes
+    (:func:`frontal_view`), as ``front``, ``front_view`` and ``front_logit`` for the mask's
+    report; without a sure face there, ``front_note`` says why and the renders keep the mesh's
+    axes (a head exported z-up: state the import's ``front``). The full search of
+    :func:`find_face_view` is not run: a given mask is often on a scan the model cannot read."""
+    mesh = _maps_uv(mesh, uv_origin)
+    try:
+        render, lm, _ = find_face_view(
+            mesh, albedo, render_px=render_px, model_path=model_path, first_views_only=True
+        )
+    except NoFaceFound as exc:
+        if "not installed" in str(exc):
+            raise
+        return {"front_note": f"{exc}: the face renders take the mesh's axes (+z front, +y up); "
+                              "state the import's front to turn them"}
+    view, logit = render.view, lm.logit
+    posed = frontal_view(mesh, albedo, render, lm, model_path=model_path)
+    if posed is not None:
+        render, lm = posed
+    return {"front": [[float(v) for v in row] for row in render.basis], "front_view": view,
+            "front_logit": float(lm.logit if posed is not None else logit),
+            "front_frontal": posed is not None}
+
+
 def scan_front(given: str | None, region_mask: dict[str, Any] | None) -> dict[str, Any]:
     """What a scan import records of the face's front (the face renders' camera,
     ``services.render.face.front_basis``): ``front`` (rows image right, up, towards the camera
@@ -991,6 +1041,8 @@ def scan_front(given: str | None, region_mask: dict[str, Any] | None) -> dict[st
         return {"front": info["front"], "front_from": "landmarks"}
     if given is not None:
         return {"front": view_basis(given).tolist(), "front_from": "given"}
+    if info.get("front") is not None:  # a given mask's (``given_mask_front``)
+        return {"front": info["front"], "front_from": "landmarks"}
     return {}
 
 

@@ -170,7 +170,13 @@ def test_import_with_a_mask_keeps_it_and_shows_it_over_the_albedo(client, worksp
     assert _run(workspace, r.json()["id"]) == "succeeded"
     result = client.get(f"/v1/jobs/{r.json()['id']}", headers=bearer(staff)).json()["result"]
     scan = client.get(f"/v1/scans/{result['scan_id']}", headers=bearer(staff)).json()
-    assert scan["meta"]["import"]["region_mask"] == {"method": "given"}
+    info = scan["meta"]["import"]["region_mask"]
+    assert info["method"] == "given" and "front" not in scan["meta"]["import"]
+    if L.default_model_path().is_file():
+        # The face renders' front is looked for in the y-up views: a cylinder has no face, so
+        # the report says the renders keep the mesh's axes and how to turn them.
+        assert info["front_note"].startswith("no sure face in the y-up views (+z/+y "), info
+        assert "state the import's front" in info["front_note"]
     assert "region_overlay.png" in scan["meta"]["files"]
     assert "landmarks.png" not in scan["meta"]["files"]
     got = client.get(f"/v1/artifacts/{scan['maps']['mask']}/content", headers=bearer(staff))
@@ -274,7 +280,16 @@ def test_cli_import_keeps_a_given_mask_and_refuses_a_faceless_one(tmp_path, scan
             str(UNIT_UM)]
     assert main([*base, "--mask", str(files["mask"]), "--out", str(tmp_path / "a")]) == 0
     report = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert {k: report["region_mask"][k] for k in ("method", "file")} == {
+        "method": "given", "file": "mask.png"}
+    assert "front" not in report and (
+        "front_note" in report["region_mask"]) == L.default_model_path().is_file()
+    # A stated front: no search, the renders take it.
+    assert main([*base, "--mask", str(files["mask"]), "--front=-y/+z",
+                 "--out", str(tmp_path / "f")]) == 0
+    report = json.loads((tmp_path / "f" / "report.json").read_text())
     assert report["region_mask"] == {"method": "given", "file": "mask.png"}
+    assert report["front_from"] == "given"
     assert report["files"]["region_overlay"] == "region_overlay.png"
     # the texels' aspect of each region the mask has (for synthesize --texel-aspect)
     assert set(report["texel_aspect"]) == {"forehead", "nose"}
@@ -326,3 +341,39 @@ def test_lee_perry_smith_regions_whatever_the_meshs_axes(pose):
     agree = L.region_agreement(labels, lps.region_mask(shape))
     for name, floor in LPS_FLOORS.items():
         assert agree[name]["iou"] > floor, (pose, name, agree[name])
+
+
+@needs_model
+@pytest.mark.parametrize("pose", ["as shipped", "facing +x, turned 20 degrees", "z-up"])
+def test_a_given_masks_scan_gets_its_front_from_the_y_up_views(pose):
+    """A scan imported with its own mask still needs the face's front for the face renders:
+    the y-up views (glTF's and the DCC tools' default export) are searched, and the front
+    turned to face the eyes; a z-up head is not searched further (its report says to state
+    the front), where before every given mask's scan rendered in the mesh's axes."""
+    import cv2
+
+    from services import scan as lps
+    from services.scan_mesh import load_mesh
+
+    d = lps.lps_data_dir()
+    if d is None:
+        pytest.skip("../shared/data/lee-perry-smith absent")
+    rot = {"as shipped": np.eye(3), "facing +x, turned 20 degrees": _rotation("y", 110),
+           "z-up": _rotation("x", 90)}[pose]
+    mesh = load_mesh(d / "LeePerrySmith.glb")
+    mesh = dict(mesh, positions=mesh["positions"] @ rot.T, normals=mesh["normals"] @ rot.T)
+    albedo = cv2.imread(str(d / "Map-COL.jpg"))[..., ::-1].copy()
+    info = L.given_mask_front(mesh, albedo, uv_origin="top")
+    if pose == "z-up":
+        assert "front" not in info and info["front_note"].startswith("no sure face"), info
+        assert L.scan_front(None, {"method": "given", **info}) == {}
+        return
+    assert info["front_view"] == {"as shipped": "+z/+y"}.get(pose, "+x/+y")
+    assert info["front_frontal"] and info["front_logit"] > L.SURE_LOGIT
+    front = np.array(info["front"])
+    assert np.allclose(front @ front.T, np.eye(3), atol=1e-9)
+    # within 2 degrees of the head's own front (+z) and up (+y)
+    assert (front[2] @ rot)[2] > np.cos(np.radians(2.0)) and (front[1] @ rot)[1] > 0.999
+    got = L.scan_front(None, {"method": "given", **info})
+    assert got == {"front": info["front"], "front_from": "landmarks"}
+    assert L.scan_front("-y/+z", {"method": "given", **info})["front_from"] == "given"

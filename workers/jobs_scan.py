@@ -122,10 +122,11 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
 
 def _region_mask(files: dict[str, Path], r: dict[str, Any], out: Path,
                  front: str | None = None) -> tuple[Path, dict[str, Any], list[tuple[str, str, Path]]]:
-    """The scan's region mask: the given one, else found from landmarks on the diffuse albedo
-    (``services.landmarks``, seen from ``front`` when the import gives it; ``NoFaceFound``
-    fails the job naming why); with the review previews (the mask over the albedo, the
-    landmarks on the render) as extra artifacts."""
+    """The scan's region mask: the given one (with the face's front from the landmarks when
+    the import states none, ``landmarks.given_mask_front``), else found from landmarks on the
+    diffuse albedo (``services.landmarks``, seen from ``front`` when the import gives it;
+    ``NoFaceFound`` fails the job naming why); with the review previews (the mask over the
+    albedo, the landmarks on the render) as extra artifacts."""
     from services import landmarks
     from services.imageio import read_mask_png, write_mask_png, write_png
     from services.scan_mesh import load_mesh
@@ -136,6 +137,9 @@ def _region_mask(files: dict[str, Path], r: dict[str, Any], out: Path,
         path = files["mask"]
         info: dict[str, Any] = {"method": "given"}
         labels = read_mask_png(path) if albedo is not None else None
+        if albedo is not None and front is None:  # the face renders' front
+            info.update(landmarks.given_mask_front(load_mesh(files["mesh"]), albedo,
+                                                   uv_origin=r["uv_origin"]))
     else:
         if albedo is None:
             raise landmarks.NoFaceFound("no region mask given and no diffuse albedo to find "

@@ -192,6 +192,9 @@ def _region_mask(args: argparse.Namespace, r: dict, out: Path, files: dict) -> d
                              f"labels up to {labels.max()}; expected {shape[1]}x{shape[0]}, "
                              f"labels 0..{len(landmarks.REGIONS)}")
         info: dict = {"method": "given", "file": Path(args.mask).name}
+        if albedo is not None and args.front is None:  # the face renders' front
+            info.update(landmarks.given_mask_front(load_mesh(args.mesh), albedo,
+                                                   uv_origin=args.uv_origin))
     elif albedo is None:
         return None
     else:
