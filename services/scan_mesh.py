@@ -35,6 +35,7 @@ import math
 import os
 import struct
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,7 @@ __all__ = [
     "MAX_MESH_BYTES",
     "MAX_MESH_VERTICES",
     "REPORT_KEYS",
+    "MeshNameError",
     "band_agreement",
     "import_report",
     "import_scan",
@@ -128,11 +130,17 @@ def _patched_glb(path: Path) -> bytes:
     return struct.pack("<III", _GLB_MAGIC, 2, 12 + len(body)) + body
 
 
+class MeshNameError(ImageFileError):
+    """``load_mesh``'s ``meshes`` names a mesh the file does not hold (the message lists the
+    ones it does)."""
+
+
 def load_mesh(
     path: str | os.PathLike,
     *,
     max_bytes: int = MAX_MESH_BYTES,
     max_vertices: int = MAX_MESH_VERTICES,
+    meshes: Sequence[str] | None = None,
 ) -> dict[str, np.ndarray]:
     """A textured triangle mesh (GLB, glTF or OBJ) as arrays, through trimesh.
 
@@ -143,6 +151,11 @@ def load_mesh(
     max_bytes, max_vertices : int
         Refused before parsing: a larger file; a GLB whose JSON chunk declares more vertices
         (other formats: checked after loading).
+    meshes : names, optional
+        The meshes the maps belong to (a glTF mesh or node name, an OBJ object or group):
+        only those are read, the others listed as skipped; a name no mesh has is refused with
+        the names the file holds. Default: every mesh with texture coordinates, then
+        ``_one_texture_space``'s rule.
 
     Returns
     -------
@@ -186,11 +199,22 @@ def load_mesh(
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types on malformed files
         raise ImageFileError(path, f"not a readable {ext[1:].upper()} mesh ({exc})") from None
     parts, skipped = [], []
+    wanted = None if meshes is None else {str(m) for m in meshes}
+    found: set[str] = set()
+    names: list[str] = []
     for node in scene.graph.nodes_geometry:
         mat, name = scene.graph[node]
         geom = scene.geometry[name]
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
+        names.append(str(name))
+        if wanted is not None:
+            hit = wanted & {str(name), str(node)}
+            if not hit:
+                skipped.append({"name": str(name), "triangles": len(geom.faces),
+                                "why": "not among the meshes named"})
+                continue
+            found |= hit
         uv = getattr(geom.visual, "uv", None)
         if uv is None or len(uv) != len(geom.vertices):
             skipped.append({"name": str(name), "triangles": len(geom.faces),
@@ -202,6 +226,10 @@ def load_mesh(
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-20)
         parts.append((str(name), pos, nrm, np.asarray(uv, np.float64),
                       np.asarray(geom.faces, np.int64)))
+    if wanted is not None and wanted - found:
+        raise MeshNameError(
+            path, f"has no mesh named {', '.join(repr(m) for m in sorted(wanted - found))} "
+                  f"(its meshes: {', '.join(repr(n) for n in sorted(set(names))) or 'none'})")
     if not parts:
         if skipped:
             raise ImageFileError(path, f"mesh {skipped[0]['name']!r} has no texture coordinates")
@@ -616,7 +644,7 @@ def band_agreement(
 #: What an import report says of ``import_scan``'s result, wherever the report is written
 #: (``microgeo scan import``, the ``scan_import`` job).
 REPORT_KEYS = ("normal_space", "normal_green", "uv_origin", "unit_um", "pixel_size_um",
-               "displacement_pixel_size_um", "triangles", "triangles_off_map", "meshes_skipped",
+               "displacement_pixel_size_um", "triangles", "triangles_off_map", "meshes", "meshes_skipped",
                "uv_coverage", "height_scale_um",
                "agreement", "quantization", "reconstruction", "net_slope_removed", "timings_s")
 
@@ -637,6 +665,7 @@ def import_scan(
     specular_path: str | os.PathLike | None = None,
     uv_origin: str = "bottom",
     normal_green: str = "auto",
+    meshes: Sequence[str] | None = None,
     unit_um: float = 1e6,
     displacement_scale_um: float | None = None,
     displacement_mid: float | None = None,
@@ -660,6 +689,8 @@ def import_scan(
     normal_green : a tangent-space map's green channel: ``"opengl"`` (+y along the bitangent,
         MikkTSpace's), ``"directx"`` (flipped), or ``"auto"`` (``choose_green``: the one whose
         slopes have the less curl; reported as ``normal_green``).
+    meshes : the meshes the maps belong to (``load_mesh``; reported as ``meshes``); default
+        every mesh of the file's one texture space.
     unit_um : micrometres per mesh unit (glTF's unit is the metre: 1e6; Lee Perry-Smith at 17 cm
         ear to ear: 47040).
     displacement_scale_um, displacement_mid : the given displacement is ``(value - mid) *
@@ -708,7 +739,7 @@ def import_scan(
     ):
         if p is not None:
             headers[key] = map_header(p, channels=ch, max_pixels=max_pixels)
-    mesh = _flip_uv(load_mesh(mesh_path), uv_origin)
+    mesh = _flip_uv(load_mesh(mesh_path, meshes=meshes), uv_origin)
     times["mesh"] = time.perf_counter() - t0
     prog(0.05, "mesh read")
     px, hdr = read_scan_map(normals_path, channels=(3, 4), max_pixels=max_pixels)
@@ -759,6 +790,7 @@ def import_scan(
         "normal_green": green,
         "triangles": int(mesh["indices"].shape[0]),
         "triangles_off_map": int(np.count_nonzero(~triangles_on_map(mesh))),
+        "meshes": None if meshes is None else [str(m) for m in meshes],
         "meshes_skipped": list(mesh.get("skipped", [])),
         "uv_coverage": float(frames.mask.mean()),
     }

@@ -75,7 +75,8 @@ def test_import_tangent_space_gives_a_scan(client, workspace, tokens, enqueued, 
     staff = tokens["staff"]
     upload = {"mesh": files["glb"], "normals": files["tangent"], "mask": files["mask"],
               "displacement": files["disp8"], "specular_albedo": files["spec8"]}
-    r = _post(client, staff, upload, normal_space="tangent", subject_id="S9", front="-y/+z")
+    r = _post(client, staff, upload, normal_space="tangent", subject_id="S9", front="-y/+z",
+              meshes="geometry_0")
     assert r.status_code == 202, r.text
     job = r.json()
     assert job["kind"] == "scan_import" and job["state"] == "queued"
@@ -104,6 +105,9 @@ def test_import_tangent_space_gives_a_scan(client, workspace, tokens, enqueued, 
     # the front stated (a z-up mesh facing -y) is what the face renders will look at
     assert imported["meta"]["import"]["front_from"] == "given"
     assert imported["meta"]["import"]["front"] == [[1, 0, 0], [0, 0, 1], [0, -1, 0]]
+    # the meshes the maps belong to, named: kept in the report for the face renders
+    assert imported["meta"]["import"]["meshes"] == ["geometry_0"]
+    assert imported["meta"]["import"]["meshes_skipped"] == []
     green = imported["meta"]["import"]["normal_green"]  # the float map: no curl as read
     assert green["convention"] == "opengl" and green["from"] == "curl" and green["curl_ratio"] < 0.1
     assert report["quantization"]["quantized"] and report["quantization"]["step"] == 1.0
@@ -184,7 +188,8 @@ def _no_uv_obj() -> bytes:
 
 
 @pytest.mark.parametrize("case", ["not_a_mesh", "empty_mesh", "no_uvs", "normals_too_large",
-                                  "mask_size", "implausible_unit", "bad_front"])
+                                  "mask_size", "implausible_unit", "bad_front", "no_such_mesh",
+                                  "empty_mesh_name"])
 def test_import_refusals_store_nothing(client, api_app, workspace, tokens, enqueued,
                                        scan_inputs, snapshot, case):
     files, _, _ = scan_inputs
@@ -210,6 +215,13 @@ def test_import_refusals_store_nothing(client, api_app, workspace, tokens, enque
     elif case == "bad_front":
         data["front"] = "+z/-z"
         field, text = "front", "front: view must be <towards the camera>/<image up>"
+    elif case == "no_such_mesh":
+        data["meshes"] = "head, ears"
+        field, text = "meshes", ("meshes: the mesh file has no mesh named 'ears', 'head' (its "
+                                 "meshes: 'geometry_0')")
+    elif case == "empty_mesh_name":
+        data["meshes"] = "head,,ears"
+        field, text = "meshes", "meshes: comma-separated mesh names, none empty"
     else:
         data["unit_um"] = "1"
         field, text = "unit_um", "unit_um: the scan's pitch"

@@ -792,6 +792,14 @@ def test_cli_render_face(tmp_path, capsys):
     assert np.abs(edge - same).max() > 0.1 * same.max()
     assert main(args + ["--front", "+z/-z"]) == 2
     assert "front" in capsys.readouterr().err
+    # --meshes: the named mesh renders as the whole file does; a name the file lacks is named.
+    out_m = tmp_path / "out_meshes"
+    assert main([str(out_m) if a == str(out) else a for a in args] + ["--meshes", "geometry_0"]) == 0
+    capsys.readouterr()
+    named = imageio.read_image(out_m / "fig08_meso_vs_synthesized.exr").pixels
+    np.testing.assert_array_equal(named, same)
+    assert main(args + ["--meshes", "head"]) == 2
+    assert "has no mesh named 'head' (its meshes: 'geometry_0')" in capsys.readouterr().err
     (synth / "normals.exr").unlink()
     assert main(args) == 2
     assert "normals.exr: no such file" in capsys.readouterr().err

@@ -357,6 +357,18 @@ def test_load_mesh_keeps_the_meshes_of_one_texture_space(tmp_path):
     assert set(skipped) == {"eye", "teeth"}
     assert "cover 100% of its texels where 'face'" in skipped["eye"]["why"]
     assert skipped["teeth"]["why"] == "no texture coordinates"
+    # The meshes the maps belong to, named (a bust whose body outweighs the head): only those;
+    # a name the file lacks is refused with the names it holds.
+    back = load_mesh(path, meshes=["back"])
+    assert back["indices"].shape == (2, 3) and back["positions"][:, 0].min() == pytest.approx(5)
+    assert {s["name"]: s["why"] for s in back["skipped"]} == {
+        "face": "not among the meshes named", "eye": "not among the meshes named",
+        "teeth": "not among the meshes named"}
+    both = load_mesh(path, meshes=["back", "eye"])  # named, still one texture space
+    assert both["indices"].shape == (4, 3) and both["positions"][:, 0].min() == pytest.approx(5)
+    with pytest.raises(SM.MeshNameError, match=r"has no mesh named 'ears', 'nose' \(its meshes: "
+                       r"'back', 'eye', 'face', 'teeth'\)"):
+        load_mesh(path, meshes=["back", "nose", "ears"])
 
 
 def test_import_scan_finds_a_directx_normal_map(tmp_path):

@@ -157,6 +157,7 @@ def _face_figures(ctx: JobContext, params: dict[str, Any], *, figures: list[str]
         uv_origin = imported.get("uv_origin") or "bottom"
         # the face's front, given or found with the landmarks at import (else the mesh's axes)
         front = imported.get("front")
+        meshes = imported.get("meshes")  # the meshes the maps belong to, when the import named them
         mesh_name = next((n for n in files if n.startswith("mesh.")), None)
         if mesh_name is None:
             raise InvalidInput(f"scan {scan.id} has no mesh: face renders need a scan imported as "
@@ -167,6 +168,10 @@ def _face_figures(ctx: JobContext, params: dict[str, Any], *, figures: list[str]
     ctx.progress(0.02, "fetching the mesh and maps")
     dest = ctx.workdir / "face_in"
     mesh = fetch(ctx.store, extra[mesh_name], dest / "scan" / mesh_name)
+    if meshes:
+        from services.scan_mesh import load_mesh
+
+        mesh = load_mesh(mesh, meshes=meshes)
     diffuse = (fetch(ctx.store, extra["diffuse_albedo.exr"], dest / "scan" / "diffuse_albedo.exr")
                if "diffuse_albedo.exr" in extra else 0.5)
     context = _synthesis_context(ctx, job_id, dest / "scan")

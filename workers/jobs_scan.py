@@ -55,7 +55,7 @@ def scan_import(ctx: JobContext) -> dict[str, Any]:
         files["mesh"], files["normals"], normal_space=p["normal_space"],
         displacement_path=files.get("displacement"), diffuse_path=files.get("diffuse_albedo"),
         specular_path=files.get("specular_albedo"), uv_origin=p["uv_origin"],
-        normal_green=p.get("normal_green") or "auto",
+        normal_green=p.get("normal_green") or "auto", meshes=p.get("meshes"),
         unit_um=float(p["unit_um"]), max_pixels=limit,
         progress=scaled(ctx.progress, 0.05, 0.85),
     )
@@ -138,13 +138,13 @@ def _region_mask(files: dict[str, Path], r: dict[str, Any], out: Path,
         info: dict[str, Any] = {"method": "given"}
         labels = read_mask_png(path) if albedo is not None else None
         if albedo is not None and front is None:  # the face renders' front
-            info.update(landmarks.given_mask_front(load_mesh(files["mesh"]), albedo,
-                                                   uv_origin=r["uv_origin"]))
+            info.update(landmarks.given_mask_front(load_mesh(files["mesh"], meshes=r["meshes"]),
+                                                   albedo, uv_origin=r["uv_origin"]))
     else:
         if albedo is None:
             raise landmarks.NoFaceFound("no region mask given and no diffuse albedo to find "
                                         "the face's landmarks in")
-        mesh = load_mesh(files["mesh"])
+        mesh = load_mesh(files["mesh"], meshes=r["meshes"])
         labels, info, render, lm = landmarks.landmark_region_mask(
             mesh, albedo, r["mesostructure_um"].shape, uv_origin=r["uv_origin"],
             view=front or "auto")

@@ -53,7 +53,7 @@ _FORM_LIMITS: dict[str, Any] = (
     else {}
 )
 _IMPORT_FORM_LIMITS: dict[str, Any] = (
-    {"form_limits": {"max_files": 6, "max_fields": 12}} if _FORM_LIMITS else {}
+    {"form_limits": {"max_files": 6, "max_fields": 13}} if _FORM_LIMITS else {}
 )
 
 
@@ -280,6 +280,13 @@ def import_scan(
              "and the landmarks start from it; default: found with the landmarks (a given "
              "mask: +z/+y, glTF's)"),
     ] = None,
+    meshes: Annotated[
+        str | None,
+        Form(min_length=1, max_length=2000, description="the meshes the maps belong to, "
+             "comma-separated glTF mesh or node names (OBJ objects or groups); default every "
+             "mesh of the file's one texture space (the largest surface first, a mesh over "
+             "its texels skipped: the import report names them)"),
+    ] = None,
     subject_id: Annotated[Text | None, Form(min_length=1, max_length=100)] = None,
     idempotency_key: IdempotencyKeyHeader = None,
 ) -> JobOut:
@@ -305,9 +312,16 @@ def import_scan(
                 view_basis(front)
             except ValueError as exc:
                 raise _problem(ScanFileError("front", f"front: {exc}", str(exc))) from None
+        mesh_names = None
+        if meshes is not None:
+            mesh_names = [m.strip() for m in meshes.split(",")]
+            if not all(mesh_names) or len(mesh_names) > 64:
+                msg = ("comma-separated mesh names, none empty, at most 64; got "
+                       f"{meshes[:100]!r}")
+                raise _problem(ScanFileError("meshes", f"meshes: {msg}", msg))
         options = {"name": name, "subject_id": subject_id, "normal_space": normal_space,
                    "uv_origin": uv_origin, "unit_um": unit_um, "front": front,
-                   "normal_green": normal_green}
+                   "normal_green": normal_green, "meshes": mesh_names}
         content = {**options, "files": {k: sha256_file(p) for k, p in paths.items()}}
         idem = Idempotency(db, token, "import_scan", idempotency_key, content)
         if (replay := idem.begin()) is not None:
@@ -320,7 +334,7 @@ def import_scan(
             idem = None
         else:
             try:
-                report = _check_import(paths, uploads, unit_um, settings)
+                report = _check_import(paths, uploads, unit_um, settings, meshes=mesh_names)
             except ScanFileError as exc:
                 raise _problem(exc) from None
             job = create_job(db, kind="scan_import", owner_token_id=token.id,
@@ -350,13 +364,13 @@ def import_scan(
 
 
 def _check_import(paths: dict[str, Path], uploads: dict[str, UploadFile], unit_um: float,
-                  settings: Settings) -> dict[str, Any]:
+                  settings: Settings, *, meshes: list[str] | None = None) -> dict[str, Any]:
     """Every file of an import checked before anything is stored: each map's header
     (``services.scan_mesh.map_header``), the mesh (``load_mesh``: a GLB's header before it is
     parsed, texture coordinates), the resulting pitch, the mask's size and labels against the
     displacement the job will make (a specular albedo of another size is resampled to it by the
     job). Returns what was found."""
-    from services.scan_mesh import load_mesh, map_header, mesh_pitch_um
+    from services.scan_mesh import MeshNameError, load_mesh, map_header, mesh_pitch_um
     from services.scan_records import scan_pitch_range
 
     limit = settings.max_scan_pixels
@@ -384,7 +398,10 @@ def _check_import(paths: dict[str, Path], uploads: dict[str, UploadFile], unit_u
             raise ScanFileError("mask", f"mask: {message}", message)
         mask_info = None
     try:
-        mesh = load_mesh(paths["mesh"])
+        mesh = load_mesh(paths["mesh"], meshes=meshes)
+    except MeshNameError as exc:
+        raise ScanFileError("meshes", f"meshes: the mesh file {exc.problem}",
+                            exc.problem) from None
     except ImageFileError as exc:
         raise file_refusal("mesh", _name(uploads["mesh"]), exc, limit) from None
     nrm = headers["normals"]

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from microgeo.cli import CliError
+from microgeo.commands.scan import mesh_names
 from microgeo.progress import cli_bar
 
 
@@ -87,6 +88,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(--front=-y/+z for a z-up mesh facing -y, with the = as the value starts "
                    "with a minus; default +z/+y, glTF's); a scan import's report gives it as "
                    "front")
+    f.add_argument("--meshes", type=mesh_names, default=None, metavar="NAME[,NAME...]",
+                   help="the meshes the maps belong to (as scan import --meshes; its report gives "
+                   "them as meshes); default every mesh of the file's one texture space")
     f.add_argument("--figures", nargs="+", default=None, metavar="FIG",
                    help="some of fig08_meso_vs_synthesized fig09_alpha fig10_brdf_scales fig12_face")
     f.add_argument("--width", type=int, default=1024, help="pixels per panel side (default 1024)")
@@ -105,6 +109,7 @@ def run_face(args: argparse.Namespace) -> int:
     from services.brdf import load_brdf
     from services.imageio import read_image, read_mask_png
     from services.render.face import FIGURES, face_figures
+    from services.scan_mesh import load_mesh
 
     synth_dir = Path(args.synthesis)
     synthesis = {k: synth_dir / f"{k}.exr" for k in ("normals", "specular_albedo", "displacement")}
@@ -129,8 +134,9 @@ def run_face(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with cli_bar("render-face", disable=args.quiet) as bar:
         try:
+            mesh = load_mesh(args.mesh, meshes=args.meshes) if args.meshes else args.mesh
             r = face_figures(
-                args.mesh, args.out, synthesis=synthesis, meso_displacement=args.meso, compare=compare,
+                mesh, args.out, synthesis=synthesis, meso_displacement=args.meso, compare=compare,
                 alpha=args.alpha, diffuse_albedo=diffuse, brdf=load_brdf(args.brdf) if args.brdf else None,
                 region_mask=read_mask_png(args.region_mask) if args.region_mask else None,
                 region_brdfs={label: load_brdf(p) for label, p in args.region_brdf} or None,

@@ -16,6 +16,14 @@ import sys
 from pathlib import Path
 
 
+def mesh_names(text: str) -> list[str]:
+    """``--meshes`` (``scan import``, ``render-face``): comma-separated names, none empty."""
+    names = [m.strip() for m in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"comma-separated mesh names, none empty; got {text!r}")
+    return names
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("scan", help="facial scans: import a mesh with its maps")
     ssub = p.add_subparsers(dest="scan_command", metavar="SCAN_COMMAND")
@@ -42,6 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.add_argument("--normal-green", choices=("auto", "opengl", "directx"), default="auto",
                    help="a tangent-space map's green channel: opengl (MikkTSpace's +y), directx "
                    "(flipped) or auto (the one whose slopes integrate; default)")
+    i.add_argument("--meshes", type=mesh_names, default=None, metavar="NAME[,NAME...]",
+                   help="the meshes the maps belong to (glTF mesh or node names, OBJ objects or "
+                   "groups); default every mesh of the file's one texture space")
     i.add_argument("--uv-origin", choices=("bottom", "top"), default="bottom",
                    help="top: the maps are flipped against the mesh format's texture convention "
                    "(the Lee Perry-Smith files); default bottom")
@@ -100,6 +111,7 @@ def run_import(args: argparse.Namespace) -> int:
         specular_path=args.specular,
         uv_origin=args.uv_origin,
         normal_green=args.normal_green,
+        meshes=args.meshes,
         unit_um=args.unit_um,
         displacement_scale_um=args.height_scale_um,
         displacement_mid=args.displacement_mid,
@@ -193,12 +205,12 @@ def _region_mask(args: argparse.Namespace, r: dict, out: Path, files: dict) -> d
                              f"labels 0..{len(landmarks.REGIONS)}")
         info: dict = {"method": "given", "file": Path(args.mask).name}
         if albedo is not None and args.front is None:  # the face renders' front
-            info.update(landmarks.given_mask_front(load_mesh(args.mesh), albedo,
-                                                   uv_origin=args.uv_origin))
+            info.update(landmarks.given_mask_front(load_mesh(args.mesh, meshes=args.meshes),
+                                                   albedo, uv_origin=args.uv_origin))
     elif albedo is None:
         return None
     else:
-        mesh = load_mesh(args.mesh)
+        mesh = load_mesh(args.mesh, meshes=args.meshes)
         labels, info, render, lm = landmarks.landmark_region_mask(
             mesh, albedo, shape, uv_origin=args.uv_origin, view=args.front or "auto")
         files["landmarks"] = write_png(out / "landmarks.png", landmarks.landmark_view(render, lm))
