@@ -1009,16 +1009,15 @@ def given_mask_front(
     views glTF and the DCC tools' defaults export) and turned to face the eyes
     (:func:`frontal_view`), as ``front``, ``front_view`` and ``front_logit`` for the mask's
     report; without a sure face there, ``front_note`` says why and the renders keep the mesh's
-    axes (a head exported z-up: state the import's ``front``). The full search of
+    axes (a head exported z-up, a server without the model: state the import's ``front``).
+    The full search of
     :func:`find_face_view` is not run: a given mask is often on a scan the model cannot read."""
     mesh = _maps_uv(mesh, uv_origin)
     try:
         render, lm, _ = find_face_view(
             mesh, albedo, render_px=render_px, model_path=model_path, first_views_only=True
         )
-    except NoFaceFound as exc:
-        if "not installed" in str(exc):
-            raise
+    except NoFaceFound as exc:  # also without the model: the given mask needs none
         return {"front_note": f"{exc}: the face renders take the mesh's axes (+z front, +y up); "
                               "state the import's front to turn them"}
     view, logit = render.view, lm.logit

@@ -172,11 +172,12 @@ def test_import_with_a_mask_keeps_it_and_shows_it_over_the_albedo(client, worksp
     scan = client.get(f"/v1/scans/{result['scan_id']}", headers=bearer(staff)).json()
     info = scan["meta"]["import"]["region_mask"]
     assert info["method"] == "given" and "front" not in scan["meta"]["import"]
+    # The face renders' front is looked for in the y-up views: a cylinder has no face (and a
+    # server without the model finds none), so the report says the renders keep the mesh's
+    # axes and how to turn them; the import does not fail for it.
+    assert "state the import's front" in info["front_note"], info
     if L.default_model_path().is_file():
-        # The face renders' front is looked for in the y-up views: a cylinder has no face, so
-        # the report says the renders keep the mesh's axes and how to turn them.
         assert info["front_note"].startswith("no sure face in the y-up views (+z/+y "), info
-        assert "state the import's front" in info["front_note"]
     assert "region_overlay.png" in scan["meta"]["files"]
     assert "landmarks.png" not in scan["meta"]["files"]
     got = client.get(f"/v1/artifacts/{scan['maps']['mask']}/content", headers=bearer(staff))
@@ -282,8 +283,9 @@ def test_cli_import_keeps_a_given_mask_and_refuses_a_faceless_one(tmp_path, scan
     report = json.loads((tmp_path / "a" / "report.json").read_text())
     assert {k: report["region_mask"][k] for k in ("method", "file")} == {
         "method": "given", "file": "mask.png"}
-    assert "front" not in report and (
-        "front_note" in report["region_mask"]) == L.default_model_path().is_file()
+    # no face in the y-up views (or no model): the renders keep the mesh's axes, and it says so
+    assert "front" not in report and "state the import's front" in report["region_mask"][
+        "front_note"]
     # A stated front: no search, the renders take it.
     assert main([*base, "--mask", str(files["mask"]), "--front=-y/+z",
                  "--out", str(tmp_path / "f")]) == 0
@@ -377,3 +379,11 @@ def test_a_given_masks_scan_gets_its_front_from_the_y_up_views(pose):
     got = L.scan_front(None, {"method": "given", **info})
     assert got == {"front": info["front"], "front_from": "landmarks"}
     assert L.scan_front("-y/+z", {"method": "given", **info})["front_from"] == "given"
+
+
+def test_a_given_masks_front_without_the_model_is_a_note(tmp_path):
+    # A server without the face-landmark model still imports a scan with its own mask.
+    mesh = _mesh(_quad(0.0, -1, 1, 0, 1))
+    info = L.given_mask_front(mesh, np.full((8, 8, 3), 0.5, np.float32),
+                              model_path=tmp_path / "absent.tflite")
+    assert set(info) == {"front_note"} and "not installed" in info["front_note"], info
