@@ -50,6 +50,7 @@ from services.progress import Progress, noop
 __all__ = [
     "MAX_MAP_PIXELS",
     "MAX_MESH_BYTES",
+    "MAX_MESH_NAMES",
     "MAX_MESH_VERTICES",
     "REPORT_KEYS",
     "MeshNameError",
@@ -60,6 +61,7 @@ __all__ = [
     "load_mesh",
     "map_header",
     "mesh_pitch_um",
+    "parse_mesh_names",
     "read_scan_map",
 ]
 
@@ -128,6 +130,21 @@ def _patched_glb(path: Path) -> bytes:
     rest = data[20 + clen :]
     body = struct.pack("<II", len(js), _CHUNK_JSON) + js + rest
     return struct.pack("<III", _GLB_MAGIC, 2, 12 + len(body)) + body
+
+
+#: at most this many names in ``load_mesh``'s ``meshes`` (``parse_mesh_names``)
+MAX_MESH_NAMES = 64
+
+
+def parse_mesh_names(text: str) -> list[str]:
+    """The ``meshes`` of an import as given (the API's form field, ``--meshes``):
+    comma-separated names, none empty, at most ``MAX_MESH_NAMES``; ``ValueError`` naming the
+    rule otherwise."""
+    names = [m.strip() for m in str(text).split(",")]
+    if not all(names) or len(names) > MAX_MESH_NAMES:
+        raise ValueError(f"comma-separated mesh names, none empty, at most {MAX_MESH_NAMES}; "
+                         f"got {str(text)[:100]!r}")
+    return names
 
 
 class MeshNameError(ImageFileError):

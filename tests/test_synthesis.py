@@ -450,13 +450,10 @@ def test_the_sources_low_pass_loses_its_pieces_leakage_beyond_the_cutoff():
     # 1.5 to 3 cut-offs and the coarsest sub-band needs a gain of 0.88. High-passed at three
     # cut-offs (the default), 1.08 and 0.96, the finer octaves as they were; the price is most
     # of the band's little power beyond three cut-offs (0.44 of the exemplar's there).
-    from microgeo.bench.synthesis import FINE_B_PITCH, FINE_EX_PITCH
+    from microgeo.bench.synthesis import FINE_B_PITCH, FINE_EX_PITCH, fine_scan_inputs
     from services.metrics.spectra import radial_power_spectrum
-    from services.synthesis.pyramid import resample
 
-    ex = generate_skin((512, 512), region="nose", pixel_size_um=FINE_EX_PITCH, seed=41)
-    big = generate_skin((528, 528), region="nose", pixel_size_um=FINE_EX_PITCH, seed=42)
-    b = resample(big, src_pitch=FINE_EX_PITCH, dst_pitch=FINE_B_PITCH, dst_box=(0, 128, 0, 128))
+    ex, b = fine_scan_inputs(128, region="nose", seeds=(41, 42))
     got = {}
     for k in (0.0, 3.0):
         prm = an.SynthesisParams(leakage_cutoffs=k)

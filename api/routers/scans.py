@@ -314,11 +314,12 @@ def import_scan(
                 raise _problem(ScanFileError("front", f"front: {exc}", str(exc))) from None
         mesh_names = None
         if meshes is not None:
-            mesh_names = [m.strip() for m in meshes.split(",")]
-            if not all(mesh_names) or len(mesh_names) > 64:
-                msg = ("comma-separated mesh names, none empty, at most 64; got "
-                       f"{meshes[:100]!r}")
-                raise _problem(ScanFileError("meshes", f"meshes: {msg}", msg))
+            from services.scan_mesh import parse_mesh_names
+
+            try:
+                mesh_names = parse_mesh_names(meshes)
+            except ValueError as exc:
+                raise _problem(ScanFileError("meshes", f"meshes: {exc}", str(exc))) from None
         options = {"name": name, "subject_id": subject_id, "normal_space": normal_space,
                    "uv_origin": uv_origin, "unit_um": unit_um, "front": front,
                    "normal_green": normal_green, "meshes": mesh_names}

@@ -241,17 +241,21 @@ FINE_EX_PITCH = 7.0
 FINE_B_PITCH = 28.0
 
 
-def fine_scan_inputs(n: int = 512, n_ex: int = 512) -> tuple[np.ndarray, np.ndarray]:
+def fine_scan_inputs(
+    n: int = 512, n_ex: int = 512, *, region: str = "cheek", seeds: tuple[int, int] = (11, 12)
+) -> tuple[np.ndarray, np.ndarray]:
     """Issue 14's inputs: a cheek exemplar (``n_ex``^2 at 7 um, seed 11) and a scan (``n``^2 at
     28 um): another cheek (seed 12) made at 7 um and brought to 28 um by the synthesis'
     Gaussian downsampling, so its finest band (down to 2 scan pixels) is skin structure, not
-    noise. Float32, no quantization."""
+    noise. Float32, no quantization. ``region`` and ``seeds`` (exemplar, scan) give the same
+    shape for the other procedural regions."""
     from services.skin import generate_skin
     from services.synthesis.pyramid import resample
 
-    ex = generate_skin((n_ex, n_ex), region="cheek", pixel_size_um=FINE_EX_PITCH, seed=11)
+    ex = generate_skin((n_ex, n_ex), region=region, pixel_size_um=FINE_EX_PITCH, seed=seeds[0])
     r = int(FINE_B_PITCH / FINE_EX_PITCH)
-    big = generate_skin((r * n + 16,) * 2, region="cheek", pixel_size_um=FINE_EX_PITCH, seed=12)
+    big = generate_skin((r * n + 16,) * 2, region=region, pixel_size_um=FINE_EX_PITCH,
+                        seed=seeds[1])
     b = resample(big, src_pitch=FINE_EX_PITCH, dst_pitch=FINE_B_PITCH, dst_box=(0, n, 0, n))
     return ex, np.ascontiguousarray(b, dtype=np.float32)
 

@@ -17,11 +17,13 @@ from pathlib import Path
 
 
 def mesh_names(text: str) -> list[str]:
-    """``--meshes`` (``scan import``, ``render-face``): comma-separated names, none empty."""
-    names = [m.strip() for m in text.split(",")]
-    if not all(names):
-        raise argparse.ArgumentTypeError(f"comma-separated mesh names, none empty; got {text!r}")
-    return names
+    """``--meshes`` (``scan import``, ``render-face``): ``scan_mesh.parse_mesh_names``."""
+    from services.scan_mesh import parse_mesh_names
+
+    try:
+        return parse_mesh_names(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
