@@ -248,8 +248,9 @@ def load_mesh(
             path, f"has no mesh named {', '.join(repr(m) for m in sorted(wanted - found))} "
                   f"(its meshes: {', '.join(repr(n) for n in sorted(set(names))) or 'none'})")
     if not parts:
-        if skipped:
-            raise ImageFileError(path, f"mesh {skipped[0]['name']!r} has no texture coordinates")
+        bare = [s["name"] for s in skipped if s["why"] == "no texture coordinates"]
+        if bare:  # not one left out by ``meshes``
+            raise ImageFileError(path, f"mesh {bare[0]!r} has no texture coordinates")
         raise ImageFileError(path, "no triangle mesh")
     parts, overlapping = _one_texture_space(parts)
     skipped += overlapping

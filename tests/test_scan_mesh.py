@@ -369,6 +369,9 @@ def test_load_mesh_keeps_the_meshes_of_one_texture_space(tmp_path):
     with pytest.raises(SM.MeshNameError, match=r"has no mesh named 'ears', 'nose' \(its meshes: "
                        r"'back', 'eye', 'face', 'teeth'\)"):
         load_mesh(path, meshes=["back", "nose", "ears"])
+    # the mesh named has no texture coordinates: the refusal names it, not one left out
+    with pytest.raises(ImageFileError, match="mesh 'teeth' has no texture coordinates"):
+        load_mesh(path, meshes=["teeth"])
 
 
 def test_import_scan_finds_a_directx_normal_map(tmp_path):
