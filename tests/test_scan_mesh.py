@@ -370,8 +370,13 @@ def test_load_mesh_keeps_the_meshes_of_one_texture_space(tmp_path):
                        r"'back', 'eye', 'face', 'teeth'\)"):
         load_mesh(path, meshes=["back", "nose", "ears"])
     # the mesh named has no texture coordinates: the refusal names it, not one left out
-    with pytest.raises(ImageFileError, match="mesh 'teeth' has no texture coordinates"):
-        load_mesh(path, meshes=["teeth"])
+    # (a scene read face first, then the bare mesh)
+    two = trimesh.Scene()
+    two.add_geometry(part(12.0, 0.3, (0, 0), (1, 1), with_uv=False), geom_name="bare")
+    two.add_geometry(part(0.0, 2.0, (0.0, 0.0), (0.5, 1.0)), geom_name="face")
+    (tmp_path / "two.glb").write_bytes(two.export(file_type="glb"))
+    with pytest.raises(ImageFileError, match="mesh 'bare' has no texture coordinates"):
+        load_mesh(tmp_path / "two.glb", meshes=["bare"])
 
 
 def test_import_scan_finds_a_directx_normal_map(tmp_path):
