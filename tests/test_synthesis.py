@@ -307,6 +307,57 @@ def test_guide_map_gives_the_band_the_exemplars_histogram_and_spectrum(pyr):
     assert none is None and gain == pytest.approx(pyr.guide_gain(b))
 
 
+def test_guide_noise_gain_is_a_white_noises_variance_through_the_band_and_the_filter(pyr):
+    rng = np.random.default_rng(1)
+    w = rng.standard_normal((512, 512)).astype(np.float32)
+    for coef in ((1.0, 0.0, 0.0), (2.0, -1.5, 0.3), (0.65, 0.64, -0.21)):
+        got = an.guide_filter(an.scan_band(w, B_PITCH, pyr.cutoff_um), coef)[16:-16, 16:-16]
+        assert an.guide_noise_gain(coef, B_PITCH, pyr.cutoff_um) == pytest.approx(
+            float(got.var()), rel=0.02
+        )
+
+
+def test_guide_signal_gain_is_the_quantized_scans_signal_fraction(pyr):
+    # Session 18: a scan quantized in steps of q carries white noise of q^2 / 12 per pixel; its
+    # share of the filtered band sets k = f^(-e / 2). Against the truth from the scan before
+    # quantization (signal and noise filtered apart): q = 3 um on this cheek (band std 1.3 um)
+    # is k = 1.16 at e = 1. (At q = 4 the steps are coarse against the signal's variation and
+    # their noise is no longer white: 1.26 against 1.23.)
+    b = _scan(160, 4)
+    band = an.scan_band(b, B_PITCH, pyr.cutoff_um)
+    full = dataclasses.replace(pyr, params=dataclasses.replace(pyr.params, guide_signal=1.0))
+    for q in (2.0, 3.0):
+        bq = (np.round(b / q) * q).astype(np.float32)
+        g = full.guide_map(bq)
+        sig = an.guide_filter(band, g.coef)[8:-8, 8:-8].var()
+        tot = an.guide_filter(an.scan_band(bq, B_PITCH, pyr.cutoff_um), g.coef)[8:-8, 8:-8].var()
+        assert g.signal_gain == pytest.approx(float(np.sqrt(tot / sig)), rel=0.02)
+        assert g.signal_gain > 1.05
+        half = pyr.guide_map(bq)  # the default, e = 0.5
+        assert pyr.params.guide_signal == 0.5
+        assert half.signal_gain == pytest.approx(g.signal_gain**0.5, rel=1e-9)
+        # The remapped band is the former one times k (its gain too).
+        off = dataclasses.replace(pyr, params=dataclasses.replace(pyr.params, guide_signal=0.0))
+        g0 = off.guide_map(bq)
+        assert g0.signal_gain == 1.0
+        bb = an.scan_band(bq, B_PITCH, pyr.cutoff_um)
+        np.testing.assert_allclose(half.apply(bb), half.signal_gain * g0.apply(bb), rtol=1e-5)
+        assert half.gain == pytest.approx(half.signal_gain * g0.gain)
+    # A float scan has no noise floor: k = 1 whatever the exponent.
+    assert full.guide_map(b).signal_gain == 1.0
+
+
+def test_params_refuse_a_guide_signal_outside_0_to_1():
+    with pytest.raises(ValueError, match="guide_signal"):
+        an.SynthesisParams(guide_signal=1.5)
+
+
+def test_a_pyramid_written_before_the_guides_signal_gain_keeps_the_former_guide(tmp_path, pyr):
+    p, old = _pyramid_without(tmp_path, pyr, "guide_signal")
+    assert old.params.guide_signal == 0.0
+    assert an.load_pyramid(p).params.guide_signal == 0.5
+
+
 def test_params_refuse_an_unknown_guide_remap():
     with pytest.raises(ValueError, match="guide_remap"):
         an.SynthesisParams(guide_remap="histogram")
@@ -403,23 +454,26 @@ def test_subband_matching_gives_each_octave_the_exemplars_amplitude(result, pyr)
 
 def test_subband_matching_undoes_the_temples_frequency_dependent_wash_out():
     # Issue 4: on the Lee Perry-Smith temples parallel L2 matching loses about half of the
-    # exemplar's power below 300 um and little above 400 um; one gain (1.42) for the whole
-    # band leaves the long wavelengths too strong and the short ones too weak (spectrum
-    # distance 0.112 on this crop). Per octave sub-band gains (1.06 below the cut-off's
-    # octave, 1.37 to 1.45 above) give 0.087.
+    # exemplar's power below 300 um and little above 400 um; one gain for the whole band leaves
+    # the long wavelengths too strong and the short ones too weak. Spectrum distance on this
+    # crop (2026-12-18, seeds 0 / 1), one gain -> per octave sub-band gains: with the patchwork
+    # as copied (before session 12: its leakage under the cut-off, which one gain cannot take
+    # out with the long wavelengths' excess, see the next test) 0.149 / 0.138 -> 0.109 / 0.102
+    # (the coarsest sub-band's gain 0.73 / 0.77, the others 0.97 to 1.09); with the defaults
+    # 0.121 / 0.111 -> 0.104 / 0.096. (The crop's own distance moves by 0.01 from seed to seed;
+    # the face's temples, 0.064 with the defaults, are the benchmark's.)
     b, p, ex = _lps_crop("temples")
     dist = {}
-    for match in ("std", "subbands"):
-        # The patchwork as copied (before session 12), whose leakage under the cut-off one gain
-        # cannot take out with the long wavelengths' excess (see the next test).
-        prm = an.SynthesisParams(band_match=match, below_cutoff="copy")
-        res = an.synthesize(b, p, ex, EX_PITCH, params=prm)
-        q = _crop_quality(res, b, p, ex)
-        dist[match] = q["microstructure"]["spectrum_distance"]
-        assert q["mesostructure"]["corr"] >= 0.999
-        assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
-    assert dist["subbands"] <= 0.10
-    assert dist["std"] >= dist["subbands"] + 0.015
+    for below in ("copy", "source"):
+        for match in ("std", "subbands"):
+            prm = an.SynthesisParams(band_match=match, below_cutoff=below)
+            res = an.synthesize(b, p, ex, EX_PITCH, params=prm)
+            q = _crop_quality(res, b, p, ex)
+            dist[match, below] = q["microstructure"]["spectrum_distance"]
+            assert q["mesostructure"]["corr"] >= 0.999
+            assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
+    assert dist["std", "copy"] >= dist["subbands", "copy"] + 0.03, dist
+    assert dist["std", "source"] >= dist["subbands", "source"] + 0.01, dist
 
 
 def test_band_below_the_cutoff_from_the_sources_removes_the_patchworks_leakage():

@@ -265,6 +265,12 @@ def test_face_report_gives_the_cutoff_chosen_from_the_scan(result):
         ch["cutoff_um"] >= ch["resolution_cutoff_um"] == pytest.approx(3.7734 * B_PITCH, rel=1e-4)
     )
     assert rep["params"]["cutoff_um"] == pytest.approx(ch["cutoff_um"])
+    # Its "scanner-level fine detail" flattens the spectrum's top: a noise floor for the cut-off
+    # and so for the guide's signal gain (session 18), k = f^(-1/4) with f >= 0.5 (1.14 here).
+    assert ch["noise_floor_from"] == "flattening"
+    assert rep["params"]["guide_signal"] == 0.5
+    for v in rep["guide_remap"].values():
+        assert 1.05 < v["signal_gain"] <= 2**0.25 + 1e-9, rep["guide_remap"]
 
 
 def test_specks_join_the_nearest_part_and_a_shattered_label_plans_as_one():

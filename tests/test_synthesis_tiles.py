@@ -141,6 +141,17 @@ def test_coarse_solution_keeps_its_guide_map(tmp_path, problem):
     np.testing.assert_array_equal(back.guide.qa, coarse.guide.qa)
     band = an.scan_band(b, B_PITCH, pyr.cutoff_um)
     np.testing.assert_array_equal(back.guide.apply(band), coarse.guide.apply(band))
+    # A quantized scan's guide has a signal gain (session 18); it travels with the solution,
+    # and one saved before it existed reads as 1.
+    bq = (np.round(b / 3.0) * 3.0).astype(np.float32)
+    cq = tiles.solve_coarse(bq, bq.shape, pyr, (0, 96, 0, 96), out_shape)
+    assert cq.guide.signal_gain > 1.02
+    path = cq.save(tmp_path / "q.npz")
+    assert tiles.CoarseSolution.load(path).guide.signal_gain == cq.guide.signal_gain
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if k != "guide_signal_gain"}
+    np.savez(tmp_path / "old.npz", **arrays)
+    assert tiles.CoarseSolution.load(tmp_path / "old.npz").guide.signal_gain == 1.0
 
 
 def test_subband_gains_from_tile_sums_and_the_filtered_stitch_equal_one_solve(tmp_path, problem):

@@ -816,6 +816,7 @@ def _child_full_face(out_dir: str) -> None:
         "texel_aspect": aspect,
         "subband_gains": rep.get("subband_gains"),
         "band_gains": rep.get("band_gains"),
+        "guide_remap": rep.get("guide_remap"),  # per component: gain, filter, signal_gain
         "file_bytes": sizes,
         "device": rep["device"],
         "progress_marks": marks[-40:],

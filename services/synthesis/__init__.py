@@ -58,6 +58,7 @@ from services.synthesis.guide import (
     fit_guide_filter,
     guide_edges,
     guide_filter,
+    guide_noise_gain,
     scan_band,
 )
 from services.synthesis.matching import (
@@ -75,6 +76,7 @@ from services.synthesis.params import (
     BAND_SIGMAS_PX,
     GUIDE_BINS,
     GUIDE_MARGIN_PX,
+    GUIDE_MIN_SIGNAL,
     GUIDE_QUANTILES,
     GUIDE_REMAPS,
     GUIDE_SIGMAS_PX,
@@ -93,6 +95,7 @@ __all__ = [
     "BAND_SIGMAS_PX",
     "GUIDE_BINS",
     "GUIDE_MARGIN_PX",
+    "GUIDE_MIN_SIGNAL",
     "GUIDE_QUANTILES",
     "GUIDE_REMAPS",
     "GUIDE_SIGMAS_PX",
@@ -120,6 +123,7 @@ __all__ = [
     "grow_box",
     "guide_edges",
     "guide_filter",
+    "guide_noise_gain",
     "hash_u32",
     "init_coords",
     "level_domains",

@@ -25,16 +25,22 @@ from services.bands import complement_highpass, gaussian_lowpass, sigma_for_cuto
 from services.files import atomic_savez
 from services.resampling import resample
 from services.synthesis import pca as _pca
-from services.synthesis.cutoff import CutoffChoice, choose_cutoff, restore_pitch_um
+from services.synthesis.cutoff import (
+    CutoffChoice,
+    choose_cutoff,
+    quantization_step,
+    restore_pitch_um,
+)
 from services.synthesis.guide import (
     GuideMap,
     _increasing,
     fit_guide_filter,
     guide_edges,
     guide_filter,
+    guide_noise_gain,
     scan_band,
 )
-from services.synthesis.params import GUIDE_QUANTILES, SynthesisParams
+from services.synthesis.params import GUIDE_MIN_SIGNAL, GUIDE_QUANTILES, SynthesisParams
 from services.synthesis.pyramid import LevelPlan, with_single_blas
 
 __all__ = [
@@ -144,7 +150,34 @@ class ExemplarPyramid:
         else:  # an exemplar prepared without them: the standard deviation only
             sd = float(np.std(vals))
             qa = (qb - float(np.mean(vals))) * (self.a_std / sd if sd > 1e-12 else 1.0)
-        return GuideMap(coef, qb, _increasing(qa))
+        k = 1.0
+        if self.params.guide_signal > 0:
+            k = self.guide_signal_gain(meso_b, sel, vals, coef)
+        return GuideMap(coef, qb, _increasing(qa), k)
+
+    def guide_signal_gain(self, meso_b, sel, vals, coef) -> float:
+        """``GuideMap.signal_gain``: ``f^(-e / 2)`` (``e = params.guide_signal``), ``f = 1 -
+        s_n^2 g / var(vals)`` the filtered band's signal fraction over the region (``vals``: its
+        values there), ``s_n^2`` the scan's white noise per pixel (the cut-off choice's noise
+        floor, else the quantization step's ``q^2 / 12``) and ``g`` its gain through the
+        cut-off's high-pass and the guide filter ``coef`` (``guide.guide_noise_gain``); ``f``
+        at least ``GUIDE_MIN_SIGNAL``. 1 for a scan without a noise floor. The white model is
+        exact for fine quantization steps; for steps coarse against the signal's variation
+        (terraces) it overstates the noise in the band."""
+        p = self.b_pitch_um
+        choice = self.cutoff_choice or {}
+        floor = choice.get("noise_floor_psd")
+        if floor is not None and choice.get("noise_floor_from") != "none":
+            noise = float(floor) / (p * p)
+        else:
+            b = np.asarray(meso_b)
+            q = quantization_step(b[sel] if sel is not None else b)
+            noise = q * q / 12.0
+        var = float(np.var(vals))
+        if not (noise > 0 and var > 0):
+            return 1.0
+        f = 1.0 - noise * guide_noise_gain(coef, p, self.cutoff_um) / var
+        return float(max(f, GUIDE_MIN_SIGNAL) ** (-0.5 * self.params.guide_signal))
 
     def guide(self, meso_b: np.ndarray, mask: np.ndarray | None = None):
         """``(gain, guide map or None)`` for the scan over ``mask``, as ``params.guide_remap``
@@ -383,6 +416,8 @@ def load_pyramid(path: str | os.PathLike) -> ExemplarPyramid:
         # One written before session 17 was planned with the margin of the cut-off's Gaussian
         # alone: its tiles keep the sources' low-pass as it was.
         prm.setdefault("leakage_cutoffs", 0.0)
+        # One written before session 18: its guide kept the noise's share of A's amplitude.
+        prm.setdefault("guide_signal", 0.0)
         params = SynthesisParams(**prm)
         levels = []
         for i, lm in enumerate(meta["levels"]):

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.bands import gaussian_lowpass, gaussian_mix, sigma_for_cutoff
+from services.bands import gauss_kernel, gaussian_lowpass, gaussian_mix, sigma_for_cutoff
 from services.synthesis.params import GUIDE_BINS, GUIDE_SIGMAS_PX
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "fit_guide_filter",
     "guide_edges",
     "guide_filter",
+    "guide_noise_gain",
     "scan_band",
 ]
 
@@ -78,12 +79,24 @@ class GuideMap:
     coef: tuple[float, ...]  # fitted over the band only; below 0.8 / cut-off it is not held
     qb: np.ndarray  # (GUIDE_QUANTILES,) quantiles of the filtered band over the region
     qa: np.ndarray  # (GUIDE_QUANTILES,) quantiles of A
+    signal_gain: float = 1.0  # k, from the filtered band's signal fraction; see ``apply``
 
     def filtered(self, band: np.ndarray) -> np.ndarray:
         return guide_filter(band, self.coef)
 
     def apply(self, band: np.ndarray) -> np.ndarray:
-        return np.interp(self.filtered(band), self.qb, self.qa).astype(np.float32)
+        """``k Q(filter(band))``. ``Q`` gives the band A's histogram, noise included; where
+        a share ``1 - f`` of the band's variance is the scan's noise, its signal keeps only
+        ``sqrt(f)`` of A's amplitude, and the A/B term ``|N_A - N_B|^2`` then prefers
+        exemplar windows that much shallower than the scan's (the energy ``|N_A|^2`` each
+        candidate pays outweighs its correlation with a weakened B). ``k = 1 / sqrt(f)``
+        would bring the signal back to A's amplitude; the synthesis takes part of that,
+        ``k = f^(-e / 2)`` (``SynthesisParams.guide_signal``, ``ExemplarPyramid.
+        guide_signal_gain``), since the term then follows the noise more too."""
+        out = np.interp(self.filtered(band), self.qb, self.qa)
+        if self.signal_gain != 1.0:
+            out *= self.signal_gain
+        return out.astype(np.float32)
 
     @property
     def gain(self) -> float:
@@ -92,24 +105,49 @@ class GuideMap:
         n = len(self.qb) - 1
         i0, i1 = round(0.1587 * n), round(0.8413 * n)
         sb = float(self.qb[i1] - self.qb[i0])
-        return float(self.qa[i1] - self.qa[i0]) / sb if sb > 0 else 1.0
+        g = float(self.qa[i1] - self.qa[i0]) / sb if sb > 0 else 1.0
+        return g * self.signal_gain
 
     def arrays(self, prefix: str = "guide_") -> dict[str, np.ndarray]:
         return {
             f"{prefix}coef": np.asarray(self.coef, np.float64),
             f"{prefix}qb": np.asarray(self.qb, np.float64),
             f"{prefix}qa": np.asarray(self.qa, np.float64),
+            f"{prefix}signal_gain": np.asarray(self.signal_gain, np.float64),
         }
 
     @classmethod
     def from_arrays(cls, z, prefix: str = "guide_") -> GuideMap | None:
         if f"{prefix}coef" not in z:
             return None
+        k = f"{prefix}signal_gain"
         return cls(
             tuple(float(v) for v in z[f"{prefix}coef"]),
             np.asarray(z[f"{prefix}qb"], np.float64),
             np.asarray(z[f"{prefix}qa"], np.float64),
+            float(z[k]) if k in z else 1.0,  # a solution saved before session 18: none
         )
+
+
+def guide_noise_gain(coef, b_pitch_um: float, cutoff_um: float, n: int = 256) -> float:
+    """A white noise's variance in the filtered band over its variance per pixel: the mean of
+    ``|(1 - G_cut(f)) h(f)|^2`` over the scan's frequency square (``h`` the guide filter
+    ``coef``, ``G_cut`` the cut-off's Gaussian), from the transfer functions of the very
+    kernels ``gaussian_lowpass`` applies (sampled Gaussians differ from the continuous ones
+    near Nyquist), on an ``n x n`` grid."""
+
+    def transfer(sigma: float) -> np.ndarray:  # separable: the 1-D response, outer product
+        k = gauss_kernel(sigma)
+        r = (len(k) - 1) // 2
+        f = np.fft.fftfreq(n)
+        t = k @ np.cos(2.0 * np.pi * np.outer(np.arange(-r, r + 1), f))
+        return np.outer(t, t)
+
+    hp = 1.0 - transfer(sigma_for_cutoff(cutoff_um, b_pitch_um))
+    h = coef[0] + sum(
+        c * transfer(sg) for c, sg in zip(coef[1:], GUIDE_SIGMAS_PX, strict=True)
+    )
+    return float(np.mean((hp * h) ** 2))
 
 
 def _increasing(q: np.ndarray) -> np.ndarray:

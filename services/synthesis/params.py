@@ -27,6 +27,10 @@ GUIDE_REMAPS = ("spectrum", "std")
 GUIDE_SIGMAS_PX = (0.6, 1.2)
 GUIDE_BINS = 9
 GUIDE_QUANTILES = 1001
+# The guide's signal gain (``GuideMap.signal_gain``) counts at least this share of the band
+# as signal: below it signal and noise are alike in size, and the white-noise model of a
+# coarse quantization (terraces) overstates the noise (docs/synthesis.md, "The guide's signal").
+GUIDE_MIN_SIGNAL = 0.5
 GUIDE_MARGIN_PX = math.ceil(4.0 * max(GUIDE_SIGMAS_PX)) + 1
 BAND_MATCHES = ("subbands", "std")
 VOTES = ("mean", "variance")
@@ -70,6 +74,17 @@ class SynthesisParams:
         features are taken: ``"spectrum"`` (default) matches its radial spectrum and its
         histogram to A's (``GuideMap``); ``"std"`` only its standard deviation (Hertzmann et
         al.'s luminance remapping, ``ExemplarPyramid.guide_gain``).
+    guide_signal : with ``guide_remap="spectrum"``, the remapped guide is scaled by ``k =
+        f^(-guide_signal / 2)``, ``f`` the share of the filtered band's variance that is not the
+        scan's noise floor, at least ``GUIDE_MIN_SIGNAL`` (``GuideMap.signal_gain``,
+        ``ExemplarPyramid.guide_signal_gain``): the remapping gives signal plus noise A's
+        amplitude, so the signal alone keeps ``sqrt(f)`` of it and the A/B term picks exemplar
+        windows that much shallower. 1 would undo that in full, but on the Lee Perry-Smith map
+        (8-bit terraces, whose noise the white model overstates) every region's coarsest octave
+        but the nose's then overshoots; 0.5 (default since session 18: k 1.08 to 1.19 there)
+        keeps every octave of the 16K face within 0.91 to 1.08 (the nose's coarsest 1.13 ->
+        1.07; docs/synthesis.md "The guide's signal"); 0 turns it off. A scan without a noise
+        floor (not quantized, no flattening) gets ``k = 1`` whatever the value.
     band_match : the variance matching of the output band: ``"subbands"`` (default) scales
         each octave sub-band (``BAND_SIGMAS_PX``) to the exemplar band's standard deviation in
         that sub-band (``subband_gains``), so the correction of parallel L2 synthesis' wash-out
@@ -136,6 +151,7 @@ class SynthesisParams:
     seed: int = 0
     kcoh_max_points: int = 8000
     guide_remap: str = "spectrum"
+    guide_signal: float = 0.5
     band_match: str = "subbands"
     occurrence: float = 0.0
     histogram: float = 1.0
@@ -156,6 +172,8 @@ class SynthesisParams:
             raise ValueError(f"vote must be one of {', '.join(VOTES)}, got {self.vote!r}")
         if not 0.0 <= self.vote_exponent <= 1.0:
             raise ValueError(f"vote_exponent must be within [0, 1], got {self.vote_exponent!r}")
+        if not 0.0 <= self.guide_signal <= 1.0:
+            raise ValueError(f"guide_signal must be within [0, 1], got {self.guide_signal!r}")
         if self.guide_remap not in GUIDE_REMAPS:
             raise ValueError(
                 f"guide_remap must be one of {', '.join(GUIDE_REMAPS)}, got {self.guide_remap!r}"

@@ -220,6 +220,7 @@ def plan_face(
             )
             c["guide_gain"] = co.gain
             c["guide_filter"] = list(co.guide.coef) if co.guide is not None else None
+            c["guide_signal_gain"] = co.guide.signal_gain if co.guide is not None else None
             co.save(work / f"coarse_{c['index']}.npz")
             t_coarse += time.perf_counter() - t
             for tl in _tiles.plan_tiles(out_shape, tile, overlap, within=c["out_box"]):

@@ -63,6 +63,7 @@ def face_report(plan: dict) -> dict[str, Any]:
             f"{c['region']}#{c['index']}": {
                 "gain": c.get("guide_gain"),
                 "filter": c.get("guide_filter"),
+                "signal_gain": c.get("guide_signal_gain"),
             }
             for c in plan["components"]
         },
