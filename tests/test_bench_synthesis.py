@@ -28,7 +28,7 @@ def test_fine_scan_reports_the_four_measures_the_gains_and_the_variants(quick_be
     for name in (
         "vote_mean",
         "vote_exponent_1",
-        "histogram_0",
+        "histogram_term",
         "target_match_0",
         "band_split_k_1.25",
         "band_split_iso",

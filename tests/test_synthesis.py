@@ -458,10 +458,9 @@ def test_subband_matching_undoes_the_temples_frequency_dependent_wash_out():
     # the long wavelengths too strong and the short ones too weak. Spectrum distance on this
     # crop (2026-12-18, seeds 0 / 1), one gain -> per octave sub-band gains: with the patchwork
     # as copied (before session 12: its leakage under the cut-off, which one gain cannot take
-    # out with the long wavelengths' excess, see the next test) 0.149 / 0.138 -> 0.109 / 0.102
-    # (the coarsest sub-band's gain 0.73 / 0.77, the others 0.97 to 1.09); with the defaults
-    # 0.121 / 0.111 -> 0.104 / 0.096. (The crop's own distance moves by 0.01 from seed to seed;
-    # the face's temples, 0.064 with the defaults, are the benchmark's.)
+    # out with the long wavelengths' excess, see the next test) 0.125 / 0.129 -> 0.094 / 0.097
+    # (the coarsest sub-band's gain 0.80, the others 0.98 to 1.09); with the defaults 0.100 /
+    # 0.104 -> 0.088 / 0.092.
     b, p, ex = _lps_crop("temples")
     dist = {}
     for below in ("copy", "source"):
@@ -472,8 +471,9 @@ def test_subband_matching_undoes_the_temples_frequency_dependent_wash_out():
             dist[match, below] = q["microstructure"]["spectrum_distance"]
             assert q["mesostructure"]["corr"] >= 0.999
             assert 0.9 <= q["microstructure"]["hp_std_ratio"] <= 1.1
-    assert dist["std", "copy"] >= dist["subbands", "copy"] + 0.03, dist
-    assert dist["std", "source"] >= dist["subbands", "source"] + 0.01, dist
+    assert dist["std", "copy"] >= dist["subbands", "copy"] + 0.025, dist
+    assert dist["std", "source"] >= dist["subbands", "source"] + 0.008, dist
+    assert dist["subbands", "source"] <= 0.10, dist
 
 
 def test_band_below_the_cutoff_from_the_sources_removes_the_patchworks_leakage():
@@ -500,10 +500,11 @@ def test_band_below_the_cutoff_from_the_sources_removes_the_patchworks_leakage()
 def test_the_sources_low_pass_loses_its_pieces_leakage_beyond_the_cutoff():
     # Session 17: the sources' low-pass, cut into pieces of about ten pixels, still varies from
     # piece to piece at wavelengths the band holds little of: on the fine-scan shape's nose
-    # (a 128^2 scan at 28 um, 512^2 out) the band has 1.50 times the exemplar band's power at
-    # 1.5 to 3 cut-offs and the coarsest sub-band needs a gain of 0.88. High-passed at three
-    # cut-offs (the default), 1.08 and 0.96, the finer octaves as they were; the price is most
-    # of the band's little power beyond three cut-offs (0.44 of the exemplar's there).
+    # (a 128^2 scan at 28 um, 512^2 out) the band has 1.65 times the exemplar band's power at
+    # 1.5 to 3 cut-offs and the coarsest sub-band needs a gain of 0.87. High-passed at three
+    # cut-offs (the default), 1.19 and 0.95, the finer octaves as they were; the price is most
+    # of the band's little power beyond three cut-offs (1.49 -> 0.69 of the exemplar's there).
+    # (With session 17's matching, histogram term on: 1.50 -> 1.08, gain 0.88 -> 0.96, 0.44.)
     from microgeo.bench.synthesis import FINE_B_PITCH, FINE_EX_PITCH, fine_scan_inputs
     from services.metrics.spectra import radial_power_spectrum
 
@@ -524,8 +525,8 @@ def test_the_sources_low_pass_loses_its_pieces_leakage_beyond_the_cutoff():
         _, pe = radial_power_spectrum(exb, pixel_size_um=pyr.out_pitch_um, bin_edges=edges)
         got[k] = (po / pe, np.asarray(res.subband_gains))
     (kept, g_kept), (cut, g_cut) = got[0.0], got[3.0]
-    assert kept[1] > 1.35 and 0.9 <= cut[1] <= 1.15, (kept, cut)  # 1.5 to 3 cut-offs
-    assert 0.3 <= cut[0] <= 0.6 < kept[0], (kept, cut)  # beyond 3 cut-offs
+    assert kept[1] > 1.5 and 0.9 <= cut[1] <= 1.25 and cut[1] < kept[1] - 0.35, (kept, cut)
+    assert 0.3 <= cut[0] <= 0.5 * kept[0], (kept, cut)  # beyond 3 cut-offs
     assert g_kept[3] < 0.9 and 0.94 <= g_cut[3] <= 1.05, (g_kept, g_cut)
     np.testing.assert_allclose(g_cut[:3], g_kept[:3], atol=0.015)
 

@@ -145,7 +145,13 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
     # "The matching energy". These steps are taken on the former matching settings (kappa 1,
     # 13 x 13 finest windows, the blend at exponent 0.5), where they were measured.
     ex, b = data
-    former = {"kappa": 1.0, "window_finest": 13, "vote_exponent": 0.5, "target_match": 2.0}
+    former = {
+        "kappa": 1.0,
+        "window_finest": 13,
+        "vote_exponent": 0.5,
+        "target_match": 2.0,
+        "histogram": 1.0,
+    }
     got = {}
     for name, kw in (
         ("l2", {**former, "histogram": 0.0, "vote": "mean", "target_match": 0.0}),
@@ -154,6 +160,7 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
                   "target_match": 0.0}),
         ("blend", {**former, "target_match": 0.0}),
         ("target", former),
+        ("session15", {"histogram": 1.0, "target_match": 3.5, "vote_exponent": 0.6}),
         ("default", {}),
     ):
         pyr = an.prepare_exemplar(
@@ -174,10 +181,17 @@ def test_histogram_term_and_blend_keep_the_bands_amplitude_in_the_matching(data)
     # (1.17 / 0.98 / 0.95 / 1.07).
     assert got["target"][0] > got["blend"][0] + 0.02
     assert np.all(got["target"][1] > got["blend"][1])
-    # Session 15's defaults (kappa 2, 9 x 9 finest windows, the target at 3.5, the blend at
-    # 0.6): the middle octaves nearer the exemplar's (1.00 / 0.98 against 0.98 / 0.95).
-    mid, mid_before = got["default"][1][1:3], got["target"][1][1:3]
+    # Session 15's matching (kappa 2, 9 x 9 finest windows, the target at 3.5, the blend at
+    # 0.6, the histogram term): the middle octaves nearer the exemplar's (1.00 / 0.98 against
+    # 0.98 / 0.95).
+    mid, mid_before = got["session15"][1][1:3], got["target"][1][1:3]
     assert np.all(np.abs(mid - 1.0) < np.abs(mid_before - 1.0)), (mid, mid_before)
+    # Session 18's defaults (no histogram term, the target at 5, the blend at 0.7): the finest
+    # octave nearer the exemplar's (1.06 / 0.97 / 0.96 / 1.14 against 1.16 / 1.00 / 0.98 /
+    # 1.16), the whole band too (1.04 against 1.07).
+    fin, fin15 = got["default"][1][0], got["session15"][1][0]
+    assert abs(fin - 1.0) < abs(fin15 - 1.0) - 0.05, (fin, fin15)
+    assert abs(got["default"][0] - 1.0) < abs(got["session15"][0] - 1.0), got
     assert np.all(np.abs(mid - 1.0) < 0.03), mid
 
 

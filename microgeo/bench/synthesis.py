@@ -8,7 +8,8 @@ Sections (each a dict in the result):
   measures of ``services.metrics.scan_band_measures`` (low and mid band correlation with the
   scan, high band std and log-spectrum distance against the exemplar), wall and CPU time per
   stage (medians of 3 runs after the first, ``first_run`` that one; ``--quick``: 1), the cut-off, the gains; the four measures against alpha (0, 0.25, 0.5, 0.75, 1); the
-  former cut-off (480 um); the matching energy's histogram term off (``histogram_0``), the
+  former cut-off (480 um); the matching energy's histogram term on, with the target and the
+  vote of sessions 15 to 17 (``histogram_term``: ``HISTOGRAM_TERM``, off since session 18), the
   seam vote's mean and full variance-preserving blend (``vote_mean``, ``vote_exponent_1``),
   ``band_split_k`` 1.25, the ISO split without the power restored above the cut-off
   (``band_split_iso``, the default before session 10), the variance-matched target off
@@ -73,7 +74,15 @@ AXIS_ENERGY_GOAL = 0.122  # issue 17: 1.1 x an isotropic surface's 0.111
 THROUGHPUT_GOAL_MPX_S = 0.3
 # The matching's settings before session 15 (kappa 1, 13 x 13 finest windows, the variance-
 # matched target at 2, the seam vote at 0.5), reported beside the defaults that replaced them.
-FORMER_MATCHING = {"kappa": 1.0, "window_finest": 13, "target_match": 2.0, "vote_exponent": 0.5}
+FORMER_MATCHING = {
+    "kappa": 1.0,
+    "window_finest": 13,
+    "target_match": 2.0,
+    "vote_exponent": 0.5,
+    "histogram": 1.0,
+}
+# The matching of sessions 15 to 17: the histogram term on, the target at 3.5, the vote at 0.6.
+HISTOGRAM_TERM = {"histogram": 1.0, "target_match": 3.5, "vote_exponent": 0.6}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -379,15 +388,16 @@ def _fine_scan(quick: bool, ebsynth: str | None = None) -> dict:
     main["former_cutoff_480um"] = {
         k: r[k] for k in (*keys, "wall_s", "cpu_s", "band_gain", "subband_gains")
     }
-    # The matching energy's histogram term (default on) off; the variance-matched target
-    # (default 2, session 11) off; the seam vote's mean (the default before 2026-12-17) and
-    # full variance-preserving blend against the default's exponent 0.5; towards the power
+    # The matching energy's histogram term on with the target and the vote of sessions 15 to
+    # 17 (HISTOGRAM_TERM; off by default since session 18); the variance-matched target off;
+    # the seam vote's mean (the default before 2026-12-17) and full variance-preserving blend
+    # against the default's exponent (0.7); towards the power
     # complement (band_split_k); the split without the power restored above the cut-off
     # (band_split="iso"); the band below the cut-off as the patchwork copies it (session 12's
     # default takes it from the sources); that part's leakage beyond three cut-offs kept (the
     # default before session 17); the matching's settings before session 15 (FORMER_MATCHING).
     for name, kw in (
-        ("histogram_0", {"histogram": 0.0}),
+        ("histogram_term", HISTOGRAM_TERM),
         ("target_match_0", {"target_match": 0.0}),
         ("vote_mean", {"vote": "mean"}),
         ("vote_exponent_1", {"vote_exponent": 1.0}),

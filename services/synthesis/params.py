@@ -49,9 +49,10 @@ class SynthesisParams:
     alpha : weight of the A'/B' neighbourhood term; 1 - alpha weighs the A/B (mesostructure)
         term. 1.0 ignores the mesostructure constraint.
     kappa : coherence (Hertzmann's kappa); 2 by default (SPEC and the paper: 1), with the
-        finest window, the target and the vote below the settings of session 15 that keep the
-        band's octaves within 0.9 to 1.1 of the exemplar's before any gain on the benchmark's
-        cases and the 16K face (docs/synthesis.md, "The matching's defaults, session 15").
+        finest window below the settings of session 15, and the target and the vote those of
+        session 18, that keep the band's octaves within 0.9 to 1.1 of the exemplar's before any
+        gain on the benchmark's cases and the 16K face (docs/synthesis.md, "The matching's
+        defaults, session 15" and "session 18").
     scale : output pitch = scan pitch / scale (4: a 4K scan gives a 16K map).
     cutoff_floor_um : the shortest wavelength the scan holds (a reconstruction from a coarser
         normal map: that map's Nyquist wavelength, scan meta ``resolution_um``); a cut-off chosen
@@ -82,9 +83,10 @@ class SynthesisParams:
         windows that much shallower. 1 would undo that in full, but on the Lee Perry-Smith map
         (8-bit terraces, whose noise the white model overstates) every region's coarsest octave
         but the nose's then overshoots; 0.5 (default since session 18: k 1.08 to 1.19 there)
-        keeps every octave of the 16K face within 0.91 to 1.08 (the nose's coarsest 1.13 ->
-        1.07; docs/synthesis.md "The guide's signal"); 0 turns it off. A scan without a noise
-        floor (not quantized, no flattening) gets ``k = 1`` whatever the value.
+        keeps every octave of the 16K face within 0.93 to 1.09 (with the histogram term of
+        sessions 15 to 17 it took the nose's coarsest 1.13 -> 1.07; docs/synthesis.md "The
+        guide's signal"); 0 turns it off. A scan without a noise floor (not quantized, no
+        flattening) gets ``k = 1`` whatever the value.
     band_match : the variance matching of the output band: ``"subbands"`` (default) scales
         each octave sub-band (``BAND_SIGMAS_PX``) to the exemplar band's standard deviation in
         that sub-band (``subband_gains``), so the correction of parallel L2 synthesis' wash-out
@@ -96,16 +98,19 @@ class SynthesisParams:
     histogram : weight of the histogram term in the matching energy
         (``matching.histogram_penalty``; Kaspar et al. 2015): a candidate whose A' value falls
         in a bin the output already over-represents pays ``histogram * (h_out / h_A' - 1)``
-        (bins of the local detail energy, ``matching.histogram_bins``); 1 (default) keeps
-        more of the band's amplitude in the matching, so the variance matching's gains are
-        smaller (docs/synthesis.md); 0 turns it off.
+        (bins of the local detail energy, ``matching.histogram_bins``); 0 (default since session
+        18; 1 from session 9 to 17) turns it off: the variance-matched target (at 5) and the
+        vote (at 0.7) keep the band's amplitude instead, and the term's effect on the finest
+        octave depends on the texture (0.90 to 1.14 on the fine-scan shapes; docs/synthesis.md
+        "The matching's defaults, session 18").
     vote : how the output band's seam vote blends the patches that meet at a pixel
         (``analogies.render_band``): ``"mean"`` their weighted mean, ``"variance"`` (default)
         the variance-preserving blend of Heitz & Neyret 2018 (eq. 3), to ``vote_exponent``.
     vote_exponent : with ``vote="variance"``, the power of the blend's denominator
         (``sqrt(sum_ij w_i w_j [p_i = p_j])^e``): 1 Heitz & Neyret's blend (the seam keeps the
-        band's variance and its steps' excess power near Nyquist), 0 the mean; 0.6 (default
-        since session 15; 0.5 before) between them (docs/synthesis.md, "The seam vote").
+        band's variance and its steps' excess power near Nyquist), 0 the mean; 0.7 (default
+        since session 18; 0.6 from session 15, 0.5 before) between them (docs/synthesis.md,
+        "The seam vote").
     band_split_k : the exemplar band's filter ``(1 - G^k)^(1/k)`` against B's low-pass ``G``
         (``services.bands.complement_highpass``): 1 (default) the amplitude complement (the
         ISO high-pass), 2 the power complement; see docs/synthesis.md for the measured trade
@@ -120,9 +125,10 @@ class SynthesisParams:
         of the output before each search step): the B' window every pixel is matched against
         is scaled by ``g^target_match``, ``g`` the exemplar level's std over the std of the
         exemplar values the current map places (``analogies.target_gain``), so the A' term
-        asks for the exemplar's amplitude instead of the washed-out patchwork's; 3.5 (default
-        since session 15, with kappa 2; 2 from session 11, docs/synthesis.md "The
-        variance-matched target"); 0 turns it off (the former matching).
+        asks for the exemplar's amplitude instead of the washed-out patchwork's; 5 (default
+        since session 18, without the histogram term; 3.5 from session 15 with kappa 2, 2 from
+        session 11, docs/synthesis.md "The variance-matched target"); 0 turns it off (the
+        former matching).
     below_cutoff : where the output band's part below the cut-off comes from: ``"source"``
         (default since session 12) the exemplar band's own low-pass at each pixel's source,
         voted as the band is (``analogies.output_band``), so the patchwork's pieces do not add
@@ -154,12 +160,12 @@ class SynthesisParams:
     guide_signal: float = 0.5
     band_match: str = "subbands"
     occurrence: float = 0.0
-    histogram: float = 1.0
+    histogram: float = 0.0
     vote: str = "variance"
-    vote_exponent: float = 0.6
+    vote_exponent: float = 0.7
     band_split_k: float = 1.0
     band_split: str = "restore"
-    target_match: float = 3.5
+    target_match: float = 5.0
     below_cutoff: str = "source"
     leakage_cutoffs: float = 3.0
 
