@@ -22,6 +22,7 @@ __all__ = [
     "gaussian_lowpass",
     "gaussian_mix",
     "highpass",
+    "lowpass_transfer",
     "sigma_for_cutoff",
     "split_transfer",
 ]
@@ -51,6 +52,16 @@ def gauss_kernel(sigma: float) -> np.ndarray:
     x = np.arange(-r, r + 1, dtype=np.float64)
     k = np.exp(-0.5 * (x / sigma) ** 2)
     return k / k.sum()
+
+
+def lowpass_transfer(sigma: float, f: np.ndarray) -> np.ndarray:
+    """The 1-D frequency response of ``gaussian_lowpass``'s kernel (``gauss_kernel``) at ``f``
+    cycles per pixel: the sampled, truncated Gaussian's, which differs from the continuous
+    ``exp(-2 pi^2 sigma^2 f^2)`` near Nyquist for small ``sigma``. Separable: the 2-D response
+    is the outer product of the rows' and the columns'."""
+    k = gauss_kernel(sigma)
+    r = (len(k) - 1) // 2
+    return k @ np.cos(2.0 * math.pi * np.outer(np.arange(-r, r + 1), np.asarray(f, np.float64)))
 
 
 def gaussian_lowpass(image: np.ndarray, sigma: float) -> np.ndarray:

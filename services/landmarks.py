@@ -1034,14 +1034,13 @@ def scan_front(given: str | None, region_mask: dict[str, Any] | None) -> dict[st
     ``services.render.face.front_basis``): ``front`` (rows image right, up, towards the camera
     in the mesh's axes) and ``front_from``: ``given`` (the import's ``front``, a view name),
     ``landmarks`` (the view they were found in, turned to face the eyes), or nothing (the mesh's
-    own axes: +z front, +y up). The view given also starts the landmarks' search."""
+    own axes: +z front, +y up). The view given also starts the landmarks' search; a given mask's
+    front from the landmarks (``given_mask_front``) counts only where none is given."""
     info = region_mask or {}
-    if info.get("method") == "landmarks" and info.get("front") is not None:
+    if info.get("front") is not None and (info.get("method") == "landmarks" or given is None):
         return {"front": info["front"], "front_from": "landmarks"}
     if given is not None:
         return {"front": view_basis(given).tolist(), "front_from": "given"}
-    if info.get("front") is not None:  # a given mask's (``given_mask_front``)
-        return {"front": info["front"], "front_from": "landmarks"}
     return {}
 
 

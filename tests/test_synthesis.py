@@ -23,6 +23,11 @@ def _scan(n=48, seed=4):
     return pyramid.resample(big, src_pitch=EX_PITCH, dst_pitch=B_PITCH, dst_box=(0, n, 0, n))
 
 
+def _with_params(pyr, **changes):
+    """The prepared exemplar ``pyr`` with some of its parameters changed."""
+    return dataclasses.replace(pyr, params=dataclasses.replace(pyr.params, **changes))
+
+
 @pytest.fixture(scope="module")
 def exemplar():
     return generate_skin((320, 448), region="cheek", pixel_size_um=EX_PITCH, seed=3)
@@ -187,7 +192,7 @@ def test_synthesize_is_deterministic_for_a_seed(scan, pyr, result):
     again = an.synthesize(scan, B_PITCH, pyr, backend="numpy")
     np.testing.assert_array_equal(again.coords, result.coords)
     # The seed only drives the solve, so the prepared exemplar can be shared.
-    other = dataclasses.replace(pyr, params=dataclasses.replace(pyr.params, seed=1))
+    other = _with_params(pyr, seed=1)
     diff = an.synthesize(scan, B_PITCH, other, backend="numpy")
     assert np.mean(np.all(diff.coords == result.coords, axis=2)) < 0.5
 
@@ -302,7 +307,7 @@ def test_guide_map_gives_the_band_the_exemplars_histogram_and_spectrum(pyr):
 
     assert shape_distance(out) < 0.6 * shape_distance(band)
     # "std" keeps Hertzmann's remapping: one gain, no filter.
-    std = dataclasses.replace(pyr, params=dataclasses.replace(pyr.params, guide_remap="std"))
+    std = _with_params(pyr, guide_remap="std")
     gain, none = std.guide(b)
     assert none is None and gain == pytest.approx(pyr.guide_gain(b))
 
@@ -325,7 +330,8 @@ def test_guide_signal_gain_is_the_quantized_scans_signal_fraction(pyr):
     # their noise is no longer white: 1.26 against 1.23.)
     b = _scan(160, 4)
     band = an.scan_band(b, B_PITCH, pyr.cutoff_um)
-    full = dataclasses.replace(pyr, params=dataclasses.replace(pyr.params, guide_signal=1.0))
+    full = _with_params(pyr, guide_signal=1.0)
+    off = _with_params(pyr, guide_signal=0.0)
     for q in (2.0, 3.0):
         bq = (np.round(b / q) * q).astype(np.float32)
         g = full.guide_map(bq)
@@ -337,7 +343,6 @@ def test_guide_signal_gain_is_the_quantized_scans_signal_fraction(pyr):
         assert pyr.params.guide_signal == 0.5
         assert half.signal_gain == pytest.approx(g.signal_gain**0.5, rel=1e-9)
         # The remapped band is the former one times k (its gain too).
-        off = dataclasses.replace(pyr, params=dataclasses.replace(pyr.params, guide_signal=0.0))
         g0 = off.guide_map(bq)
         assert g0.signal_gain == 1.0
         bb = an.scan_band(bq, B_PITCH, pyr.cutoff_um)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.bands import gauss_kernel, gaussian_lowpass, gaussian_mix, sigma_for_cutoff
+from services.bands import gaussian_lowpass, gaussian_mix, lowpass_transfer, sigma_for_cutoff
 from services.synthesis.params import GUIDE_BINS, GUIDE_SIGMAS_PX
 
 __all__ = [
@@ -133,14 +133,12 @@ def guide_noise_gain(coef, b_pitch_um: float, cutoff_um: float, n: int = 256) ->
     """A white noise's variance in the filtered band over its variance per pixel: the mean of
     ``|(1 - G_cut(f)) h(f)|^2`` over the scan's frequency square (``h`` the guide filter
     ``coef``, ``G_cut`` the cut-off's Gaussian), from the transfer functions of the very
-    kernels ``gaussian_lowpass`` applies (sampled Gaussians differ from the continuous ones
-    near Nyquist), on an ``n x n`` grid."""
+    kernels ``gaussian_lowpass`` applies (``services.bands.lowpass_transfer``), on an ``n x n``
+    grid."""
+    f = np.fft.fftfreq(n)  # cycles per scan pixel
 
-    def transfer(sigma: float) -> np.ndarray:  # separable: the 1-D response, outer product
-        k = gauss_kernel(sigma)
-        r = (len(k) - 1) // 2
-        f = np.fft.fftfreq(n)
-        t = k @ np.cos(2.0 * np.pi * np.outer(np.arange(-r, r + 1), f))
+    def transfer(sigma: float) -> np.ndarray:
+        t = lowpass_transfer(sigma, f)
         return np.outer(t, t)
 
     hp = 1.0 - transfer(sigma_for_cutoff(cutoff_um, b_pitch_um))
